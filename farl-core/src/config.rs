@@ -1,0 +1,191 @@
+//! Typed experiment configuration in TOML.
+//!
+//! ```toml
+//! task = "bounded-push"
+//! method = "farl"
+//! seed = 0
+//!
+//! [env]                  # options of the env plugin named by `task`
+//! failure_ends_episode = true
+//!
+//! [learner]
+//! name = "ppo"           # registry name; every other key goes to the plugin's typed config
+//! clip = 0.2
+//!
+//! [critic]
+//! name = "world-model"
+//! threshold = 0.3
+//!
+//! [recovery]
+//! name = "learned"
+//! ```
+//!
+//! Unknown top-level keys are errors here; unknown plugin keys are errors when the plugin parses its
+//! section (every farl plugin config denies unknown fields).
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::registry::PluginConfig;
+
+/// A registry name plus the plugin's own options.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "toml::Table", into = "toml::Table")]
+pub struct PluginRef {
+    /// Registry name.
+    pub name: String,
+    /// Remaining keys of the section, parsed by the plugin.
+    pub config: PluginConfig,
+}
+
+impl PluginRef {
+    /// A reference with default options.
+    pub fn named(name: impl Into<String>) -> Self {
+        Self {
+            name: name.into(),
+            config: PluginConfig::new(),
+        }
+    }
+}
+
+impl TryFrom<toml::Table> for PluginRef {
+    type Error = String;
+    fn try_from(mut table: toml::Table) -> std::result::Result<Self, String> {
+        match table.remove("name") {
+            Some(toml::Value::String(name)) => Ok(Self {
+                name,
+                config: table,
+            }),
+            Some(other) => Err(format!(
+                "plugin `name` must be a string, found {}",
+                other.type_str()
+            )),
+            None => Err("plugin section is missing its `name` key".into()),
+        }
+    }
+}
+
+impl From<PluginRef> for toml::Table {
+    fn from(p: PluginRef) -> Self {
+        let mut t = p.config;
+        t.insert("name".into(), toml::Value::String(p.name));
+        t
+    }
+}
+
+/// One experiment: which task, which method, and the registry names that compose it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExperimentConfig {
+    /// Env registry name (e.g. `bounded-push`).
+    pub task: String,
+    /// Method label used in reports (e.g. `farl`, `uni-o4`).
+    pub method: String,
+    /// Master seed.
+    #[serde(default)]
+    pub seed: u64,
+    /// Options for the env plugin.
+    #[serde(default)]
+    pub env: PluginConfig,
+    /// The online learner.
+    pub learner: PluginRef,
+    /// The safety critic of the shield (none = unshielded).
+    #[serde(default)]
+    pub critic: Option<PluginRef>,
+    /// The recovery policy of the shield (required when `critic` is set).
+    #[serde(default)]
+    pub recovery: Option<PluginRef>,
+}
+
+impl ExperimentConfig {
+    /// Parses TOML text; `context` names the source in errors.
+    pub fn from_toml_str(text: &str, context: &str) -> Result<Self> {
+        let cfg: Self = toml::from_str(text).map_err(|e| Error::Config {
+            context: context.to_string(),
+            message: e.to_string().trim().to_string(),
+        })?;
+        cfg.validate(context)?;
+        Ok(cfg)
+    }
+
+    /// Reads and parses a TOML file.
+    pub fn from_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// Checks cross-field rules (a shield needs both halves).
+    pub fn validate(&self, context: &str) -> Result<()> {
+        if self.critic.is_some() != self.recovery.is_some() {
+            return Err(Error::Config {
+                context: context.to_string(),
+                message: "a shield needs both `critic` and `recovery` sections (or neither)".into(),
+            });
+        }
+        Ok(())
+    }
+
+    /// Serialises back to TOML (used to record the exact config next to results).
+    pub fn to_toml_string(&self) -> String {
+        toml::to_string_pretty(self).expect("ExperimentConfig is always representable in TOML")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const FARL: &str = r#"
+task = "bounded-push"
+method = "farl"
+seed = 3
+
+[learner]
+name = "ppo"
+clip = 0.2
+
+[critic]
+name = "world-model"
+threshold = 0.3
+
+[recovery]
+name = "learned"
+"#;
+
+    #[test]
+    fn parses_and_round_trips() {
+        let c = ExperimentConfig::from_toml_str(FARL, "farl.toml").unwrap();
+        assert_eq!(c.learner.name, "ppo");
+        assert_eq!(c.learner.config["clip"].as_float(), Some(0.2));
+        assert_eq!(c.critic.as_ref().unwrap().name, "world-model");
+        assert!(!c.learner.config.contains_key("name"));
+        let back = ExperimentConfig::from_toml_str(&c.to_toml_string(), "round trip").unwrap();
+        assert_eq!(back, c);
+    }
+
+    #[test]
+    fn unknown_top_level_key_is_named() {
+        let text = FARL.replace("seed = 3", "sede = 3");
+        let err = ExperimentConfig::from_toml_str(&text, "farl.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("farl.toml"), "{err}");
+        assert!(err.contains("sede"), "{err}");
+    }
+
+    #[test]
+    fn missing_plugin_name_and_half_shield_are_errors() {
+        let text = FARL.replace("name = \"ppo\"\n", "");
+        let err = ExperimentConfig::from_toml_str(&text, "x")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("missing its `name`"), "{err}");
+        let text = FARL.replace("[recovery]\nname = \"learned\"\n", "");
+        let err = ExperimentConfig::from_toml_str(&text, "x")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("both `critic` and `recovery`"), "{err}");
+    }
+}

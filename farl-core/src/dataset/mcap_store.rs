@@ -1,0 +1,324 @@
+//! Datasets as MCAP files.
+//!
+//! Layout (format version 1):
+//! - header profile `farl.dataset`;
+//! - metadata record `farl.dataset` with `format_version`, `task`, `obs_dim`, `act_dim`,
+//!   `transitions`, `episodes` (the counts let a reader refuse a file with messages missing);
+//! - channel `/farl/transitions`, schema `farl.Transition` (JSON Schema), one JSON message per
+//!   transition, log time = transition index in ms;
+//! - channel `/farl/episodes`, schema `farl.Episode`, one message per episode (id, kind, length,
+//!   return, cost) for quick browsing in Foxglove.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use super::{Dataset, DatasetError, DemoKind, TransitionRef};
+use crate::error::{Error, Result};
+use crate::io::mcap_json::{JsonMcapWriter, McapFile};
+
+/// MCAP header profile and metadata record name of farl datasets.
+pub const DATASET_PROFILE: &str = "farl.dataset";
+/// Topic of the transition channel.
+pub const TRANSITIONS_TOPIC: &str = "/farl/transitions";
+/// Topic of the episode-summary channel.
+pub const EPISODES_TOPIC: &str = "/farl/episodes";
+const FORMAT_VERSION: &str = "1";
+
+#[derive(Serialize)]
+struct TransitionMsg<'a> {
+    episode: u32,
+    kind: DemoKind,
+    obs: &'a [f32],
+    action: &'a [f32],
+    reward: f32,
+    cost: f32,
+    next_obs: &'a [f32],
+    terminated: bool,
+    truncated: bool,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TransitionOwned {
+    episode: u32,
+    kind: DemoKind,
+    obs: Vec<f32>,
+    action: Vec<f32>,
+    reward: f32,
+    cost: f32,
+    next_obs: Vec<f32>,
+    terminated: bool,
+    truncated: bool,
+}
+
+#[derive(Serialize)]
+struct EpisodeMsg {
+    episode: u32,
+    kind: DemoKind,
+    length: usize,
+    #[serde(rename = "return")]
+    ret: f32,
+    cost: f32,
+}
+
+fn transition_schema() -> serde_json::Value {
+    let arr = serde_json::json!({"type": "array", "items": {"type": "number"}});
+    serde_json::json!({
+        "title": "farl.Transition",
+        "type": "object",
+        "properties": {
+            "episode": {"type": "integer"},
+            "kind": {"type": "string", "enum": ["task", "recovery", "failure", "online"]},
+            "obs": arr, "action": arr, "next_obs": arr,
+            "reward": {"type": "number"},
+            "cost": {"type": "number"},
+            "terminated": {"type": "boolean"},
+            "truncated": {"type": "boolean"}
+        },
+        "required": ["episode", "kind", "obs", "action", "reward", "cost", "next_obs", "terminated", "truncated"]
+    })
+}
+
+fn episode_schema() -> serde_json::Value {
+    serde_json::json!({
+        "title": "farl.Episode",
+        "type": "object",
+        "properties": {
+            "episode": {"type": "integer"},
+            "kind": {"type": "string"},
+            "length": {"type": "integer"},
+            "return": {"type": "number"},
+            "cost": {"type": "number"}
+        },
+        "required": ["episode", "kind", "length", "return", "cost"]
+    })
+}
+
+const NS_PER_STEP: u64 = 1_000_000;
+
+impl Dataset {
+    /// Writes the dataset to `path` (via `path.tmp` + rename: an interrupted save never leaves a
+    /// half-written file under the final name).
+    pub fn save_mcap(&self, path: impl AsRef<Path>) -> Result<()> {
+        let path = path.as_ref();
+        let episodes = self.episodes();
+        let mut w = JsonMcapWriter::create(path, DATASET_PROFILE)?;
+        let meta: BTreeMap<String, String> = [
+            ("format_version", FORMAT_VERSION.to_string()),
+            ("task", self.task.clone()),
+            ("obs_dim", self.obs_dim.to_string()),
+            ("act_dim", self.act_dim.to_string()),
+            ("transitions", self.len().to_string()),
+            ("episodes", episodes.len().to_string()),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+        w.write_metadata(DATASET_PROFILE, meta)?;
+        let tc = w.add_channel(TRANSITIONS_TOPIC, "farl.Transition", &transition_schema())?;
+        let ec = w.add_channel(EPISODES_TOPIC, "farl.Episode", &episode_schema())?;
+        for i in 0..self.len() {
+            let t = self.get(i);
+            w.write(
+                tc,
+                i as u64 * NS_PER_STEP,
+                &TransitionMsg {
+                    episode: t.episode,
+                    kind: t.kind,
+                    obs: t.obs,
+                    action: t.action,
+                    reward: t.reward,
+                    cost: t.cost,
+                    next_obs: t.next_obs,
+                    terminated: t.terminated,
+                    truncated: t.truncated,
+                },
+            )?;
+        }
+        for e in &episodes {
+            w.write(
+                ec,
+                e.range.end.saturating_sub(1) as u64 * NS_PER_STEP,
+                &EpisodeMsg {
+                    episode: e.id,
+                    kind: e.kind,
+                    length: e.len(),
+                    ret: e.ret,
+                    cost: e.cost,
+                },
+            )?;
+        }
+        w.finish()
+    }
+
+    /// Reads a dataset written by [`Dataset::save_mcap`]. Truncated, corrupt and foreign files are
+    /// errors naming the problem; a file whose message count disagrees with its metadata is
+    /// refused rather than silently returning fewer transitions.
+    pub fn load_mcap(path: impl AsRef<Path>) -> Result<Dataset> {
+        let path = path.as_ref();
+        let file = McapFile::open(path)?;
+        let foreign = |detail: String| -> Error {
+            DatasetError::Foreign {
+                path: path.to_path_buf(),
+                detail,
+            }
+            .into()
+        };
+        let corrupt = |detail: String| -> Error {
+            DatasetError::Corrupt {
+                path: path.to_path_buf(),
+                detail,
+            }
+            .into()
+        };
+        let profile = file.profile()?;
+        if profile != DATASET_PROFILE {
+            return Err(foreign(format!(
+                "MCAP profile is `{profile}`, expected `{DATASET_PROFILE}`"
+            )));
+        }
+        let meta = file
+            .metadata(DATASET_PROFILE)?
+            .ok_or_else(|| foreign(format!("no `{DATASET_PROFILE}` metadata record")))?;
+        let field = |k: &str| -> Result<&String> {
+            meta.get(k)
+                .ok_or_else(|| foreign(format!("metadata lacks `{k}`")))
+        };
+        let version = field("format_version")?;
+        if version != FORMAT_VERSION {
+            return Err(foreign(format!(
+                "format version {version}, this farl reads version {FORMAT_VERSION}"
+            )));
+        }
+        let num = |k: &str| -> Result<usize> {
+            field(k)?
+                .parse()
+                .map_err(|_| corrupt(format!("metadata `{k}` is not a number")))
+        };
+        let (obs_dim, act_dim, expected) = (num("obs_dim")?, num("act_dim")?, num("transitions")?);
+        let mut d = Dataset::new(field("task")?.clone(), obs_dim, act_dim);
+        let mut index = 0usize;
+        file.for_each_message(|m| {
+            if m.topic != TRANSITIONS_TOPIC {
+                return Ok(());
+            }
+            let t: TransitionOwned = serde_json::from_slice(&m.data)
+                .map_err(|e| corrupt(format!("transition {index}: {e}")))?;
+            d.push(TransitionRef {
+                obs: &t.obs,
+                action: &t.action,
+                reward: t.reward,
+                cost: t.cost,
+                next_obs: &t.next_obs,
+                terminated: t.terminated,
+                truncated: t.truncated,
+                episode: t.episode,
+                kind: t.kind,
+            })
+            .map_err(|e| corrupt(format!("transition {index}: {e}")))?;
+            index += 1;
+            Ok(())
+        })?;
+        if d.len() != expected {
+            return Err(DatasetError::Truncated {
+                path: path.to_path_buf(),
+                detail: format!(
+                    "metadata promises {expected} transitions, file holds {}",
+                    d.len()
+                ),
+            }
+            .into());
+        }
+        Ok(d)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::tests::sample_dataset;
+    use super::*;
+
+    fn saved(n: u32) -> (tempfile::TempDir, std::path::PathBuf, Dataset) {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("d.mcap");
+        let d = sample_dataset(n);
+        d.save_mcap(&p).unwrap();
+        (dir, p, d)
+    }
+
+    #[test]
+    fn round_trip_is_exact() {
+        let (_dir, p, d) = saved(6);
+        let back = Dataset::load_mcap(&p).unwrap();
+        assert_eq!(back, d);
+        assert!(!crate::io::tmp_path(&p).exists());
+    }
+
+    #[test]
+    fn empty_dataset_round_trips() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("e.mcap");
+        let d = Dataset::new("empty", 4, 1);
+        d.save_mcap(&p).unwrap();
+        assert_eq!(Dataset::load_mcap(&p).unwrap(), d);
+    }
+
+    #[test]
+    fn truncated_file_is_refused_at_every_cut() {
+        let (dir, p, _) = saved(6);
+        let bytes = std::fs::read(&p).unwrap();
+        let cut = dir.path().join("cut.mcap");
+        for len in [
+            9,
+            64,
+            bytes.len() / 3,
+            bytes.len() / 2,
+            bytes.len() - 9,
+            bytes.len() - 1,
+        ] {
+            std::fs::write(&cut, &bytes[..len]).unwrap();
+            let err = Dataset::load_mcap(&cut).unwrap_err().to_string();
+            assert!(err.contains("truncated"), "cut at {len}: {err}");
+        }
+    }
+
+    #[test]
+    fn corrupt_bytes_are_refused() {
+        let (dir, p, _) = saved(6);
+        let bytes = std::fs::read(&p).unwrap();
+        let bad = dir.path().join("bad.mcap");
+        // Flip bytes throughout the data section; every variant must error, never panic, and never
+        // return a dataset that differs from the original.
+        let original = Dataset::load_mcap(&p).unwrap();
+        let mut refused = 0;
+        for pos in (16..bytes.len() - 16).step_by(37) {
+            let mut b = bytes.clone();
+            b[pos] ^= 0x5A;
+            std::fs::write(&bad, &b).unwrap();
+            match Dataset::load_mcap(&bad) {
+                Err(_) => refused += 1,
+                Ok(d) => assert_eq!(d, original, "flip at {pos} silently changed the data"),
+            }
+        }
+        assert!(refused > 0);
+    }
+
+    #[test]
+    fn foreign_files_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("x.mcap");
+        std::fs::write(&p, b"PK\x03\x04 definitely a zip file").unwrap();
+        let err = Dataset::load_mcap(&p).unwrap_err().to_string();
+        assert!(err.contains("not an MCAP file"), "{err}");
+        // A valid MCAP with another profile (e.g. a ROS bag converted to MCAP).
+        let w = JsonMcapWriter::create(&p, "ros2").unwrap();
+        w.finish().unwrap();
+        let err = Dataset::load_mcap(&p).unwrap_err().to_string();
+        assert!(
+            err.contains("not a farl dataset") && err.contains("ros2"),
+            "{err}"
+        );
+    }
+}

@@ -1,0 +1,45 @@
+//! farl-core: the vocabulary every farl crate shares.
+//!
+//! The traits ([`Env`], [`Policy`], [`SafetyCritic`], [`RecoveryPolicy`], [`Learner`], [`Robot`]), the
+//! plain data they exchange ([`EnvSpec`], [`StepResult`], [`Dataset`], [`Metrics`]), the plugin
+//! [`registry`] through which interchangeable implementations are picked by name, the typed
+//! experiment [`config`], and MCAP storage for datasets and logs ([`io`]).
+//!
+//! This crate depends on no other farl crate, so a researcher can implement a component against it
+//! alone and unit-test it in isolation.
+
+pub mod config;
+pub mod critic;
+pub mod dataset;
+pub mod env;
+pub mod error;
+pub mod io;
+pub mod learner;
+pub mod metrics;
+pub mod policy;
+pub mod recovery;
+pub mod registry;
+pub mod rng;
+pub mod robot;
+
+pub use config::{ExperimentConfig, PluginRef};
+pub use critic::{FitOptions, SafetyCritic};
+pub use dataset::{Dataset, DatasetStats, DemoKind, Episode, ObsNormalizer, TransitionRef};
+pub use env::{Env, EnvSnapshot, EnvSpec, EpisodeSummary, StepResult, VecEnv};
+pub use error::{Error, Result};
+pub use learner::{Learner, StepBatch};
+pub use metrics::Metrics;
+pub use policy::{ActMode, Policy};
+pub use recovery::RecoveryPolicy;
+pub use registry::{BuildContext, PluginKind};
+pub use robot::{
+    ArmMode, ArmState, CartesianVelocityConfig, MotionHandle, Robot, RobotError, RobotLimits, Twist,
+};
+
+/// Re-exported so the registration macros work from any downstream crate without it naming
+/// `inventory` itself.
+#[doc(hidden)]
+pub use inventory;
+
+/// Referenced by the facade so the linker keeps this crate's registrations (DESIGN §9).
+pub fn link() {}

@@ -1,0 +1,46 @@
+//! Recovery policies: the actions that replace risky task actions.
+
+use std::path::Path;
+
+use ndarray::{Array2, ArrayView2, ArrayViewMut2};
+
+use crate::critic::FitOptions;
+use crate::dataset::Dataset;
+use crate::error::Result;
+use crate::metrics::Metrics;
+use crate::policy::Policy;
+
+/// Produces actions that lead away from failure. Learned (π_rec, behaviour-cloned on recovery
+/// demos) or planned (MPPI in the world model). Frozen during online fine-tuning.
+pub trait RecoveryPolicy: Send {
+    /// Writes a recovery action per row of `obs`. `task_policy` is given for planners that sample
+    /// around it.
+    fn recover_batch(
+        &mut self,
+        obs: ArrayView2<'_, f32>,
+        task_policy: &dyn Policy,
+        act_out: ArrayViewMut2<'_, f32>,
+    ) -> Result<()>;
+
+    /// Single-observation convenience over [`RecoveryPolicy::recover_batch`].
+    fn recover(
+        &mut self,
+        obs: &[f32],
+        task_policy: &dyn Policy,
+        act_out: &mut [f32],
+    ) -> Result<()> {
+        let o = Array2::from_shape_vec((1, obs.len()), obs.to_vec()).expect("1 x n");
+        let mut a = Array2::zeros((1, act_out.len()));
+        self.recover_batch(o.view(), task_policy, a.view_mut())?;
+        act_out.copy_from_slice(a.as_slice().expect("standard layout"));
+        Ok(())
+    }
+
+    /// Trains offline on recovery demos (no-op for planners that only use a model).
+    fn fit(&mut self, data: &Dataset, options: &FitOptions) -> Result<Metrics>;
+
+    /// Persists learned state into `dir` (see [`crate::SafetyCritic::save`]).
+    fn save(&self, _dir: &Path) -> Result<()> {
+        Ok(())
+    }
+}

@@ -1,0 +1,27 @@
+//! Subcommands of the `farl` CLI (DESIGN §6). Each lives in its own module; this file only wires
+//! them into clap.
+
+mod list;
+
+use clap::{Parser, Subcommand};
+
+/// farl: failure-aware offline-to-online RL for robot manipulation.
+#[derive(Parser, Debug)]
+#[command(name = "farl", version, about, long_about = None)]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// List registered plugins (envs, critics, recoveries, learners, robots).
+    List(list::ListArgs),
+}
+
+/// Dispatches a parsed command line.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::List(args) => list::run(args),
+    }
+}
