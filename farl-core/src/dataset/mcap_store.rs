@@ -289,20 +289,24 @@ mod tests {
         let (dir, p, _) = saved(6);
         let bytes = std::fs::read(&p).unwrap();
         let bad = dir.path().join("bad.mcap");
-        // Flip bytes throughout the data section; every variant must error, never panic, and never
-        // return a dataset that differs from the original.
-        let original = Dataset::load_mcap(&p).unwrap();
-        let mut refused = 0;
-        for pos in (16..bytes.len() - 16).step_by(37) {
+        // Flip bytes throughout the file (past the start magic, before the footer's own CRC field):
+        // every variant must be refused with an error, never a panic or an abort, and never be
+        // returned as data.
+        for pos in (8..bytes.len() - 12).step_by(7) {
             let mut b = bytes.clone();
             b[pos] ^= 0x5A;
             std::fs::write(&bad, &b).unwrap();
-            match Dataset::load_mcap(&bad) {
-                Err(_) => refused += 1,
-                Ok(d) => assert_eq!(d, original, "flip at {pos} silently changed the data"),
-            }
+            let err = Dataset::load_mcap(&bad)
+                .err()
+                .unwrap_or_else(|| panic!("flip at {pos} of {} was accepted", bytes.len()));
+            let msg = err.to_string();
+            assert!(
+                msg.contains("corrupt")
+                    || msg.contains("truncated")
+                    || msg.contains("not a farl dataset"),
+                "flip at {pos}: {msg}"
+            );
         }
-        assert!(refused > 0);
     }
 
     #[test]
