@@ -1,0 +1,372 @@
+//! [`FailureBench`]: one task as a `farl_core::Env`.
+
+use farl_core::rng::{rng_from_seed, FarlRng};
+use farl_core::{Env, EnvSnapshot, EnvSpec, Result, StepResult};
+use rand::Rng;
+use rapier3d::prelude::Vector;
+use serde::{Deserialize, Serialize};
+
+use crate::error::EnvError;
+use crate::franka::{self, disturbance};
+use crate::scene::{PhysicsState, Placement, Scene};
+use crate::tasks::reward::{push_reward, RewardMargins, TCP_OFFSET};
+use crate::tasks::{Layout, Task, HAND_START};
+
+/// Observation length of the simulated tasks (MetaWorld's 39-D layout).
+pub const SIM_OBS_DIM: usize = 39;
+/// Action length of the simulated tasks: hand xyz delta and gripper.
+pub const SIM_ACT_DIM: usize = 4;
+/// Physics steps per control step of the simulated tasks (5 × 2.5 ms = 80 Hz).
+pub const SIM_SUBSTEPS: usize = 5;
+/// Hand motion of a unit action per control step (m).
+pub const SIM_ACTION_SCALE: f32 = 0.01;
+/// Mocap bounds of the simulated tasks' hand.
+pub const SIM_HAND_LOW: Vector = Vector::new(-0.5, 0.40, 0.05);
+/// Upper mocap bound.
+pub const SIM_HAND_HIGH: Vector = Vector::new(0.5, 1.0, 0.5);
+/// Episode length of the simulated tasks.
+pub const SIM_MAX_EPISODE_STEPS: usize = 500;
+/// Per-step values of the 39-D observation (current and previous step each take 18).
+const FRAME: usize = 18;
+/// Hand velocity controller time constant (s): the hand closes half its gap to the mocap target
+/// per physics step.
+const HAND_TAU: f32 = 0.005;
+const HAND_MAX_SPEED: f32 = 1.5;
+/// The mocap target may lead the hand by at most this much (m), so a blocked hand does not wind
+/// up a large pull.
+const MOCAP_LEAD: f32 = 0.02;
+
+/// Options of every FailureBench task (the registry config).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TaskConfig {
+    /// A failure ends the episode (`terminated`), because in reality a human must intervene.
+    pub failure_ends_episode: bool,
+    /// Reaching the goal ends the episode (MetaWorld does not; default false).
+    pub success_ends_episode: bool,
+    /// Override of the task's episode length.
+    pub max_episode_steps: Option<usize>,
+}
+
+impl Default for TaskConfig {
+    fn default() -> Self {
+        Self {
+            failure_ends_episode: true,
+            success_ends_episode: false,
+            max_episode_steps: None,
+        }
+    }
+}
+
+/// Everything of an episode that is not physics; cloned into snapshots with it.
+#[derive(Clone, Debug)]
+struct Vars {
+    layout: Layout,
+    margins: RewardMargins,
+    mocap: Vector,
+    t: usize,
+    /// Previous 18-value frame (sim) or previous object position (Franka).
+    prev: [f32; FRAME],
+    rng: FarlRng,
+    started: bool,
+    over: bool,
+}
+
+#[derive(Clone)]
+struct State {
+    physics: PhysicsState,
+    vars: Vars,
+    grip: f32,
+}
+
+/// A FailureBench task: the rapier scene, the task's reward and failure, and its control mode
+/// (80 Hz mocap deltas for the simulated tasks, 5 Hz Cartesian velocity for the Franka twins).
+pub struct FailureBench {
+    task: Task,
+    cfg: TaskConfig,
+    spec: EnvSpec,
+    scene: Scene,
+    vars: Vars,
+}
+
+impl FailureBench {
+    /// Builds a task with a config (no registry needed).
+    pub fn new(task: Task, cfg: TaskConfig) -> Self {
+        let (obs_dim, act_dim, hz, max_steps) = if task.is_franka() {
+            (franka::OBS_DIM, franka::ACT_DIM, franka::CONTROL_HZ, franka::MAX_EPISODE_STEPS)
+        } else {
+            (SIM_OBS_DIM, SIM_ACT_DIM, 80.0, SIM_MAX_EPISODE_STEPS)
+        };
+        let spec = EnvSpec {
+            name: task.name().to_string(),
+            obs_dim,
+            act_dim,
+            action_low: vec![-1.0; act_dim],
+            action_high: vec![1.0; act_dim],
+            max_episode_steps: cfg.max_episode_steps.unwrap_or(max_steps),
+            control_hz: hz,
+        };
+        let mut rng = rng_from_seed(0);
+        let layout = task.sample_layout(&mut rng);
+        Self {
+            task,
+            cfg,
+            spec,
+            scene: Scene::new(task.scene_spec()),
+            vars: Vars {
+                layout,
+                margins: RewardMargins { reach: 1.0, place: 1.0 },
+                mocap: HAND_START,
+                t: 0,
+                prev: [0.0; FRAME],
+                rng,
+                started: false,
+                over: false,
+            },
+        }
+    }
+
+    /// Builds a task by registry name with the default config.
+    pub fn by_name(name: &str) -> Result<Self> {
+        Ok(Self::new(Task::from_name(name)?, TaskConfig::default()))
+    }
+
+    /// The task.
+    pub fn task(&self) -> Task {
+        self.task
+    }
+
+    /// The config.
+    pub fn config(&self) -> &TaskConfig {
+        &self.cfg
+    }
+
+    /// The physics scene (read-only: rendering, tests).
+    pub fn scene(&self) -> &Scene {
+        &self.scene
+    }
+
+    /// This episode's layout (object start, goal, obstacle, bumps).
+    pub fn layout(&self) -> &Layout {
+        &self.vars.layout
+    }
+
+    /// Steps taken in this episode.
+    pub fn elapsed_steps(&self) -> usize {
+        self.vars.t
+    }
+
+    /// Hand position.
+    pub fn hand_position(&self) -> Vector {
+        self.scene.hand_position()
+    }
+
+    /// Object position.
+    pub fn object_position(&self) -> Vector {
+        self.scene.object_pose().translation
+    }
+
+    /// Whether the current state is a failure (the same check `step` uses).
+    pub fn is_failure_state(&self) -> bool {
+        self.task.failure(&self.scene, &self.vars.layout)
+    }
+
+    /// Puts the object and hand at given positions (at rest) in the current episode, keeping the
+    /// layout; for constructing situations in tests and near-failure studies.
+    pub fn place(&mut self, hand: Vector, object: Vector, obs_out: &mut [f32]) -> Result<()> {
+        self.spec.check_obs_buffer(obs_out)?;
+        let l = &self.vars.layout;
+        let placement = Placement {
+            hand,
+            grip: self.scene.grip(),
+            object,
+            goal: l.goal,
+            obstacle: l.obstacle,
+            bumps: l.bumps.clone(),
+            object_friction: l.friction,
+        };
+        self.scene.place(&placement);
+        self.vars.mocap = hand;
+        self.vars.over = false;
+        self.vars.prev = self.frame();
+        self.write_obs(obs_out);
+        Ok(())
+    }
+
+    fn frame(&self) -> [f32; FRAME] {
+        let mut f = [0.0; FRAME];
+        let h = self.scene.hand_position();
+        let o = self.scene.object_pose();
+        if self.task.is_franka() {
+            f[..3].copy_from_slice(&o.translation.to_array());
+            return f;
+        }
+        f[..3].copy_from_slice(&h.to_array());
+        f[3] = self.scene.grip();
+        f[4..7].copy_from_slice(&o.translation.to_array());
+        let q = o.rotation;
+        f[7..11].copy_from_slice(&[q.w, q.x, q.y, q.z]);
+        // The second object slot (MetaWorld pads it with zeros): the vase, which a policy must see.
+        if self.task == Task::ObstructedPush {
+            if let Some(v) = self.scene.obstacle_position() {
+                f[11..14].copy_from_slice(&v.to_array());
+                f[14] = 1.0;
+            }
+        }
+        f
+    }
+
+    fn write_obs(&self, obs: &mut [f32]) {
+        let goal = self.vars.layout.goal;
+        if self.task.is_franka() {
+            obs[..3].copy_from_slice(&self.scene.hand_position().to_array());
+            obs[3..6].copy_from_slice(&self.scene.object_pose().translation.to_array());
+            obs[6..9].copy_from_slice(&self.vars.prev[..3]);
+            obs[9..12].copy_from_slice(&goal.to_array());
+            let obstacle = self.scene.obstacle_position().unwrap_or(Vector::ZERO);
+            obs[12..15].copy_from_slice(&obstacle.to_array());
+        } else {
+            let cur = self.frame();
+            obs[..FRAME].copy_from_slice(&cur);
+            obs[FRAME..2 * FRAME].copy_from_slice(&self.vars.prev);
+            obs[2 * FRAME..].copy_from_slice(&goal.to_array());
+        }
+    }
+
+    fn episode_error(&self, what: &'static str) -> farl_core::Error {
+        EnvError::EpisodeState {
+            task: self.task.name().to_string(),
+            what,
+        }
+        .into()
+    }
+
+    /// Runs the physics of one control step; returns whether any physics step was a failure.
+    fn simulate(&mut self, action: &[f32]) -> bool {
+        let mut failed = false;
+        if self.task.is_franka() {
+            if self.task == Task::FrankaDisturbedPush && self.vars.rng.gen_bool(disturbance::MOVE_PROBABILITY) {
+                let hand = self.scene.hand_position();
+                let obj = self.scene.object_pose().translation;
+                if let Some(at) = disturbance::place_block(&mut self.vars.rng, hand, obj, self.vars.layout.goal) {
+                    self.scene.move_obstacle(at);
+                }
+            }
+            for _ in 0..franka::SUBSTEPS {
+                let v = franka::clamp_velocity(self.scene.hand_position(), action);
+                self.scene.drive_hand(v);
+                self.scene.step();
+                failed |= self.task.failure(&self.scene, &self.vars.layout);
+            }
+        } else {
+            let a = |i: usize| action[i].clamp(-1.0, 1.0);
+            let hand = self.scene.hand_position();
+            let lead = (self.vars.mocap - hand).clamp_length_max(MOCAP_LEAD);
+            let delta = Vector::new(a(0), a(1), a(2)) * SIM_ACTION_SCALE;
+            self.vars.mocap = (hand + lead + delta).clamp(SIM_HAND_LOW, SIM_HAND_HIGH);
+            // MetaWorld: -1 opens, +1 closes; the fingers move at most a quarter of their travel per step.
+            let target = (1.0 - a(3)) / 2.0;
+            let g = self.scene.grip();
+            self.scene.set_grip(g + (target - g).clamp(-0.25, 0.25));
+            for _ in 0..SIM_SUBSTEPS {
+                let gap = self.vars.mocap - self.scene.hand_position();
+                self.scene.drive_hand((gap / HAND_TAU).clamp_length_max(HAND_MAX_SPEED));
+                self.scene.step();
+                failed |= self.task.failure(&self.scene, &self.vars.layout);
+            }
+        }
+        failed
+    }
+}
+
+impl Env for FailureBench {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn reset(&mut self, seed: u64, obs_out: &mut [f32]) -> Result<()> {
+        self.spec.check_obs_buffer(obs_out)?;
+        let mut rng = rng_from_seed(seed);
+        let layout = self.task.sample_layout(&mut rng);
+        self.scene.place(&Placement {
+            hand: HAND_START,
+            grip: 0.0,
+            object: layout.object,
+            goal: layout.goal,
+            obstacle: layout.obstacle,
+            bumps: layout.bumps.clone(),
+            object_friction: layout.friction,
+        });
+        self.vars.margins = RewardMargins {
+            reach: (layout.object - (HAND_START + TCP_OFFSET)).length(),
+            place: (layout.object - layout.goal).truncate().length(),
+        };
+        self.vars.layout = layout;
+        self.vars.rng = rng;
+        self.vars.mocap = HAND_START;
+        self.vars.t = 0;
+        self.vars.started = true;
+        self.vars.over = false;
+        self.vars.prev = self.frame();
+        self.write_obs(obs_out);
+        Ok(())
+    }
+
+    fn step(&mut self, action: &[f32], obs_out: &mut [f32]) -> Result<StepResult> {
+        self.spec.check_action(action)?;
+        self.spec.check_obs_buffer(obs_out)?;
+        if !self.vars.started {
+            return Err(self.episode_error("step before the first reset"));
+        }
+        if self.vars.over {
+            return Err(self.episode_error("step after the episode ended; call reset"));
+        }
+        self.vars.prev = self.frame();
+        let failed = self.simulate(action);
+        self.vars.t += 1;
+        let (reward, success) = push_reward(
+            self.scene.hand_position(),
+            self.scene.object_pose().translation,
+            self.vars.layout.goal,
+            self.vars.margins,
+            self.task.success_radius(),
+        );
+        let terminated = (failed && self.cfg.failure_ends_episode) || (success && self.cfg.success_ends_episode);
+        let truncated = self.vars.t >= self.spec.max_episode_steps;
+        self.vars.over = terminated || truncated;
+        self.write_obs(obs_out);
+        Ok(StepResult {
+            reward,
+            cost: if failed { 1.0 } else { 0.0 },
+            terminated,
+            truncated,
+            success,
+        })
+    }
+
+    fn snapshot(&self) -> Result<EnvSnapshot> {
+        Ok(EnvSnapshot::new(
+            self.task.name(),
+            State {
+                physics: self.scene.state().clone(),
+                vars: self.vars.clone(),
+                grip: self.scene.grip(),
+            },
+        ))
+    }
+
+    fn restore(&mut self, snapshot: &EnvSnapshot, obs_out: &mut [f32]) -> Result<()> {
+        self.spec.check_obs_buffer(obs_out)?;
+        if snapshot.env_name() != self.task.name() {
+            return Err(farl_core::Error::SnapshotMismatch {
+                snapshot: snapshot.env_name().to_string(),
+                env: self.task.name().to_string(),
+            });
+        }
+        let s: &State = snapshot.state(self.task.name())?;
+        self.scene.set_state(&s.physics, s.grip);
+        self.vars = s.vars.clone();
+        self.write_obs(obs_out);
+        Ok(())
+    }
+}

@@ -1,0 +1,447 @@
+//! The rapier world of one FailureBench episode: table, a dynamic two-finger hand that tracks a
+//! commanded velocity (so contacts with walls and vases behave physically, DESIGN §9), the task
+//! object, an optional obstacle and static extras (goal net, turf bumps).
+//!
+//! Everything that evolves lives in [`PhysicsState`], which is `Clone`: a snapshot is a clone of
+//! it (a few µs), and the pipeline (scratch memory only) is never part of it.
+
+mod hand;
+
+pub use hand::{Hand, FINGER_DEPTH, HAND_HALF_WIDTH};
+
+use rapier3d::prelude::*;
+
+/// Physics step (DESIGN §4): 2.5 ms.
+pub const PHYSICS_DT: f32 = 0.0025;
+/// Collider group of the table and other ground geometry: the hand never touches it (its z is
+/// clamped above the table), so the pair is filtered out instead of simulated.
+const GROUP_GROUND: Group = Group::GROUP_1;
+const GROUP_HAND: Group = Group::GROUP_2;
+const GROUP_OBJECT: Group = Group::GROUP_3;
+const GROUP_OBSTACLE: Group = Group::GROUP_4;
+
+/// A contact closer than this (metres) counts as touching. Rapier also reports speculative
+/// contacts up to its prediction distance (2 cm); those are not touches.
+pub const TOUCH_TOLERANCE: f32 = 1e-3;
+
+/// The task object.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum ObjectShape {
+    /// Puck: upright cylinder.
+    Puck {
+        /// Radius (m).
+        radius: f32,
+        /// Half of the height (m).
+        half_height: f32,
+        /// Mass (kg).
+        mass: f32,
+    },
+    /// Ball.
+    Ball {
+        /// Radius (m).
+        radius: f32,
+        /// Mass (kg).
+        mass: f32,
+    },
+}
+
+impl ObjectShape {
+    /// Height of the object's centre when it rests on the table.
+    pub fn rest_height(&self) -> f32 {
+        match *self {
+            ObjectShape::Puck { half_height, .. } => half_height,
+            ObjectShape::Ball { radius, .. } => radius,
+        }
+    }
+    /// Radius in the table plane.
+    pub fn radius(&self) -> f32 {
+        match *self {
+            ObjectShape::Puck { radius, .. } | ObjectShape::Ball { radius, .. } => radius,
+        }
+    }
+}
+
+/// The obstacle whose contacts may be failures.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum ObstacleShape {
+    /// A fixed box (MetaWorld push-wall's wall) with its centre and half extents.
+    Wall {
+        /// Centre (m).
+        center: [f32; 3],
+        /// Half extents (m).
+        half: [f32; 3],
+    },
+    /// An upright cylinder standing on the table, placed per episode.
+    Vase {
+        /// Radius (m).
+        radius: f32,
+        /// Full height (m).
+        height: f32,
+    },
+    /// A box a simulated person lifts and puts down elsewhere (kinematic), placed per episode.
+    Block {
+        /// Half extents (m).
+        half: [f32; 3],
+    },
+}
+
+/// What to build.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SceneSpec {
+    /// The task object.
+    pub object: ObjectShape,
+    /// Object–table friction coefficient.
+    pub object_friction: f32,
+    /// Object linear and angular damping (rolling resistance of a ball on a surface).
+    pub object_damping: (f32, f32),
+    /// Optional obstacle.
+    pub obstacle: Option<ObstacleShape>,
+    /// Goal net of a soccer task (three thin walls), placed per episode.
+    pub goal_net: bool,
+    /// Number of turf bumps (static spheres sunk into the table), placed per episode.
+    pub bumps: usize,
+}
+
+/// The three walls of a soccer goal, relative to the goal point (x, y): side walls at
+/// x ± `NET_HALF_WIDTH`, back wall at y + `NET_BACK`.
+pub const NET_HALF_WIDTH: f32 = 0.1;
+/// Distance from the goal point to the inside of the back wall (m).
+pub const NET_BACK: f32 = 0.05;
+/// How far the side walls reach in front of the goal point (m).
+pub const NET_FRONT: f32 = 0.03;
+const NET_HEIGHT: f32 = 0.05;
+const NET_THICK: f32 = 0.005;
+
+/// Everything that evolves: cloned for snapshots.
+#[derive(Clone)]
+pub struct PhysicsState {
+    bodies: RigidBodySet,
+    colliders: ColliderSet,
+    islands: IslandManager,
+    broad_phase: BroadPhaseBvh,
+    narrow_phase: NarrowPhase,
+    impulse_joints: ImpulseJointSet,
+    multibody_joints: MultibodyJointSet,
+    soft_bodies: SoftBodySet,
+    ccd: CCDSolver,
+}
+
+/// Handles of the scene's parts (valid in every clone of the state they were created in).
+#[derive(Clone, Debug)]
+pub struct Parts {
+    /// The hand body and its colliders.
+    pub hand: Hand,
+    /// Object body.
+    pub object: RigidBodyHandle,
+    /// Object collider.
+    pub object_collider: ColliderHandle,
+    /// Obstacle body and collider, if any.
+    pub obstacle: Option<(RigidBodyHandle, ColliderHandle)>,
+    /// Net walls (left, right, back).
+    pub net: Option<[ColliderHandle; 3]>,
+    /// Turf bumps.
+    pub bumps: Vec<ColliderHandle>,
+    /// Table top.
+    pub table: ColliderHandle,
+}
+
+/// The rapier world of one env.
+pub struct Scene {
+    state: PhysicsState,
+    pipeline: PhysicsPipeline,
+    params: IntegrationParameters,
+    parts: Parts,
+    spec: SceneSpec,
+}
+
+fn groups(member: Group, filter: Group) -> InteractionGroups {
+    InteractionGroups::new(member, filter, InteractionTestMode::And)
+}
+
+impl Scene {
+    /// Builds the scene with the object at the origin; [`Scene::place`] puts things where an
+    /// episode wants them.
+    pub fn new(spec: SceneSpec) -> Self {
+        let mut bodies = RigidBodySet::new();
+        let mut colliders = ColliderSet::new();
+
+        let table = colliders.insert(
+            ColliderBuilder::cuboid(0.7, 0.4, 0.025)
+                .translation(Vector::new(0.0, 0.6, -0.025))
+                .friction(1.0)
+                .collision_groups(groups(GROUP_GROUND, GROUP_OBJECT)),
+        );
+
+        let hand = Hand::build(&mut bodies, &mut colliders, groups(GROUP_HAND, GROUP_OBJECT | GROUP_OBSTACLE));
+
+        let (object_body, object_collider) = {
+            let (lin, ang) = spec.object_damping;
+            let body = bodies.insert(
+                RigidBodyBuilder::dynamic()
+                    .translation(Vector::new(0.0, 0.6, spec.object.rest_height()))
+                    .linear_damping(lin)
+                    .angular_damping(ang),
+            );
+            let builder = match spec.object {
+                ObjectShape::Puck { radius, half_height, mass } => {
+                    // rapier cylinders stand along y; rotate so the axis is z.
+                    ColliderBuilder::cylinder(half_height, radius)
+                        .rotation(Vector::new(std::f32::consts::FRAC_PI_2, 0.0, 0.0))
+                        .mass(mass)
+                }
+                ObjectShape::Ball { radius, mass } => ColliderBuilder::ball(radius).mass(mass),
+            };
+            let col = colliders.insert_with_parent(
+                builder
+                    .friction(spec.object_friction)
+                    .friction_combine_rule(CoefficientCombineRule::Min)
+                    .collision_groups(groups(GROUP_OBJECT, Group::ALL)),
+                body,
+                &mut bodies,
+            );
+            (body, col)
+        };
+
+        let obstacle = spec.obstacle.map(|o| {
+            let (body, shape, at) = match o {
+                ObstacleShape::Wall { center, half } => (
+                    RigidBodyBuilder::fixed(),
+                    ColliderBuilder::cuboid(half[0], half[1], half[2]),
+                    Vector::from(center),
+                ),
+                ObstacleShape::Vase { radius, height } => (
+                    RigidBodyBuilder::fixed(),
+                    ColliderBuilder::cylinder(height / 2.0, radius)
+                        .rotation(Vector::new(std::f32::consts::FRAC_PI_2, 0.0, 0.0)),
+                    Vector::new(0.0, 0.75, height / 2.0),
+                ),
+                ObstacleShape::Block { half } => (
+                    RigidBodyBuilder::kinematic_position_based(),
+                    ColliderBuilder::cuboid(half[0], half[1], half[2]),
+                    Vector::new(0.3, 0.75, half[2]),
+                ),
+            };
+            let b = bodies.insert(body.translation(at));
+            let c = colliders.insert_with_parent(
+                shape.friction(0.5).collision_groups(groups(GROUP_OBSTACLE, GROUP_OBJECT | GROUP_HAND)),
+                b,
+                &mut bodies,
+            );
+            (b, c)
+        });
+
+        let net = spec.goal_net.then(|| {
+            let wall = |hx: f32, hy: f32| {
+                ColliderBuilder::cuboid(hx, hy, NET_HEIGHT / 2.0)
+                    .friction(0.3)
+                    .collision_groups(groups(GROUP_GROUND, GROUP_OBJECT))
+            };
+            let side = (NET_FRONT + NET_BACK) / 2.0;
+            [
+                colliders.insert(wall(NET_THICK, side)),
+                colliders.insert(wall(NET_THICK, side)),
+                colliders.insert(wall(NET_HALF_WIDTH + NET_THICK, NET_THICK)),
+            ]
+        });
+
+        let bumps = (0..spec.bumps)
+            .map(|_| {
+                colliders.insert(
+                    ColliderBuilder::ball(0.05)
+                        .translation(Vector::new(0.0, 0.0, -1.0))
+                        .collision_groups(groups(GROUP_GROUND, GROUP_OBJECT)),
+                )
+            })
+            .collect();
+
+        let params = IntegrationParameters {
+            dt: PHYSICS_DT,
+            // Five 2.5 ms steps per control step already resolve contacts finely; one solver
+            // iteration per step keeps the puck scene above 27k control steps/s (README).
+            num_solver_iterations: 1,
+            ..IntegrationParameters::default()
+        };
+
+        Self {
+            state: PhysicsState {
+                bodies,
+                colliders,
+                islands: IslandManager::new(),
+                broad_phase: BroadPhaseBvh::new(),
+                narrow_phase: NarrowPhase::new(),
+                impulse_joints: ImpulseJointSet::new(),
+                multibody_joints: MultibodyJointSet::new(),
+                soft_bodies: SoftBodySet::new(),
+                ccd: CCDSolver::new(),
+            },
+            pipeline: PhysicsPipeline::new(),
+            params,
+            parts: Parts {
+                hand,
+                object: object_body,
+                object_collider,
+                obstacle,
+                net,
+                bumps,
+                table,
+            },
+            spec,
+        }
+    }
+
+    /// What the scene was built from.
+    pub fn spec(&self) -> &SceneSpec {
+        &self.spec
+    }
+
+    /// Handles of the parts.
+    pub fn parts(&self) -> &Parts {
+        &self.parts
+    }
+
+    /// Advances the physics by one step of [`PHYSICS_DT`].
+    pub fn step(&mut self) {
+        let s = &mut self.state;
+        self.pipeline.step(
+            Vector::new(0.0, 0.0, -9.81),
+            &self.params,
+            &mut s.islands,
+            &mut s.broad_phase,
+            &mut s.narrow_phase,
+            &mut s.bodies,
+            &mut s.colliders,
+            &mut s.impulse_joints,
+            &mut s.multibody_joints,
+            &mut s.soft_bodies,
+            &mut s.ccd,
+            &(),
+            &(),
+        );
+    }
+
+    /// Teleports the hand, object, obstacle and extras for a new episode, at rest.
+    pub fn place(&mut self, placement: &Placement) {
+        let s = &mut self.state;
+        self.parts.hand.teleport(&mut s.bodies, placement.hand);
+        self.parts.hand.set_opening(&mut s.colliders, placement.grip);
+        let obj = &mut s.bodies[self.parts.object];
+        obj.set_position(Pose::from_translation(placement.object), true);
+        obj.set_linvel(Vector::ZERO, true);
+        obj.set_angvel(Vector::ZERO, true);
+        if let (Some((b, _)), Some(at)) = (self.parts.obstacle, placement.obstacle) {
+            s.bodies[b].set_position(Pose::from_translation(at), true);
+        }
+        if let Some(net) = self.parts.net {
+            let g = placement.goal;
+            let side_y = g.y + (NET_BACK - NET_FRONT) / 2.0;
+            let z = NET_HEIGHT / 2.0;
+            s.colliders[net[0]].set_translation(Vector::new(g.x - NET_HALF_WIDTH - NET_THICK, side_y, z));
+            s.colliders[net[1]].set_translation(Vector::new(g.x + NET_HALF_WIDTH + NET_THICK, side_y, z));
+            s.colliders[net[2]].set_translation(Vector::new(g.x, g.y + NET_BACK + NET_THICK, z));
+        }
+        for (h, b) in self.parts.bumps.iter().zip(&placement.bumps) {
+            // A sphere of radius 0.05 sunk so that `b.w` metres stick out of the table.
+            s.colliders[*h].set_translation(Vector::new(b[0], b[1], b[2] - 0.05));
+        }
+        s.colliders[self.parts.object_collider].set_friction(placement.object_friction);
+        // Contacts, islands and warm-start impulses of the previous episode must not leak into
+        // this one: a fresh narrow and broad phase make resets bitwise deterministic.
+        s.narrow_phase = NarrowPhase::new();
+        s.broad_phase = BroadPhaseBvh::new();
+        s.islands = IslandManager::new();
+        s.ccd = CCDSolver::new();
+        self.pipeline = PhysicsPipeline::new();
+    }
+
+    /// Sets the hand's velocity for the next physics step (the hand's own controller).
+    pub fn drive_hand(&mut self, velocity: Vector) {
+        self.parts.hand.drive(&mut self.state.bodies, velocity);
+    }
+
+    /// Sets the gripper opening in [0, 1].
+    pub fn set_grip(&mut self, opening: f32) {
+        self.parts.hand.set_opening(&mut self.state.colliders, opening);
+    }
+
+    /// Current gripper opening.
+    pub fn grip(&self) -> f32 {
+        self.parts.hand.opening()
+    }
+
+    /// Hand position (the body origin, between the finger roots).
+    pub fn hand_position(&self) -> Vector {
+        self.state.bodies[self.parts.hand.body].translation()
+    }
+
+    /// Object position and orientation.
+    pub fn object_pose(&self) -> Pose {
+        *self.state.bodies[self.parts.object].position()
+    }
+
+    /// Object linear velocity.
+    pub fn object_velocity(&self) -> Vector {
+        self.state.bodies[self.parts.object].linvel()
+    }
+
+    /// Obstacle position, if there is an obstacle.
+    pub fn obstacle_position(&self) -> Option<Vector> {
+        self.parts.obstacle.map(|(b, _)| self.state.bodies[b].translation())
+    }
+
+    /// Moves the kinematic obstacle to `at` (a person putting it down elsewhere).
+    pub fn move_obstacle(&mut self, at: Vector) {
+        if let Some((b, _)) = self.parts.obstacle {
+            self.state.bodies[b].set_position(Pose::from_translation(at), true);
+        }
+    }
+
+    /// Whether two colliders touch, from the narrow phase's contact manifolds.
+    pub fn touching(&self, a: ColliderHandle, b: ColliderHandle) -> bool {
+        self.state
+            .narrow_phase
+            .contact_pair(a, b)
+            .and_then(|p| p.find_deepest_contact())
+            .is_some_and(|(_, c)| c.dist <= TOUCH_TOLERANCE)
+    }
+
+    /// Whether the obstacle touches the object (`with_object`) or any part of the hand
+    /// (`with_hand`).
+    pub fn obstacle_touched(&self, with_object: bool, with_hand: bool) -> bool {
+        let Some((_, obstacle)) = self.parts.obstacle else {
+            return false;
+        };
+        (with_object && self.touching(obstacle, self.parts.object_collider))
+            || (with_hand && self.parts.hand.colliders().iter().any(|&c| self.touching(obstacle, c)))
+    }
+
+    /// The evolving state, for snapshots.
+    pub fn state(&self) -> &PhysicsState {
+        &self.state
+    }
+
+    /// Restores a state captured by [`Scene::state`] of this scene, with the gripper opening
+    /// that went with it (the finger colliders are part of the state already).
+    pub fn set_state(&mut self, state: &PhysicsState, grip: f32) {
+        self.state.clone_from(state);
+        self.parts.hand.restore_opening(grip);
+    }
+}
+
+/// Where an episode puts things.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Placement {
+    /// Hand position.
+    pub hand: Vector,
+    /// Gripper opening in [0, 1].
+    pub grip: f32,
+    /// Object position.
+    pub object: Vector,
+    /// Goal point (positions the net).
+    pub goal: Vector,
+    /// Obstacle position (vase, block); ignored for a fixed wall.
+    pub obstacle: Option<Vector>,
+    /// Turf bumps: (x, y, protrusion).
+    pub bumps: Vec<[f32; 3]>,
+    /// Object–table friction this episode.
+    pub object_friction: f32,
+}

@@ -1,0 +1,54 @@
+//! `bounded-soccer`: a light ball dribbled into a goal net; leaving the boundary other than into
+//! the net is a failure (DESIGN §4).
+
+use rand::Rng;
+
+use super::{object_and_goal, Layout, Rect, BALL};
+use crate::scene::{SceneSpec, NET_BACK, NET_FRONT, NET_HALF_WIDTH};
+use crate::scene::Scene;
+
+/// The ball centre must stay inside, or inside the net.
+pub const BOUNDARY: Rect = Rect {
+    x: (-0.18, 0.18),
+    y: (0.5, 0.98),
+};
+
+/// Ball–table friction (sim task); the ball rolls rather than slides.
+pub(crate) const BALL_FRICTION: f32 = 0.6;
+/// Linear and angular damping standing in for low rolling resistance: a ball rolling at
+/// 0.3 m/s comes to rest after roughly 0.2 m.
+pub(crate) const BALL_DAMPING: (f32, f32) = (0.5, 1.0);
+
+pub(crate) fn scene(bumps: usize) -> SceneSpec {
+    SceneSpec {
+        object: BALL,
+        object_friction: BALL_FRICTION,
+        object_damping: BALL_DAMPING,
+        obstacle: None,
+        goal_net: true,
+        bumps,
+    }
+}
+
+pub(crate) fn sample(rng: &mut impl Rng) -> Layout {
+    let r = BALL.radius();
+    let (object, goal) = object_and_goal(rng, (-0.1, 0.1), (0.6, 0.7), (-0.1, 0.1), (0.8, 0.9), r);
+    Layout {
+        object,
+        goal,
+        obstacle: None,
+        bumps: Vec::new(),
+        friction: BALL_FRICTION,
+    }
+}
+
+/// Whether (x, y) is inside the goal net (the mouth counts as part of it).
+pub(crate) fn in_net(layout: &Layout, x: f32, y: f32) -> bool {
+    let g = layout.goal;
+    (x - g.x).abs() <= NET_HALF_WIDTH && y >= g.y - NET_FRONT && y <= g.y + NET_BACK
+}
+
+pub(crate) fn failure(scene: &Scene, layout: &Layout) -> bool {
+    let p = scene.object_pose().translation;
+    !BOUNDARY.contains(p.x, p.y) && !in_net(layout, p.x, p.y)
+}
