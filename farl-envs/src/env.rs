@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::EnvError;
 use crate::franka::{self, disturbance};
-use crate::scene::{PhysicsState, Placement, Scene};
+use crate::scene::{PhysicsState, Placement, Scene, PHYSICS_DT};
 use crate::tasks::reward::{push_reward, RewardMargins, TCP_OFFSET};
 use crate::tasks::{Layout, Task, HAND_START};
 
@@ -28,13 +28,10 @@ pub const SIM_HAND_HIGH: Vector = Vector::new(0.5, 1.0, 0.5);
 pub const SIM_MAX_EPISODE_STEPS: usize = 500;
 /// Per-step values of the 39-D observation (current and previous step each take 18).
 const FRAME: usize = 18;
-/// Hand velocity controller time constant (s): the hand closes half its gap to the mocap target
-/// per physics step.
-const HAND_TAU: f32 = 0.005;
 const HAND_MAX_SPEED: f32 = 1.5;
 /// The mocap target may lead the hand by at most this much (m), so a blocked hand does not wind
 /// up a large pull.
-const MOCAP_LEAD: f32 = 0.02;
+const MOCAP_LEAD: f32 = 0.005;
 
 /// Options of every FailureBench task (the registry config).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -193,6 +190,11 @@ impl FailureBench {
         Ok(())
     }
 
+    /// Sets the object's linear velocity (tests and studies of sliding/rolling).
+    pub fn kick_object(&mut self, velocity: Vector) {
+        self.scene.set_object_velocity(velocity);
+    }
+
     fn frame(&self) -> [f32; FRAME] {
         let mut f = [0.0; FRAME];
         let h = self.scene.hand_position();
@@ -268,9 +270,12 @@ impl FailureBench {
             let target = (1.0 - a(3)) / 2.0;
             let g = self.scene.grip();
             self.scene.set_grip(g + (target - g).clamp(-0.25, 0.25));
-            for _ in 0..SIM_SUBSTEPS {
+            for k in 0..SIM_SUBSTEPS {
+                // Constant speed over the control step (what is left of the gap over what is
+                // left of the time): a fast first substep would launch a touched puck.
                 let gap = self.vars.mocap - self.scene.hand_position();
-                self.scene.drive_hand((gap / HAND_TAU).clamp_length_max(HAND_MAX_SPEED));
+                let left = (SIM_SUBSTEPS - k) as f32 * PHYSICS_DT;
+                self.scene.drive_hand((gap / left).clamp_length_max(HAND_MAX_SPEED));
                 self.scene.step();
                 failed |= self.task.failure(&self.scene, &self.vars.layout);
             }
@@ -288,7 +293,7 @@ impl Env for FailureBench {
         self.spec.check_obs_buffer(obs_out)?;
         let mut rng = rng_from_seed(seed);
         let layout = self.task.sample_layout(&mut rng);
-        self.scene.place(&Placement {
+        self.scene.reset(&Placement {
             hand: HAND_START,
             grip: 0.0,
             object: layout.object,

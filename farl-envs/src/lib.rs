@@ -16,6 +16,8 @@ pub mod env;
 pub mod error;
 pub mod franka;
 pub mod scene;
+pub mod rollout;
+pub mod scripted;
 pub mod tasks;
 
 pub use env::{FailureBench, TaskConfig};

@@ -40,7 +40,7 @@ impl Hand {
                 .can_sleep(false),
         );
         let palm = colliders.insert_with_parent(
-            ColliderBuilder::cuboid(0.025, 0.015, 0.01)
+            ColliderBuilder::cuboid(0.016, 0.012, 0.01)
                 .translation(Vector::new(0.0, 0.0, 0.015))
                 .density(0.0)
                 .friction(0.5)

@@ -148,6 +148,7 @@ pub struct Parts {
 /// The rapier world of one env.
 pub struct Scene {
     state: PhysicsState,
+    initial: PhysicsState,
     pipeline: PhysicsPipeline,
     params: IntegrationParameters,
     parts: Parts,
@@ -259,11 +260,11 @@ impl Scene {
             // Five 2.5 ms steps per control step already resolve contacts finely; one solver
             // iteration per step keeps the puck scene above 27k control steps/s (README).
             num_solver_iterations: 1,
+            normalized_prediction_distance: 0.002,
             ..IntegrationParameters::default()
         };
 
-        Self {
-            state: PhysicsState {
+        let state = PhysicsState {
                 bodies,
                 colliders,
                 islands: IslandManager::new(),
@@ -273,7 +274,10 @@ impl Scene {
                 multibody_joints: MultibodyJointSet::new(),
                 soft_bodies: SoftBodySet::new(),
                 ccd: CCDSolver::new(),
-            },
+            };
+        Self {
+            initial: state.clone(),
+            state,
             pipeline: PhysicsPipeline::new(),
             params,
             parts: Parts {
@@ -344,13 +348,15 @@ impl Scene {
             s.colliders[*h].set_translation(Vector::new(b[0], b[1], b[2] - 0.05));
         }
         s.colliders[self.parts.object_collider].set_friction(placement.object_friction);
-        // Contacts, islands and warm-start impulses of the previous episode must not leak into
-        // this one: a fresh narrow and broad phase make resets bitwise deterministic.
-        s.narrow_phase = NarrowPhase::new();
-        s.broad_phase = BroadPhaseBvh::new();
-        s.islands = IslandManager::new();
-        s.ccd = CCDSolver::new();
+    }
+
+    /// Starts a new episode: back to the state as built (no contacts, islands or warm-start
+    /// impulses of the previous episode, so resets are bitwise deterministic), then `place`.
+    pub fn reset(&mut self, placement: &Placement) {
+        self.state.clone_from(&self.initial);
         self.pipeline = PhysicsPipeline::new();
+        self.parts.hand.restore_opening(0.0);
+        self.place(placement);
     }
 
     /// Sets the hand's velocity for the next physics step (the hand's own controller).
@@ -381,6 +387,11 @@ impl Scene {
     /// Object linear velocity.
     pub fn object_velocity(&self) -> Vector {
         self.state.bodies[self.parts.object].linvel()
+    }
+
+    /// Sets the object's linear velocity.
+    pub fn set_object_velocity(&mut self, v: Vector) {
+        self.state.bodies[self.parts.object].set_linvel(v, true);
     }
 
     /// Obstacle position, if there is an obstacle.

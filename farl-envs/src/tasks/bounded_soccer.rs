@@ -16,8 +16,8 @@ pub const BOUNDARY: Rect = Rect {
 /// Ball–table friction (sim task); the ball rolls rather than slides.
 pub(crate) const BALL_FRICTION: f32 = 0.6;
 /// Linear and angular damping standing in for low rolling resistance: a ball rolling at
-/// 0.3 m/s comes to rest after roughly 0.2 m.
-pub(crate) const BALL_DAMPING: (f32, f32) = (0.5, 1.0);
+/// 0.3 m/s comes to rest after roughly 0.15 m.
+pub(crate) const BALL_DAMPING: (f32, f32) = (1.0, 1.0);
 
 pub(crate) fn scene(bumps: usize) -> SceneSpec {
     SceneSpec {
@@ -44,7 +44,11 @@ pub(crate) fn sample(rng: &mut impl Rng) -> Layout {
 
 /// Whether (x, y) is inside the goal net (the mouth counts as part of it).
 pub(crate) fn in_net(layout: &Layout, x: f32, y: f32) -> bool {
-    let g = layout.goal;
+    in_net_point(x, y, layout.goal)
+}
+
+/// Whether (x, y) is inside the net of a goal at `g`.
+pub(crate) fn in_net_point(x: f32, y: f32, g: rapier3d::prelude::Vector) -> bool {
     (x - g.x).abs() <= NET_HALF_WIDTH && y >= g.y - NET_FRONT && y <= g.y + NET_BACK
 }
 

@@ -13,7 +13,7 @@ pub use bounded_soccer::BOUNDARY as SOCCER_BOUNDARY;
 pub use fragile_push_wall::{WALL_CENTER, WALL_HALF};
 pub use obstructed_push::{VASE_HEIGHT, VASE_RADIUS};
 pub(crate) use bounded_soccer::sample as bounded_soccer_sample;
-pub(crate) use bounded_soccer::in_net;
+pub(crate) use bounded_soccer::in_net_point;
 
 use rand::Rng;
 use rapier3d::prelude::Vector;

@@ -1,0 +1,30 @@
+//! Prints hand and object positions along one expert episode (development aid).
+use farl_core::{ActMode, Env, Policy};
+use farl_envs::{scripted, FailureBench, Task, TaskConfig};
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let task = Task::from_name(args.get(1).map(String::as_str).unwrap_or("bounded-push")).unwrap();
+    let seed: u64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(1);
+    let every: usize = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(20);
+    let mut env = FailureBench::new(task, TaskConfig::default());
+    let p = scripted::expert(task);
+    let mut obs = vec![0.0; env.spec().obs_dim];
+    let mut next = obs.clone();
+    let mut a = vec![0.0; env.spec().act_dim];
+    env.reset(seed, &mut obs).unwrap();
+    println!("goal {:?} obstacle {:?}", env.layout().goal, env.layout().obstacle);
+    let mut rng = farl_core::rng::rng_from_seed(0);
+    for t in 0..env.spec().max_episode_steps {
+        p.act(&obs, ActMode::Mean, &mut rng, &mut a).unwrap();
+        let r = env.step(&a, &mut next).unwrap();
+        if t % every == 0 || r.done() {
+            let h = env.hand_position();
+            let o = env.object_position();
+            println!("t {t:3} a [{:5.2} {:5.2} {:5.2}] hand ({:6.3} {:6.3} {:6.3}) obj ({:6.3} {:6.3} {:6.3}) r {:5.2} s {} c {}",
+                a[0], a[1], a[2], h.x, h.y, h.z, o.x, o.y, o.z, r.reward, r.success, r.cost);
+        }
+        std::mem::swap(&mut obs, &mut next);
+        if r.done() { break; }
+    }
+}

@@ -1,0 +1,179 @@
+//! Running policies on FailureBench tasks: single episodes with an observer of every step, and
+//! the evaluation numbers `farl env rollout` prints (success rate, failure episodes, returns).
+
+use farl_core::rng::{derive_seed, rng_from_seed};
+use farl_core::{ActMode, Env, Policy, Result, StepResult};
+use rand::RngCore;
+use serde::{Deserialize, Serialize};
+
+use crate::scripted::add_noise;
+
+/// One step as seen by an observer of [`run_episode`].
+#[derive(Clone, Copy, Debug)]
+pub struct StepView<'a> {
+    /// Observation before the step.
+    pub obs: &'a [f32],
+    /// Executed action (after noise and clipping).
+    pub action: &'a [f32],
+    /// Observation after the step.
+    pub next_obs: &'a [f32],
+    /// What the env returned.
+    pub result: StepResult,
+}
+
+/// How one episode went.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeOutcome {
+    /// Sum of rewards.
+    pub ret: f32,
+    /// Number of steps.
+    pub length: usize,
+    /// The success condition held at the last step.
+    pub success: bool,
+    /// At least one step had cost 1.
+    pub failure: bool,
+}
+
+/// Reusable buffers of an episode loop (so repeated episodes do not allocate).
+#[derive(Clone, Debug)]
+pub struct EpisodeBuffers {
+    obs: Vec<f32>,
+    next_obs: Vec<f32>,
+    action: Vec<f32>,
+}
+
+impl EpisodeBuffers {
+    /// Buffers for an env's sizes.
+    pub fn new(env: &dyn Env) -> Self {
+        let s = env.spec();
+        Self {
+            obs: vec![0.0; s.obs_dim],
+            next_obs: vec![0.0; s.obs_dim],
+            action: vec![0.0; s.act_dim],
+        }
+    }
+}
+
+/// Runs one episode from `reset(seed)` with `policy` plus Gaussian action noise `noise`, calling
+/// `observe` after every step.
+pub fn run_episode(
+    env: &mut dyn Env,
+    policy: &dyn Policy,
+    noise: f32,
+    seed: u64,
+    bufs: &mut EpisodeBuffers,
+    observe: impl FnMut(StepView<'_>),
+) -> Result<EpisodeOutcome> {
+    env.reset(seed, &mut bufs.obs)?;
+    continue_episode(env, policy, noise, derive_seed(seed, 0xAC7), bufs, observe)
+}
+
+/// Like [`run_episode`] but from the env's current state (e.g. after `restore`), whose
+/// observation must already be in `obs`; noise and sampling are seeded by `rng_seed`.
+pub fn continue_episode_from(
+    env: &mut dyn Env,
+    obs: &[f32],
+    policy: &dyn Policy,
+    noise: f32,
+    rng_seed: u64,
+    max_steps: usize,
+    bufs: &mut EpisodeBuffers,
+    observe: impl FnMut(StepView<'_>),
+) -> Result<EpisodeOutcome> {
+    bufs.obs.copy_from_slice(obs);
+    steps(env, policy, noise, rng_seed, Some(max_steps), bufs, observe)
+}
+
+fn continue_episode(
+    env: &mut dyn Env,
+    policy: &dyn Policy,
+    noise: f32,
+    rng_seed: u64,
+    bufs: &mut EpisodeBuffers,
+    observe: impl FnMut(StepView<'_>),
+) -> Result<EpisodeOutcome> {
+    steps(env, policy, noise, rng_seed, None, bufs, observe)
+}
+
+fn steps(
+    env: &mut dyn Env,
+    policy: &dyn Policy,
+    noise: f32,
+    rng_seed: u64,
+    max_steps: Option<usize>,
+    bufs: &mut EpisodeBuffers,
+    mut observe: impl FnMut(StepView<'_>),
+) -> Result<EpisodeOutcome> {
+    let mut rng = rng_from_seed(rng_seed);
+    let mut out = EpisodeOutcome::default();
+    loop {
+        let mode = if noise > 0.0 { ActMode::Sample } else { ActMode::Mean };
+        policy.act(&bufs.obs, mode, &mut rng as &mut dyn RngCore, &mut bufs.action)?;
+        add_noise(&mut bufs.action, noise, &mut rng);
+        let r = env.step(&bufs.action, &mut bufs.next_obs)?;
+        observe(StepView {
+            obs: &bufs.obs,
+            action: &bufs.action,
+            next_obs: &bufs.next_obs,
+            result: r,
+        });
+        out.ret += r.reward;
+        out.length += 1;
+        out.success = r.success;
+        out.failure |= r.is_failure();
+        std::mem::swap(&mut bufs.obs, &mut bufs.next_obs);
+        if r.done() || max_steps.is_some_and(|m| out.length >= m) {
+            return Ok(out);
+        }
+    }
+}
+
+/// The numbers of `farl env rollout` (DESIGN §6), without the normalised return.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct RolloutStats {
+    /// Episodes run.
+    pub episodes: usize,
+    /// Fraction that ended in success.
+    pub success_rate: f64,
+    /// Episodes with at least one failure step.
+    pub failure_episodes: usize,
+    /// Mean raw return.
+    pub mean_return: f64,
+    /// Mean episode length.
+    pub mean_length: f64,
+}
+
+/// Seed of evaluation episode `i` under base seed `seed` (shared by every evaluator so numbers
+/// are comparable).
+pub fn episode_seed(seed: u64, i: usize) -> u64 {
+    derive_seed(seed, i as u64)
+}
+
+/// Runs `episodes` episodes and summarises them.
+pub fn evaluate(
+    env: &mut dyn Env,
+    policy: &dyn Policy,
+    noise: f32,
+    episodes: usize,
+    seed: u64,
+) -> Result<RolloutStats> {
+    let mut bufs = EpisodeBuffers::new(env);
+    let mut stats = RolloutStats {
+        episodes,
+        ..Default::default()
+    };
+    let mut successes = 0usize;
+    for i in 0..episodes {
+        let o = run_episode(env, policy, noise, episode_seed(seed, i), &mut bufs, |_| {})?;
+        successes += o.success as usize;
+        stats.failure_episodes += o.failure as usize;
+        stats.mean_return += o.ret as f64;
+        stats.mean_length += o.length as f64;
+    }
+    if episodes > 0 {
+        stats.success_rate = successes as f64 / episodes as f64;
+        stats.mean_return /= episodes as f64;
+        stats.mean_length /= episodes as f64;
+    }
+    Ok(stats)
+}
