@@ -12,9 +12,14 @@
 //! assert_eq!(r.cost, 0.0);
 //! ```
 
+pub mod bench;
+pub mod demos;
 pub mod env;
 pub mod error;
 pub mod franka;
+pub mod reference;
+pub mod registry;
+pub mod render;
 pub mod scene;
 pub mod rollout;
 pub mod scripted;

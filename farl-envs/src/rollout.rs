@@ -8,6 +8,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::scripted::add_noise;
 
+/// Stream (under the episode seed) of the RNG that samples actions and noise.
+pub const ACTION_STREAM: u64 = 0xAC7;
+
 /// One step as seen by an observer of [`run_episode`].
 #[derive(Clone, Copy, Debug)]
 pub struct StepView<'a> {
@@ -65,7 +68,7 @@ pub fn run_episode(
     observe: impl FnMut(StepView<'_>),
 ) -> Result<EpisodeOutcome> {
     env.reset(seed, &mut bufs.obs)?;
-    continue_episode(env, policy, noise, derive_seed(seed, 0xAC7), bufs, observe)
+    continue_episode(env, policy, noise, derive_seed(seed, ACTION_STREAM), bufs, observe)
 }
 
 /// Like [`run_episode`] but from the env's current state (e.g. after `restore`), whose

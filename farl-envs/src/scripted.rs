@@ -72,17 +72,22 @@ struct Gains {
     push_step: f32,
     /// Action that moves the hand by 1 m in one control step.
     action_per_metre: f32,
+    /// How far above pushing height and off the push line the hand may be and still push: the
+    /// 5 Hz twins move centimetres per step, so they must tolerate more.
+    push_tolerance: (f32, f32),
 }
 
 const SIM_GAINS: Gains = Gains {
     max_step: SIM_ACTION_SCALE,
     push_step: 0.003,
     action_per_metre: 1.0 / SIM_ACTION_SCALE,
+    push_tolerance: (0.01, 0.012),
 };
 const FRANKA_GAINS: Gains = Gains {
     max_step: franka::MAX_SPEED / franka::CONTROL_HZ,
     push_step: 0.012,
     action_per_metre: franka::CONTROL_HZ / franka::MAX_SPEED,
+    push_tolerance: (0.03, 0.02),
 };
 
 /// Hand height while pushing (fingertips 5 mm above the table).
@@ -119,7 +124,11 @@ fn push_towards(task: Task, v: &View, sub_goal: Vec2, g: Gains) -> Vector {
     let along = rel.dot(dir);
     let lat = rel.dot(perp);
     let c = contact_distance(task);
-    let pushing = v.hand.z < LOW_Z + 0.01 && along < -(c - 0.012) && along > -(BEHIND + 0.01) && lat.abs() < 0.012;
+    let (z_tol, lat_tol) = g.push_tolerance;
+    let pushing = v.hand.z < LOW_Z + z_tol
+        && along < -(c - 0.012)
+        && along > -(BEHIND + z_tol)
+        && lat.abs() < lat_tol;
     if pushing {
         // Keep the hand on the line behind the object and advance it, slower near the target.
         // A ball is dribbled slower than a puck is pushed: it keeps rolling after a touch.

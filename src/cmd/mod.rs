@@ -1,6 +1,9 @@
 //! Subcommands of the `farl` CLI (DESIGN §6). Each lives in its own module; this file only wires
 //! them into clap.
 
+mod collect;
+mod data;
+mod env;
 mod list;
 
 use clap::{Parser, Subcommand};
@@ -17,11 +20,20 @@ pub struct Cli {
 enum Command {
     /// List registered plugins (envs, critics, recoveries, learners, robots).
     List(list::ListArgs),
+    /// FailureBench envs: `bench`, `rollout`, `render`.
+    Env(env::EnvArgs),
+    /// Collect demonstrations (task, recovery, failure) into an MCAP dataset.
+    Collect(collect::CollectArgs),
+    /// Inspect datasets: `info`.
+    Data(data::DataArgs),
 }
 
 /// Dispatches a parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::List(args) => list::run(args),
+        Command::Env(args) => env::run(args),
+        Command::Collect(args) => collect::run(args),
+        Command::Data(args) => data::run(args),
     }
 }

@@ -14,7 +14,7 @@ pub const BLOCK_HALF: [f32; 3] = [0.03, 0.03, 0.03];
 /// Probability per 0.2 s control step that the person moves the block (about every 4 s).
 pub const MOVE_PROBABILITY: f64 = 0.05;
 /// Clearance kept between the block centre and the puck–goal corridor, the puck and the hand.
-pub const CLEARANCE: f32 = 0.1;
+pub const CLEARANCE: f32 = 0.075;
 const REGION_X: (f32, f32) = (-0.25, 0.25);
 const REGION_Y: (f32, f32) = (0.5, 1.0);
 

@@ -11,8 +11,8 @@ use rapier3d::prelude::Vector;
 pub const CONTROL_HZ: f32 = 5.0;
 /// Physics steps per 0.2 s control step.
 pub const SUBSTEPS: usize = 80;
-/// Speed of a unit action, m/s (below DESIGN §7.2's 0.25 m/s user envelope).
-pub const MAX_SPEED: f32 = 0.15;
+/// Speed of a unit action, m/s (DESIGN §7.2's 0.25 m/s user envelope).
+pub const MAX_SPEED: f32 = 0.25;
 /// Episode length (20 s).
 pub const MAX_EPISODE_STEPS: usize = 100;
 /// Observation: hand xyz, object xyz, object xyz one step earlier, goal xyz, obstacle xyz (zeros

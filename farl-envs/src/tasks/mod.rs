@@ -110,7 +110,7 @@ impl Task {
     ];
 
     /// Registry name.
-    pub fn name(self) -> &'static str {
+    pub const fn name(self) -> &'static str {
         match self {
             Task::BoundedPush => "bounded-push",
             Task::BoundedSoccer => "bounded-soccer",
@@ -134,7 +134,7 @@ impl Task {
     }
 
     /// One-line description for `farl list`.
-    pub fn summary(self) -> &'static str {
+    pub const fn summary(self) -> &'static str {
         match self {
             Task::BoundedPush => "FailureBench: push a puck to a goal; failure = puck leaves the boundary",
             Task::BoundedSoccer => "FailureBench: dribble a ball into a goal; failure = ball leaves the boundary",

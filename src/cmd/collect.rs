@@ -1,0 +1,77 @@
+//! `farl collect --task T --kind task|recovery|failure --out FILE.mcap`: demonstrations
+//! (DESIGN §4). Failure demos use the noisy scripted expert until a pre-trained policy exists;
+//! `farl_envs::demos::collect_failure_demos` takes any policy.
+
+use std::path::PathBuf;
+
+use clap::Args;
+use farl_core::DemoKind;
+use farl_envs::demos::{self, DemoConfig};
+use farl_envs::{scripted, Task};
+
+#[derive(Args, Debug)]
+pub struct CollectArgs {
+    /// Task name.
+    #[arg(long)]
+    task: String,
+    /// task, recovery or failure.
+    #[arg(long)]
+    kind: String,
+    /// Output MCAP file.
+    #[arg(long)]
+    out: PathBuf,
+    /// Episodes (task, recovery; defaults 20 and 120 as in the paper's setup).
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Transitions to keep (failure; default 20000).
+    #[arg(long, default_value_t = 20_000)]
+    transitions: usize,
+    /// Base seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Action noise (default: 0.3 for task demos, 0.5 for near-failure search and failure demos).
+    #[arg(long)]
+    noise: Option<f32>,
+}
+
+pub fn run(args: CollectArgs) -> anyhow::Result<()> {
+    let task = Task::from_name(&args.task)?;
+    let kind: DemoKind = args.kind.parse().map_err(anyhow::Error::msg)?;
+    let mut cfg = DemoConfig::default();
+    if let Some(n) = args.noise {
+        anyhow::ensure!(n.is_finite() && n >= 0.0, "--noise must be a finite number >= 0, got {n}");
+        cfg.task_noise = n;
+        cfg.near_failure_noise = n;
+        cfg.failure_noise = n;
+    }
+    let data = match kind {
+        DemoKind::Task => demos::collect_task_demos(task, args.episodes.unwrap_or(20), args.seed, &cfg)?,
+        DemoKind::Recovery => {
+            let (d, report) = demos::collect_recovery_demos(task, args.episodes.unwrap_or(120), args.seed, &cfg)?;
+            println!(
+                "scripted recovery avoided the failure from {}/{} near-failure states ({:.0}%)",
+                report.avoided,
+                report.starts,
+                100.0 * report.rate()
+            );
+            d
+        }
+        DemoKind::Failure => {
+            // Seam for the pre-training issue: replace the expert by the pre-trained task policy.
+            let policy = scripted::expert(task);
+            demos::collect_failure_demos(task, policy.as_ref(), args.transitions, args.seed, &cfg)?
+        }
+        DemoKind::Online => anyhow::bail!("`online` transitions come from fine-tuning, not from `farl collect`"),
+    };
+    data.save_mcap(&args.out)?;
+    let s = data.stats();
+    println!(
+        "wrote {}: {} transitions, {} episodes, {} with failures, cost-1 fraction {:.4}",
+        args.out.display(),
+        s.transitions,
+        s.episodes,
+        s.failure_episodes,
+        s.cost_fraction
+    );
+    Ok(())
+}
