@@ -127,7 +127,9 @@ where
     }
     let l = &t.layout;
     for b in &l.bumps {
-        area.draw(&Circle::new(px((b[0], b[1])), metres(0.05 * (b[2] / 0.006).sqrt().min(1.0)), RGBColor(200, 180, 140).filled()))?;
+        // Footprint of a sphere of radius 0.05 sticking out b[2] metres.
+        let r = (2.0 * 0.05 * b[2] - b[2] * b[2]).max(0.0).sqrt();
+        area.draw(&Circle::new(px((b[0], b[1])), metres(r), RGBColor(200, 180, 140).filled()))?;
     }
     if let Some(b) = task.boundary() {
         draw_rect(&area, (b.x.0, b.y.0), (b.x.1, b.y.1), RED.stroke_width(3))?;

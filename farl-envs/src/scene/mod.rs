@@ -177,12 +177,16 @@ impl Scene {
 
         let (object_body, object_collider) = {
             let (lin, ang) = spec.object_damping;
-            let body = bodies.insert(
-                RigidBodyBuilder::dynamic()
-                    .translation(Vector::new(0.0, 0.6, spec.object.rest_height()))
-                    .linear_damping(lin)
-                    .angular_damping(ang),
-            );
+            let mut body = RigidBodyBuilder::dynamic()
+                .translation(Vector::new(0.0, 0.6, spec.object.rest_height()))
+                .linear_damping(lin)
+                .angular_damping(ang);
+            if let ObjectShape::Puck { .. } = spec.object {
+                // A puck as tall as it is wide, hit on its top edge, would otherwise fall over and
+                // roll away on its side; MetaWorld's puck slides.
+                body = body.enabled_rotations(false, false, true);
+            }
+            let body = bodies.insert(body);
             let builder = match spec.object {
                 ObjectShape::Puck { radius, half_height, mass } => {
                     // rapier cylinders stand along y; rotate so the axis is z.
