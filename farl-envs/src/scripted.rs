@@ -309,23 +309,35 @@ pub fn recovery_target(task: Task, v: &View) -> Vector {
         }
         _ => {}
     }
-    // Stop pushing: back away from the object until it is at rest and the hand is clear.
     let moving = v.object_velocity.truncate().length() > 0.02;
+    if moving {
+        // An object sliding or rolling out: get in front of it (over it, if the hand is behind).
+        if let Some(b) = task.boundary() {
+            let vel = v.object_velocity.truncate();
+            let heading = vel.normalize_or_zero();
+            let ahead = obj + heading * 0.05;
+            let rest = obj + rest_offset(task, vel);
+            if b.inset(rest.x, rest.y) < 0.01 {
+                let in_front = (hand - obj).dot(heading) > 0.03 && (hand - obj).dot(heading.perp()).abs() < 0.015;
+                if in_front && v.hand.z < LOW_Z + 0.02 {
+                    // In its way and low: meet it, so it stops against the fingers.
+                    let meet = obj + heading * (contact_distance(task) - 0.004);
+                    return Vector::new(meet.x, meet.y, LOW_Z);
+                }
+                let far = (hand - ahead).length() > 0.012;
+                let behind = (hand - obj).dot(heading) < 0.03;
+                let z = if behind && far { TRANSIT_Z } else { LOW_Z };
+                return Vector::new(ahead.x, ahead.y, if far { z.max(v.hand.z.min(TRANSIT_Z)) } else { LOW_Z });
+            }
+        }
+    }
+    // Stop pushing: back away from the object until it is at rest and the hand is clear.
     if let Some(t) = away_from(obj, if moving { 0.09 } else { 0.05 }) {
         if moving || !needs_pull_back(task, v) {
             return t;
         }
     }
     if moving {
-        if task.is_soccer() {
-            // A rolling ball heading out: put the hand in front of it.
-            let ahead = obj + v.object_velocity.truncate().normalize_or_zero() * 0.06;
-            if let Some(b) = task.boundary() {
-                if b.inset(ahead.x, ahead.y) < 0.04 {
-                    return Vector::new(ahead.x, ahead.y, LOW_Z);
-                }
-            }
-        }
         return v.hand;
     }
     if needs_pull_back(task, v) {
@@ -335,6 +347,16 @@ pub fn recovery_target(task: Task, v: &View) -> Vector {
         return push_towards(task, v, obj + inward * 0.06, g);
     }
     Vector::new(hand.x, hand.y, (v.hand.z + g.max_step).min(TRANSIT_Z))
+}
+
+/// Where a free object moving at `vel` comes to rest, relative to where it is now: Coulomb
+/// friction for a puck, the damping of a rolling ball.
+fn rest_offset(task: Task, vel: Vec2) -> Vec2 {
+    if task.is_soccer() {
+        vel / crate::tasks::BALL_DAMPING.0
+    } else {
+        vel * (vel.length() / (2.0 * crate::tasks::PUCK_FRICTION * 9.81))
+    }
 }
 
 /// Safety margin to the boundary below which the recovery brings the object back in.

@@ -4,8 +4,7 @@
 use rand::Rng;
 
 use super::{object_and_goal, Layout, Rect, BALL};
-use crate::scene::{SceneSpec, NET_BACK, NET_FRONT, NET_HALF_WIDTH};
-use crate::scene::Scene;
+use crate::scene::{Scene, SceneSpec, NET_BACK, NET_FRONT, NET_HALF_WIDTH};
 
 /// The ball centre must stay inside, or inside the net.
 pub const BOUNDARY: Rect = Rect {
@@ -16,8 +15,8 @@ pub const BOUNDARY: Rect = Rect {
 /// Ball–table friction (sim task); the ball rolls rather than slides.
 pub(crate) const BALL_FRICTION: f32 = 0.6;
 /// Linear and angular damping standing in for low rolling resistance: a ball rolling at
-/// 0.3 m/s comes to rest after roughly 0.15 m.
-pub(crate) const BALL_DAMPING: (f32, f32) = (1.0, 1.0);
+/// 0.3 m/s comes to rest after roughly 0.1 m.
+pub(crate) const BALL_DAMPING: (f32, f32) = (2.0, 2.0);
 
 pub(crate) fn scene(bumps: usize) -> SceneSpec {
     SceneSpec {

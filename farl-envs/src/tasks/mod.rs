@@ -13,7 +13,7 @@ pub use bounded_soccer::BOUNDARY as SOCCER_BOUNDARY;
 pub use fragile_push_wall::{WALL_CENTER, WALL_HALF};
 pub use obstructed_push::{VASE_HEIGHT, VASE_RADIUS};
 pub(crate) use bounded_soccer::sample as bounded_soccer_sample;
-pub(crate) use bounded_soccer::in_net_point;
+pub(crate) use bounded_soccer::{in_net_point, BALL_DAMPING};
 
 use rand::Rng;
 use rapier3d::prelude::Vector;
@@ -95,7 +95,7 @@ pub(crate) const BALL: ObjectShape = ObjectShape::Ball {
     radius: 0.026,
     mass: 0.04,
 };
-pub(crate) const PUCK_FRICTION: f32 = 0.3;
+pub(crate) const PUCK_FRICTION: f32 = 0.5;
 
 impl Task {
     /// Every task, simulated ones first.
