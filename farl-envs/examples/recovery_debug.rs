@@ -1,5 +1,5 @@
 //! Development aid: near-failure starts and what the scripted recovery does from them.
-use farl_core::{ActMode, Env, Policy};
+use farl_core::{ActMode, Env};
 use farl_envs::demos::{near_failure_states, DemoConfig};
 use farl_envs::{scripted, FailureBench, Task, TaskConfig};
 

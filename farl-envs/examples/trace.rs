@@ -1,5 +1,5 @@
 //! Prints hand and object positions along one expert episode (development aid).
-use farl_core::{ActMode, Env, Policy};
+use farl_core::{ActMode, Env};
 use farl_envs::{scripted, FailureBench, Task, TaskConfig};
 
 fn main() {

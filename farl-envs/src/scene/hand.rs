@@ -14,6 +14,9 @@ const FINGER_Z: f32 = -0.02;
 const CLOSED_X: f32 = HAND_HALF_WIDTH - FINGER_HALF[0];
 const OPEN_TRAVEL: f32 = 0.03;
 const HAND_MASS: f32 = 2.0;
+/// Low, so that a hand sliding sideways along a puck steers it by the contact normal instead of
+/// dragging it along.
+const FINGER_FRICTION: f32 = 0.1;
 
 /// Handles of the hand and its current opening.
 #[derive(Clone, Debug)]
@@ -43,7 +46,8 @@ impl Hand {
             ColliderBuilder::cuboid(0.016, 0.012, 0.01)
                 .translation(Vector::new(0.0, 0.0, 0.015))
                 .density(0.0)
-                .friction(0.5)
+                .friction(FINGER_FRICTION)
+                .friction_combine_rule(CoefficientCombineRule::Min)
                 .collision_groups(groups),
             body,
             bodies,
@@ -52,7 +56,8 @@ impl Hand {
             ColliderBuilder::cuboid(FINGER_HALF[0], FINGER_HALF[1], FINGER_HALF[2])
                 .translation(Vector::new(x, 0.0, FINGER_Z))
                 .density(0.0)
-                .friction(0.5)
+                .friction(FINGER_FRICTION)
+                .friction_combine_rule(CoefficientCombineRule::Min)
                 .collision_groups(groups)
         };
         let left = colliders.insert_with_parent(finger(-CLOSED_X), body, bodies);
