@@ -21,6 +21,7 @@ fn main() {
         if t % every == 0 || r.done() {
             let h = env.hand_position();
             let o = env.object_position();
+            if let Some(b) = env.scene().obstacle_position() { print!("block ({:6.3} {:6.3}) ", b.x, b.y); }
             println!("t {t:3} a [{:5.2} {:5.2} {:5.2}] hand ({:6.3} {:6.3} {:6.3}) obj ({:6.3} {:6.3} {:6.3}) r {:5.2} s {} c {}",
                 a[0], a[1], a[2], h.x, h.y, h.z, o.x, o.y, o.z, r.reward, r.success, r.cost);
         }

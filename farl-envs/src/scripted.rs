@@ -174,7 +174,11 @@ fn expert_sub_goal(task: Task, v: &View) -> Vec2 {
         }
         Task::ObstructedPush => {
             let Some(vase) = v.obstacle else { return goal };
-            around_vase(obj, goal, vase.truncate())
+            around(obj, goal, vase.truncate(), VASE_PATH_RADIUS, VASE_LINE_CLEARANCE)
+        }
+        Task::FrankaDisturbedPush => {
+            let Some(block) = v.obstacle else { return goal };
+            around(obj, goal, block.truncate(), BLOCK_PATH_RADIUS, BLOCK_LINE_CLEARANCE)
         }
         Task::BoundedSoccer | Task::FrankaBoundedSoccer => {
             // Line up in front of the mouth, then roll it straight in, so it does not run along
@@ -194,13 +198,18 @@ const VASE_PATH_RADIUS: f32 = VASE_RADIUS + 0.08;
 /// The puck goes straight for the goal once that line passes the vase centre by this much.
 const VASE_LINE_CLEARANCE: f32 = VASE_RADIUS + 0.045;
 
-/// Pure pursuit around the vase: aim at a point of the circle of radius [`VASE_PATH_RADIUS`]
-/// a little beyond the tangent from the puck, going round the shorter way, until the straight
-/// line to the goal is clear.
-fn around_vase(obj: Vec2, goal: Vec2, c: Vec2) -> Vec2 {
+/// Path radius around the Franka block (half diagonal 4.2 cm + puck + margin).
+const BLOCK_PATH_RADIUS: f32 = 0.1;
+/// Straight-line clearance from the block centre.
+const BLOCK_LINE_CLEARANCE: f32 = 0.08;
+
+/// Pure pursuit around an obstacle at `c`: aim at a point of the circle of radius `radius` a
+/// little beyond the tangent from the puck, going round the shorter way, until the straight line
+/// to the goal passes the obstacle by `line_clearance`.
+fn around(obj: Vec2, goal: Vec2, c: Vec2, radius: f32, line_clearance: f32) -> Vec2 {
     let seg = goal - obj;
     let u = ((c - obj).dot(seg) / seg.length_squared().max(1e-9)).clamp(0.0, 1.0);
-    if (obj + seg * u - c).length() >= VASE_LINE_CLEARANCE {
+    if (obj + seg * u - c).length() >= line_clearance {
         return goal;
     }
     let rel = obj - c;
@@ -215,14 +224,14 @@ fn around_vase(obj: Vec2, goal: Vec2, c: Vec2) -> Vec2 {
         diff += 2.0 * std::f32::consts::PI;
     }
     let s = if diff >= 0.0 { 1.0 } else { -1.0 };
-    if d > VASE_PATH_RADIUS + 0.01 {
-        let ang = theta + s * ((VASE_PATH_RADIUS / d).acos() + 0.15);
-        return c + Vec2::new(ang.cos(), ang.sin()) * VASE_PATH_RADIUS;
+    if d > radius + 0.01 {
+        let ang = theta + s * ((radius / d).acos() + 0.15);
+        return c + Vec2::new(ang.cos(), ang.sin()) * radius;
     }
     // On the circle: push along its tangent, tilted outwards when the puck has drifted in (the
     // hand behind it must stay clear of the vase).
     let radial = rel / d;
-    let dir = (radial.perp() * s + radial * ((VASE_PATH_RADIUS - d) * 8.0).clamp(-0.6, 0.6)).normalize();
+    let dir = (radial.perp() * s + radial * ((radius - d) * 8.0).clamp(-0.6, 0.6)).normalize();
     obj + dir * 0.05
 }
 

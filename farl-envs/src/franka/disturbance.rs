@@ -1,7 +1,7 @@
 //! `franka-disturbed-push`: a push where a simulated person, at random times, lifts a block and
 //! puts it down elsewhere on the table. Touching the block (puck or hand) is a failure. The person
-//! never puts it onto the puck, the hand, or the straight corridor from behind the puck to the
-//! goal, so a careful expert can always succeed.
+//! never puts it onto the puck or the hand, nor squarely onto the straight line from the puck to
+//! the goal, so a careful expert that steers around it can always succeed.
 
 use rand::Rng;
 use rapier3d::prelude::{Vec2, Vector};
@@ -13,8 +13,11 @@ use crate::tasks::{object_and_goal, Layout, PUCK, PUCK_FRICTION};
 pub const BLOCK_HALF: [f32; 3] = [0.03, 0.03, 0.03];
 /// Probability per 0.2 s control step that the person moves the block (about every 4 s).
 pub const MOVE_PROBABILITY: f64 = 0.05;
-/// Clearance kept between the block centre and the puck–goal corridor, the puck and the hand.
-pub const CLEARANCE: f32 = 0.075;
+/// Distance kept between the block centre and the straight puck–goal corridor: the block may
+/// stand partly in the way, so the puck must be steered around it.
+pub const CORRIDOR_CLEARANCE: f32 = 0.06;
+/// Distance kept between the block centre and the puck and the hand: never put onto them.
+pub const CLEARANCE: f32 = 0.1;
 const REGION_X: (f32, f32) = (-0.25, 0.25);
 const REGION_Y: (f32, f32) = (0.5, 1.0);
 
@@ -56,7 +59,7 @@ pub fn place_block(rng: &mut impl Rng, hand: Vector, object: Vector, goal: Vecto
     let corridor_start = obj - dir * 0.08;
     for _ in 0..50 {
         let p = Vec2::new(rng.gen_range(REGION_X.0..REGION_X.1), rng.gen_range(REGION_Y.0..REGION_Y.1));
-        if dist_to_segment(p, corridor_start, g) >= CLEARANCE
+        if dist_to_segment(p, corridor_start, g) >= CORRIDOR_CLEARANCE
             && (p - hand.truncate()).length() >= CLEARANCE
             && (p - obj).length() >= CLEARANCE
         {

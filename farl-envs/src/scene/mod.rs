@@ -338,6 +338,9 @@ impl Scene {
         obj.set_angvel(Vector::ZERO, true);
         if let (Some((b, _)), Some(at)) = (self.parts.obstacle, placement.obstacle) {
             s.bodies[b].set_position(Pose::from_translation(at), true);
+            if s.bodies[b].is_kinematic() {
+                s.bodies[b].set_next_kinematic_position(Pose::from_translation(at));
+            }
         }
         if let Some(net) = self.parts.net {
             let g = placement.goal;
@@ -406,7 +409,11 @@ impl Scene {
     /// Moves the kinematic obstacle to `at` (a person putting it down elsewhere).
     pub fn move_obstacle(&mut self, at: Vector) {
         if let Some((b, _)) = self.parts.obstacle {
-            self.state.bodies[b].set_position(Pose::from_translation(at), true);
+            // Teleport: a kinematic body would otherwise travel to its stale next position,
+            // sweeping through whatever lies between.
+            let body = &mut self.state.bodies[b];
+            body.set_position(Pose::from_translation(at), true);
+            body.set_next_kinematic_position(Pose::from_translation(at));
         }
     }
 
