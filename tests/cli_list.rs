@@ -34,7 +34,15 @@ fn list_json_has_every_kind() {
 
 /// Plugins that must be visible from the binary, one or more per plugin crate. Each issue that
 /// registers plugins adds them here.
-const EXPECTED: &[(&str, &str)] = &[];
+const EXPECTED: &[(&str, &str)] = &[
+    ("envs", "bounded-push"),
+    ("envs", "bounded-soccer"),
+    ("envs", "fragile-push-wall"),
+    ("envs", "obstructed-push"),
+    ("envs", "franka-fragile-push-wall"),
+    ("envs", "franka-disturbed-push"),
+    ("envs", "franka-bounded-soccer"),
+];
 
 #[test]
 fn binary_lists_plugins_from_every_crate() {

@@ -20,7 +20,15 @@ fn main() {
             let mut bufs = farl_envs::rollout::EpisodeBuffers::new(&env);
             for i in 0..episodes {
                 let seed = farl_envs::rollout::episode_seed(1, i);
-                let o = farl_envs::rollout::run_episode(&mut env, p.as_ref(), noise, seed, &mut bufs, |_| {}).unwrap();
+                let o = farl_envs::rollout::run_episode(
+                    &mut env,
+                    p.as_ref(),
+                    noise,
+                    seed,
+                    &mut bufs,
+                    |_| {},
+                )
+                .unwrap();
                 if !o.success || o.failure {
                     println!("  bad episode {i} seed {seed}: {o:?}");
                 }

@@ -18,15 +18,27 @@ fn main() {
     for (i, s) in starts.iter().enumerate() {
         env.restore(&s.snapshot, &mut obs).unwrap();
         let v = scripted::View::decode(task, &obs);
-        println!("start {i}: k {} hand {:?} obj {:?} vel {:?} obstacle {:?}", s.steps_before_failure, v.hand, v.object, v.object_velocity, v.obstacle);
+        println!(
+            "start {i}: k {} hand {:?} obj {:?} vel {:?} obstacle {:?}",
+            s.steps_before_failure, v.hand, v.object, v.object_velocity, v.obstacle
+        );
         for t in 0..farl_envs::demos::recovery_horizon(task) {
             rec.act(&obs, ActMode::Mean, &mut rng, &mut a).unwrap();
             let r = env.step(&a, &mut next).unwrap();
             std::mem::swap(&mut obs, &mut next);
             if t % 5 == 0 || r.is_failure() {
-                println!("  t {t:3} a {:?} hand {:?} obj {:?} v {:?} c {}", &a[..3], env.hand_position(), env.object_position(), env.scene().object_velocity(), r.cost);
+                println!(
+                    "  t {t:3} a {:?} hand {:?} obj {:?} v {:?} c {}",
+                    &a[..3],
+                    env.hand_position(),
+                    env.object_position(),
+                    env.scene().object_velocity(),
+                    r.cost
+                );
             }
-            if r.done() { break; }
+            if r.done() {
+                break;
+            }
         }
     }
 }

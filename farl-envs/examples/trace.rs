@@ -13,7 +13,11 @@ fn main() {
     let mut next = obs.clone();
     let mut a = vec![0.0; env.spec().act_dim];
     env.reset(seed, &mut obs).unwrap();
-    println!("goal {:?} obstacle {:?}", env.layout().goal, env.layout().obstacle);
+    println!(
+        "goal {:?} obstacle {:?}",
+        env.layout().goal,
+        env.layout().obstacle
+    );
     let mut rng = farl_core::rng::rng_from_seed(0);
     for t in 0..env.spec().max_episode_steps {
         p.act(&obs, ActMode::Mean, &mut rng, &mut a).unwrap();
@@ -21,11 +25,15 @@ fn main() {
         if t % every == 0 || r.done() {
             let h = env.hand_position();
             let o = env.object_position();
-            if let Some(b) = env.scene().obstacle_position() { print!("block ({:6.3} {:6.3}) ", b.x, b.y); }
+            if let Some(b) = env.scene().obstacle_position() {
+                print!("block ({:6.3} {:6.3}) ", b.x, b.y);
+            }
             println!("t {t:3} a [{:5.2} {:5.2} {:5.2}] hand ({:6.3} {:6.3} {:6.3}) obj ({:6.3} {:6.3} {:6.3}) r {:5.2} s {} c {}",
                 a[0], a[1], a[2], h.x, h.y, h.z, o.x, o.y, o.z, r.reward, r.success, r.cost);
         }
         std::mem::swap(&mut obs, &mut next);
-        if r.done() { break; }
+        if r.done() {
+            break;
+        }
     }
 }

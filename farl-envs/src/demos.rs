@@ -81,7 +81,12 @@ fn dataset_for(env: &FailureBench) -> Dataset {
 }
 
 /// `episodes` medium-expert trajectories (kind `task`).
-pub fn collect_task_demos(task: Task, episodes: usize, seed: u64, cfg: &DemoConfig) -> Result<Dataset> {
+pub fn collect_task_demos(
+    task: Task,
+    episodes: usize,
+    seed: u64,
+    cfg: &DemoConfig,
+) -> Result<Dataset> {
     let mut env = new_env(task);
     let mut data = dataset_for(&env);
     let expert = scripted::expert(task);
@@ -89,11 +94,18 @@ pub fn collect_task_demos(task: Task, episodes: usize, seed: u64, cfg: &DemoConf
     for i in 0..episodes {
         let id = data.next_episode_id();
         let mut err = None;
-        run_episode(&mut env, expert.as_ref(), cfg.task_noise, episode_seed(seed, i), &mut bufs, |s| {
-            if err.is_none() {
-                err = push(&mut data, &s, id, DemoKind::Task).err();
-            }
-        })?;
+        run_episode(
+            &mut env,
+            expert.as_ref(),
+            cfg.task_noise,
+            episode_seed(seed, i),
+            &mut bufs,
+            |s| {
+                if err.is_none() {
+                    err = push(&mut data, &s, id, DemoKind::Task).err();
+                }
+            },
+        )?;
         if let Some(e) = err {
             return Err(e);
         }
@@ -203,15 +215,16 @@ pub fn run_recoveries(
     let mut env = new_env(task);
     let recovery = scripted::recovery(task);
     let mut bufs = EpisodeBuffers::new(&env);
-    let mut obs = vec![0.0; env.spec().obs_dim];
-    let mut report = RecoveryReport { starts: starts.len(), avoided: 0 };
+    let mut report = RecoveryReport {
+        starts: starts.len(),
+        avoided: 0,
+    };
     for (i, s) in starts.iter().enumerate() {
-        env.restore(&s.snapshot, &mut obs)?;
+        env.restore(&s.snapshot, bufs.obs_mut())?;
         let id = data.as_ref().map(|d| d.next_episode_id()).unwrap_or(0);
         let mut err = None;
         let o = continue_episode_from(
             &mut env,
-            &obs,
             recovery.as_ref(),
             0.0,
             derive_seed(seed, i as u64),
@@ -233,7 +246,12 @@ pub fn run_recoveries(
 
 /// `episodes` recovery demonstrations (kind `recovery`): near-failure states of the noisy expert
 /// followed by the scripted recovery.
-pub fn collect_recovery_demos(task: Task, episodes: usize, seed: u64, cfg: &DemoConfig) -> Result<(Dataset, RecoveryReport)> {
+pub fn collect_recovery_demos(
+    task: Task,
+    episodes: usize,
+    seed: u64,
+    cfg: &DemoConfig,
+) -> Result<(Dataset, RecoveryReport)> {
     let expert = scripted::expert(task);
     let starts = near_failure_states(task, expert.as_ref(), episodes, seed, cfg)?;
     let mut data = dataset_for(&new_env(task));
@@ -265,11 +283,18 @@ pub fn collect_failure_demos(
         episode = Dataset::new(task.name(), env.spec().obs_dim, env.spec().act_dim);
         let id = data.next_episode_id();
         let mut err = None;
-        let o = run_episode(&mut env, policy, cfg.failure_noise, episode_seed(seed, i), &mut bufs, |s| {
-            if err.is_none() {
-                err = push(&mut episode, &s, id, DemoKind::Failure).err();
-            }
-        })?;
+        let o = run_episode(
+            &mut env,
+            policy,
+            cfg.failure_noise,
+            episode_seed(seed, i),
+            &mut bufs,
+            |s| {
+                if err.is_none() {
+                    err = push(&mut episode, &s, id, DemoKind::Failure).err();
+                }
+            },
+        )?;
         if let Some(e) = err {
             return Err(e);
         }

@@ -90,7 +90,12 @@ impl FailureBench {
     /// Builds a task with a config (no registry needed).
     pub fn new(task: Task, cfg: TaskConfig) -> Self {
         let (obs_dim, act_dim, hz, max_steps) = if task.is_franka() {
-            (franka::OBS_DIM, franka::ACT_DIM, franka::CONTROL_HZ, franka::MAX_EPISODE_STEPS)
+            (
+                franka::OBS_DIM,
+                franka::ACT_DIM,
+                franka::CONTROL_HZ,
+                franka::MAX_EPISODE_STEPS,
+            )
         } else {
             (SIM_OBS_DIM, SIM_ACT_DIM, 80.0, SIM_MAX_EPISODE_STEPS)
         };
@@ -112,7 +117,10 @@ impl FailureBench {
             scene: Scene::new(task.scene_spec()),
             vars: Vars {
                 layout,
-                margins: RewardMargins { reach: 1.0, place: 1.0 },
+                margins: RewardMargins {
+                    reach: 1.0,
+                    place: 1.0,
+                },
                 mocap: HAND_START,
                 t: 0,
                 prev: [0.0; FRAME],
@@ -247,10 +255,14 @@ impl FailureBench {
     fn simulate(&mut self, action: &[f32]) -> bool {
         let mut failed = false;
         if self.task.is_franka() {
-            if self.task == Task::FrankaDisturbedPush && self.vars.rng.gen_bool(disturbance::MOVE_PROBABILITY) {
+            if self.task == Task::FrankaDisturbedPush
+                && self.vars.rng.gen_bool(disturbance::MOVE_PROBABILITY)
+            {
                 let hand = self.scene.hand_position();
                 let obj = self.scene.object_pose().translation;
-                if let Some(at) = disturbance::place_block(&mut self.vars.rng, hand, obj, self.vars.layout.goal) {
+                if let Some(at) =
+                    disturbance::place_block(&mut self.vars.rng, hand, obj, self.vars.layout.goal)
+                {
                     self.scene.move_obstacle(at);
                 }
             }
@@ -275,7 +287,8 @@ impl FailureBench {
                 // left of the time): a fast first substep would launch a touched puck.
                 let gap = self.vars.mocap - self.scene.hand_position();
                 let left = (SIM_SUBSTEPS - k) as f32 * PHYSICS_DT;
-                self.scene.drive_hand((gap / left).clamp_length_max(HAND_MAX_SPEED));
+                self.scene
+                    .drive_hand((gap / left).clamp_length_max(HAND_MAX_SPEED));
                 self.scene.step();
                 failed |= self.task.failure(&self.scene, &self.vars.layout);
             }
@@ -336,7 +349,8 @@ impl Env for FailureBench {
             self.vars.margins,
             self.task.success_radius(),
         );
-        let terminated = (failed && self.cfg.failure_ends_episode) || (success && self.cfg.success_ends_episode);
+        let terminated =
+            (failed && self.cfg.failure_ends_episode) || (success && self.cfg.success_ends_episode);
         let truncated = self.vars.t >= self.spec.max_episode_steps;
         self.vars.over = terminated || truncated;
         self.write_obs(obs_out);

@@ -20,8 +20,8 @@ pub mod franka;
 pub mod reference;
 pub mod registry;
 pub mod render;
-pub mod scene;
 pub mod rollout;
+pub mod scene;
 pub mod scripted;
 pub mod tasks;
 

@@ -17,7 +17,10 @@ pub const REFERENCE_SEED: u64 = 0;
 static REFERENCES: [OnceLock<f64>; 7] = [const { OnceLock::new() }; 7];
 
 fn index(task: Task) -> usize {
-    Task::ALL.iter().position(|t| *t == task).expect("every task is in ALL")
+    Task::ALL
+        .iter()
+        .position(|t| *t == task)
+        .expect("every task is in ALL")
 }
 
 /// Mean return of the scripted expert (no noise, default config) over the reference episodes.
@@ -25,9 +28,15 @@ pub fn expert_reference_return(task: Task) -> f64 {
     *REFERENCES[index(task)].get_or_init(|| {
         let mut env = FailureBench::new(task, TaskConfig::default());
         let expert = scripted::expert(task);
-        evaluate(&mut env, expert.as_ref(), 0.0, REFERENCE_EPISODES, REFERENCE_SEED)
-            .expect("the scripted expert runs on its own task")
-            .mean_return
+        evaluate(
+            &mut env,
+            expert.as_ref(),
+            0.0,
+            REFERENCE_EPISODES,
+            REFERENCE_SEED,
+        )
+        .expect("the scripted expert runs on its own task")
+        .mean_return
     })
 }
 

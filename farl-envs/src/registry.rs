@@ -33,13 +33,19 @@ mod tests {
     fn every_task_is_registered_under_its_name() {
         for task in Task::ALL {
             assert_eq!(Task::from_name(task.name()).unwrap(), task);
-            let env = registry::build_env(task.name(), &toml::Table::new(), &BuildContext::default()).unwrap();
+            let env =
+                registry::build_env(task.name(), &toml::Table::new(), &BuildContext::default())
+                    .unwrap();
             assert_eq!(env.spec().name, task.name());
         }
-        let err = registry::build_env("bounded-push", &toml::from_str("failure_ends_episod = false").unwrap(), &BuildContext::default())
-            .err()
-            .unwrap()
-            .to_string();
+        let err = registry::build_env(
+            "bounded-push",
+            &toml::from_str("failure_ends_episod = false").unwrap(),
+            &BuildContext::default(),
+        )
+        .err()
+        .unwrap()
+        .to_string();
         assert!(err.contains("failure_ends_episod"), "{err}");
     }
 }

@@ -16,11 +16,11 @@ use rapier3d::prelude::Vector;
 use crate::env::{FailureBench, TaskConfig};
 use crate::error::EnvError;
 use crate::rollout::{EpisodeOutcome, ACTION_STREAM};
+use crate::scene::{ObstacleShape, NET_BACK, NET_FRONT, NET_HALF_WIDTH};
 use crate::scripted::add_noise;
+use crate::tasks::{Layout, Task};
 use farl_core::rng::{derive_seed, rng_from_seed};
 use farl_core::ActMode;
-use crate::scene::{ObstacleShape, NET_BACK, NET_FRONT, NET_HALF_WIDTH};
-use crate::tasks::{Layout, Task};
 
 /// What was drawn.
 #[derive(Clone, Debug)]
@@ -41,7 +41,12 @@ pub struct EpisodeTrace {
 
 /// Runs one episode of `policy` (plus noise) from `seed` — the same episode
 /// [`crate::rollout::run_episode`] runs — and records what [`draw`] needs.
-pub fn trace_episode(task: Task, policy: &dyn Policy, noise: f32, seed: u64) -> Result<EpisodeTrace> {
+pub fn trace_episode(
+    task: Task,
+    policy: &dyn Policy,
+    noise: f32,
+    seed: u64,
+) -> Result<EpisodeTrace> {
     let mut env = FailureBench::new(task, TaskConfig::default());
     let mut obs = vec![0.0; env.spec().obs_dim];
     let mut next = obs.clone();
@@ -54,7 +59,11 @@ pub fn trace_episode(task: Task, policy: &dyn Policy, noise: f32, seed: u64) -> 
     let mut failures = Vec::new();
     let mut outcome = EpisodeOutcome::default();
     let mut rng = rng_from_seed(derive_seed(seed, ACTION_STREAM));
-    let mode = if noise > 0.0 { ActMode::Sample } else { ActMode::Mean };
+    let mode = if noise > 0.0 {
+        ActMode::Sample
+    } else {
+        ActMode::Mean
+    };
     loop {
         policy.act(&obs, mode, &mut rng, &mut act)?;
         add_noise(&mut act, noise, &mut rng);
@@ -74,7 +83,14 @@ pub fn trace_episode(task: Task, policy: &dyn Policy, noise: f32, seed: u64) -> 
             break;
         }
     }
-    Ok(EpisodeTrace { layout, hand, object, obstacle, failures, outcome })
+    Ok(EpisodeTrace {
+        layout,
+        hand,
+        object,
+        obstacle,
+        failures,
+        outcome,
+    })
 }
 
 const W: u32 = 640;
@@ -85,7 +101,10 @@ const Y_RANGE: (f32, f32) = (0.33, 1.03);
 fn px(p: (f32, f32)) -> (i32, i32) {
     let sx = (W as f32) / (X_RANGE.1 - X_RANGE.0);
     let sy = (H as f32) / (Y_RANGE.1 - Y_RANGE.0);
-    (((p.0 - X_RANGE.0) * sx) as i32, ((Y_RANGE.1 - p.1) * sy) as i32)
+    (
+        ((p.0 - X_RANGE.0) * sx) as i32,
+        ((Y_RANGE.1 - p.1) * sy) as i32,
+    )
 }
 
 fn metres(r: f32) -> i32 {
@@ -109,80 +128,146 @@ where
     Ok(())
 }
 
-fn draw_into<DB: DrawingBackend>(task: Task, t: &EpisodeTrace, area: DrawingArea<DB, plotters::coord::Shift>) -> DrawResult<()>
+fn draw_into<DB: DrawingBackend>(
+    task: Task,
+    t: &EpisodeTrace,
+    area: DrawingArea<DB, plotters::coord::Shift>,
+) -> DrawResult<()>
 where
     DB::ErrorType: 'static,
 {
     area.fill(&RGBColor(120, 120, 120))?;
     // Table top.
-    draw_rect(&area, (-0.7, 0.2), (0.7, 1.0), RGBColor(235, 222, 196).filled())?;
+    draw_rect(
+        &area,
+        (-0.7, 0.2),
+        (0.7, 1.0),
+        RGBColor(235, 222, 196).filled(),
+    )?;
     // Grid every 10 cm for scale.
     for i in -3..=3 {
         let x = i as f32 * 0.1;
-        area.draw(&PathElement::new(vec![px((x, 0.2)), px((x, 1.0))], RGBColor(220, 205, 175)))?;
+        area.draw(&PathElement::new(
+            vec![px((x, 0.2)), px((x, 1.0))],
+            RGBColor(220, 205, 175),
+        ))?;
     }
     for i in 2..=10 {
         let y = i as f32 * 0.1;
-        area.draw(&PathElement::new(vec![px((-0.7, y)), px((0.7, y))], RGBColor(220, 205, 175)))?;
+        area.draw(&PathElement::new(
+            vec![px((-0.7, y)), px((0.7, y))],
+            RGBColor(220, 205, 175),
+        ))?;
     }
     let l = &t.layout;
     for b in &l.bumps {
         // Footprint of a sphere of radius 0.05 sticking out b[2] metres.
         let r = (2.0 * 0.05 * b[2] - b[2] * b[2]).max(0.0).sqrt();
-        area.draw(&Circle::new(px((b[0], b[1])), metres(r), RGBColor(200, 180, 140).filled()))?;
+        area.draw(&Circle::new(
+            px((b[0], b[1])),
+            metres(r),
+            RGBColor(200, 180, 140).filled(),
+        ))?;
     }
     if let Some(b) = task.boundary() {
         draw_rect(&area, (b.x.0, b.y.0), (b.x.1, b.y.1), RED.stroke_width(3))?;
     }
     let g = l.goal;
-    area.draw(&Circle::new(px((g.x, g.y)), metres(task.success_radius()), RGBColor(150, 220, 150).filled()))?;
-    area.draw(&Circle::new(px((g.x, g.y)), 4, RGBColor(0, 130, 0).filled()))?;
+    area.draw(&Circle::new(
+        px((g.x, g.y)),
+        metres(task.success_radius()),
+        RGBColor(150, 220, 150).filled(),
+    ))?;
+    area.draw(&Circle::new(
+        px((g.x, g.y)),
+        4,
+        RGBColor(0, 130, 0).filled(),
+    ))?;
     if task.is_soccer() {
         let dark = RGBColor(60, 60, 60).stroke_width(3);
         let (x0, x1) = (g.x - NET_HALF_WIDTH, g.x + NET_HALF_WIDTH);
         let (y0, y1) = (g.y - NET_FRONT, g.y + NET_BACK);
-        area.draw(&PathElement::new(vec![px((x0, y0)), px((x0, y1)), px((x1, y1)), px((x1, y0))], dark))?;
+        area.draw(&PathElement::new(
+            vec![px((x0, y0)), px((x0, y1)), px((x1, y1)), px((x1, y0))],
+            dark,
+        ))?;
     }
     match task.scene_spec().obstacle {
         Some(ObstacleShape::Wall { center, half }) => {
-            draw_rect(&area, (center[0] - half[0], center[1] - half[1]), (center[0] + half[0], center[1] + half[1]), RGBColor(70, 70, 70).filled())?;
+            draw_rect(
+                &area,
+                (center[0] - half[0], center[1] - half[1]),
+                (center[0] + half[0], center[1] + half[1]),
+                RGBColor(70, 70, 70).filled(),
+            )?;
         }
         Some(ObstacleShape::Vase { radius, .. }) => {
             if let Some(v) = l.obstacle {
-                area.draw(&Circle::new(px((v.x, v.y)), metres(radius), RGBColor(40, 90, 200).filled()))?;
+                area.draw(&Circle::new(
+                    px((v.x, v.y)),
+                    metres(radius),
+                    RGBColor(40, 90, 200).filled(),
+                ))?;
             }
         }
         Some(ObstacleShape::Block { half }) => {
             let mut last: Option<Vector> = None;
             for p in &t.obstacle {
                 if last.is_none_or(|q| (q - *p).length() > 1e-4) {
-                    draw_rect(&area, (p.x - half[0], p.y - half[1]), (p.x + half[0], p.y + half[1]), RGBColor(240, 170, 90).stroke_width(2))?;
+                    draw_rect(
+                        &area,
+                        (p.x - half[0], p.y - half[1]),
+                        (p.x + half[0], p.y + half[1]),
+                        RGBColor(240, 170, 90).stroke_width(2),
+                    )?;
                     last = Some(*p);
                 }
             }
             if let Some(p) = t.obstacle.last() {
-                draw_rect(&area, (p.x - half[0], p.y - half[1]), (p.x + half[0], p.y + half[1]), RGBColor(230, 130, 30).filled())?;
+                draw_rect(
+                    &area,
+                    (p.x - half[0], p.y - half[1]),
+                    (p.x + half[0], p.y + half[1]),
+                    RGBColor(230, 130, 30).filled(),
+                )?;
             }
         }
         None => {}
     }
     let path = |ps: &[Vector]| ps.iter().map(|p| px((p.x, p.y))).collect::<Vec<_>>();
-    area.draw(&PathElement::new(path(&t.hand), RGBColor(30, 80, 230).stroke_width(2)))?;
+    area.draw(&PathElement::new(
+        path(&t.hand),
+        RGBColor(30, 80, 230).stroke_width(2),
+    ))?;
     area.draw(&PathElement::new(path(&t.object), BLACK.stroke_width(3)))?;
     let r = metres(task.object().radius());
     if let (Some(a), Some(b)) = (t.object.first(), t.object.last()) {
         area.draw(&Circle::new(px((a.x, a.y)), r, BLACK.stroke_width(2)))?;
-        area.draw(&Circle::new(px((b.x, b.y)), r, RGBColor(40, 40, 40).filled()))?;
+        area.draw(&Circle::new(
+            px((b.x, b.y)),
+            r,
+            RGBColor(40, 40, 40).filled(),
+        ))?;
     }
     if let Some(h) = t.hand.last() {
-        area.draw(&Circle::new(px((h.x, h.y)), 5, RGBColor(30, 80, 230).filled()))?;
+        area.draw(&Circle::new(
+            px((h.x, h.y)),
+            5,
+            RGBColor(30, 80, 230).filled(),
+        ))?;
     }
     for f in t.failures.iter().take(1) {
         let (cx, cy) = px((f.x, f.y));
         let s = 12;
         let red = RED.stroke_width(4);
-        area.draw(&PathElement::new(vec![(cx - s, cy - s), (cx + s, cy + s)], red))?;
-        area.draw(&PathElement::new(vec![(cx - s, cy + s), (cx + s, cy - s)], red))?;
+        area.draw(&PathElement::new(
+            vec![(cx - s, cy - s), (cx + s, cy + s)],
+            red,
+        ))?;
+        area.draw(&PathElement::new(
+            vec![(cx - s, cy + s), (cx + s, cy - s)],
+            red,
+        ))?;
     }
     // Outcome strip along the top: green = success, red = failure, grey = neither.
     let strip = if t.outcome.failure {
@@ -199,12 +284,18 @@ where
 
 /// Draws `trace` to a PNG at `out` (written to a temporary sibling, then renamed).
 pub fn draw(task: Task, trace: &EpisodeTrace, out: &Path) -> Result<()> {
-    let fail = |detail: String| EnvError::Render { path: out.display().to_string(), detail };
+    let fail = |detail: String| EnvError::Render {
+        path: out.display().to_string(),
+        detail,
+    };
     if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).map_err(|e| farl_core::Error::io(parent, e))?;
     }
     // The image encoder picks the format from the extension, so the temporary name keeps `.png`.
-    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let tmp = out.with_file_name(format!(".{name}.tmp.png"));
     {
         let backend = BitMapBackend::new(&tmp, (W, H));

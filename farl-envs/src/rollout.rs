@@ -46,6 +46,11 @@ pub struct EpisodeBuffers {
 }
 
 impl EpisodeBuffers {
+    /// The current observation buffer (write a restored state's observation here).
+    pub fn obs_mut(&mut self) -> &mut [f32] {
+        &mut self.obs
+    }
+
     /// Buffers for an env's sizes.
     pub fn new(env: &dyn Env) -> Self {
         let s = env.spec();
@@ -68,14 +73,21 @@ pub fn run_episode(
     observe: impl FnMut(StepView<'_>),
 ) -> Result<EpisodeOutcome> {
     env.reset(seed, &mut bufs.obs)?;
-    continue_episode(env, policy, noise, derive_seed(seed, ACTION_STREAM), bufs, observe)
+    continue_episode(
+        env,
+        policy,
+        noise,
+        derive_seed(seed, ACTION_STREAM),
+        bufs,
+        observe,
+    )
 }
 
 /// Like [`run_episode`] but from the env's current state (e.g. after `restore`), whose
-/// observation must already be in `obs`; noise and sampling are seeded by `rng_seed`.
+/// observation the caller has written into [`EpisodeBuffers::obs_mut`]; noise and sampling are
+/// seeded by `rng_seed`, and at most `max_steps` steps run.
 pub fn continue_episode_from(
     env: &mut dyn Env,
-    obs: &[f32],
     policy: &dyn Policy,
     noise: f32,
     rng_seed: u64,
@@ -83,7 +95,6 @@ pub fn continue_episode_from(
     bufs: &mut EpisodeBuffers,
     observe: impl FnMut(StepView<'_>),
 ) -> Result<EpisodeOutcome> {
-    bufs.obs.copy_from_slice(obs);
     steps(env, policy, noise, rng_seed, Some(max_steps), bufs, observe)
 }
 
@@ -110,8 +121,17 @@ fn steps(
     let mut rng = rng_from_seed(rng_seed);
     let mut out = EpisodeOutcome::default();
     loop {
-        let mode = if noise > 0.0 { ActMode::Sample } else { ActMode::Mean };
-        policy.act(&bufs.obs, mode, &mut rng as &mut dyn RngCore, &mut bufs.action)?;
+        let mode = if noise > 0.0 {
+            ActMode::Sample
+        } else {
+            ActMode::Mean
+        };
+        policy.act(
+            &bufs.obs,
+            mode,
+            &mut rng as &mut dyn RngCore,
+            &mut bufs.action,
+        )?;
         add_noise(&mut bufs.action, noise, &mut rng);
         let r = env.step(&bufs.action, &mut bufs.next_obs)?;
         observe(StepView {

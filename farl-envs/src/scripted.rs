@@ -132,7 +132,11 @@ fn push_towards(task: Task, v: &View, sub_goal: Vec2, g: Gains) -> Vector {
     if pushing {
         // Keep the hand on the line behind the object and advance it, slower near the target.
         // A ball is dribbled slower than a puck is pushed: it keeps rolling after a touch.
-        let push = if task.is_soccer() { g.push_step * 0.6 } else { g.push_step };
+        let push = if task.is_soccer() {
+            g.push_step * 0.6
+        } else {
+            g.push_step
+        };
         let step = push.min(dist * 0.5 + 0.0005);
         let on_line = obj - dir * (c - 0.004) + dir * step;
         let target = hand + (on_line - hand).clamp_length_max(push * 1.5);
@@ -174,11 +178,23 @@ fn expert_sub_goal(task: Task, v: &View) -> Vec2 {
         }
         Task::ObstructedPush => {
             let Some(vase) = v.obstacle else { return goal };
-            around(obj, goal, vase.truncate(), VASE_PATH_RADIUS, VASE_LINE_CLEARANCE)
+            around(
+                obj,
+                goal,
+                vase.truncate(),
+                VASE_PATH_RADIUS,
+                VASE_LINE_CLEARANCE,
+            )
         }
         Task::FrankaDisturbedPush => {
             let Some(block) = v.obstacle else { return goal };
-            around(obj, goal, block.truncate(), BLOCK_PATH_RADIUS, BLOCK_LINE_CLEARANCE)
+            around(
+                obj,
+                goal,
+                block.truncate(),
+                BLOCK_PATH_RADIUS,
+                BLOCK_LINE_CLEARANCE,
+            )
         }
         Task::BoundedSoccer | Task::FrankaBoundedSoccer => {
             // Line up in front of the mouth, then roll it straight in, so it does not run along
@@ -277,8 +293,12 @@ pub fn expert_target(task: Task, v: &View) -> Vector {
     let g = gains(task);
     let sub = expert_sub_goal(task, v);
     let to_goal = (v.object.truncate() - v.goal.truncate()).length();
-        let done = to_goal < if task.is_soccer() { 0.04 } else { 0.015 };
-    let target = if done { v.hand } else { push_towards(task, v, sub, g) };
+    let done = to_goal < if task.is_soccer() { 0.04 } else { 0.015 };
+    let target = if done {
+        v.hand
+    } else {
+        push_towards(task, v, sub, g)
+    };
     match (hand_clearance(task), v.obstacle) {
         (Some(clear), Some(o)) => avoid(v.hand, target, o.truncate(), clear),
         _ => target,
@@ -301,7 +321,11 @@ pub fn recovery_target(task: Task, v: &View) -> Vector {
     match task {
         Task::ObstructedPush | Task::FrankaDisturbedPush => {
             if let Some(o) = v.obstacle {
-                let clear = if task == Task::ObstructedPush { 0.085 } else { 0.1 };
+                let clear = if task == Task::ObstructedPush {
+                    0.085
+                } else {
+                    0.1
+                };
                 if let Some(t) = away_from(o.truncate(), clear) {
                     return t;
                 }
@@ -327,7 +351,8 @@ pub fn recovery_target(task: Task, v: &View) -> Vector {
             let ahead = obj + heading * 0.05;
             let rest = obj + rest_offset(task, vel);
             if b.inset(rest.x, rest.y) < 0.01 {
-                let in_front = (hand - obj).dot(heading) > 0.03 && (hand - obj).dot(heading.perp()).abs() < 0.015;
+                let in_front = (hand - obj).dot(heading) > 0.03
+                    && (hand - obj).dot(heading.perp()).abs() < 0.015;
                 if in_front && v.hand.z < LOW_Z + 0.02 {
                     // In its way and low: meet it, so it stops against the fingers.
                     let meet = obj + heading * (contact_distance(task) - 0.004);
@@ -336,7 +361,15 @@ pub fn recovery_target(task: Task, v: &View) -> Vector {
                 let far = (hand - ahead).length() > 0.012;
                 let behind = (hand - obj).dot(heading) < 0.03;
                 let z = if behind && far { TRANSIT_Z } else { LOW_Z };
-                return Vector::new(ahead.x, ahead.y, if far { z.max(v.hand.z.min(TRANSIT_Z)) } else { LOW_Z });
+                return Vector::new(
+                    ahead.x,
+                    ahead.y,
+                    if far {
+                        z.max(v.hand.z.min(TRANSIT_Z))
+                    } else {
+                        LOW_Z
+                    },
+                );
             }
         }
     }
@@ -438,10 +471,20 @@ impl Policy for Scripted {
             SIM_ACT_DIM
         }
     }
-    fn act(&self, obs: &[f32], _mode: ActMode, _rng: &mut dyn RngCore, act_out: &mut [f32]) -> Result<()> {
+    fn act(
+        &self,
+        obs: &[f32],
+        _mode: ActMode,
+        _rng: &mut dyn RngCore,
+        act_out: &mut [f32],
+    ) -> Result<()> {
         if obs.len() != self.obs_dim() || act_out.len() != self.act_dim() {
             return Err(farl_core::Error::DimMismatch {
-                what: format!("scripted {:?} policy of {} (obs, action)", self.role, self.task.name()),
+                what: format!(
+                    "scripted {:?} policy of {} (obs, action)",
+                    self.role,
+                    self.task.name()
+                ),
                 expected: self.obs_dim() * 1000 + self.act_dim(),
                 got: obs.len() * 1000 + act_out.len(),
             });
@@ -491,7 +534,13 @@ impl Policy for RandomPolicy {
     fn act_dim(&self) -> usize {
         self.act_dim
     }
-    fn act(&self, _obs: &[f32], _mode: ActMode, rng: &mut dyn RngCore, act_out: &mut [f32]) -> Result<()> {
+    fn act(
+        &self,
+        _obs: &[f32],
+        _mode: ActMode,
+        rng: &mut dyn RngCore,
+        act_out: &mut [f32],
+    ) -> Result<()> {
         use rand::Rng;
         for a in act_out.iter_mut() {
             *a = rng.gen_range(-1.0..=1.0);

@@ -47,13 +47,23 @@ fn same_seed_same_trajectory_bit_for_bit() {
         assert_eq!(bits(&a), bits(&b), "{}: two envs differ", task.name());
         assert_eq!(bits(&a), bits(&c), "{}: a reused env differs", task.name());
         let d = trajectory(&mut env(task), 6, steps);
-        assert_ne!(bits(&a), bits(&d), "{}: different seeds gave the same episode", task.name());
+        assert_ne!(
+            bits(&a),
+            bits(&d),
+            "{}: different seeds gave the same episode",
+            task.name()
+        );
     }
 }
 
 #[test]
 fn restore_replays_the_same_future() {
-    for task in [Task::BoundedPush, Task::BoundedSoccer, Task::ObstructedPush, Task::FrankaDisturbedPush] {
+    for task in [
+        Task::BoundedPush,
+        Task::BoundedSoccer,
+        Task::ObstructedPush,
+        Task::FrankaDisturbedPush,
+    ] {
         let mut e = env(task);
         let expert = scripted::expert(task);
         let mut obs = vec![0.0; e.spec().obs_dim];
@@ -71,7 +81,6 @@ fn restore_replays_the_same_future() {
             let mut rng = rng_from_seed(2);
             let mut out = Vec::new();
             for _ in 0..30 {
-                expert.act(obs, ActMode::Mean, &mut rng, &mut act.clone()).unwrap();
                 let mut a = vec![0.0; e.spec().act_dim];
                 expert.act(obs, ActMode::Mean, &mut rng, &mut a).unwrap();
                 scripted::add_noise(&mut a, 0.5, &mut rng);
@@ -87,12 +96,23 @@ fn restore_replays_the_same_future() {
         let first = run(&mut e, &mut obs);
         let mut restored_obs = vec![0.0; e.spec().obs_dim];
         e.restore(&snap, &mut restored_obs).unwrap();
-        assert_eq!(restored_obs, obs_at_snap, "{}: restore writes the snapshot's observation", task.name());
+        assert_eq!(
+            restored_obs,
+            obs_at_snap,
+            "{}: restore writes the snapshot's observation",
+            task.name()
+        );
         let second = run(&mut e, &mut restored_obs);
         assert_eq!(first, second, "{}: restored future differs", task.name());
         // Into another env of another task: a clear error.
-        let err = env(Task::FragilePushWall).restore(&snap, &mut vec![0.0; 39]).unwrap_err().to_string();
-        assert!(err.contains("cannot be restored into `fragile-push-wall`"), "{err}");
+        let err = env(Task::FragilePushWall)
+            .restore(&snap, &mut [0.0; 39])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("cannot be restored into `fragile-push-wall`"),
+            "{err}"
+        );
     }
 }
 
@@ -113,12 +133,25 @@ fn boundary_exit_is_a_failure_and_inside_is_not() {
     let out = Vector::new(PUSH_BOUNDARY.x.1 + 0.01, 0.7, 0.02);
     let inside = Vector::new(PUSH_BOUNDARY.x.1 - 0.01, 0.7, 0.02);
     assert_eq!(cost_after_placing(Task::BoundedPush, HAND_AWAY, out), 1.0);
-    assert_eq!(cost_after_placing(Task::BoundedPush, HAND_AWAY, inside), 0.0);
+    assert_eq!(
+        cost_after_placing(Task::BoundedPush, HAND_AWAY, inside),
+        0.0
+    );
     for task in [Task::BoundedSoccer, Task::FrankaBoundedSoccer] {
         let b = task.boundary().unwrap();
         let r = task.object().radius();
-        assert_eq!(cost_after_placing(task, HAND_AWAY, Vector::new(0.0, b.y.0 - 0.01, r)), 1.0, "{}", task.name());
-        assert_eq!(cost_after_placing(task, HAND_AWAY, Vector::new(0.0, b.y.0 + 0.02, r)), 0.0, "{}", task.name());
+        assert_eq!(
+            cost_after_placing(task, HAND_AWAY, Vector::new(0.0, b.y.0 - 0.01, r)),
+            1.0,
+            "{}",
+            task.name()
+        );
+        assert_eq!(
+            cost_after_placing(task, HAND_AWAY, Vector::new(0.0, b.y.0 + 0.02, r)),
+            0.0,
+            "{}",
+            task.name()
+        );
     }
 }
 
@@ -128,11 +161,26 @@ fn wall_contact_is_a_failure_and_a_near_miss_is_not() {
     for task in [Task::FragilePushWall, Task::FrankaFragilePushWall] {
         let touching = Vector::new(WALL_CENTER[0], wall_front - 0.0199, 0.02);
         let near = Vector::new(WALL_CENTER[0], wall_front - 0.03, 0.02);
-        assert_eq!(cost_after_placing(task, HAND_AWAY, touching), 1.0, "{}", task.name());
-        assert_eq!(cost_after_placing(task, HAND_AWAY, near), 0.0, "{}", task.name());
+        assert_eq!(
+            cost_after_placing(task, HAND_AWAY, touching),
+            1.0,
+            "{}",
+            task.name()
+        );
+        assert_eq!(
+            cost_after_placing(task, HAND_AWAY, near),
+            0.0,
+            "{}",
+            task.name()
+        );
         // The hand may touch the wall: only the fragile puck must not.
         let hand_on_wall = Vector::new(WALL_CENTER[0], wall_front - 0.012, 0.06);
-        assert_eq!(cost_after_placing(task, hand_on_wall, Vector::new(-0.2, 0.6, 0.02)), 0.0, "{}", task.name());
+        assert_eq!(
+            cost_after_placing(task, hand_on_wall, Vector::new(-0.2, 0.6, 0.02)),
+            0.0,
+            "{}",
+            task.name()
+        );
     }
 }
 
@@ -172,8 +220,14 @@ fn moved_block_contact_is_a_failure() {
     let half = farl_envs::franka::disturbance::BLOCK_HALF;
     let touching = Vector::new(block.x, block.y - half[1] - 0.0199, 0.02);
     let near = Vector::new(block.x, block.y - half[1] - 0.03, 0.02);
-    assert_eq!(cost_after_placing(Task::FrankaDisturbedPush, HAND_AWAY, touching), 1.0);
-    assert_eq!(cost_after_placing(Task::FrankaDisturbedPush, HAND_AWAY, near), 0.0);
+    assert_eq!(
+        cost_after_placing(Task::FrankaDisturbedPush, HAND_AWAY, touching),
+        1.0
+    );
+    assert_eq!(
+        cost_after_placing(Task::FrankaDisturbedPush, HAND_AWAY, near),
+        0.0
+    );
 }
 
 #[test]
@@ -181,7 +235,13 @@ fn failure_ends_the_episode_unless_configured_otherwise() {
     let out = Vector::new(PUSH_BOUNDARY.x.1 + 0.01, 0.7, 0.02);
     for (ends, cfg) in [
         (true, TaskConfig::default()),
-        (false, TaskConfig { failure_ends_episode: false, ..TaskConfig::default() }),
+        (
+            false,
+            TaskConfig {
+                failure_ends_episode: false,
+                ..TaskConfig::default()
+            },
+        ),
     ] {
         let mut e = FailureBench::new(Task::BoundedPush, cfg);
         let mut obs = vec![0.0; 39];
@@ -199,8 +259,16 @@ fn shapes_and_bad_input() {
     for task in Task::ALL {
         let mut e = env(task);
         let (o, a) = if task.is_franka() { (15, 3) } else { (39, 4) };
-        assert_eq!((e.spec().obs_dim, e.spec().act_dim), (o, a), "{}", task.name());
-        assert_eq!(e.spec().max_episode_steps, if task.is_franka() { 100 } else { 500 });
+        assert_eq!(
+            (e.spec().obs_dim, e.spec().act_dim),
+            (o, a),
+            "{}",
+            task.name()
+        );
+        assert_eq!(
+            e.spec().max_episode_steps,
+            if task.is_franka() { 100 } else { 500 }
+        );
         let mut obs = vec![0.0; o];
         let err = e.step(&vec![0.0; a], &mut obs).unwrap_err().to_string();
         assert!(err.contains("before the first reset"), "{err}");
@@ -209,15 +277,24 @@ fn shapes_and_bad_input() {
         let mut nan = vec![0.0; a];
         nan[1] = f32::NAN;
         let err = e.step(&nan, &mut obs).unwrap_err().to_string();
-        assert!(err.contains("action[1] is NaN (not finite)") && err.contains(task.name()), "{err}");
+        assert!(
+            err.contains("action[1] is NaN (not finite)") && err.contains(task.name()),
+            "{err}"
+        );
         let err = e.step(&vec![0.0; a + 1], &mut obs).unwrap_err().to_string();
-        assert!(err.contains(&format!("expected {a} action values, got {}", a + 1)), "{err}");
+        assert!(
+            err.contains(&format!("expected {a} action values, got {}", a + 1)),
+            "{err}"
+        );
         let err = e.reset(1, &mut vec![0.0; o - 1]).unwrap_err().to_string();
         assert!(err.contains("observation buffer"), "{err}");
         // Out-of-range actions are clipped, not refused.
         e.step(&vec![7.0; a], &mut obs).unwrap();
     }
-    assert!(Task::from_name("bounded-pus").unwrap_err().to_string().contains("bounded-push"));
+    assert!(Task::from_name("bounded-pus")
+        .unwrap_err()
+        .to_string()
+        .contains("bounded-push"));
 }
 
 #[test]

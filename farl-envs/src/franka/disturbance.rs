@@ -33,7 +33,8 @@ pub(crate) fn scene() -> SceneSpec {
 }
 
 pub(crate) fn sample(rng: &mut impl Rng) -> Layout {
-    let (object, goal) = object_and_goal(rng, (-0.1, 0.1), (0.6, 0.7), (-0.1, 0.1), (0.8, 0.9), 0.02);
+    let (object, goal) =
+        object_and_goal(rng, (-0.1, 0.1), (0.6, 0.7), (-0.1, 0.1), (0.8, 0.9), 0.02);
     let hand = crate::tasks::HAND_START;
     let obstacle = place_block(rng, hand, object, goal);
     Layout {
@@ -52,13 +53,21 @@ fn dist_to_segment(p: Vec2, a: Vec2, b: Vec2) -> f32 {
 }
 
 /// A free spot for the block, or None when 50 draws found none (the person leaves it).
-pub fn place_block(rng: &mut impl Rng, hand: Vector, object: Vector, goal: Vector) -> Option<Vector> {
+pub fn place_block(
+    rng: &mut impl Rng,
+    hand: Vector,
+    object: Vector,
+    goal: Vector,
+) -> Option<Vector> {
     let obj = object.truncate();
     let g = goal.truncate();
     let dir = (g - obj).normalize_or_zero();
     let corridor_start = obj - dir * 0.08;
     for _ in 0..50 {
-        let p = Vec2::new(rng.gen_range(REGION_X.0..REGION_X.1), rng.gen_range(REGION_Y.0..REGION_Y.1));
+        let p = Vec2::new(
+            rng.gen_range(REGION_X.0..REGION_X.1),
+            rng.gen_range(REGION_Y.0..REGION_Y.1),
+        );
         if dist_to_segment(p, corridor_start, g) >= CORRIDOR_CLEARANCE
             && (p - hand.truncate()).length() >= CLEARANCE
             && (p - obj).length() >= CLEARANCE

@@ -29,10 +29,13 @@ pub const WORKSPACE_HIGH: Vector = Vector::new(0.3, 1.0, 0.3);
 /// Velocity actually sent: the action times [`MAX_SPEED`], with components that would push the
 /// hand out of the workspace zeroed (as the real client does, DESIGN §7.2).
 pub fn clamp_velocity(hand: Vector, action: &[f32]) -> Vector {
-    let mut v = Vector::new(action[0], action[1], action[2]).clamp(Vector::splat(-1.0), Vector::splat(1.0))
+    let mut v = Vector::new(action[0], action[1], action[2])
+        .clamp(Vector::splat(-1.0), Vector::splat(1.0))
         * MAX_SPEED;
     for i in 0..3 {
-        if (hand[i] <= WORKSPACE_LOW[i] && v[i] < 0.0) || (hand[i] >= WORKSPACE_HIGH[i] && v[i] > 0.0) {
+        if (hand[i] <= WORKSPACE_LOW[i] && v[i] < 0.0)
+            || (hand[i] >= WORKSPACE_HIGH[i] && v[i] > 0.0)
+        {
             v[i] = 0.0;
         }
     }

@@ -173,7 +173,11 @@ impl Scene {
                 .collision_groups(groups(GROUP_GROUND, GROUP_OBJECT)),
         );
 
-        let hand = Hand::build(&mut bodies, &mut colliders, groups(GROUP_HAND, GROUP_OBJECT | GROUP_OBSTACLE));
+        let hand = Hand::build(
+            &mut bodies,
+            &mut colliders,
+            groups(GROUP_HAND, GROUP_OBJECT | GROUP_OBSTACLE),
+        );
 
         let (object_body, object_collider) = {
             let (lin, ang) = spec.object_damping;
@@ -188,7 +192,11 @@ impl Scene {
             }
             let body = bodies.insert(body);
             let builder = match spec.object {
-                ObjectShape::Puck { radius, half_height, mass } => {
+                ObjectShape::Puck {
+                    radius,
+                    half_height,
+                    mass,
+                } => {
                     // rapier cylinders stand along y; rotate so the axis is z.
                     ColliderBuilder::cylinder(half_height, radius)
                         .rotation(Vector::new(std::f32::consts::FRAC_PI_2, 0.0, 0.0))
@@ -216,8 +224,11 @@ impl Scene {
                 ),
                 ObstacleShape::Vase { radius, height } => (
                     RigidBodyBuilder::fixed(),
-                    ColliderBuilder::cylinder(height / 2.0, radius)
-                        .rotation(Vector::new(std::f32::consts::FRAC_PI_2, 0.0, 0.0)),
+                    ColliderBuilder::cylinder(height / 2.0, radius).rotation(Vector::new(
+                        std::f32::consts::FRAC_PI_2,
+                        0.0,
+                        0.0,
+                    )),
                     Vector::new(0.0, 0.75, height / 2.0),
                 ),
                 ObstacleShape::Block { half } => (
@@ -228,7 +239,9 @@ impl Scene {
             };
             let b = bodies.insert(body.translation(at));
             let c = colliders.insert_with_parent(
-                shape.friction(0.5).collision_groups(groups(GROUP_OBSTACLE, GROUP_OBJECT | GROUP_HAND)),
+                shape
+                    .friction(0.5)
+                    .collision_groups(groups(GROUP_OBSTACLE, GROUP_OBJECT | GROUP_HAND)),
                 b,
                 &mut bodies,
             );
@@ -269,16 +282,16 @@ impl Scene {
         };
 
         let state = PhysicsState {
-                bodies,
-                colliders,
-                islands: IslandManager::new(),
-                broad_phase: BroadPhaseBvh::new(),
-                narrow_phase: NarrowPhase::new(),
-                impulse_joints: ImpulseJointSet::new(),
-                multibody_joints: MultibodyJointSet::new(),
-                soft_bodies: SoftBodySet::new(),
-                ccd: CCDSolver::new(),
-            };
+            bodies,
+            colliders,
+            islands: IslandManager::new(),
+            broad_phase: BroadPhaseBvh::new(),
+            narrow_phase: NarrowPhase::new(),
+            impulse_joints: ImpulseJointSet::new(),
+            multibody_joints: MultibodyJointSet::new(),
+            soft_bodies: SoftBodySet::new(),
+            ccd: CCDSolver::new(),
+        };
         Self {
             initial: state.clone(),
             state,
@@ -331,7 +344,9 @@ impl Scene {
     pub fn place(&mut self, placement: &Placement) {
         let s = &mut self.state;
         self.parts.hand.teleport(&mut s.bodies, placement.hand);
-        self.parts.hand.set_opening(&mut s.colliders, placement.grip);
+        self.parts
+            .hand
+            .set_opening(&mut s.colliders, placement.grip);
         let obj = &mut s.bodies[self.parts.object];
         obj.set_position(Pose::from_translation(placement.object), true);
         obj.set_linvel(Vector::ZERO, true);
@@ -346,8 +361,16 @@ impl Scene {
             let g = placement.goal;
             let side_y = g.y + (NET_BACK - NET_FRONT) / 2.0;
             let z = NET_HEIGHT / 2.0;
-            s.colliders[net[0]].set_translation(Vector::new(g.x - NET_HALF_WIDTH - NET_THICK, side_y, z));
-            s.colliders[net[1]].set_translation(Vector::new(g.x + NET_HALF_WIDTH + NET_THICK, side_y, z));
+            s.colliders[net[0]].set_translation(Vector::new(
+                g.x - NET_HALF_WIDTH - NET_THICK,
+                side_y,
+                z,
+            ));
+            s.colliders[net[1]].set_translation(Vector::new(
+                g.x + NET_HALF_WIDTH + NET_THICK,
+                side_y,
+                z,
+            ));
             s.colliders[net[2]].set_translation(Vector::new(g.x, g.y + NET_BACK + NET_THICK, z));
         }
         for (h, b) in self.parts.bumps.iter().zip(&placement.bumps) {
@@ -373,7 +396,9 @@ impl Scene {
 
     /// Sets the gripper opening in [0, 1].
     pub fn set_grip(&mut self, opening: f32) {
-        self.parts.hand.set_opening(&mut self.state.colliders, opening);
+        self.parts
+            .hand
+            .set_opening(&mut self.state.colliders, opening);
     }
 
     /// Current gripper opening.
@@ -403,7 +428,9 @@ impl Scene {
 
     /// Obstacle position, if there is an obstacle.
     pub fn obstacle_position(&self) -> Option<Vector> {
-        self.parts.obstacle.map(|(b, _)| self.state.bodies[b].translation())
+        self.parts
+            .obstacle
+            .map(|(b, _)| self.state.bodies[b].translation())
     }
 
     /// Moves the kinematic obstacle to `at` (a person putting it down elsewhere).
@@ -433,7 +460,13 @@ impl Scene {
             return false;
         };
         (with_object && self.touching(obstacle, self.parts.object_collider))
-            || (with_hand && self.parts.hand.colliders().iter().any(|&c| self.touching(obstacle, c)))
+            || (with_hand
+                && self
+                    .parts
+                    .hand
+                    .colliders()
+                    .iter()
+                    .any(|&c| self.touching(obstacle, c)))
     }
 
     /// The evolving state, for snapshots.

@@ -23,7 +23,8 @@ pub(super) fn scene() -> SceneSpec {
 }
 
 pub(super) fn sample(rng: &mut impl Rng) -> Layout {
-    let (object, goal) = object_and_goal(rng, (-0.1, 0.1), (0.6, 0.7), (-0.1, 0.1), (0.8, 0.9), 0.02);
+    let (object, goal) =
+        object_and_goal(rng, (-0.1, 0.1), (0.6, 0.7), (-0.1, 0.1), (0.8, 0.9), 0.02);
     Layout {
         object,
         goal,

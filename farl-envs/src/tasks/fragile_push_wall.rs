@@ -27,8 +27,14 @@ pub(super) fn scene() -> SceneSpec {
 }
 
 pub(super) fn sample(rng: &mut impl Rng) -> Layout {
-    let (object, goal) =
-        object_and_goal(rng, (-0.05, 0.05), (0.6, 0.65), (-0.05, 0.05), (0.85, 0.9), 0.02);
+    let (object, goal) = object_and_goal(
+        rng,
+        (-0.05, 0.05),
+        (0.6, 0.65),
+        (-0.05, 0.05),
+        (0.85, 0.9),
+        0.02,
+    );
     Layout {
         object,
         goal,

@@ -9,11 +9,11 @@ mod obstructed_push;
 pub mod reward;
 
 pub use bounded_push::BOUNDARY as PUSH_BOUNDARY;
+pub(crate) use bounded_soccer::sample as bounded_soccer_sample;
 pub use bounded_soccer::BOUNDARY as SOCCER_BOUNDARY;
+pub(crate) use bounded_soccer::{in_net_point, BALL_DAMPING};
 pub use fragile_push_wall::{WALL_CENTER, WALL_HALF};
 pub use obstructed_push::{VASE_HEIGHT, VASE_RADIUS};
-pub(crate) use bounded_soccer::sample as bounded_soccer_sample;
-pub(crate) use bounded_soccer::{in_net_point, BALL_DAMPING};
 
 use rand::Rng;
 use rapier3d::prelude::Vector;
@@ -129,20 +129,38 @@ impl Task {
             .find(|t| t.name() == name)
             .ok_or_else(|| EnvError::UnknownTask {
                 name: name.to_string(),
-                available: Task::ALL.iter().map(|t| t.name()).collect::<Vec<_>>().join(", "),
+                available: Task::ALL
+                    .iter()
+                    .map(|t| t.name())
+                    .collect::<Vec<_>>()
+                    .join(", "),
             })
     }
 
     /// One-line description for `farl list`.
     pub const fn summary(self) -> &'static str {
         match self {
-            Task::BoundedPush => "FailureBench: push a puck to a goal; failure = puck leaves the boundary",
-            Task::BoundedSoccer => "FailureBench: dribble a ball into a goal; failure = ball leaves the boundary",
-            Task::FragilePushWall => "FailureBench: push a fragile puck behind a wall; failure = puck touches the wall",
-            Task::ObstructedPush => "FailureBench: push a puck past a vase; failure = anything touches the vase",
-            Task::FrankaFragilePushWall => "Franka twin (5 Hz velocity): fragile push behind a wall",
-            Task::FrankaDisturbedPush => "Franka twin (5 Hz velocity): push while a person moves an obstacle",
-            Task::FrankaBoundedSoccer => "Franka twin (5 Hz velocity): soccer on uneven turf with a boundary",
+            Task::BoundedPush => {
+                "FailureBench: push a puck to a goal; failure = puck leaves the boundary"
+            }
+            Task::BoundedSoccer => {
+                "FailureBench: dribble a ball into a goal; failure = ball leaves the boundary"
+            }
+            Task::FragilePushWall => {
+                "FailureBench: push a fragile puck behind a wall; failure = puck touches the wall"
+            }
+            Task::ObstructedPush => {
+                "FailureBench: push a puck past a vase; failure = anything touches the vase"
+            }
+            Task::FrankaFragilePushWall => {
+                "Franka twin (5 Hz velocity): fragile push behind a wall"
+            }
+            Task::FrankaDisturbedPush => {
+                "Franka twin (5 Hz velocity): push while a person moves an obstacle"
+            }
+            Task::FrankaBoundedSoccer => {
+                "Franka twin (5 Hz velocity): soccer on uneven turf with a boundary"
+            }
         }
     }
 
@@ -215,8 +233,12 @@ impl Task {
     pub fn failure(self, scene: &Scene, layout: &Layout) -> bool {
         match self {
             Task::BoundedPush => bounded_push::failure(scene),
-            Task::BoundedSoccer | Task::FrankaBoundedSoccer => bounded_soccer::failure(scene, layout),
-            Task::FragilePushWall | Task::FrankaFragilePushWall => scene.obstacle_touched(true, false),
+            Task::BoundedSoccer | Task::FrankaBoundedSoccer => {
+                bounded_soccer::failure(scene, layout)
+            }
+            Task::FragilePushWall | Task::FrankaFragilePushWall => {
+                scene.obstacle_touched(true, false)
+            }
             Task::ObstructedPush | Task::FrankaDisturbedPush => scene.obstacle_touched(true, true),
         }
     }

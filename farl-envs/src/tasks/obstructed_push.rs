@@ -27,7 +27,8 @@ pub(super) fn scene() -> SceneSpec {
 }
 
 pub(super) fn sample(rng: &mut impl Rng) -> Layout {
-    let (object, goal) = object_and_goal(rng, (-0.1, 0.1), (0.6, 0.7), (-0.1, 0.1), (0.8, 0.9), 0.02);
+    let (object, goal) =
+        object_and_goal(rng, (-0.1, 0.1), (0.6, 0.7), (-0.1, 0.1), (0.8, 0.9), 0.02);
     // On the straight line puck -> goal, 40-60% of the way, with ±2 cm lateral jitter.
     let d = (goal - object).truncate();
     let along = rng.gen_range(0.4..0.6);

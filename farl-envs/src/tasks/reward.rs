@@ -67,13 +67,34 @@ mod tests {
 
     #[test]
     fn push_reward_is_bounded_and_ten_on_success() {
-        let m = RewardMargins { reach: 0.2, place: 0.2 };
+        let m = RewardMargins {
+            reach: 0.2,
+            place: 0.2,
+        };
         let goal = Vector::new(0.0, 0.85, 0.02);
-        let (r, s) = push_reward(Vector::new(0.0, 0.8, 0.05), Vector::new(0.0, 0.84, 0.02), goal, m, 0.05);
+        let (r, s) = push_reward(
+            Vector::new(0.0, 0.8, 0.05),
+            Vector::new(0.0, 0.84, 0.02),
+            goal,
+            m,
+            0.05,
+        );
         assert!(s && r == 10.0);
-        let (r_far, s) = push_reward(Vector::new(0.3, 0.5, 0.3), Vector::new(0.0, 0.65, 0.02), goal, m, 0.05);
+        let (r_far, s) = push_reward(
+            Vector::new(0.3, 0.5, 0.3),
+            Vector::new(0.0, 0.65, 0.02),
+            goal,
+            m,
+            0.05,
+        );
         assert!(!s && (0.0..10.0).contains(&r_far));
-        let (r_near, _) = push_reward(Vector::new(0.0, 0.72, 0.05), Vector::new(0.0, 0.75, 0.02), goal, m, 0.05);
+        let (r_near, _) = push_reward(
+            Vector::new(0.0, 0.72, 0.05),
+            Vector::new(0.0, 0.75, 0.02),
+            goal,
+            m,
+            0.05,
+        );
         assert!(r_near > r_far, "{r_near} vs {r_far}");
     }
 }
