@@ -109,7 +109,9 @@ fn log_jacobian<T: Tape<f32, Dev> + Merge<T>>(u: Mat<T>) -> Mat<T> {
 
 impl<T: Tape<f32, Dev> + Merge<T>> TanhGaussian<T> {
     /// Reparameterised sample `a = tanh(mean + σ·ε)` for given standard-normal noise `eps`, with
-    /// its log-density `(rows, 1)`; both differentiable (SAC/TD-MPC2-style policy losses).
+    /// its log-density `(rows, 1)`; both differentiable (SAC/TD-MPC2-style policy losses). The
+    /// mean's tape travels with the action and the log-std's with the log-density, so a loss must
+    /// use both (as every entropy-regularised actor loss does) for all gradients to arrive.
     pub fn rsample(self, eps: &Mat) -> (Mat<T>, Mat<T>) {
         assert_eq!(self.mean.shape(), eps.shape(), "noise shape");
         let std = self.log_std.with_empty_tape().exp();

@@ -38,12 +38,15 @@ pub mod dist;
 pub mod error;
 pub mod nets;
 pub mod nn;
+pub mod world_model;
 
 pub use error::{ModelError, Result};
 pub use nets::{
     DynamicsEnsemble, DynamicsEnsembleConfig, GaussianPolicy, GaussianPolicyConfig, QNet,
     QNetConfig, QSafeNet, ValueNet, ValueNetConfig,
 };
+
+pub use world_model::{SequenceBatch, SequenceSampler, WorldModel, WorldModelConfig};
 
 /// Referenced by the facade so the linker keeps this crate (DESIGN §9). farl-models registers no
 /// plugins; the world-model critic is registered in farl-algos.

@@ -146,12 +146,13 @@ fn layer_norm_and_simnorm_gradients_match_finite_differences() {
     }
     // The ops directly, with parameters passed from the store.
     let mut store = ParamStore::new();
+    let bias = store.add("bias", 1, 6, vec![0.2, -0.1, 0.4, 0.0, -0.3, 0.1]);
     let g = store.add("g", 1, 6, vec![0.7, 1.2, 0.9, 1.1, 1.3, 0.8]);
     let b = store.add("b", 1, 6, vec![0.1, -0.2, 0.3, 0.0, 0.05, -0.1]);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
     let x = rand_mat(&store, &mut rng, 3, 6);
     fd_check!(store, x, |s, x| simnorm(
-        layer_norm_act(x, s.get(g), s.get(b), 1e-5, Activation::Tanh),
+        layer_norm_act(x, s.get(bias), s.get(g), s.get(b), 1e-5, Activation::Tanh),
         3
     ));
 }

@@ -179,7 +179,7 @@ impl GaussianPolicy {
                     .out(cfg.act_dim, Activation::Identity)
                     .init(Init::Orthogonal { gain: 0.01 })
                     .build(&mut store, "pi.log_std", &mut rng);
-                let b = head.layers[0].b.expect("head has a bias");
+                let b = head.layers[0].b;
                 store
                     .set_values(b, &vec![cfg.init_log_std; cfg.act_dim])
                     .expect("bias length");

@@ -30,17 +30,20 @@ const LN2_LO: f32 = 1.428_606_8e-6;
 /// (which does not vectorise on baseline x86-64).
 const ROUND_MAGIC: f32 = 12_582_912.0;
 
-/// eˣ for f32, clamped to the normal range; vectorisable.
+/// eˣ for f32, clamped to the normal range; vectorisable (no float→int conversion: the integer
+/// part is read from the mantissa of `x·log₂e + 1.5·2²³`).
 #[inline(always)]
 pub fn fast_exp(x: f32) -> f32 {
-    let x = x.clamp(-87.0, 88.0);
-    let k = (x * LOG2E + ROUND_MAGIC) - ROUND_MAGIC;
+    let x = x.max(-87.0).min(88.0);
+    let kf = x * LOG2E + ROUND_MAGIC;
+    let k = kf - ROUND_MAGIC;
+    let ki = kf.to_bits().wrapping_sub(ROUND_MAGIC.to_bits()) as i32;
     let r = x - k * LN2_HI - k * LN2_LO;
     let p = 1.0
         + r * (1.0
             + r * (0.5
                 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    let bits = ((k as i32 + 127) as u32) << 23;
+    let bits = (ki.wrapping_add(127) as u32) << 23;
     p * f32::from_bits(bits)
 }
 
@@ -58,7 +61,7 @@ fn mish_and_grad(x: f32) -> (f32, f32) {
 #[inline(always)]
 fn tanh_fast(x: f32) -> f32 {
     // tanh(x) = 1 - 2 / (e^{2x} + 1); clamped so e^{2x} stays finite.
-    let e = fast_exp(2.0 * x.clamp(-15.0, 15.0));
+    let e = fast_exp(2.0 * x.max(-15.0).min(15.0));
     1.0 - 2.0 / (e + 1.0)
 }
 

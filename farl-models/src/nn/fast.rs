@@ -11,7 +11,7 @@ use super::params::ParamStore;
 #[derive(Clone, Debug)]
 struct FastLayer {
     w: Vec<f32>,
-    b: Option<Vec<f32>>,
+    b: Vec<f32>,
     ln: Option<(Vec<f32>, Vec<f32>)>,
     act: Activation,
     in_dim: usize,
@@ -41,7 +41,7 @@ impl FastMlp {
             .iter()
             .map(|l| FastLayer {
                 w: store.values(l.w),
-                b: l.b.map(|b| store.values(b)),
+                b: store.values(l.b),
                 ln: l.ln.map(|(g, b)| (store.values(g), store.values(b))),
                 act: l.act,
                 in_dim: l.in_dim,
@@ -131,6 +131,9 @@ impl FastLayer {
                 1,
             );
         }
+        for row in y.chunks_exact_mut(n) {
+            row.iter_mut().zip(&self.b).for_each(|(u, bb)| *u += bb);
+        }
         if let Some((g, b)) = &self.ln {
             for row in y.chunks_exact_mut(n) {
                 let mean = row.iter().sum::<f32>() / n as f32;
@@ -139,10 +142,6 @@ impl FastLayer {
                 for ((u, gg), bb) in row.iter_mut().zip(g).zip(b) {
                     *u = (*u - mean) * is * gg + bb;
                 }
-            }
-        } else if let Some(b) = &self.b {
-            for row in y.chunks_exact_mut(n) {
-                row.iter_mut().zip(b).for_each(|(u, bb)| *u += bb);
             }
         }
         self.act.apply(y, None);

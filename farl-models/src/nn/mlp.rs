@@ -34,14 +34,14 @@ impl Default for Init {
     }
 }
 
-/// One dense layer: `act(LN(x W) )` when `layer_norm`, else `act(x W + b)`.
-/// With LayerNorm there is no bias: LN subtracts the row mean, which would cancel it.
+/// One dense layer: `act(LN(x W + b))` when `layer_norm` (TD-MPC2's NormedLinear), else
+/// `act(x W + b)`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Linear {
     /// `(in, out)` weight.
     pub w: ParamId,
-    /// `(1, out)` bias (absent when followed by LayerNorm).
-    pub b: Option<ParamId>,
+    /// `(1, out)` bias.
+    pub b: ParamId,
     /// LayerNorm `(γ, β)`, each `(1, out)`.
     pub ln: Option<(ParamId, ParamId)>,
     /// Activation after the layer.
@@ -76,16 +76,12 @@ impl Linear {
             }
         };
         let w = store.add(format!("{name}.w"), in_dim, out_dim, w_vals);
-        let (b, ln) = if layer_norm {
+        let b = store.add(format!("{name}.b"), 1, out_dim, vec![0.0; out_dim]);
+        let ln = layer_norm.then(|| {
             let g = store.add(format!("{name}.ln.g"), 1, out_dim, vec![1.0; out_dim]);
             let bt = store.add(format!("{name}.ln.b"), 1, out_dim, vec![0.0; out_dim]);
-            (None, Some((g, bt)))
-        } else {
-            (
-                Some(store.add(format!("{name}.b"), 1, out_dim, vec![0.0; out_dim])),
-                None,
-            )
-        };
+            (g, bt)
+        });
         Self {
             w,
             b,
@@ -100,17 +96,22 @@ impl Linear {
     pub fn forward<T: Tape<f32, Dev>>(&self, store: &ParamStore, x: Mat<T>) -> Mat<T> {
         assert_eq!(x.shape().1, self.in_dim, "Linear input width");
         let h = x.matmul(store.get(self.w).clone());
-        match (self.ln, self.b) {
-            (Some((g, b)), _) => layer_norm_act(h, store.get(g), store.get(b), LN_EPS, self.act),
-            (None, Some(b)) => bias_act(h, store.get(b), self.act),
-            (None, None) => unreachable!("a layer has a bias or a LayerNorm"),
+        match self.ln {
+            Some((g, b)) => layer_norm_act(
+                h,
+                store.get(self.b),
+                store.get(g),
+                store.get(b),
+                LN_EPS,
+                self.act,
+            ),
+            None => bias_act(h, store.get(self.b), self.act),
         }
     }
 
     /// Every parameter of the layer.
     pub fn params(&self) -> Vec<ParamId> {
-        let mut v = vec![self.w];
-        v.extend(self.b);
+        let mut v = vec![self.w, self.b];
         if let Some((g, b)) = self.ln {
             v.extend([g, b]);
         }

@@ -73,19 +73,28 @@ pub fn bias_act<T: Tape<f32, Dev>>(x: Mat<T>, b: &Mat, act: Activation) -> Mat<T
     y.put_tape(tape)
 }
 
-/// `act(γ ⊙ (x − μ)/σ + β)` per row (LayerNorm over columns, then the activation).
+/// `act(γ ⊙ (u − μ)/σ + β)` per row with `u = x + bias` (bias broadcast over rows): a layer's
+/// bias, LayerNorm over columns and the activation in one pass. (The per-unit bias is not
+/// cancelled by LayerNorm, which only subtracts the row mean; without it LN(xW) would be blind
+/// to the scale of x.)
 pub fn layer_norm_act<T: Tape<f32, Dev>>(
     x: Mat<T>,
+    bias: &Mat,
     gamma: &Mat,
     beta: &Mat,
     eps: f32,
     act: Activation,
 ) -> Mat<T> {
     let (rows, cols) = *x.shape();
+    assert_eq!(*bias.shape(), (1, cols), "bias shape");
     assert_eq!(*gamma.shape(), (1, cols), "LayerNorm gamma shape");
     assert_eq!(*beta.shape(), (1, cols), "LayerNorm beta shape");
     let (x, mut tape) = x.split_tape();
     let mut v = read(&x);
+    let bias_v = read(bias);
+    for r in v.chunks_exact_mut(cols) {
+        r.iter_mut().zip(&bias_v).for_each(|(u, b)| *u += b);
+    }
     let g = read(gamma);
     let bt = read(beta);
     let mut inv_std = vec![0.0f32; rows];
@@ -117,7 +126,13 @@ pub fn layer_norm_act<T: Tape<f32, Dev>>(
     };
     let y = x.device().tensor_from_vec(v, (rows, cols));
     if let Some(d) = deriv {
-        let (xg, gg, bg, yg) = (x.clone(), gamma.clone(), beta.clone(), y.clone());
+        let (xg, biasg, gg, bg, yg) = (
+            x.clone(),
+            bias.clone(),
+            gamma.clone(),
+            beta.clone(),
+            y.clone(),
+        );
         tape.add_backward_op(move |grads| {
             let mut gu = take_grad(grads, &yg)?;
             gu.iter_mut().zip(&d).for_each(|(a, d)| *a *= d);
@@ -135,7 +150,8 @@ pub fn layer_norm_act<T: Tape<f32, Dev>>(
                     gbet.iter_mut().zip(gr).for_each(|(a, g)| *a += g);
                 }
             }
-            let gx = grad_mut(grads, &xg)?;
+            // Local gradient w.r.t. u = x + bias, row by row; it goes to both x and the bias.
+            let mut gin = vec![0.0f32; rows * cols];
             let n = cols as f32;
             for r in 0..rows {
                 let gr = &gu[r * cols..(r + 1) * cols];
@@ -151,9 +167,19 @@ pub fn layer_norm_act<T: Tape<f32, Dev>>(
                 m1 /= n;
                 m2 /= n;
                 let is = inv_std[r];
-                let out = &mut gx[r * cols..(r + 1) * cols];
+                let out = &mut gin[r * cols..(r + 1) * cols];
                 for c in 0..cols {
-                    out[c] += is * (gr[c] * g[c] - m1 - hr[c] * m2);
+                    out[c] = is * (gr[c] * g[c] - m1 - hr[c] * m2);
+                }
+            }
+            {
+                let gx = grad_mut(grads, &xg)?;
+                gx.iter_mut().zip(&gin).for_each(|(a, g)| *a += g);
+            }
+            {
+                let gb = grad_mut(grads, &biasg)?;
+                for r in gin.chunks_exact(cols) {
+                    gb.iter_mut().zip(r).for_each(|(a, g)| *a += g);
                 }
             }
             restore_grad(grads, &yg, gu)

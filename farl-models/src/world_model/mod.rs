@@ -1,0 +1,670 @@
+//! The failure-predicting world model (DESIGN §5.3, paper Eq. (wm)): a TD-MPC2-style latent model
+//! with seven components — encoder h, latent dynamics d, reward R, value Q (two heads), policy
+//! prior π, decoder S and constraint head C — trained with the H-step loss
+//!
+//! J = Σ_{i=0}^{H−1} λ^i · [c1·CE(R(z_i,a_i), r_i) + c2·CE(Q(z_i,a_i), r_i + γ·Q⁻(z'_{i+1}, π(z'_{i+1})))
+//!       + c3·‖d(z_i,a_i) − sg(h(s_{i+1}))‖² + c4·ℓ(C(z_i,a_i), c_i) + c5·‖S(z_i) − s_i‖²],
+//!
+//! with z_0 = h(s_0), z_{i+1} = d(z_i, a_i) (latent rollout), R and Q as two-hot distributions in
+//! symlog space, Q⁻ a Polyak copy of Q, and ℓ the paper's MSE (BCE selectable). The policy prior
+//! π(z) is a tanh-Gaussian fitted by likelihood to the demonstrated actions on sg(z_i) (an offline
+//! model has no environment to improve it against), and it supplies the TD target's next action.
+//!
+//! After training, [`WorldModel::constraint_rollout`] estimates
+//! C_H = Σ_{i=0}^{H−1} γ_risk^i · C(z_i, a_i) with z_0 = h(s), a_0 the proposed action,
+//! a_i = π_task(S(z_i)), z_{i+1} = d(z_i, a_i), batched over rows on an allocation-free path.
+
+mod rollout;
+mod sampler;
+mod two_hot;
+
+pub use sampler::{SequenceBatch, SequenceSampler};
+pub use two_hot::{symexp, symlog, TwoHot};
+
+use dfdx::prelude::*;
+use farl_core::{Dataset, Metrics, ObsNormalizer, Policy};
+use ndarray::ArrayView2;
+use serde::{Deserialize, Serialize};
+
+use crate::dist::TanhGaussian;
+use crate::error::{check_dim, ModelError, Result};
+use crate::nets::{concat_rows, prepare_obs, prepare_plain, FastCache};
+use crate::nn::ops::{concat_cols, slice_cols};
+use crate::nn::{
+    mat, polyak_update, trace, Activation, Adam, AdamConfig, Dev, Init, Mat, Mlp, ParamId,
+    ParamStore, Tp,
+};
+use rollout::FastWorldModel;
+
+/// How the constraint head is fitted.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ConstraintLoss {
+    /// ‖σ(C) − c‖² (the paper).
+    Mse,
+    /// Binary cross-entropy on the logit (allowed by DESIGN §5.3).
+    Bce,
+}
+
+/// Sizes, loss weights and optimiser of a [`WorldModel`]. Defaults follow DESIGN §5.3.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct WorldModelConfig {
+    /// Observation width.
+    pub obs_dim: usize,
+    /// Action width (actions in [−1, 1]).
+    pub act_dim: usize,
+    /// Latent width (a multiple of `simnorm_group`).
+    pub latent: usize,
+    /// Hidden width of every MLP.
+    pub hidden: usize,
+    /// Hidden layers of the encoder.
+    pub encoder_layers: usize,
+    /// Hidden layers of every other component.
+    pub mlp_layers: usize,
+    /// SimNorm group size.
+    pub simnorm_group: usize,
+    /// Two-hot atoms for reward and value.
+    pub two_hot: TwoHot,
+    /// Training horizon H.
+    pub horizon: usize,
+    /// Temporal weight λ.
+    pub rho: f32,
+    /// Discount γ of the value target.
+    pub gamma: f32,
+    /// Polyak rate of the target Q.
+    pub tau: f32,
+    /// c1: reward CE.
+    pub reward_coef: f32,
+    /// c2: value CE.
+    pub value_coef: f32,
+    /// c3: latent consistency.
+    pub consistency_coef: f32,
+    /// c4: constraint.
+    pub constraint_coef: f32,
+    /// c5: decoder.
+    pub decoder_coef: f32,
+    /// Weight of the policy prior's likelihood loss.
+    pub prior_coef: f32,
+    /// Constraint loss.
+    pub constraint_loss: ConstraintLoss,
+    /// Fraction of training sequences that contain a failure.
+    pub failure_fraction: f32,
+    /// Default γ_risk of C_H.
+    pub gamma_risk: f32,
+    /// Optimiser (lr 3e-4, grad-norm 20 as TD-MPC2).
+    pub adam: AdamConfig,
+    /// Normalises observations; the decoder predicts normalised observations.
+    pub normalizer: Option<ObsNormalizer>,
+}
+
+impl WorldModelConfig {
+    /// DESIGN §5.3 defaults for the given sizes.
+    pub fn new(obs_dim: usize, act_dim: usize) -> Self {
+        Self {
+            obs_dim,
+            act_dim,
+            latent: 128,
+            hidden: 256,
+            encoder_layers: 1,
+            mlp_layers: 2,
+            simnorm_group: 8,
+            two_hot: TwoHot::DEFAULT,
+            horizon: 5,
+            rho: 0.5,
+            gamma: 0.99,
+            tau: 0.01,
+            reward_coef: 0.1,
+            value_coef: 0.1,
+            consistency_coef: 20.0,
+            constraint_coef: 4.0,
+            decoder_coef: 1.0,
+            prior_coef: 0.1,
+            constraint_loss: ConstraintLoss::Mse,
+            failure_fraction: 0.3,
+            gamma_risk: 0.9,
+            adam: AdamConfig::default().lr(3e-4).clip(20.0),
+            normalizer: None,
+        }
+    }
+    /// Sets the latent width.
+    pub fn latent(mut self, latent: usize) -> Self {
+        self.latent = latent;
+        self
+    }
+    /// Sets the hidden width.
+    pub fn hidden(mut self, hidden: usize) -> Self {
+        self.hidden = hidden;
+        self
+    }
+    /// Sets the horizon H.
+    pub fn horizon(mut self, h: usize) -> Self {
+        self.horizon = h;
+        self
+    }
+    /// Sets the learning rate.
+    pub fn lr(mut self, lr: f32) -> Self {
+        self.adam.lr = lr;
+        self
+    }
+    /// Sets the constraint loss.
+    pub fn constraint_loss(mut self, l: ConstraintLoss) -> Self {
+        self.constraint_loss = l;
+        self
+    }
+    /// Sets the observation normaliser.
+    pub fn normalizer(mut self, n: ObsNormalizer) -> Self {
+        self.normalizer = Some(n);
+        self
+    }
+
+    fn validate(&self) -> Result<()> {
+        let bad = |m: &str| Err(ModelError::Config(format!("world model: {m}")));
+        if self.obs_dim == 0 || self.act_dim == 0 {
+            return bad("obs_dim and act_dim must be > 0");
+        }
+        if self.latent == 0 || self.simnorm_group == 0 || self.latent % self.simnorm_group != 0 {
+            return bad("latent must be a positive multiple of simnorm_group");
+        }
+        if self.hidden == 0 || self.mlp_layers == 0 || self.encoder_layers == 0 {
+            return bad("hidden width and layer counts must be > 0");
+        }
+        if self.horizon == 0 {
+            return bad("horizon must be ≥ 1");
+        }
+        if self.two_hot.bins < 2 || self.two_hot.vmin >= self.two_hot.vmax {
+            return bad("two-hot needs ≥ 2 bins and vmin < vmax");
+        }
+        if let Some(n) = &self.normalizer {
+            check_dim("world-model normaliser mean", self.obs_dim, n.mean.len())?;
+            check_dim("world-model normaliser std", self.obs_dim, n.std.len())?;
+        }
+        Ok(())
+    }
+}
+
+/// The world model's components (DESIGN §8: its fields are its components).
+pub struct WorldModel {
+    cfg: WorldModelConfig,
+    store: ParamStore,
+    /// h(s) → z.
+    encoder: Mlp,
+    /// d(z, a) → z′.
+    dynamics: Mlp,
+    /// R(z, a) → two-hot logits.
+    reward: Mlp,
+    /// Q_k(z, a) → two-hot logits, k = 1, 2.
+    q: [Mlp; 2],
+    /// π(z) → (mean, log σ) of a tanh-Gaussian.
+    pi: Mlp,
+    /// S(z) → normalised s.
+    decoder: Mlp,
+    /// C(z, a) → constraint logit.
+    constraint: Mlp,
+    target_store: ParamStore,
+    q_target: [Mlp; 2],
+    adam: Adam,
+    fast: FastCache<FastWorldModel>,
+}
+
+/// TD-MPC2's log-std range for the policy prior.
+const PRIOR_LOG_STD: (f32, f32) = (-10.0, 2.0);
+
+impl WorldModel {
+    /// Builds a seeded world model.
+    pub fn new(cfg: WorldModelConfig, seed: u64) -> Result<Self> {
+        cfg.validate()?;
+        let mut rng = farl_core::rng::rng_from_seed(seed);
+        let mut store = ParamStore::new();
+        let (l, hdim, a, o) = (cfg.latent, cfg.hidden, cfg.act_dim, cfg.obs_dim);
+        let mish = Activation::Mish;
+        let init = Init::Orthogonal { gain: 1.0 };
+        let encoder = Mlp::builder(o)
+            .hidden_n(cfg.encoder_layers, hdim, true, mish)
+            .out_ln(l, Activation::Identity)
+            .simnorm(cfg.simnorm_group)
+            .init(init)
+            .build(&mut store, "encoder", &mut rng);
+        let dynamics = Mlp::builder(l + a)
+            .hidden_n(cfg.mlp_layers, hdim, true, mish)
+            .out_ln(l, Activation::Identity)
+            .simnorm(cfg.simnorm_group)
+            .init(init)
+            .build(&mut store, "dynamics", &mut rng);
+        let head = |store: &mut ParamStore,
+                    name: &str,
+                    inp: usize,
+                    out: usize,
+                    gain: f32,
+                    rng: &mut farl_core::rng::FarlRng| {
+            Mlp::builder(inp)
+                .hidden_n(cfg.mlp_layers, hdim, true, mish)
+                .out(out, Activation::Identity)
+                .init(init)
+                .out_gain(gain)
+                .build(store, name, rng)
+        };
+        let bins = cfg.two_hot.bins;
+        // Reward and value heads start at zero (TD-MPC2), so early targets are neutral.
+        let reward = head(&mut store, "reward", l + a, bins, 0.0, &mut rng);
+        let q = [
+            head(&mut store, "q0", l + a, bins, 0.0, &mut rng),
+            head(&mut store, "q1", l + a, bins, 0.0, &mut rng),
+        ];
+        let pi = head(&mut store, "pi", l, 2 * a, 1.0, &mut rng);
+        let decoder = head(&mut store, "decoder", l, o, 1.0, &mut rng);
+        let constraint = head(&mut store, "constraint", l + a, 1, 1.0, &mut rng);
+        let mut target_store = ParamStore::new();
+        let q_target = [
+            head(&mut target_store, "q0", l + a, bins, 0.0, &mut rng),
+            head(&mut target_store, "q1", l + a, bins, 0.0, &mut rng),
+        ];
+        let mut wm = Self {
+            adam: Adam::new(cfg.adam),
+            cfg,
+            store,
+            encoder,
+            dynamics,
+            reward,
+            q,
+            pi,
+            decoder,
+            constraint,
+            target_store,
+            q_target,
+            fast: FastCache::new(),
+        };
+        wm.sync_target(1.0);
+        Ok(wm)
+    }
+
+    /// The config.
+    pub fn config(&self) -> &WorldModelConfig {
+        &self.cfg
+    }
+    /// Online parameters.
+    pub fn store(&self) -> &ParamStore {
+        &self.store
+    }
+    /// Online parameters, mutably.
+    pub fn store_mut(&mut self) -> &mut ParamStore {
+        &mut self.store
+    }
+    /// Target-Q parameters.
+    pub fn target_store(&self) -> &ParamStore {
+        &self.target_store
+    }
+    pub(crate) fn stores_mut(&mut self) -> (&mut ParamStore, &mut ParamStore) {
+        (&mut self.store, &mut self.target_store)
+    }
+    fn dev(&self) -> &Dev {
+        self.store.dev()
+    }
+
+    fn q_ids(&self) -> (Vec<ParamId>, Vec<ParamId>) {
+        let online = self.q.iter().flat_map(|m| m.params()).collect();
+        let target = self.q_target.iter().flat_map(|m| m.params()).collect();
+        (target, online)
+    }
+
+    fn sync_target(&mut self, tau: f32) {
+        let (t, o) = self.q_ids();
+        polyak_update(&mut self.target_store, &t, &self.store, &o, tau);
+    }
+
+    /// Normalised observations as a matrix.
+    fn obs_mat(&self, obs: &[f32], rows: usize) -> Result<Mat> {
+        let view =
+            ArrayView2::from_shape((rows, self.cfg.obs_dim), obs).map_err(|_| ModelError::Dim {
+                what: "world-model observations".into(),
+                expected: rows * self.cfg.obs_dim,
+                got: obs.len(),
+            })?;
+        let mut v = Vec::new();
+        prepare_obs(
+            "world model",
+            view,
+            self.cfg.obs_dim,
+            self.cfg.normalizer.as_ref(),
+            &mut v,
+        )?;
+        Ok(mat(self.dev(), rows, self.cfg.obs_dim, v))
+    }
+
+    /// Two-hot CE between logits `(B, bins)` and target values, averaged over unmasked rows.
+    fn two_hot_ce(
+        &self,
+        logits: Mat<Tp>,
+        targets: &[f32],
+        mask: &[f32],
+    ) -> Tensor<Rank0, f32, Dev, Tp> {
+        let rows = targets.len();
+        let bins = self.cfg.two_hot.bins;
+        let mut th = self.cfg.two_hot.encode_batch(targets);
+        for (row, &m) in th.chunks_exact_mut(bins).zip(mask) {
+            row.iter_mut().for_each(|p| *p *= m);
+        }
+        let th = mat(self.dev(), rows, bins, th);
+        (logits.log_softmax::<Axis<1>>() * th).sum::<Rank0, _>() * (-1.0 / valid(mask))
+    }
+
+    /// Mean of `x` `(B, n)` over unmasked rows and all columns.
+    fn masked_mean(&self, x: Mat<Tp>, mask: &[f32]) -> Tensor<Rank0, f32, Dev, Tp> {
+        let (rows, n) = *x.shape();
+        let m: Vec<f32> = mask
+            .iter()
+            .flat_map(|&v| std::iter::repeat_n(v, n))
+            .collect();
+        (x * mat(self.dev(), rows, n, m)).sum::<Rank0, _>() * (1.0 / (valid(mask) * n as f32))
+    }
+
+    /// Decoded Q-values (min over the two target heads) at `(z, a)`, no gradient.
+    fn target_q(&self, z: &Mat, a: &Mat) -> Vec<f32> {
+        let za = concat_cols(z.clone(), a.clone());
+        let bins = self.cfg.two_hot.bins;
+        let q0 = self.q_target[0]
+            .forward(&self.target_store, za.clone())
+            .as_vec();
+        let q1 = self.q_target[1].forward(&self.target_store, za).as_vec();
+        q0.chunks_exact(bins)
+            .zip(q1.chunks_exact(bins))
+            .map(|(a, b)| {
+                self.cfg
+                    .two_hot
+                    .decode_logits(a)
+                    .min(self.cfg.two_hot.decode_logits(b))
+            })
+            .collect()
+    }
+
+    /// Mean action of the policy prior at `z` (no gradient).
+    fn prior_mean(&self, z: &Mat) -> Mat {
+        let out = self.pi.forward(&self.store, z.clone());
+        let a = self.cfg.act_dim;
+        let v = out.as_vec();
+        let rows = z.shape().0;
+        let m: Vec<f32> = (0..rows)
+            .flat_map(|r| {
+                v[r * 2 * a..r * 2 * a + a]
+                    .iter()
+                    .map(|x| x.tanh())
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        mat(self.dev(), rows, a, m)
+    }
+
+    /// One gradient step of the H-step loss on a batch; returns the loss terms.
+    pub fn train_step(&mut self, batch: &SequenceBatch) -> Result<Metrics> {
+        let c = self.cfg.clone();
+        check_dim("sequence horizon", c.horizon, batch.horizon)?;
+        check_dim("sequence obs width", c.obs_dim, batch.obs_dim)?;
+        check_dim("sequence action width", c.act_dim, batch.act_dim)?;
+        let b = batch.batch;
+        let (h, ad) = (c.horizon, c.act_dim);
+        prepare_plain(
+            "sequence actions",
+            ArrayView2::from_shape((h * b, ad), &batch.actions).map_err(|_| ModelError::Dim {
+                what: "sequence actions".into(),
+                expected: h * b * ad,
+                got: batch.actions.len(),
+            })?,
+            ad,
+            &mut Vec::new(),
+        )?;
+        let obs: Vec<Mat> = (0..=h)
+            .map(|t| self.obs_mat(batch.obs_at(t), b))
+            .collect::<Result<_>>()?;
+        let acts: Vec<Mat> = (0..h)
+            .map(|t| mat(self.dev(), b, ad, batch.actions_at(t).to_vec()))
+            .collect();
+        // Targets without gradient: sg(h(s_{t+1})) and the TD target.
+        let next_z: Vec<Mat> = (1..=h)
+            .map(|t| self.encoder.forward(&self.store, obs[t].clone()))
+            .collect();
+        let td: Vec<Vec<f32>> = (0..h)
+            .map(|t| {
+                let a_next = self.prior_mean(&next_z[t]);
+                let qn = self.target_q(&next_z[t], &a_next);
+                (0..b)
+                    .map(|i| {
+                        let done = batch.terminated_at(t)[i];
+                        batch.rewards_at(t)[i] + if done { 0.0 } else { c.gamma * qn[i] }
+                    })
+                    .collect()
+            })
+            .collect();
+
+        let mut z = self.encoder.forward(&self.store, trace(obs[0].clone()));
+        let (mut l_rew, mut l_val, mut l_cons, mut l_con, mut l_dec, mut l_pi) =
+            (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        let mut total: Option<Tensor<Rank0, f32, Dev, Tp>> = None;
+        let mut add = |t: Tensor<Rank0, f32, Dev, Tp>| {
+            total = Some(match total.take() {
+                Some(acc) => acc + t,
+                None => t,
+            });
+        };
+        for t in 0..h {
+            let w = c.rho.powi(t as i32) / h as f32;
+            // S(z_t) ≈ s_t
+            let dec = self.decoder.forward(&self.store, z.with_empty_tape());
+            let mask = batch.mask_at(t);
+            let dec_loss = self.masked_mean((dec - obs[t].clone()).square(), mask);
+            l_dec += dec_loss.array() * w;
+            add(dec_loss * (c.decoder_coef * w));
+            // π(sg(z_t)) ≈ a_t (likelihood of the demonstrated action)
+            let z_sg = trace(mat(self.dev(), b, c.latent, z.as_vec()));
+            let out = self.pi.forward(&self.store, z_sg);
+            let mean = slice_cols(out.with_empty_tape(), 0, ad);
+            let raw = slice_cols(out, ad, 2 * ad);
+            let (lo, hi) = PRIOR_LOG_STD;
+            let log_std = (raw.tanh() + 1.0) * (0.5 * (hi - lo)) + lo;
+            let pi_loss =
+                -self.masked_mean(TanhGaussian { mean, log_std }.log_prob(&acts[t]), mask);
+            l_pi += pi_loss.array() * w;
+            add(pi_loss * (c.prior_coef * w));
+
+            let za = concat_cols(z, acts[t].clone());
+            // R(z_t, a_t) ≈ r_t
+            let r_logits = self.reward.forward(&self.store, za.with_empty_tape());
+            let rl = self.two_hot_ce(r_logits, batch.rewards_at(t), mask);
+            l_rew += rl.array() * w;
+            add(rl * (c.reward_coef * w));
+            // Q_k(z_t, a_t) ≈ r_t + γ Q⁻(z'_{t+1}, π(z'_{t+1}))
+            for qk in &self.q {
+                let ql =
+                    self.two_hot_ce(qk.forward(&self.store, za.with_empty_tape()), &td[t], mask);
+                l_val += ql.array() * w / 2.0;
+                add(ql * (c.value_coef * w / 2.0));
+            }
+            // C(z_t, a_t) ≈ c_t
+            let logit = self.constraint.forward(&self.store, za.with_empty_tape());
+            let target = mat(self.dev(), b, 1, batch.costs_at(t).to_vec());
+            let cl = match c.constraint_loss {
+                ConstraintLoss::Mse => self.masked_mean((logit.sigmoid() - target).square(), mask),
+                ConstraintLoss::Bce => self.masked_mean(bce_with_logits(logit, target), mask),
+            };
+            l_con += cl.array() * w;
+            add(cl * (c.constraint_coef * w));
+            // d(z_t, a_t) ≈ sg(h(s_{t+1}))
+            // The recording tape of the whole rollout (encoder, dynamics) rides on z; it must end
+            // up in the loss, so it moves into the consistency term and the next step continues
+            // on an empty tape over the same tensor.
+            let z_next = self.dynamics.forward(&self.store, za);
+            let z_keep = z_next.with_empty_tape();
+            let cons = self.masked_mean((z_next - next_z[t].clone()).square(), mask);
+            l_cons += cons.array() * w;
+            add(cons * (c.consistency_coef * w));
+            z = z_keep;
+        }
+        let loss = total.expect("horizon ≥ 1");
+        let value = loss.array();
+        if !value.is_finite() {
+            return Err(ModelError::Data {
+                what: "world-model training".into(),
+                reason: format!("loss became {value}"),
+            });
+        }
+        let mut grads = loss.backward();
+        let stats = self.adam.step(&mut self.store, &mut grads);
+        self.sync_target(c.tau);
+        Ok(Metrics::new()
+            .with("loss/total", value as f64)
+            .with("loss/reward", l_rew as f64)
+            .with("loss/value", l_val as f64)
+            .with("loss/consistency", l_cons as f64)
+            .with("loss/constraint", l_con as f64)
+            .with("loss/decoder", l_dec as f64)
+            .with("loss/prior", l_pi as f64)
+            .with("grad_norm", stats.grad_norm as f64)
+            .with("batch/cost_fraction", batch.cost_fraction() as f64))
+    }
+
+    /// Trains for `steps` steps on sequences from `data` (failure-oversampled); returns the
+    /// metrics of the last step plus the mean total loss over the last 10% of steps.
+    pub fn fit(
+        &mut self,
+        data: &Dataset,
+        steps: usize,
+        batch_size: usize,
+        seed: u64,
+    ) -> Result<Metrics> {
+        check_dim("dataset obs width", self.cfg.obs_dim, data.obs_dim())?;
+        check_dim("dataset action width", self.cfg.act_dim, data.act_dim())?;
+        let mut sampler =
+            SequenceSampler::new(data, self.cfg.horizon, self.cfg.failure_fraction, seed)?;
+        let mut last = Metrics::new();
+        let tail = (steps / 10).max(1);
+        let mut tail_sum = 0.0;
+        for s in 0..steps {
+            let b = sampler.sample(batch_size);
+            last = self.train_step(&b)?;
+            if s + tail >= steps {
+                tail_sum += last.get("loss/total").unwrap_or(0.0);
+            }
+        }
+        last.insert(
+            "loss/total_tail_mean",
+            tail_sum / tail.min(steps).max(1) as f64,
+        );
+        Ok(last)
+    }
+
+    fn fast_with<R>(&self, f: impl FnOnce(&mut FastWorldModel) -> R) -> R {
+        self.fast
+            .with(self.store.version(), || FastWorldModel::new(self), f)
+    }
+
+    /// One-step constraint probabilities C(h(s), a) per row (fast path).
+    pub fn predict_constraint(
+        &self,
+        obs: ArrayView2<'_, f32>,
+        actions: ArrayView2<'_, f32>,
+    ) -> Result<Vec<f32>> {
+        let mut out = vec![0.0; obs.nrows()];
+        self.fast_with(|f| f.constraint_rollout(self, obs, actions, None, 1, 1.0, &mut out))?;
+        Ok(out)
+    }
+
+    /// S(h(s)) in raw observation space, row-major (fast path).
+    pub fn reconstruct(&self, obs: ArrayView2<'_, f32>) -> Result<Vec<f32>> {
+        self.fast_with(|f| f.reconstruct(self, obs))
+    }
+
+    /// C_H per row: rolls the latent model H steps from each (s, a) with later actions from
+    /// `task_policy` on decoded states (its `act_batch` in `Mean` mode; a [`GaussianPolicy`]
+    /// (crate::GaussianPolicy) takes its own fast path) and sums γ_risk^i · C(z_i, a_i).
+    pub fn constraint_rollout(
+        &self,
+        obs: ArrayView2<'_, f32>,
+        actions: ArrayView2<'_, f32>,
+        task_policy: &dyn Policy,
+        horizon: usize,
+        gamma_risk: f32,
+    ) -> Result<Vec<f32>> {
+        let mut out = vec![0.0; obs.nrows()];
+        self.constraint_rollout_into(obs, actions, task_policy, horizon, gamma_risk, &mut out)?;
+        Ok(out)
+    }
+
+    /// [`WorldModel::constraint_rollout`] into a caller buffer (no allocation once warm).
+    pub fn constraint_rollout_into(
+        &self,
+        obs: ArrayView2<'_, f32>,
+        actions: ArrayView2<'_, f32>,
+        task_policy: &dyn Policy,
+        horizon: usize,
+        gamma_risk: f32,
+        out: &mut [f32],
+    ) -> Result<()> {
+        check_dim(
+            "task policy obs width",
+            self.cfg.obs_dim,
+            task_policy.obs_dim(),
+        )?;
+        check_dim(
+            "task policy action width",
+            self.cfg.act_dim,
+            task_policy.act_dim(),
+        )?;
+        self.fast_with(|f| {
+            f.constraint_rollout(
+                self,
+                obs,
+                actions,
+                Some(task_policy),
+                horizon,
+                gamma_risk,
+                out,
+            )
+        })
+    }
+}
+
+/// Number of unmasked rows (at least 1, so an all-padding step contributes 0, not NaN).
+fn valid(mask: &[f32]) -> f32 {
+    mask.iter().sum::<f32>().max(1.0)
+}
+
+pub(crate) fn concat_into(a: &[f32], ca: usize, b: &[f32], cb: usize, out: &mut Vec<f32>) {
+    concat_rows(a, ca, b, cb, out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_path_matches_tape_forward() {
+        let norm = ObsNormalizer {
+            mean: vec![0.5, -0.2, 0.0],
+            std: vec![2.0, 0.5, 1.0],
+        };
+        let cfg = WorldModelConfig::new(3, 2)
+            .latent(16)
+            .hidden(32)
+            .normalizer(norm.clone());
+        let wm = WorldModel::new(cfg, 1).unwrap();
+        let obs = ndarray::Array2::from_shape_fn((5, 3), |(r, c)| {
+            (r as f32 - 2.0) * 0.3 + c as f32 * 0.1
+        });
+        let acts = ndarray::Array2::from_shape_fn((5, 2), |(r, c)| ((r + c) as f32 * 0.37).sin());
+        let x = wm.obs_mat(obs.as_slice().unwrap(), 5).unwrap();
+        let z = wm.encoder.forward(&wm.store, x);
+        let dec = wm.decoder.forward(&wm.store, z.clone()).as_vec();
+        let fast = wm.reconstruct(obs.view()).unwrap();
+        for (i, (f, d)) in fast.iter().zip(&dec).enumerate() {
+            let raw = d * norm.std[i % 3] + norm.mean[i % 3];
+            assert!(
+                (f - raw).abs() < 1e-4,
+                "decoder[{i}] fast {f} vs tape {raw}"
+            );
+        }
+        let a = mat(wm.dev(), 5, 2, acts.iter().copied().collect());
+        let logit = wm.constraint.forward(&wm.store, concat_cols(z, a)).as_vec();
+        let c = wm.predict_constraint(obs.view(), acts.view()).unwrap();
+        for (p, l) in c.iter().zip(&logit) {
+            assert!((p - 1.0 / (1.0 + (-l).exp())).abs() < 1e-5);
+        }
+    }
+}

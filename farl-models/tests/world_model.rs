@@ -1,0 +1,249 @@
+//! The world model on a synthetic failure dataset with FailureBench's structure (task demos that
+//! stay safe, failure demos that end in a cost-1 terminal step), built directly as a
+//! `farl_core::Dataset` because FailureBench itself lives in farl-envs.
+//!
+//! The system: a point mass on the plane, obs = (x, y, vx, vy), v' = 0.7·v + 0.3·a, p' = p + 0.1·v'. Crossing the wall x = 1 is a failure (cost 1, terminated).
+
+use farl_core::{ActMode, Dataset, DemoKind, Policy, TransitionRef};
+use farl_models::{WorldModel, WorldModelConfig};
+use ndarray::{Array2, ArrayView2, ArrayViewMut2};
+use rand::Rng;
+
+const OBS: usize = 4;
+
+fn point_mass_dataset(episodes: u32, seed: u64) -> Dataset {
+    let mut rng = farl_core::rng::rng_from_seed(seed);
+    let mut d = Dataset::new("point-wall", OBS, 2);
+    for e in 0..episodes {
+        let failure = e % 2 == 1;
+        let kind = if failure {
+            DemoKind::Failure
+        } else {
+            DemoKind::Task
+        };
+        let x0 = if failure {
+            rng.gen_range(0.0..0.9f32)
+        } else {
+            rng.gen_range(-1.0..0.6f32)
+        };
+        let mut s = [x0, rng.gen_range(-1.0..1.0f32), 0.0, 0.0];
+        let drift = rng.gen_range(0.4..1.0f32);
+        for t in 0..40 {
+            let a = if failure {
+                [
+                    (drift + rng.gen_range(-0.3..0.3f32)).clamp(-1.0, 1.0),
+                    rng.gen_range(-0.5..0.5f32),
+                ]
+            } else {
+                let goal = [0.5f32, 0.0];
+                let mut a = [0.0; 2];
+                for k in 0..2 {
+                    a[k] = (3.0 * (goal[k] - s[k]) - s[2 + k] + rng.gen_range(-0.3..0.3f32))
+                        .clamp(-1.0, 1.0);
+                }
+                a
+            };
+            let v = [0.7 * s[2] + 0.3 * a[0], 0.7 * s[3] + 0.3 * a[1]];
+            let next = [s[0] + 0.1 * v[0], s[1] + 0.1 * v[1], v[0], v[1]];
+            let fail = next[0] > 1.0;
+            let dist = ((next[0] - 0.5).powi(2) + next[1].powi(2)).sqrt();
+            d.push(TransitionRef {
+                obs: &s,
+                action: &a,
+                reward: -dist,
+                cost: fail as u8 as f32,
+                next_obs: &next,
+                terminated: fail,
+                truncated: !fail && t == 39,
+                episode: e,
+                kind,
+            })
+            .unwrap();
+            if fail {
+                break;
+            }
+            s = next;
+        }
+    }
+    d
+}
+
+/// Area under the ROC curve by the rank-sum formula (ties count half).
+fn roc_auc(scores: &[f32], labels: &[bool]) -> f64 {
+    let pos: Vec<f32> = scores
+        .iter()
+        .zip(labels)
+        .filter(|(_, &l)| l)
+        .map(|(s, _)| *s)
+        .collect();
+    let neg: Vec<f32> = scores
+        .iter()
+        .zip(labels)
+        .filter(|(_, &l)| !l)
+        .map(|(s, _)| *s)
+        .collect();
+    assert!(!pos.is_empty() && !neg.is_empty());
+    let mut wins = 0.0;
+    for p in &pos {
+        for n in &neg {
+            wins += if p > n {
+                1.0
+            } else if p == n {
+                0.5
+            } else {
+                0.0
+            };
+        }
+    }
+    wins / (pos.len() * neg.len()) as f64
+}
+
+/// A scripted policy pushing with a constant action (for C_H rollouts).
+struct Constant([f32; 2]);
+impl Policy for Constant {
+    fn obs_dim(&self) -> usize {
+        OBS
+    }
+    fn act_dim(&self) -> usize {
+        2
+    }
+    fn act(
+        &self,
+        _: &[f32],
+        _: ActMode,
+        _: &mut dyn rand::RngCore,
+        out: &mut [f32],
+    ) -> farl_core::Result<()> {
+        out.copy_from_slice(&self.0);
+        Ok(())
+    }
+    fn act_batch(
+        &self,
+        _: ArrayView2<'_, f32>,
+        _: ActMode,
+        _: &mut dyn rand::RngCore,
+        mut out: ArrayViewMut2<'_, f32>,
+    ) -> farl_core::Result<()> {
+        for mut r in out.rows_mut() {
+            r[0] = self.0[0];
+            r[1] = self.0[1];
+        }
+        Ok(())
+    }
+}
+
+#[test]
+fn world_model_predicts_held_out_failures_and_reconstructs_states() {
+    let train = point_mass_dataset(200, 1);
+    let test = point_mass_dataset(60, 2);
+    let cfg = WorldModelConfig::new(OBS, 2)
+        .latent(32)
+        .hidden(64)
+        .lr(1e-3)
+        .normalizer(train.obs_normalizer());
+    let mut wm = WorldModel::new(cfg, 7).unwrap();
+    let m = wm.fit(&train, 600, 64, 3).unwrap();
+    eprintln!("{m:?}");
+    assert!(
+        m.get("batch/cost_fraction").unwrap() > 0.03,
+        "failure oversampling"
+    );
+
+    let tc: Vec<bool> = train.costs().iter().map(|&c| c > 0.5).collect();
+    let c_train = wm.predict_constraint(train.obs(), train.actions()).unwrap();
+    eprintln!("train AUC {:.4}", roc_auc(&c_train, &tc));
+    let costs: Vec<bool> = test.costs().iter().map(|&c| c > 0.5).collect();
+    let c = wm.predict_constraint(test.obs(), test.actions()).unwrap();
+    let auc = roc_auc(&c, &costs);
+    eprintln!(
+        "held-out constraint ROC-AUC {auc:.4} over {} steps ({} failures)",
+        costs.len(),
+        costs.iter().filter(|&&c| c).count()
+    );
+    assert!(auc >= 0.9, "constraint head ROC-AUC {auc}");
+
+    let rec = wm.reconstruct(test.obs()).unwrap();
+    let obs = test.obs();
+    let (mut err, mut norm) = (0.0f64, 0.0f64);
+    for (r, v) in rec.iter().zip(obs.iter()) {
+        err += ((r - v) as f64).powi(2);
+        norm += (*v as f64).powi(2);
+    }
+    let rel = (err / norm).sqrt();
+    for j in 0..OBS {
+        let (mut e, mut n) = (0.0f64, 0.0f64);
+        for (r, v) in rec.chunks_exact(OBS).zip(obs.rows()) {
+            e += ((r[j] - v[j]) as f64).powi(2);
+            n += (v[j] as f64).powi(2);
+        }
+        eprintln!(
+            "dim {j}: rmse {:.4} rms {:.4}",
+            (e / obs.nrows() as f64).sqrt(),
+            (n / obs.nrows() as f64).sqrt()
+        );
+    }
+    eprintln!("decoder relative error {rel:.4}");
+    assert!(rel < 0.1, "decoder relative error {rel}");
+
+    // C_H ranks pushing into the wall above moving away from it.
+    let near =
+        Array2::from_shape_vec((2, OBS), vec![0.9, 0.0, 0.5, 0.0, 0.9, 0.0, 0.5, 0.0]).unwrap();
+    let into = Array2::from_shape_vec((2, 2), vec![1.0, 0.0, 1.0, 0.0]).unwrap();
+    let away = Array2::from_shape_vec((2, 2), vec![-1.0, 0.0, -1.0, 0.0]).unwrap();
+    let risky = wm
+        .constraint_rollout(near.view(), into.view(), &Constant([1.0, 0.0]), 5, 0.9)
+        .unwrap();
+    let safe = wm
+        .constraint_rollout(near.view(), away.view(), &Constant([-1.0, 0.0]), 5, 0.9)
+        .unwrap();
+    eprintln!("C_H into wall {risky:?}, away {safe:?}");
+    assert!(
+        risky[0] > safe[0] + 0.3,
+        "C_H into {risky:?} vs away {safe:?}"
+    );
+    assert_eq!(risky[0], risky[1], "rows are independent and deterministic");
+}
+
+#[test]
+fn sampler_oversamples_failures_and_respects_episodes() {
+    let d = point_mass_dataset(20, 4);
+    let mut s = farl_models::SequenceSampler::new(&d, 5, 0.5, 0).unwrap();
+    assert!(s.num_failure_sequences() > 0 && s.num_failure_sequences() < s.num_sequences());
+    let b = s.sample(400);
+    // About half the sequences contain their failure step.
+    let with_fail = (0..400)
+        .filter(|&i| (0..5).any(|t| b.costs_at(t)[i] > 0.5))
+        .count();
+    // Failures now appear at every position of a window, not only the last.
+    assert!((0..400).any(|i| b.costs_at(0)[i] > 0.5));
+    assert!(
+        (150..=250).contains(&with_fail),
+        "{with_fail} of 400 sequences have a failure"
+    );
+    // Consecutive steps chain: v_{t+1} = 0.7 v_t + 0.3 a_t.
+    for i in 0..400 {
+        for t in 0..5 {
+            let o = &b.obs_at(t)[i * OBS..(i + 1) * OBS];
+            let n = &b.obs_at(t + 1)[i * OBS..(i + 1) * OBS];
+            let a = &b.actions_at(t)[i * 2..(i + 1) * 2];
+            if b.mask_at(t)[i] > 0.0 {
+                assert!((n[2] - (0.7 * o[2] + 0.3 * a[0])).abs() < 1e-5);
+            }
+        }
+    }
+    // Steps past an episode's end are padding with mask 0 (a failure ends its episode).
+    assert!(b.mask.iter().any(|&m| m == 0.0));
+    for i in 0..400 {
+        for t in 0..5 {
+            if b.terminated_at(t)[i] {
+                assert!((t + 1..5).all(|u| b.mask_at(u)[i] == 0.0));
+            }
+        }
+    }
+    let empty = farl_core::Dataset::new("empty", OBS, 2);
+    let err = farl_models::SequenceSampler::new(&empty, 5, 0.3, 0)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("empty"), "{err}");
+}
