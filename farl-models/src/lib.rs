@@ -34,12 +34,14 @@
 //! ensemble), [`world_model`] (the failure-predicting TD-MPC2-style model, DESIGN §5.3) and
 //! [`checkpoint`] (one-file save/load with a shape header).
 
+pub mod checkpoint;
 pub mod dist;
 pub mod error;
 pub mod nets;
 pub mod nn;
 pub mod world_model;
 
+pub use checkpoint::Checkpoint;
 pub use error::{ModelError, Result};
 pub use nets::{
     DynamicsEnsemble, DynamicsEnsembleConfig, GaussianPolicy, GaussianPolicyConfig, QNet,
