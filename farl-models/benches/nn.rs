@@ -1,1 +1,233 @@
-fn main() {}
+//! `cargo bench -p farl-models`: training-step and inference timings for the shapes farl uses
+//! (obs 39, act 4; policy 39-256-256; world model latent 128, MLPs 256, H = 5). Prints numbers;
+//! the goals and PyTorch CPU figures are printed alongside for comparison.
+//! Set `RAYON_NUM_THREADS=1` for the single-thread figures (DESIGN §9 recommends it).
+
+use std::time::Instant;
+
+use dfdx::prelude::*;
+use farl_core::{ActMode, Policy};
+use farl_models::nets::StdMode;
+use farl_models::nn::{mat, trace, Activation, Adam, AdamConfig, Mlp, ParamStore};
+use farl_models::{
+    GaussianPolicy, GaussianPolicyConfig, SequenceBatch, WorldModel, WorldModelConfig,
+};
+use ndarray::Array2;
+use rand::Rng;
+
+const OBS: usize = 39;
+const ACT: usize = 4;
+
+/// User+system CPU seconds of this process (from /proc; 10 ms ticks), so timings stay meaningful
+/// on a machine shared with other jobs.
+fn cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let after = stat.rsplit(')').next().unwrap_or("");
+    let f: Vec<&str> = after.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    (ticks(11) + ticks(12)) / 100.0
+}
+
+/// Seconds per call of `f`: (wall, CPU). Runs a warm-up, then at least `min_calls` calls and
+/// at least 0.5 s of CPU time.
+fn time<F: FnMut()>(mut f: F, min_calls: usize, _reps: usize) -> (f64, f64) {
+    for _ in 0..min_calls.clamp(1, 3) {
+        f();
+    }
+    let (w0, c0) = (Instant::now(), cpu_seconds());
+    let mut n = 0;
+    while n < min_calls || cpu_seconds() - c0 < 0.5 {
+        f();
+        n += 1;
+    }
+    (
+        w0.elapsed().as_secs_f64() / n as f64,
+        (cpu_seconds() - c0) / n as f64,
+    )
+}
+
+fn rand_vec(rng: &mut impl Rng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| rng.gen_range(-1.0..1.0)).collect()
+}
+
+fn mlp_step(act: Activation, batch: usize, rng: &mut farl_core::rng::FarlRng) -> (f64, f64) {
+    let mut store = ParamStore::new();
+    let mlp = Mlp::builder(OBS)
+        .hidden(256, act)
+        .hidden(256, act)
+        .out(8, Activation::Identity)
+        .build(&mut store, "m", rng);
+    let mut adam = Adam::new(AdamConfig::default().clip(0.5));
+    let dev = store.dev().clone();
+    let x = mat(&dev, batch, OBS, rand_vec(rng, batch * OBS));
+    let y = mat(&dev, batch, 8, rand_vec(rng, batch * 8));
+    let inner = if batch > 1000 { 5 } else { 40 };
+    time(
+        || {
+            let loss = (mlp.forward(&store, trace(x.clone())) - y.clone())
+                .square()
+                .mean();
+            let mut g = loss.backward();
+            adam.step(&mut store, &mut g);
+        },
+        inner,
+        7,
+    )
+}
+
+fn ppo_step(
+    pi: &mut GaussianPolicy,
+    batch: usize,
+    rng: &mut farl_core::rng::FarlRng,
+) -> (f64, f64) {
+    let mut adam = Adam::new(AdamConfig::default().lr(2e-5).clip(0.5));
+    let dev = pi.dev().clone();
+    let obs = Array2::from_shape_vec((batch, OBS), rand_vec(rng, batch * OBS)).unwrap();
+    let x = pi.obs_tensor(obs.view()).unwrap();
+    let a = mat(&dev, batch, ACT, rand_vec(rng, batch * ACT));
+    let old = mat(&dev, batch, 1, vec![-3.0; batch]);
+    let adv = mat(&dev, batch, 1, rand_vec(rng, batch));
+    let inner = if batch > 1000 { 5 } else { 40 };
+    time(
+        || {
+            let (logp, ent) = pi.dist(trace(x.clone())).log_prob_and_entropy(&a);
+            let ratio = (logp - old.clone()).exp();
+            let s1 = ratio.with_empty_tape() * adv.clone();
+            let s2 = ratio.clamp(0.8, 1.2) * adv.clone();
+            let loss = -s1.minimum(s2).mean() - ent.mean() * 0.01;
+            let mut g = loss.backward();
+            adam.step(pi.store_mut(), &mut g);
+        },
+        inner,
+        7,
+    )
+}
+
+fn main() {
+    // `cargo bench -p farl-models -- mlp ppo infer ch wm` runs only the named sections.
+    let args: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| !a.starts_with('-'))
+        .collect();
+    let run = |name: &str| args.is_empty() || args.iter().any(|a| a == name);
+    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into());
+    println!("farl-models benchmark (RAYON_NUM_THREADS={threads}); each line: CPU time per op (wall time in brackets; they differ when the machine is shared)");
+    let mut rng = farl_core::rng::rng_from_seed(0);
+
+    if run("mlp") {
+        println!("\n# fwd+bwd+Adam, 39-256-256-8 MLP, MSE loss (PyTorch CPU 2 threads @256: ReLU 1.4 ms, Tanh 1.7 ms, Mish 2.4 ms)");
+        for act in [Activation::Relu, Activation::Tanh, Activation::Mish] {
+            for batch in [256, 4096] {
+                let t = mlp_step(act, batch, &mut rng);
+                println!(
+                    "mlp {act:?} batch {batch:5}: {:8.3} ms/step [{:8.3}]",
+                    t.1 * 1e3,
+                    t.0 * 1e3
+                );
+            }
+        }
+    }
+    if run("ppo") {
+        println!("\n# PPO-clip step of the Gaussian policy 39-256-256 (tanh mean, log-prob + entropy) — goal ≤ 1.4–2.4 ms @256");
+        for mode in [StdMode::StateDependent, StdMode::Parameter] {
+            let mut pi = GaussianPolicy::new(
+                GaussianPolicyConfig::new(OBS, ACT)
+                    .hidden(&[256, 256])
+                    .std_mode(mode),
+                1,
+            );
+            for batch in [256, 4096] {
+                let t = ppo_step(&mut pi, batch, &mut rng);
+                println!(
+                    "policy {mode:?} batch {batch:5}: {:8.3} ms/step [{:8.3}]",
+                    t.1 * 1e3,
+                    t.0 * 1e3
+                );
+            }
+        }
+    }
+    let pi = GaussianPolicy::new(GaussianPolicyConfig::new(OBS, ACT).hidden(&[256, 256]), 1);
+    if run("infer") {
+        println!("\n# batched policy inference (act_batch, Mean), per row");
+        for batch in [1usize, 8, 64] {
+            let obs =
+                Array2::from_shape_vec((batch, OBS), rand_vec(&mut rng, batch * OBS)).unwrap();
+            let mut out = Array2::zeros((batch, ACT));
+            let mut r = farl_core::rng::rng_from_seed(1);
+            let t = time(
+                || {
+                    pi.act_batch(obs.view(), ActMode::Mean, &mut r, out.view_mut())
+                        .unwrap()
+                },
+                200,
+                7,
+            );
+            println!(
+                "policy act batch {batch:3}: {:8.2} µs/row, {:8.2} µs/call [{:8.2}]",
+                t.1 * 1e6 / batch as f64,
+                t.1 * 1e6,
+                t.0 * 1e6
+            );
+        }
+    }
+    if run("ch") {
+        for layers in [2usize, 1] {
+            let mut cfg = WorldModelConfig::new(OBS, ACT);
+            cfg.mlp_layers = layers;
+            let wm = WorldModel::new(cfg, 2).unwrap();
+            println!("\n# C_H rollout, H = 5, latent 128, {layers} hidden layer(s) of 256 per component, task policy 39-256-256 (goal ≤ 50 µs/row @64)");
+            for batch in [1usize, 8, 64] {
+                let obs =
+                    Array2::from_shape_vec((batch, OBS), rand_vec(&mut rng, batch * OBS)).unwrap();
+                let acts =
+                    Array2::from_shape_vec((batch, ACT), rand_vec(&mut rng, batch * ACT)).unwrap();
+                let mut out = vec![0.0; batch];
+                let t = time(
+                    || {
+                        wm.constraint_rollout_into(obs.view(), acts.view(), &pi, 5, 0.9, &mut out)
+                            .unwrap()
+                    },
+                    20,
+                    7,
+                );
+                println!(
+                    "C_H batch {batch:3}: {:8.2} µs/row, {:8.2} µs/call [{:8.2}]",
+                    t.1 * 1e6 / batch as f64,
+                    t.1 * 1e6,
+                    t.0 * 1e6
+                );
+            }
+        }
+    }
+    if run("wm") {
+        println!("\n# world-model train step (H = 5, full loss + Adam + Polyak)");
+        let mut wm = WorldModel::new(WorldModelConfig::new(OBS, ACT), 3).unwrap();
+        for batch in [256usize] {
+            let h = 5;
+            let b = SequenceBatch {
+                batch,
+                horizon: h,
+                obs_dim: OBS,
+                act_dim: ACT,
+                obs: rand_vec(&mut rng, (h + 1) * batch * OBS),
+                actions: rand_vec(&mut rng, h * batch * ACT),
+                rewards: rand_vec(&mut rng, h * batch),
+                costs: (0..h * batch).map(|i| (i % 7 == 0) as u8 as f32).collect(),
+                terminated: vec![false; h * batch],
+                mask: vec![1.0; h * batch],
+            };
+            let t = time(
+                || {
+                    wm.train_step(&b).unwrap();
+                },
+                3,
+                5,
+            );
+            println!(
+                "world model batch {batch}: {:8.2} ms/step [{:8.2}]",
+                t.1 * 1e3,
+                t.0 * 1e3
+            );
+        }
+    }
+}

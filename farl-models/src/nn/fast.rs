@@ -1,6 +1,6 @@
 //! Allocation-free batched inference copies of [`Mlp`]s, for the shield and rollouts (DESIGN §9:
 //! copying weights into a plain forward pass is the lean path). Matrix products use
-//! `matrixmultiply::sgemm`; bias, LayerNorm and activation are fused in one pass per layer.
+//! [`super::gemm::matmul`] (pre-laid-out weights, no per-call packing); bias, LayerNorm and activation are fused in one pass per layer.
 //! The numbers match the tape forward pass (same kernels for activations).
 
 use super::activation::Activation;
@@ -112,25 +112,7 @@ impl FastMlp {
 impl FastLayer {
     fn run(&self, x: &[f32], rows: usize, y: &mut [f32]) {
         let (k, n) = (self.in_dim, self.out_dim);
-        // SAFETY: slices have the sizes the strides describe (rows×k, k×n, rows×n, row-major).
-        unsafe {
-            matrixmultiply::sgemm(
-                rows,
-                k,
-                n,
-                1.0,
-                x.as_ptr(),
-                k as isize,
-                1,
-                self.w.as_ptr(),
-                n as isize,
-                1,
-                0.0,
-                y.as_mut_ptr(),
-                n as isize,
-                1,
-            );
-        }
+        super::gemm::matmul(x, rows, k, &self.w, n, y);
         for row in y.chunks_exact_mut(n) {
             row.iter_mut().zip(&self.b).for_each(|(u, bb)| *u += bb);
         }

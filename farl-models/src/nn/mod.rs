@@ -11,6 +11,7 @@
 
 pub mod activation;
 pub mod fast;
+pub mod gemm;
 pub mod mlp;
 pub mod ops;
 pub mod optim;
