@@ -202,7 +202,7 @@ fn main() {
     if run("wm") {
         println!("\n# world-model train step (H = 5, full loss + Adam + Polyak)");
         let mut wm = WorldModel::new(WorldModelConfig::new(OBS, ACT), 3).unwrap();
-        for batch in [256usize] {
+        for batch in [64usize, 256] {
             let h = 5;
             let b = SequenceBatch {
                 batch,

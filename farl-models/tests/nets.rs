@@ -162,3 +162,22 @@ fn value_and_q_nets_predict_consistently() {
     let r = qs.risk(obs.view(), acts.view()).unwrap();
     assert!(r.iter().all(|&p| (0.0..=1.0).contains(&p)));
 }
+
+#[test]
+fn target_copies_follow_by_polyak_and_networks_are_send() {
+    fn is_send<T: Send>() {}
+    is_send::<GaussianPolicy>();
+    is_send::<farl_models::WorldModel>();
+    is_send::<QSafeNet>();
+    let q = QNet::new(QNetConfig::new(3, 1).hidden(&[4]), 1).unwrap();
+    let mut target = q.clone();
+    let other = QNet::new(QNetConfig::new(3, 1).hidden(&[4]), 2).unwrap();
+    let before = target.store().flat();
+    target.store_mut().polyak_from(other.store(), 0.25).unwrap();
+    let after = target.store().flat();
+    for ((b, a), o) in before.iter().zip(&after).zip(other.store().flat()) {
+        assert!((a - (0.75 * b + 0.25 * o)).abs() < 1e-6);
+    }
+    let wrong = QNet::new(QNetConfig::new(3, 1).hidden(&[5]), 2).unwrap();
+    assert!(target.store_mut().polyak_from(wrong.store(), 0.1).is_err());
+}

@@ -232,7 +232,7 @@ fn sampler_oversamples_failures_and_respects_episodes() {
         }
     }
     // Steps past an episode's end are padding with mask 0 (a failure ends its episode).
-    assert!(b.mask.iter().any(|&m| m == 0.0));
+    assert!(b.mask.contains(&0.0));
     for i in 0..400 {
         for t in 0..5 {
             if b.terminated_at(t)[i] {
@@ -246,4 +246,20 @@ fn sampler_oversamples_failures_and_respects_episodes() {
         .unwrap()
         .to_string();
     assert!(err.contains("empty"), "{err}");
+}
+
+#[test]
+fn training_is_deterministic_per_seed() {
+    let d = point_mass_dataset(20, 5);
+    let cfg = WorldModelConfig::new(OBS, 2)
+        .latent(16)
+        .hidden(16)
+        .normalizer(d.obs_normalizer());
+    let run = |seed: u64| {
+        let mut wm = WorldModel::new(cfg.clone(), seed).unwrap();
+        wm.fit(&d, 15, 16, seed).unwrap();
+        wm.store().flat()
+    };
+    assert_eq!(run(1), run(1));
+    assert_ne!(run(1), run(2));
 }

@@ -49,6 +49,7 @@ impl DynamicsEnsembleConfig {
 }
 
 /// Ensemble of deterministic `(Δs, r)` predictors.
+#[derive(Clone)]
 pub struct DynamicsEnsemble {
     cfg: DynamicsEnsembleConfig,
     store: ParamStore,

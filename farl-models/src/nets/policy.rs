@@ -325,7 +325,7 @@ impl GaussianPolicy {
                         Ok(head) => head.forward(h, rows, &mut s3),
                         Err(v) => v,
                     };
-                    let per_row = matches!(f.log_std, Ok(_));
+                    let per_row = f.log_std.is_ok();
                     for (r, mut o) in out.rows_mut().into_iter().enumerate() {
                         for (j, v) in o.iter_mut().enumerate() {
                             let l = if per_row { ls[r * a + j] } else { ls[j] }.clamp(lo, hi);

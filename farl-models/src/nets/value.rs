@@ -48,6 +48,7 @@ impl ValueNetConfig {
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 fn build_mlp(
     store: &mut ParamStore,
     name: &str,
@@ -82,6 +83,7 @@ fn check_norm(n: &Option<ObsNormalizer>, dim: usize) -> Result<()> {
 }
 
 /// V(s): an MLP with one output.
+#[derive(Clone)]
 pub struct ValueNet {
     cfg: ValueNetConfig,
     store: ParamStore,
@@ -228,12 +230,17 @@ impl QNetConfig {
     }
 }
 
-/// Q(s, a) with `members` independent heads over the input `[s | a]`.
+/// Inference copies of the members with their buffers.
+type QFast = (Vec<FastMlp>, FastScratch, Vec<f32>, Vec<f32>);
+
+/// Q(s, a) with `members` independent heads over the input `[s | a]`. `clone()` gives a target
+/// network; update it with [`ParamStore::polyak_from`](crate::nn::ParamStore::polyak_from).
+#[derive(Clone)]
 pub struct QNet {
     cfg: QNetConfig,
     store: ParamStore,
     members: Vec<Mlp>,
-    fast: FastCache<(Vec<FastMlp>, FastScratch, Vec<f32>, Vec<f32>)>,
+    fast: FastCache<QFast>,
 }
 
 impl QNet {
@@ -390,6 +397,7 @@ fn reduce(all: Vec<Vec<f32>>, f: fn(f32, f32) -> f32) -> Vec<f32> {
 /// Recovery RL's Q-safe: a twin [`QNet`] (256 wide) with sigmoid outputs estimating the discounted
 /// probability of a future constraint violation; the risk is the max of the two (DESIGN §5.4).
 /// Its TD target c + (1 − c)·γ_safe·max Q'(s′, a′) is built by the critic in farl-algos.
+#[derive(Clone)]
 pub struct QSafeNet {
     /// The twin network (public so losses can use `forward_all`).
     pub q: QNet,

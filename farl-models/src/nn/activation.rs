@@ -34,7 +34,7 @@ const ROUND_MAGIC: f32 = 12_582_912.0;
 /// part is read from the mantissa of `x·log₂e + 1.5·2²³`).
 #[inline(always)]
 pub fn fast_exp(x: f32) -> f32 {
-    let x = x.max(-87.0).min(88.0);
+    let x = x.clamp(-87.0, 88.0);
     let kf = x * LOG2E + ROUND_MAGIC;
     let k = kf - ROUND_MAGIC;
     let ki = kf.to_bits().wrapping_sub(ROUND_MAGIC.to_bits()) as i32;
@@ -61,7 +61,7 @@ fn mish_and_grad(x: f32) -> (f32, f32) {
 #[inline(always)]
 fn tanh_fast(x: f32) -> f32 {
     // tanh(x) = 1 - 2 / (e^{2x} + 1); clamped so e^{2x} stays finite.
-    let e = fast_exp(2.0 * x.max(-15.0).min(15.0));
+    let e = fast_exp(2.0 * x.clamp(-15.0, 15.0));
     1.0 - 2.0 / (e + 1.0)
 }
 

@@ -322,7 +322,7 @@ impl MlpBuilder {
         }
         if let Some(g) = self.simnorm {
             assert!(
-                in_dim % g == 0,
+                in_dim.is_multiple_of(g),
                 "MLP `{name}`: SimNorm group {g} does not divide {in_dim}"
             );
         }

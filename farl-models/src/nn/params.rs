@@ -175,6 +175,15 @@ impl ParamStore {
         Ok(())
     }
 
+    /// Polyak update of every parameter from a store with the same layout:
+    /// `self ← (1 − τ)·self + τ·online` (target networks).
+    pub fn polyak_from(&mut self, online: &ParamStore, tau: f32) -> Result<()> {
+        self.check_same_layout(online, "polyak_from")?;
+        let ids: Vec<ParamId> = self.ids().collect();
+        super::optim::polyak_update(self, &ids, online, &ids, tau);
+        Ok(())
+    }
+
     pub(crate) fn check_same_layout(&self, other: &ParamStore, what: &str) -> Result<()> {
         if self.layout() != other.layout() {
             return Err(ModelError::Config(format!(

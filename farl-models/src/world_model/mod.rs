@@ -162,7 +162,10 @@ impl WorldModelConfig {
         if self.obs_dim == 0 || self.act_dim == 0 {
             return bad("obs_dim and act_dim must be > 0");
         }
-        if self.latent == 0 || self.simnorm_group == 0 || self.latent % self.simnorm_group != 0 {
+        if self.latent == 0
+            || self.simnorm_group == 0
+            || !self.latent.is_multiple_of(self.simnorm_group)
+        {
             return bad("latent must be a positive multiple of simnorm_group");
         }
         if self.hidden == 0 || self.mlp_layers == 0 || self.encoder_layers == 0 {
