@@ -199,6 +199,25 @@ fn main() {
             }
         }
     }
+    if run("gemm") {
+        println!("\n# inference GEMM alone (64 x 256 x 256)");
+        let (m, k, n) = (64usize, 256usize, 256usize);
+        let x = rand_vec(&mut rng, m * k);
+        let w = rand_vec(&mut rng, k * n);
+        let mut y = vec![0.0; m * n];
+        let t = time(
+            || farl_models::nn::gemm::matmul(&x, m, k, &w, n, &mut y),
+            200,
+            7,
+        );
+        let flops = 2.0 * (m * k * n) as f64;
+        println!(
+            "gemm 64x256x256: {:8.2} µs/call = {:6.1} GFLOP/s (CPU time) [{:8.2} µs wall]",
+            t.1 * 1e6,
+            flops / t.1 / 1e9,
+            t.0 * 1e6
+        );
+    }
     if run("wm") {
         println!("\n# world-model train step (H = 5, full loss + Adam + Polyak)");
         let mut wm = WorldModel::new(WorldModelConfig::new(OBS, ACT), 3).unwrap();

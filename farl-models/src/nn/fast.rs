@@ -113,19 +113,70 @@ impl FastLayer {
     fn run(&self, x: &[f32], rows: usize, y: &mut [f32]) {
         let (k, n) = (self.in_dim, self.out_dim);
         super::gemm::matmul(x, rows, k, &self.w, n, y);
-        for row in y.chunks_exact_mut(n) {
-            row.iter_mut().zip(&self.b).for_each(|(u, bb)| *u += bb);
-        }
-        if let Some((g, b)) = &self.ln {
-            for row in y.chunks_exact_mut(n) {
-                let mean = row.iter().sum::<f32>() / n as f32;
-                let var = row.iter().map(|u| (u - mean) * (u - mean)).sum::<f32>() / n as f32;
-                let is = 1.0 / (var + LN_EPS).sqrt();
-                for ((u, gg), bb) in row.iter_mut().zip(g).zip(b) {
-                    *u = (*u - mean) * is * gg + bb;
-                }
-            }
-        }
+        bias_ln_rows(
+            y,
+            n,
+            &self.b,
+            self.ln.as_ref().map(|(g, b)| (&g[..], &b[..])),
+        );
         self.act.apply(y, None);
     }
+}
+
+/// Σ of a slice with 8 independent partial sums, so the loop vectorises (a single running sum
+/// cannot be reordered under strict IEEE semantics).
+#[inline(always)]
+fn sum8(v: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let chunks = v.chunks_exact(8);
+    let rest: f32 = chunks.remainder().iter().sum();
+    for c in chunks {
+        for i in 0..8 {
+            acc[i] += c[i];
+        }
+    }
+    acc.iter().sum::<f32>() + rest
+}
+
+#[inline(always)]
+fn bias_ln_body(y: &mut [f32], n: usize, b: &[f32], ln: Option<(&[f32], &[f32])>) {
+    for row in y.chunks_exact_mut(n) {
+        row.iter_mut().zip(b).for_each(|(u, bb)| *u += bb);
+        if let Some((g, bt)) = ln {
+            let mean = sum8(row) / n as f32;
+            let mut sq = [0.0f32; 8];
+            let chunks = row.chunks_exact(8);
+            let mut rest = 0.0;
+            for u in chunks.remainder() {
+                rest += (u - mean) * (u - mean);
+            }
+            for c in chunks {
+                for i in 0..8 {
+                    sq[i] += (c[i] - mean) * (c[i] - mean);
+                }
+            }
+            let var = (sq.iter().sum::<f32>() + rest) / n as f32;
+            let is = 1.0 / (var + LN_EPS).sqrt();
+            for ((u, gg), bb) in row.iter_mut().zip(g).zip(bt) {
+                *u = (*u - mean) * is * gg + bb;
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn bias_ln_avx2(y: &mut [f32], n: usize, b: &[f32], ln: Option<(&[f32], &[f32])>) {
+    bias_ln_body(y, n, b, ln)
+}
+
+/// Adds the bias to every row, then LayerNorm (if any), vectorised where the CPU allows.
+fn bias_ln_rows(y: &mut [f32], n: usize, b: &[f32], ln: Option<(&[f32], &[f32])>) {
+    #[cfg(target_arch = "x86_64")]
+    if super::activation::has_avx2() {
+        // SAFETY: features detected at run time.
+        unsafe { bias_ln_avx2(y, n, b, ln) };
+        return;
+    }
+    bias_ln_body(y, n, b, ln)
 }

@@ -4,8 +4,8 @@
 //! block of rows and keeps a `ROWS × 32` output tile in registers. Compiled for AVX-512 and AVX2
 //! (chosen at run time), with a portable fallback.
 
-const ROWS: usize = 8;
-const COLS: usize = 32;
+const ROWS: usize = 6;
+const COLS: usize = 64;
 
 #[inline(always)]
 fn tile<const R: usize>(x: &[f32], k: usize, w: &[f32], n: usize, j0: usize, y: &mut [f32]) {

@@ -221,8 +221,8 @@ pub fn simnorm<T: Tape<f32, Dev>>(x: Mat<T>, group: usize) -> Mat<T> {
     y.put_tape(tape)
 }
 
-/// SimNorm on a row-major buffer (shared by the tape op and the fast inference path).
-pub fn simnorm_in_place(v: &mut [f32], group: usize) {
+#[inline(always)]
+fn simnorm_body(v: &mut [f32], group: usize) {
     for g in v.chunks_exact_mut(group) {
         let m = g.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         let mut s = 0.0;
@@ -233,6 +233,23 @@ pub fn simnorm_in_place(v: &mut [f32], group: usize) {
         let inv = 1.0 / s;
         g.iter_mut().for_each(|u| *u *= inv);
     }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn simnorm_avx2(v: &mut [f32], group: usize) {
+    simnorm_body(v, group)
+}
+
+/// SimNorm on a row-major buffer (shared by the tape op and the fast inference path).
+pub fn simnorm_in_place(v: &mut [f32], group: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if super::activation::has_avx2() {
+        // SAFETY: features detected at run time.
+        unsafe { simnorm_avx2(v, group) };
+        return;
+    }
+    simnorm_body(v, group)
 }
 
 /// `[a | b]`: columns of `a` then columns of `b` (same rows). Both tapes are merged, so gradients
