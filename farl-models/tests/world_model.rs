@@ -4,7 +4,7 @@
 //!
 //! The system: a point mass on the plane, obs = (x, y, vx, vy), v' = 0.7·v + 0.3·a, p' = p + 0.1·v'. Crossing the wall x = 1 is a failure (cost 1, terminated).
 
-use farl_core::{ActMode, Dataset, DemoKind, Policy, TransitionRef};
+use farl_core::{ActMode, Dataset, DemoKind, FitOptions, Policy, TransitionRef};
 use farl_models::{WorldModel, WorldModelConfig};
 use ndarray::{Array2, ArrayView2, ArrayViewMut2};
 use rand::Rng;
@@ -142,7 +142,16 @@ fn world_model_predicts_held_out_failures_and_reconstructs_states() {
         .lr(1e-3)
         .normalizer(train.obs_normalizer());
     let mut wm = WorldModel::new(cfg, 7).unwrap();
-    let m = wm.fit(&train, 600, 64, 3).unwrap();
+    let m = wm
+        .fit(
+            &train,
+            &FitOptions {
+                steps: 600,
+                batch_size: 64,
+                seed: 3,
+            },
+        )
+        .unwrap();
     eprintln!("{m:?}");
     assert!(
         m.get("batch/cost_fraction").unwrap() > 0.03,
@@ -257,7 +266,15 @@ fn training_is_deterministic_per_seed() {
         .normalizer(d.obs_normalizer());
     let run = |seed: u64| {
         let mut wm = WorldModel::new(cfg.clone(), seed).unwrap();
-        wm.fit(&d, 15, 16, seed).unwrap();
+        wm.fit(
+            &d,
+            &FitOptions {
+                steps: 15,
+                batch_size: 16,
+                seed,
+            },
+        )
+        .unwrap();
         wm.store().flat()
     };
     assert_eq!(run(1), run(1));

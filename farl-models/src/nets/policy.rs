@@ -112,6 +112,7 @@ struct FastPolicy {
     log_std: Result<FastMlp, Vec<f32>>,
     s1: FastScratch,
     s2: FastScratch,
+    s3: FastScratch,
     x: Vec<f32>,
 }
 
@@ -284,6 +285,7 @@ impl GaussianPolicy {
             },
             s1: FastScratch::default(),
             s2: FastScratch::default(),
+            s3: FastScratch::default(),
             x: Vec::new(),
         }
     }
@@ -320,9 +322,8 @@ impl GaussianPolicy {
                     }
                 }
                 if let Some(rng) = rng {
-                    let mut s3 = FastScratch::default();
                     let ls: &[f32] = match &f.log_std {
-                        Ok(head) => head.forward(h, rows, &mut s3),
+                        Ok(head) => head.forward(h, rows, &mut f.s3),
                         Err(v) => v,
                     };
                     let per_row = f.log_std.is_ok();

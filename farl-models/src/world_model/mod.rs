@@ -22,7 +22,7 @@ pub use sampler::{SequenceBatch, SequenceSampler};
 pub use two_hot::{symexp, symlog, TwoHot};
 
 use dfdx::prelude::*;
-use farl_core::{Dataset, Metrics, ObsNormalizer, Policy};
+use farl_core::{Dataset, FitOptions, Metrics, ObsNormalizer, Policy};
 use ndarray::ArrayView2;
 use serde::{Deserialize, Serialize};
 
@@ -523,15 +523,11 @@ impl WorldModel {
             .with("batch/cost_fraction", batch.cost_fraction() as f64))
     }
 
-    /// Trains for `steps` steps on sequences from `data` (failure-oversampled); returns the
-    /// metrics of the last step plus the mean total loss over the last 10% of steps.
-    pub fn fit(
-        &mut self,
-        data: &Dataset,
-        steps: usize,
-        batch_size: usize,
-        seed: u64,
-    ) -> Result<Metrics> {
+    /// Trains for `options.steps` steps of `options.batch_size` sequences from `data`
+    /// (failure-oversampled, sampling seeded by `options.seed`); returns the metrics of the last
+    /// step plus the mean total loss over the last 10% of steps.
+    pub fn fit(&mut self, data: &Dataset, options: &FitOptions) -> Result<Metrics> {
+        let (steps, batch_size, seed) = (options.steps, options.batch_size, options.seed);
         check_dim("dataset obs width", self.cfg.obs_dim, data.obs_dim())?;
         check_dim("dataset action width", self.cfg.act_dim, data.act_dim())?;
         let mut sampler =
