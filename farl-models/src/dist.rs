@@ -62,6 +62,26 @@ pub fn gaussian_sample(
     }
 }
 
+/// Draws `tanh(mean + σ·ε)` into `out` from an explicit RNG.
+pub fn tanh_gaussian_sample(
+    mean: &[f32],
+    log_std: &[f32],
+    rng: &mut (impl Rng + ?Sized),
+    out: &mut [f32],
+) {
+    gaussian_sample(mean, log_std, rng, out);
+    out.iter_mut().for_each(|a| *a = a.tanh());
+}
+
+/// A `(rows, cols)` matrix of standard-normal noise from an explicit RNG (for
+/// [`TanhGaussian::rsample`] and [`TanhGaussian::entropy_mc`]).
+pub fn standard_normal(dev: &Dev, rows: usize, cols: usize, rng: &mut (impl Rng + ?Sized)) -> Mat {
+    let v: Vec<f32> = (0..rows * cols)
+        .map(|_| rng.sample(StandardNormal))
+        .collect();
+    dev.tensor_from_vec(v, (rows, cols))
+}
+
 /// A batch of diagonal Gaussians with differentiable parameters (`(rows, act_dim)` each).
 pub struct DiagGaussian<T> {
     /// Means.
@@ -119,6 +139,16 @@ impl<T: Tape<f32, Dev> + Merge<T>> TanhGaussian<T> {
         let gauss = sum_cols(self.log_std.negate() - HALF_LN_2PI + eps.clone().square() * -0.5);
         let logp = gauss - log_jacobian(u.with_empty_tape());
         (u.tanh(), logp)
+    }
+
+    /// Entropy per row, `(rows, 1)`: the tanh-Gaussian has no closed form, so this is the
+    /// Gaussian entropy plus the one-sample estimate of E[Σ ln(1 − tanh(u)²)] (≤ 0) at
+    /// u = mean + σ·ε (unbiased; average over noise draws for a lower-variance estimate).
+    pub fn entropy_mc(self, eps: &Mat) -> Mat<T> {
+        assert_eq!(self.mean.shape(), eps.shape(), "noise shape");
+        let std = self.log_std.with_empty_tape().exp();
+        let u = self.mean + std * eps.clone();
+        sum_cols(self.log_std + (HALF_LN_2PI + 0.5)) + log_jacobian(u)
     }
 
     /// log π(a) per row for actions in (−1, 1) (clamped to ±(1 − 1e-6)), differentiable.

@@ -34,6 +34,8 @@
 //! ensemble), [`world_model`] (the failure-predicting TD-MPC2-style model, DESIGN §5.3) and
 //! [`checkpoint`] (one-file save/load with a shape header).
 
+#![warn(missing_docs)]
+
 pub mod checkpoint;
 pub mod dist;
 pub mod error;

@@ -285,3 +285,35 @@ fn mlp_fits_a_small_regression() {
     }
     assert!(last < 5e-3, "regression MSE {last}");
 }
+
+#[test]
+fn tanh_gaussian_entropy_estimate_matches_sampled_log_probs() {
+    // E[−log π(a)] over many samples equals the Monte-Carlo entropy estimate.
+    let dev: Cpu = Default::default();
+    let (mean, log_std) = ([0.4f32, -0.3], [-0.5f32, 0.2]);
+    let mut rng = farl_core::rng::rng_from_seed(3);
+    let n = 20000;
+    let eps = dist::standard_normal(&dev, n, 2, &mut rng);
+    let m = mat(&dev, n, 2, mean.repeat(n));
+    let ls = mat(&dev, n, 2, log_std.repeat(n));
+    let ent = TanhGaussian {
+        mean: m,
+        log_std: ls,
+    }
+    .entropy_mc(&eps)
+    .as_vec();
+    let ent_mean = ent.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
+    let mut a = [0.0f32; 2];
+    let mut neg_logp = 0.0f64;
+    for _ in 0..n {
+        dist::tanh_gaussian_sample(&mean, &log_std, &mut rng, &mut a);
+        neg_logp -= dist::tanh_gaussian_log_prob(&mean, &log_std, &a) as f64;
+    }
+    neg_logp /= n as f64;
+    assert!(
+        (ent_mean - neg_logp).abs() < 0.03,
+        "entropy {ent_mean} vs E[-log p] {neg_logp}"
+    );
+    // And it is below the unsquashed Gaussian's entropy (tanh contracts).
+    assert!(ent_mean < dist::gaussian_entropy(&log_std) as f64);
+}
