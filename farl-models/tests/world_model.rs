@@ -280,3 +280,34 @@ fn training_is_deterministic_per_seed() {
     assert_eq!(run(1), run(1));
     assert_ne!(run(1), run(2));
 }
+
+#[test]
+fn malformed_batches_are_refused() {
+    let d = point_mass_dataset(6, 6);
+    let mut wm = WorldModel::new(WorldModelConfig::new(OBS, 2).latent(8).hidden(8), 0).unwrap();
+    let mut s = farl_models::SequenceSampler::new(&d, 5, 0.3, 0).unwrap();
+    let mut b = s.sample(4);
+    b.rewards.pop();
+    let e = wm.train_step(&b).unwrap_err().to_string();
+    assert!(
+        e.contains("sequence rewards") && e.contains("expected 20, got 19"),
+        "{e}"
+    );
+    let mut b = s.sample(4);
+    b.obs[3] = f32::NAN;
+    let e = wm.train_step(&b).unwrap_err().to_string();
+    assert!(e.contains("non-finite"), "{e}");
+    let wrong = WorldModel::new(
+        WorldModelConfig::new(OBS, 2).latent(8).hidden(8).horizon(3),
+        0,
+    )
+    .unwrap();
+    let e = wrong
+        .constraint_rollout(d.obs(), d.obs(), &Constant([0.0, 0.0]), 3, 0.9)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("C_H actions") && e.contains("expected 2, got 4"),
+        "{e}"
+    );
+}

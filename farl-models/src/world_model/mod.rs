@@ -402,6 +402,7 @@ impl WorldModel {
         check_dim("sequence horizon", c.horizon, batch.horizon)?;
         check_dim("sequence obs width", c.obs_dim, batch.obs_dim)?;
         check_dim("sequence action width", c.act_dim, batch.act_dim)?;
+        batch.validate()?;
         let b = batch.batch;
         let (h, ad) = (c.horizon, c.act_dim);
         prepare_plain(

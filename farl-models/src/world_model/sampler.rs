@@ -32,6 +32,29 @@ pub struct SequenceBatch {
 }
 
 impl SequenceBatch {
+    /// Checks that every buffer has the length its sizes imply (the fields are public, so a
+    /// hand-built batch may not).
+    pub fn validate(&self) -> Result<()> {
+        let (b, h) = (self.batch, self.horizon);
+        for (what, expected, got) in [
+            ("sequence obs", (h + 1) * b * self.obs_dim, self.obs.len()),
+            ("sequence actions", h * b * self.act_dim, self.actions.len()),
+            ("sequence rewards", h * b, self.rewards.len()),
+            ("sequence costs", h * b, self.costs.len()),
+            ("sequence terminated", h * b, self.terminated.len()),
+            ("sequence mask", h * b, self.mask.len()),
+        ] {
+            crate::error::check_dim(what, expected, got)?;
+        }
+        for (what, v) in [
+            ("sequence rewards", &self.rewards),
+            ("sequence costs", &self.costs),
+        ] {
+            crate::error::check_finite(what, v)?;
+        }
+        Ok(())
+    }
+
     /// Observations at step `t` (`batch · obs_dim`).
     pub fn obs_at(&self, t: usize) -> &[f32] {
         let n = self.batch * self.obs_dim;
