@@ -524,11 +524,21 @@ impl WorldModel {
             .with("batch/cost_fraction", batch.cost_fraction() as f64))
     }
 
-    /// Trains for `options.steps` steps of `options.batch_size` sequences from `data`
-    /// (failure-oversampled, sampling seeded by `options.seed`); returns the metrics of the last
-    /// step plus the mean total loss over the last 10% of steps.
-    pub fn fit(&mut self, data: &Dataset, options: &FitOptions) -> Result<Metrics> {
-        let (steps, batch_size, seed) = (options.steps, options.batch_size, options.seed);
+    /// [`WorldModel::fit`] with a [`farl_core::FitOptions`] (the `SafetyCritic::fit` budget).
+    pub fn fit_with(&mut self, data: &Dataset, options: &FitOptions) -> Result<Metrics> {
+        self.fit(data, options.steps, options.batch_size, options.seed)
+    }
+
+    /// Trains for `steps` steps of `batch_size` sequences from `data` (failure-oversampled,
+    /// sampling seeded by `seed`); returns the metrics of the last step plus the mean total loss
+    /// over the last 10% of steps.
+    pub fn fit(
+        &mut self,
+        data: &Dataset,
+        steps: usize,
+        batch_size: usize,
+        seed: u64,
+    ) -> Result<Metrics> {
         check_dim("dataset obs width", self.cfg.obs_dim, data.obs_dim())?;
         check_dim("dataset action width", self.cfg.act_dim, data.act_dim())?;
         let mut sampler =
