@@ -143,7 +143,7 @@ fn world_model_predicts_held_out_failures_and_reconstructs_states() {
         .normalizer(train.obs_normalizer());
     let mut wm = WorldModel::new(cfg, 7).unwrap();
     let m = wm
-        .fit(
+        .fit_with(
             &train,
             &FitOptions {
                 steps: 600,
@@ -266,15 +266,7 @@ fn training_is_deterministic_per_seed() {
         .normalizer(d.obs_normalizer());
     let run = |seed: u64| {
         let mut wm = WorldModel::new(cfg.clone(), seed).unwrap();
-        wm.fit(
-            &d,
-            &FitOptions {
-                steps: 15,
-                batch_size: 16,
-                seed,
-            },
-        )
-        .unwrap();
+        wm.fit(&d, 15, 16, seed).unwrap();
         wm.store().flat()
     };
     assert_eq!(run(1), run(1));
