@@ -56,7 +56,31 @@ fn body(x: &[f32], rows: usize, k: usize, w: &[f32], n: usize, y: &mut [f32]) {
                 &mut y[r * n..(r + ROWS) * n],
             );
         }
-        for r in blocks..rows {
+        // Leftover rows in blocks of 4, 2, 1 (a one-row tile reloads W for every row).
+        let mut r = blocks;
+        while r + 4 <= rows {
+            tile::<4>(
+                &x[r * k..(r + 4) * k],
+                k,
+                w,
+                n,
+                j0,
+                &mut y[r * n..(r + 4) * n],
+            );
+            r += 4;
+        }
+        while r + 2 <= rows {
+            tile::<2>(
+                &x[r * k..(r + 2) * k],
+                k,
+                w,
+                n,
+                j0,
+                &mut y[r * n..(r + 2) * n],
+            );
+            r += 2;
+        }
+        if r < rows {
             tile::<1>(
                 &x[r * k..(r + 1) * k],
                 k,
@@ -116,6 +140,8 @@ mod tests {
             (64, 132, 128),
             (5, 256, 1),
             (4, 3, 64),
+            (11, 20, 130),
+            (9, 8, 64),
         ] {
             let x: Vec<f32> = (0..rows * k)
                 .map(|i| ((i * 37 % 11) as f32 - 5.0) * 0.1)
