@@ -582,8 +582,8 @@ impl WorldModel {
     }
 
     /// C_H per row: rolls the latent model H steps from each (s, a) with later actions from
-    /// `task_policy` on decoded states (its `act_batch` in `Mean` mode; a [`GaussianPolicy`]
-    /// (crate::GaussianPolicy) takes its own fast path) and sums γ_risk^i · C(z_i, a_i).
+    /// `task_policy` on decoded states (its `act_batch` in `Mean` mode; a
+    /// [`GaussianPolicy`](crate::GaussianPolicy) takes its own fast path) and sums γ_risk^i · C(z_i, a_i).
     pub fn constraint_rollout(
         &self,
         obs: ArrayView2<'_, f32>,
