@@ -1,0 +1,4 @@
+//! The Franka Panda over the FCI-style research interface: the wire [`protocol`] and the
+//! `franka` robot adapter.
+
+pub mod protocol;
