@@ -70,6 +70,9 @@ pub struct ArmState {
     pub mode: ArmMode,
     /// Names of active error flags (empty when healthy).
     pub errors: Vec<String>,
+    /// Robot clock, s. Slow loops (a 5 Hz policy) pace themselves on it rather than on wall
+    /// time, so a lockstep simulator or mock can run faster than real time.
+    pub time: f64,
 }
 
 /// Hard limits of an arm, used for client-side rate limiting.

@@ -77,7 +77,7 @@ impl From<CodecError> for farl_core::RobotError {
 macro_rules! wire_enum {
     ($(#[$doc:meta])* $name:ident : $repr:ty { $($(#[$vdoc:meta])* $variant:ident = $value:expr),+ $(,)? }) => {
         $(#[$doc])*
-        #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+        #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
         #[repr($repr)]
         pub enum $name {
             $($(#[$vdoc])* $variant = $value),+

@@ -1,0 +1,328 @@
+//! The `franka` adapter against the mock Franka on loopback (DESIGN §7.1–7.4). Assertions about
+//! ids and limits use the deterministic lockstep mode; the one free-running test only checks
+//! what a loaded machine cannot break. Every test is bounded in time.
+
+use std::net::UdpSocket;
+use std::time::{Duration, Instant};
+
+use farl_core::{CartesianVelocityConfig, MotionHandle, Robot, RobotError, Twist};
+use farl_hw::franka::protocol::{MoveStatus, RobotCommand, ROBOT_COMMAND_SIZE};
+use farl_hw::franka::{Franka, FrankaConfig};
+use farl_hw::kinematics::panda_limits;
+use farl_hw::mock::{Burst, Faults, MockConfig, MockFranka, MockMode, MockStats};
+
+fn mock(mode: MockMode, faults: Faults, seed: u64) -> MockFranka {
+    MockFranka::start(MockConfig {
+        mode,
+        faults,
+        seed,
+        ..MockConfig::default()
+    })
+    .expect("mock starts")
+}
+
+fn connect(m: &MockFranka) -> Franka {
+    let mut r = Franka::new(FrankaConfig {
+        addr: m.addr().to_string(),
+        ..FrankaConfig::default()
+    });
+    r.connect().expect("handshake");
+    r
+}
+
+/// Lets the motion run `ms` milliseconds of robot time (or until it ends / 20 s pass).
+fn run_for(robot: &mut Franka, motion: &dyn MotionHandle, ms: u64) {
+    let t0 = robot.read_state().expect("state").time;
+    let wall = Instant::now();
+    while wall.elapsed() < Duration::from_secs(20) && motion.poll_error().is_none() {
+        match robot.read_state() {
+            Ok(s) if s.time - t0 >= ms as f64 * 1e-3 => return,
+            Ok(_) => std::thread::sleep(Duration::from_micros(300)),
+            Err(_) => return,
+        }
+    }
+}
+
+fn finish(mut motion: Box<dyn MotionHandle>) -> Result<(), RobotError> {
+    motion.stop()?;
+    motion.join()
+}
+
+fn assert_within_limits(s: &MockStats) {
+    let l = panda_limits();
+    let p = s.peaks;
+    assert!(p.velocity[0] <= l.max_linear_velocity && p.velocity[1] <= l.max_angular_velocity, "{p:?}");
+    assert!(
+        p.acceleration[0] <= l.max_linear_acceleration && p.acceleration[1] <= l.max_angular_acceleration,
+        "{p:?}"
+    );
+    assert!(p.jerk[0] <= l.max_linear_jerk && p.jerk[1] <= l.max_angular_jerk, "{p:?}");
+}
+
+#[test]
+fn commands_echo_the_newest_id_despite_reordered_and_duplicated_states() {
+    let faults = Faults {
+        reorder_prob: 0.2,
+        duplicate_prob: 0.2,
+        ..Faults::default()
+    };
+    let m = mock(MockMode::Lockstep, faults, 1);
+    let mut robot = connect(&m);
+    let motion = robot.start_cartesian_velocity(&CartesianVelocityConfig::default()).unwrap();
+    motion.set_target(Twist::linear(0.05, 0.0, 0.0)).unwrap();
+    run_for(&mut robot, motion.as_ref(), 600);
+    finish(motion).expect("motion finishes cleanly");
+    let s = m.stats();
+    assert_eq!(s.stale_id_commands, 0, "{s:?}");
+    assert!(s.commands_applied > 300, "{s:?}");
+    // Reordered states cost a tick each (the held state has no answer), duplicates cost nothing.
+    assert!(s.lost_commands > 0 && s.max_consecutive_lost < 5, "{s:?}");
+    assert_eq!((s.motions_finished, s.last_move_status), (1, Some(MoveStatus::Success)));
+    assert!(robot.read_state().unwrap().ee_pose.translation.x > 0.307 + 0.01, "the arm moved +x");
+}
+
+#[test]
+fn nothing_is_sent_while_idle() {
+    let m = mock(MockMode::Lockstep, Faults::default(), 2);
+    let mut robot = connect(&m);
+    std::thread::sleep(Duration::from_millis(50));
+    assert_eq!(m.stats().commands_received, 0, "commands before any motion");
+    let motion = robot.start_cartesian_velocity(&CartesianVelocityConfig::default()).unwrap();
+    run_for(&mut robot, motion.as_ref(), 100);
+    finish(motion).unwrap();
+    let after = m.stats().commands_received;
+    std::thread::sleep(Duration::from_millis(100));
+    let s = m.stats();
+    assert_eq!(s.commands_while_idle, 0, "{s:?}");
+    assert_eq!(s.commands_received, after, "commands after the motion finished");
+    assert!(s.states_sent > after + 50, "the robot keeps streaming while idle: {s:?}");
+}
+
+#[test]
+fn five_hz_step_changes_never_exceed_the_limits() {
+    let m = mock(MockMode::Lockstep, Faults::default(), 3);
+    let mut robot = connect(&m);
+    // A user envelope at the hardware limits, so the rate limiter and not the envelope is tested.
+    let cfg = CartesianVelocityConfig {
+        max_linear_speed: 1.7,
+        max_angular_speed: 2.5,
+        workspace_min: nalgebra::Vector3::new(-2.0, -2.0, -2.0),
+        workspace_max: nalgebra::Vector3::new(2.0, 2.0, 2.0),
+        ..CartesianVelocityConfig::default()
+    };
+    let motion = robot.start_cartesian_velocity(&cfg).unwrap();
+    let targets = [
+        Twist::linear(0.3, 0.0, 0.0),
+        Twist::linear(-0.3, 0.1, 0.0),
+        Twist { linear: nalgebra::Vector3::new(0.0, -0.1, 0.1), angular: nalgebra::Vector3::new(0.0, 0.0, 0.8) },
+        Twist { linear: nalgebra::Vector3::zeros(), angular: nalgebra::Vector3::new(0.0, 0.0, -0.8) },
+        Twist::linear(0.0, 0.0, -0.2),
+    ];
+    for t in targets {
+        motion.set_target(t).unwrap();
+        run_for(&mut robot, motion.as_ref(), 200);
+    }
+    finish(motion).expect("no reflex");
+    let s = m.stats();
+    assert!(s.reflexes.is_empty(), "{s:?}");
+    assert_within_limits(&s);
+    assert!(s.peaks.acceleration[0] > 5.0, "the steps were actually aggressive: {:?}", s.peaks);
+}
+
+#[test]
+fn nan_targets_are_refused_before_the_wire() {
+    let m = mock(MockMode::Lockstep, Faults::default(), 4);
+    let mut robot = connect(&m);
+    let motion = robot.start_cartesian_velocity(&CartesianVelocityConfig::default()).unwrap();
+    motion.set_target(Twist::linear(0.05, 0.0, 0.0)).unwrap();
+    for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+        let e = motion.set_target(Twist::linear(0.0, bad, 0.0)).unwrap_err();
+        assert!(matches!(e, RobotError::InvalidCommand(_)), "{e}");
+    }
+    run_for(&mut robot, motion.as_ref(), 100);
+    finish(motion).unwrap();
+    assert_eq!(m.stats().last_move_status, Some(MoveStatus::Success));
+}
+
+#[test]
+fn ten_percent_drops_and_short_bursts_still_complete() {
+    let faults = Faults {
+        state_drop_prob: 0.1,
+        command_drop_prob: 0.1,
+        state_bursts: vec![Burst { at: 200, len: 15 }],
+        command_bursts: vec![Burst { at: 500, len: 15 }],
+        ..Faults::default()
+    };
+    let m = mock(MockMode::Lockstep, faults, 5);
+    let mut robot = connect(&m);
+    let motion = robot.start_cartesian_velocity(&CartesianVelocityConfig::default()).unwrap();
+    motion.set_target(Twist::linear(0.0, 0.05, 0.0)).unwrap();
+    run_for(&mut robot, motion.as_ref(), 800);
+    finish(motion).expect("motion completes under loss");
+    let s = m.stats();
+    assert!(s.lost_commands > 100, "{s:?}");
+    assert!((15..20).contains(&s.max_consecutive_lost), "{s:?}");
+    assert_eq!(s.stale_id_commands, 0);
+    assert_within_limits(&s);
+}
+
+#[test]
+fn a_burst_of_twenty_is_the_communication_reflex_and_recovery_works() {
+    let faults = Faults {
+        command_bursts: vec![Burst { at: 100, len: 20 }],
+        ..Faults::default()
+    };
+    let m = mock(MockMode::Lockstep, faults, 6);
+    let mut robot = connect(&m);
+    let motion = robot.start_cartesian_velocity(&CartesianVelocityConfig::default()).unwrap();
+    motion.set_target(Twist::linear(0.05, 0.0, 0.0)).unwrap();
+    run_for(&mut robot, motion.as_ref(), 300);
+    let e = finish(motion).unwrap_err();
+    assert_eq!(
+        e,
+        RobotError::Reflex {
+            reasons: vec!["communication_constraints_violation".into()]
+        }
+    );
+    assert_eq!(robot.read_state().unwrap().mode, farl_core::ArmMode::Reflex);
+    // A new motion is refused until recovery.
+    assert!(matches!(
+        robot.start_cartesian_velocity(&CartesianVelocityConfig::default()),
+        Err(RobotError::Rejected(_))
+    ));
+    robot.recover().expect("automatic error recovery");
+    assert_eq!(robot.read_state().unwrap().mode, farl_core::ArmMode::Idle);
+    // The burst is at motion tick 100 of every motion: this one ends before it.
+    let motion = robot.start_cartesian_velocity(&CartesianVelocityConfig::default()).unwrap();
+    finish(motion).expect("second motion after recovery");
+    assert_eq!(m.stats().recoveries, 1);
+}
+
+#[test]
+fn a_stopped_stream_times_out_in_about_one_second() {
+    let faults = Faults {
+        stop_stream_at: Some(50),
+        ..Faults::default()
+    };
+    let m = mock(MockMode::Lockstep, faults, 7);
+    let mut robot = connect(&m);
+    let t0 = Instant::now();
+    let motion = robot.start_cartesian_velocity(&CartesianVelocityConfig::default()).unwrap();
+    let e = motion.join().unwrap_err();
+    let took = t0.elapsed();
+    assert!(matches!(&e, RobotError::Network(msg) if msg.contains("1000 ms")), "{e}");
+    assert!(took >= Duration::from_millis(950) && took < Duration::from_secs(4), "{took:?}");
+}
+
+#[test]
+fn tcp_loss_mid_motion_is_a_network_error() {
+    let faults = Faults {
+        tcp_close_at: Some(100),
+        ..Faults::default()
+    };
+    let m = mock(MockMode::Lockstep, faults, 8);
+    let mut robot = connect(&m);
+    let motion = robot.start_cartesian_velocity(&CartesianVelocityConfig::default()).unwrap();
+    let e = motion.join().unwrap_err();
+    assert!(matches!(&e, RobotError::Network(msg) if msg.contains("TCP")), "{e}");
+}
+
+#[test]
+fn a_version_mismatch_is_refused() {
+    let faults = Faults {
+        version: 4,
+        ..Faults::default()
+    };
+    let m = mock(MockMode::Lockstep, faults, 9);
+    let mut robot = Franka::new(FrankaConfig {
+        addr: m.addr().to_string(),
+        ..FrankaConfig::default()
+    });
+    assert_eq!(
+        robot.connect().unwrap_err(),
+        RobotError::IncompatibleVersion { server: 4, client: 5 }
+    );
+}
+
+#[test]
+fn packets_from_a_second_socket_are_ignored() {
+    let m = mock(MockMode::Lockstep, Faults::default(), 10);
+    let mut robot = connect(&m);
+    let motion = robot.start_cartesian_velocity(&CartesianVelocityConfig::default()).unwrap();
+    let intruder = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut buf = [0u8; ROBOT_COMMAND_SIZE];
+    for _ in 0..50 {
+        // A well-formed command with the current id and a violent twist: accepted, it would
+        // trip the velocity reflex.
+        let id = (robot.read_state().unwrap().time * 1e3).round() as u64;
+        let cmd = RobotCommand {
+            message_id: id,
+            o_dp_ee_c: [1.5, 0.0, 0.0, 0.0, 0.0, 0.0],
+            ..RobotCommand::default()
+        };
+        cmd.encode(&mut buf);
+        intruder.send_to(&buf, m.udp_addr()).unwrap();
+        std::thread::sleep(Duration::from_micros(500));
+    }
+    run_for(&mut robot, motion.as_ref(), 50);
+    finish(motion).expect("intruder had no effect");
+    let s = m.stats();
+    assert_eq!(s.foreign_packets, 50, "{s:?}");
+    assert!(s.reflexes.is_empty());
+    assert!(s.peaks.velocity[0] < 0.01, "{s:?}");
+}
+
+#[test]
+fn forced_reflex_user_stop_rejection_and_malformed_state_are_typed() {
+    let cfg = CartesianVelocityConfig::default();
+    let m = mock(MockMode::Lockstep, Faults { reflex_at: Some(30), ..Faults::default() }, 11);
+    let mut robot = connect(&m);
+    let e = robot.start_cartesian_velocity(&cfg).unwrap().join().unwrap_err();
+    assert_eq!(e, RobotError::Reflex { reasons: vec!["cartesian_reflex".into()] });
+
+    let m = mock(MockMode::Lockstep, Faults { user_stop_at: Some(30), ..Faults::default() }, 12);
+    let mut robot = connect(&m);
+    assert_eq!(robot.start_cartesian_velocity(&cfg).unwrap().join().unwrap_err(), RobotError::UserStop);
+
+    let m = mock(
+        MockMode::Lockstep,
+        Faults { reject_move: Some(MoveStatus::CommandNotPossibleRejected), ..Faults::default() },
+        13,
+    );
+    let mut robot = connect(&m);
+    match robot.start_cartesian_velocity(&cfg) {
+        Err(RobotError::Rejected(msg)) => assert!(msg.contains("CommandNotPossibleRejected"), "{msg}"),
+        Err(e) => panic!("{e}"),
+        Ok(_) => panic!("Move was accepted"),
+    }
+
+    for len in [100usize, 2400] {
+        let m = mock(MockMode::Lockstep, Faults { malformed_state_at: Some((30, len)), ..Faults::default() }, 14);
+        let mut robot = connect(&m);
+        let e = robot.start_cartesian_velocity(&cfg).unwrap().join().unwrap_err();
+        assert!(matches!(&e, RobotError::Protocol(msg) if msg.contains(&format!("{len} bytes"))), "{e}");
+    }
+}
+
+#[test]
+fn free_running_mode_streams_at_one_kilohertz() {
+    let m = mock(MockMode::FreeRunning, Faults::default(), 15);
+    let mut robot = connect(&m);
+    let t0 = robot.read_state().unwrap().time;
+    let wall = Instant::now();
+    std::thread::sleep(Duration::from_millis(300));
+    let dt_robot = robot.read_state().unwrap().time - t0;
+    let dt_wall = wall.elapsed().as_secs_f64();
+    // The robot clock follows the wall clock (generous margins: a loaded machine lags).
+    assert!(dt_robot > 0.5 * dt_wall && dt_robot < 1.2 * dt_wall + 0.01, "{dt_robot} vs {dt_wall}");
+    let motion = robot.start_cartesian_velocity(&CartesianVelocityConfig::default()).unwrap();
+    motion.set_target(Twist::linear(0.02, 0.0, 0.0)).unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let result = finish(motion);
+    let s = m.stats();
+    assert!(s.commands_applied >= 100, "{s:?}");
+    // Only a communication reflex (a stalled machine) is an acceptable end besides success.
+    if let Err(e) = result {
+        assert_eq!(e, RobotError::Reflex { reasons: vec!["communication_constraints_violation".into()] });
+    }
+}
