@@ -192,4 +192,26 @@ pub trait Robot: Send {
     fn stop(&mut self) -> Result<(), RobotError>;
     /// Clears a reflex so motions can be started again.
     fn recover(&mut self) -> Result<(), RobotError>;
+
+    /// Lets `duration` seconds of *robot* time pass. Real arms wait until their clock has
+    /// advanced (this default polls [`Robot::read_state`]); simulated arms override it to step
+    /// themselves, so a slow loop built on it is deterministic and faster than real time.
+    fn wait_for(&mut self, duration: f64) -> Result<(), RobotError> {
+        let start = self.read_state()?.time;
+        let mut last = start;
+        let mut last_progress = std::time::Instant::now();
+        while last - start < duration - 1e-9 {
+            std::thread::sleep(std::time::Duration::from_micros(200));
+            let now = self.read_state()?.time;
+            if now > last {
+                last = now;
+                last_progress = std::time::Instant::now();
+            } else if last_progress.elapsed() > std::time::Duration::from_secs(2) {
+                return Err(RobotError::Network(
+                    "robot clock has not advanced for 2 s".into(),
+                ));
+            }
+        }
+        Ok(())
+    }
 }

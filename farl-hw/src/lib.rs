@@ -14,6 +14,7 @@ pub mod franka;
 pub mod kinematics;
 pub mod mock;
 pub mod safety;
+pub mod sim_panda;
 
 /// Referenced by the facade so the linker keeps this crate's registrations (DESIGN §9).
 pub fn link() {}

@@ -699,3 +699,14 @@ impl Robot for Franka {
         self.with_conn(|c| c.setter(Request::AutomaticErrorRecovery))
     }
 }
+
+fn build(cfg: FrankaConfig, _ctx: &farl_core::BuildContext) -> farl_core::Result<Box<dyn Robot>> {
+    Ok(Box::new(Franka::new(cfg)))
+}
+
+farl_core::register_robot!(
+    "franka",
+    "Franka Panda over the FCI-style protocol v5 (TCP service + 1 kHz UDP), client-side rate limiting",
+    FrankaConfig,
+    build
+);

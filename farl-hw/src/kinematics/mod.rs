@@ -3,6 +3,10 @@
 //! Used by the mock Franka (to integrate commanded twists) and by `sim-panda`. Fixed-size
 //! nalgebra types throughout, so nothing here allocates.
 
+pub mod model;
+
+pub use model::{PandaModel, Violation};
+
 use nalgebra::{
     Isometry3, Matrix6, SMatrix, Translation3, UnitQuaternion, Vector3, Vector6,
 };

@@ -22,21 +22,18 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use nalgebra::{Isometry3, Vector6};
+use nalgebra::Vector6;
 use rand::Rng;
 
-use crate::franka::protocol::realtime::{
-    error_name, ERR_CARTESIAN_MG_ACCELERATION, ERR_CARTESIAN_MG_JERK, ERR_CARTESIAN_MG_VELOCITY,
-    ERR_CARTESIAN_REFLEX, ERR_COMMUNICATION, ERR_JOINT_VELOCITY,
-};
+use crate::franka::protocol::realtime::{error_name, ERR_CARTESIAN_REFLEX, ERR_COMMUNICATION};
 use crate::franka::protocol::service::{FrameReader, Poll};
 use crate::franka::protocol::{
     Command, ConnectStatus, ControllerModeState, MotionGeneratorMode, MotionGeneratorModeState,
     MoveStatus, Request, Response, RobotCommand, RobotMode, RobotState, SetterStatus,
     NUM_ERRORS, ROBOT_COMMAND_SIZE, ROBOT_STATE_SIZE,
 };
-use crate::kinematics::{self, DOF};
-use crate::safety::{MotionDerivatives, MotionPeaks, DT};
+use crate::kinematics::{self, PandaModel, Violation, DOF};
+use crate::safety::MotionPeaks;
 
 /// Consecutive lost commands after which the robot raises the communication reflex.
 pub const MAX_LOST_COMMANDS: u64 = 20;
@@ -213,12 +210,10 @@ fn serve(listener: TcpListener, udp: UdpSocket, cfg: MockConfig, shared: Arc<Sha
 
 /// The simulated arm.
 struct Arm {
-    q: [f64; DOF],
-    tool: Isometry3<f64>,
+    model: PandaModel,
     mode: RobotMode,
     errors: [bool; NUM_ERRORS],
     reflex_reason: [bool; NUM_ERRORS],
-    deriv: MotionDerivatives,
 }
 
 struct Session<'a> {
@@ -231,7 +226,6 @@ struct Session<'a> {
     rng: &'a mut farl_core::rng::FarlRng,
     client_udp: Option<SocketAddr>,
     arm: Arm,
-    limits: farl_core::RobotLimits,
     tick: u64,
     move_id: Option<u32>,
     motion_tick: u64,
@@ -266,14 +260,11 @@ impl<'a> Session<'a> {
             rng,
             client_udp: None,
             arm: Arm {
-                q: cfg.initial_q,
-                tool: kinematics::hand_transform(),
+                model: PandaModel::new(cfg.initial_q),
                 mode: RobotMode::Idle,
                 errors: [false; NUM_ERRORS],
                 reflex_reason: [false; NUM_ERRORS],
-                deriv: MotionDerivatives::default(),
             },
-            limits: kinematics::panda_limits(),
             tick: 0,
             move_id: None,
             motion_tick: 0,
@@ -391,7 +382,7 @@ impl<'a> Session<'a> {
                     return self.reply(id, Response::Move(s));
                 }
                 self.arm.mode = RobotMode::Move;
-                self.arm.deriv = MotionDerivatives::default();
+                self.arm.model.reset_motion();
                 self.move_id = Some(id);
                 self.motion_tick = 0;
                 self.lost_run = 0;
@@ -416,7 +407,7 @@ impl<'a> Session<'a> {
                     _ => {
                         self.arm.mode = RobotMode::Idle;
                         self.arm.errors = [false; NUM_ERRORS];
-                        self.arm.deriv = MotionDerivatives::default();
+                        self.arm.model.reset_motion();
                         self.stats().recoveries += 1;
                         SetterStatus::Success
                     }
@@ -472,7 +463,7 @@ impl<'a> Session<'a> {
             self.arm.errors[b] = true;
             self.arm.reflex_reason[b] = true;
         }
-        self.arm.deriv = MotionDerivatives::default();
+        self.arm.model.reset_motion();
         self.stats().reflexes.push(bits.iter().map(|&b| error_name(b)).collect());
         self.end_motion(RobotMode::Reflex, MoveStatus::ReflexAborted)
     }
@@ -483,7 +474,7 @@ impl<'a> Session<'a> {
         if !self.moving() {
             return Ok(());
         }
-        let f = self.cfg.faults.clone();
+        let f = &self.cfg.faults;
         let t = self.motion_tick;
         self.motion_tick += 1;
         if f.reflex_at == Some(t) {
@@ -496,37 +487,23 @@ impl<'a> Session<'a> {
             // The first state of a motion has no command to answer yet.
             return Ok(());
         }
-        let velocity = match self.pending.take() {
+        match self.pending.take() {
             Some(cmd) => {
                 self.lost_run = 0;
                 self.stats().commands_applied += 1;
                 let v = Vector6::from_column_slice(&cmd.o_dp_ee_c);
-                if !v.iter().all(|x| x.is_finite()) {
-                    return self.end_motion(RobotMode::Idle, MoveStatus::InputErrorAborted);
-                }
-                let peaks = self.arm.deriv.push(v);
+                let (peaks, outcome) = self.arm.model.command(&v);
                 self.stats().peaks.max(&peaks);
-                let l = &self.limits;
-                // 1% + epsilon slack, like a controller's tolerance for rounding.
-                let over = |x: f64, lim: f64| x > lim * 1.01 + 1e-9;
-                if over(peaks.velocity[0], l.max_linear_velocity)
-                    || over(peaks.velocity[1], l.max_angular_velocity)
-                {
-                    return self.reflex(&[ERR_CARTESIAN_MG_VELOCITY]);
+                match outcome {
+                    Err(Violation::NotFinite) => {
+                        self.end_motion(RobotMode::Idle, MoveStatus::InputErrorAborted)
+                    }
+                    Err(v) => self.reflex(&[v.error_bit().expect("reflex violations have a bit")]),
+                    Ok(()) if cmd.motion_generation_finished => {
+                        self.end_motion(RobotMode::Idle, MoveStatus::Success)
+                    }
+                    Ok(()) => Ok(()),
                 }
-                if over(peaks.acceleration[0], l.max_linear_acceleration)
-                    || over(peaks.acceleration[1], l.max_angular_acceleration)
-                {
-                    return self.reflex(&[ERR_CARTESIAN_MG_ACCELERATION]);
-                }
-                if over(peaks.jerk[0], l.max_linear_jerk) || over(peaks.jerk[1], l.max_angular_jerk) {
-                    return self.reflex(&[ERR_CARTESIAN_MG_JERK]);
-                }
-                if cmd.motion_generation_finished {
-                    self.integrate(&v)?;
-                    return self.end_motion(RobotMode::Idle, MoveStatus::Success);
-                }
-                v
             }
             None => {
                 self.lost_run += 1;
@@ -538,43 +515,30 @@ impl<'a> Session<'a> {
                 if self.lost_run >= MAX_LOST_COMMANDS {
                     return self.reflex(&[ERR_COMMUNICATION]);
                 }
-                // Extrapolate with constant acceleration, so a lost command adds no jerk.
-                let d = self.arm.deriv;
-                let v = d.v + d.a * DT;
-                self.arm.deriv.v = v;
-                v
+                match self.arm.model.coast() {
+                    Ok(()) => Ok(()),
+                    Err(v) => self.reflex(&[v.error_bit().expect("coasting cannot be non-finite")]),
+                }
             }
-        };
-        self.integrate(&velocity)
-    }
-
-    fn integrate(&mut self, twist: &Vector6<f64>) -> std::io::Result<()> {
-        let j = kinematics::jacobian(&self.arm.q, &self.arm.tool);
-        let dq = kinematics::dls_velocity(&j, twist, 0.02);
-        if dq.iter().zip(self.limits.dq_max.iter()).any(|(v, m)| v.abs() > *m) {
-            return self.reflex(&[ERR_JOINT_VELOCITY]);
         }
-        for i in 0..DOF {
-            self.arm.q[i] = (self.arm.q[i] + dq[i] * DT).clamp(kinematics::Q_MIN[i], kinematics::Q_MAX[i]);
-        }
-        Ok(())
     }
 
     fn build_state(&self) -> RobotState {
         let mut s = RobotState::default();
         s.message_id = self.tick;
-        s.q = self.arm.q;
-        s.q_d = self.arm.q;
-        s.theta = self.arm.q;
-        let pose = kinematics::forward(&self.arm.q, &self.arm.tool);
+        let m = &self.arm.model;
+        s.q = m.q;
+        s.q_d = m.q;
+        s.theta = m.q;
+        let pose = m.pose();
         s.o_t_ee = kinematics::to_column_major(&pose);
         s.o_t_ee_d = s.o_t_ee;
         s.o_t_ee_c = s.o_t_ee;
-        s.f_t_ee = kinematics::to_column_major(&self.arm.tool);
+        s.f_t_ee = kinematics::to_column_major(&m.tool);
         s.f_t_ne = s.f_t_ee;
-        s.o_dp_ee_c.copy_from_slice(self.arm.deriv.v.as_slice());
+        s.o_dp_ee_c.copy_from_slice(m.deriv.v.as_slice());
         s.o_dp_ee_d = s.o_dp_ee_c;
-        s.o_ddp_ee_c.copy_from_slice(self.arm.deriv.a.as_slice());
+        s.o_ddp_ee_c.copy_from_slice(m.deriv.a.as_slice());
         s.o_ddp_o = [0.0, 0.0, -9.81];
         s.m_ee = 0.73;
         s.robot_mode = self.arm.mode;
