@@ -223,7 +223,9 @@ impl Robot for SimPanda {
         let shaper = TwistShaper::new(config, &self.limits)?;
         let mut c = lock(&self.core);
         if c.motion.as_ref().is_some_and(|m| m.result.is_none()) {
-            return Err(RobotError::InvalidCommand("a motion is already running".into()));
+            return Err(RobotError::InvalidCommand(
+                "a motion is already running".into(),
+            ));
         }
         if c.mode != ArmMode::Idle {
             return Err(RobotError::Rejected(format!(
@@ -267,13 +269,17 @@ impl Robot for SimPanda {
             }
             c.cycle();
         }
-        Err(RobotError::InvalidCommand("motion did not stop within 10 s".into()))
+        Err(RobotError::InvalidCommand(
+            "motion did not stop within 10 s".into(),
+        ))
     }
 
     fn recover(&mut self) -> Result<(), RobotError> {
         let mut c = lock(&self.core);
         if c.motion.as_ref().is_some_and(|m| m.result.is_none()) {
-            return Err(RobotError::Rejected("cannot recover during a motion".into()));
+            return Err(RobotError::Rejected(
+                "cannot recover during a motion".into(),
+            ));
         }
         c.mode = ArmMode::Idle;
         c.errors.clear();
@@ -313,7 +319,9 @@ mod tests {
     fn moves_deterministically_and_finishes() {
         let run = || {
             let mut r = SimPanda::new(&SimPandaConfig::default());
-            let m = r.start_cartesian_velocity(&CartesianVelocityConfig::default()).unwrap();
+            let m = r
+                .start_cartesian_velocity(&CartesianVelocityConfig::default())
+                .unwrap();
             m.set_target(Twist::linear(0.1, 0.0, -0.05)).unwrap();
             r.wait_for(0.5).unwrap();
             let mid = r.read_state().unwrap();
@@ -348,7 +356,10 @@ mod tests {
             r.wait_for(0.2).unwrap();
         }
         let z = r.read_state().unwrap().ee_pose.translation.z;
-        assert!(z > cfg.workspace_min.z - 0.005 && z < cfg.workspace_min.z + 0.02, "{z}");
+        assert!(
+            z > cfg.workspace_min.z - 0.005 && z < cfg.workspace_min.z + 0.02,
+            "{z}"
+        );
     }
 
     #[test]

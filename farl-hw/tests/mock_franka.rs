@@ -51,12 +51,19 @@ fn finish(mut motion: Box<dyn MotionHandle>) -> Result<(), RobotError> {
 fn assert_within_limits(s: &MockStats) {
     let l = panda_limits();
     let p = s.peaks;
-    assert!(p.velocity[0] <= l.max_linear_velocity && p.velocity[1] <= l.max_angular_velocity, "{p:?}");
     assert!(
-        p.acceleration[0] <= l.max_linear_acceleration && p.acceleration[1] <= l.max_angular_acceleration,
+        p.velocity[0] <= l.max_linear_velocity && p.velocity[1] <= l.max_angular_velocity,
         "{p:?}"
     );
-    assert!(p.jerk[0] <= l.max_linear_jerk && p.jerk[1] <= l.max_angular_jerk, "{p:?}");
+    assert!(
+        p.acceleration[0] <= l.max_linear_acceleration
+            && p.acceleration[1] <= l.max_angular_acceleration,
+        "{p:?}"
+    );
+    assert!(
+        p.jerk[0] <= l.max_linear_jerk && p.jerk[1] <= l.max_angular_jerk,
+        "{p:?}"
+    );
 }
 
 #[test]
@@ -68,7 +75,9 @@ fn commands_echo_the_newest_id_despite_reordered_and_duplicated_states() {
     };
     let m = mock(MockMode::Lockstep, faults, 1);
     let mut robot = connect(&m);
-    let motion = robot.start_cartesian_velocity(&CartesianVelocityConfig::default()).unwrap();
+    let motion = robot
+        .start_cartesian_velocity(&CartesianVelocityConfig::default())
+        .unwrap();
     motion.set_target(Twist::linear(0.05, 0.0, 0.0)).unwrap();
     run_for(&mut robot, motion.as_ref(), 600);
     finish(motion).expect("motion finishes cleanly");
@@ -77,8 +86,14 @@ fn commands_echo_the_newest_id_despite_reordered_and_duplicated_states() {
     assert!(s.commands_applied > 300, "{s:?}");
     // Reordered states cost a tick each (the held state has no answer), duplicates cost nothing.
     assert!(s.lost_commands > 0 && s.max_consecutive_lost < 5, "{s:?}");
-    assert_eq!((s.motions_finished, s.last_move_status), (1, Some(MoveStatus::Success)));
-    assert!(robot.read_state().unwrap().ee_pose.translation.x > 0.307 + 0.01, "the arm moved +x");
+    assert_eq!(
+        (s.motions_finished, s.last_move_status),
+        (1, Some(MoveStatus::Success))
+    );
+    assert!(
+        robot.read_state().unwrap().ee_pose.translation.x > 0.307 + 0.01,
+        "the arm moved +x"
+    );
 }
 
 #[test]
@@ -87,15 +102,23 @@ fn nothing_is_sent_while_idle() {
     let mut robot = connect(&m);
     std::thread::sleep(Duration::from_millis(50));
     assert_eq!(m.stats().commands_received, 0, "commands before any motion");
-    let motion = robot.start_cartesian_velocity(&CartesianVelocityConfig::default()).unwrap();
+    let motion = robot
+        .start_cartesian_velocity(&CartesianVelocityConfig::default())
+        .unwrap();
     run_for(&mut robot, motion.as_ref(), 100);
     finish(motion).unwrap();
     let after = m.stats().commands_received;
     std::thread::sleep(Duration::from_millis(100));
     let s = m.stats();
     assert_eq!(s.commands_while_idle, 0, "{s:?}");
-    assert_eq!(s.commands_received, after, "commands after the motion finished");
-    assert!(s.states_sent > after + 50, "the robot keeps streaming while idle: {s:?}");
+    assert_eq!(
+        s.commands_received, after,
+        "commands after the motion finished"
+    );
+    assert!(
+        s.states_sent > after + 50,
+        "the robot keeps streaming while idle: {s:?}"
+    );
 }
 
 #[test]
@@ -114,8 +137,14 @@ fn five_hz_step_changes_never_exceed_the_limits() {
     let targets = [
         Twist::linear(0.3, 0.0, 0.0),
         Twist::linear(-0.3, 0.1, 0.0),
-        Twist { linear: nalgebra::Vector3::new(0.0, -0.1, 0.1), angular: nalgebra::Vector3::new(0.0, 0.0, 0.8) },
-        Twist { linear: nalgebra::Vector3::zeros(), angular: nalgebra::Vector3::new(0.0, 0.0, -0.8) },
+        Twist {
+            linear: nalgebra::Vector3::new(0.0, -0.1, 0.1),
+            angular: nalgebra::Vector3::new(0.0, 0.0, 0.8),
+        },
+        Twist {
+            linear: nalgebra::Vector3::zeros(),
+            angular: nalgebra::Vector3::new(0.0, 0.0, -0.8),
+        },
         Twist::linear(0.0, 0.0, -0.2),
     ];
     for t in targets {
@@ -126,14 +155,20 @@ fn five_hz_step_changes_never_exceed_the_limits() {
     let s = m.stats();
     assert!(s.reflexes.is_empty(), "{s:?}");
     assert_within_limits(&s);
-    assert!(s.peaks.acceleration[0] > 5.0, "the steps were actually aggressive: {:?}", s.peaks);
+    assert!(
+        s.peaks.acceleration[0] > 5.0,
+        "the steps were actually aggressive: {:?}",
+        s.peaks
+    );
 }
 
 #[test]
 fn nan_targets_are_refused_before_the_wire() {
     let m = mock(MockMode::Lockstep, Faults::default(), 4);
     let mut robot = connect(&m);
-    let motion = robot.start_cartesian_velocity(&CartesianVelocityConfig::default()).unwrap();
+    let motion = robot
+        .start_cartesian_velocity(&CartesianVelocityConfig::default())
+        .unwrap();
     motion.set_target(Twist::linear(0.05, 0.0, 0.0)).unwrap();
     for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
         let e = motion.set_target(Twist::linear(0.0, bad, 0.0)).unwrap_err();
@@ -155,7 +190,9 @@ fn ten_percent_drops_and_short_bursts_still_complete() {
     };
     let m = mock(MockMode::Lockstep, faults, 5);
     let mut robot = connect(&m);
-    let motion = robot.start_cartesian_velocity(&CartesianVelocityConfig::default()).unwrap();
+    let motion = robot
+        .start_cartesian_velocity(&CartesianVelocityConfig::default())
+        .unwrap();
     motion.set_target(Twist::linear(0.0, 0.05, 0.0)).unwrap();
     run_for(&mut robot, motion.as_ref(), 800);
     finish(motion).expect("motion completes under loss");
@@ -174,7 +211,9 @@ fn a_burst_of_twenty_is_the_communication_reflex_and_recovery_works() {
     };
     let m = mock(MockMode::Lockstep, faults, 6);
     let mut robot = connect(&m);
-    let motion = robot.start_cartesian_velocity(&CartesianVelocityConfig::default()).unwrap();
+    let motion = robot
+        .start_cartesian_velocity(&CartesianVelocityConfig::default())
+        .unwrap();
     motion.set_target(Twist::linear(0.05, 0.0, 0.0)).unwrap();
     run_for(&mut robot, motion.as_ref(), 300);
     let e = finish(motion).unwrap_err();
@@ -193,7 +232,9 @@ fn a_burst_of_twenty_is_the_communication_reflex_and_recovery_works() {
     robot.recover().expect("automatic error recovery");
     assert_eq!(robot.read_state().unwrap().mode, farl_core::ArmMode::Idle);
     // The burst is at motion tick 100 of every motion: this one ends before it.
-    let motion = robot.start_cartesian_velocity(&CartesianVelocityConfig::default()).unwrap();
+    let motion = robot
+        .start_cartesian_velocity(&CartesianVelocityConfig::default())
+        .unwrap();
     finish(motion).expect("second motion after recovery");
     assert_eq!(m.stats().recoveries, 1);
 }
@@ -207,11 +248,19 @@ fn a_stopped_stream_times_out_in_about_one_second() {
     let m = mock(MockMode::Lockstep, faults, 7);
     let mut robot = connect(&m);
     let t0 = Instant::now();
-    let motion = robot.start_cartesian_velocity(&CartesianVelocityConfig::default()).unwrap();
+    let motion = robot
+        .start_cartesian_velocity(&CartesianVelocityConfig::default())
+        .unwrap();
     let e = motion.join().unwrap_err();
     let took = t0.elapsed();
-    assert!(matches!(&e, RobotError::Network(msg) if msg.contains("1000 ms")), "{e}");
-    assert!(took >= Duration::from_millis(950) && took < Duration::from_secs(4), "{took:?}");
+    assert!(
+        matches!(&e, RobotError::Network(msg) if msg.contains("1000 ms")),
+        "{e}"
+    );
+    assert!(
+        took >= Duration::from_millis(950) && took < Duration::from_secs(4),
+        "{took:?}"
+    );
 }
 
 #[test]
@@ -222,9 +271,14 @@ fn tcp_loss_mid_motion_is_a_network_error() {
     };
     let m = mock(MockMode::Lockstep, faults, 8);
     let mut robot = connect(&m);
-    let motion = robot.start_cartesian_velocity(&CartesianVelocityConfig::default()).unwrap();
+    let motion = robot
+        .start_cartesian_velocity(&CartesianVelocityConfig::default())
+        .unwrap();
     let e = motion.join().unwrap_err();
-    assert!(matches!(&e, RobotError::Network(msg) if msg.contains("TCP")), "{e}");
+    assert!(
+        matches!(&e, RobotError::Network(msg) if msg.contains("TCP")),
+        "{e}"
+    );
 }
 
 #[test]
@@ -240,7 +294,10 @@ fn a_version_mismatch_is_refused() {
     });
     assert_eq!(
         robot.connect().unwrap_err(),
-        RobotError::IncompatibleVersion { server: 4, client: 5 }
+        RobotError::IncompatibleVersion {
+            server: 4,
+            client: 5
+        }
     );
 }
 
@@ -248,7 +305,9 @@ fn a_version_mismatch_is_refused() {
 fn packets_from_a_second_socket_are_ignored() {
     let m = mock(MockMode::Lockstep, Faults::default(), 10);
     let mut robot = connect(&m);
-    let motion = robot.start_cartesian_velocity(&CartesianVelocityConfig::default()).unwrap();
+    let motion = robot
+        .start_cartesian_velocity(&CartesianVelocityConfig::default())
+        .unwrap();
     let intruder = UdpSocket::bind("127.0.0.1:0").unwrap();
     let mut buf = [0u8; ROBOT_COMMAND_SIZE];
     for _ in 0..50 {
@@ -275,32 +334,81 @@ fn packets_from_a_second_socket_are_ignored() {
 #[test]
 fn forced_reflex_user_stop_rejection_and_malformed_state_are_typed() {
     let cfg = CartesianVelocityConfig::default();
-    let m = mock(MockMode::Lockstep, Faults { reflex_at: Some(30), ..Faults::default() }, 11);
+    let m = mock(
+        MockMode::Lockstep,
+        Faults {
+            reflex_at: Some(30),
+            ..Faults::default()
+        },
+        11,
+    );
     let mut robot = connect(&m);
-    let e = robot.start_cartesian_velocity(&cfg).unwrap().join().unwrap_err();
-    assert_eq!(e, RobotError::Reflex { reasons: vec!["cartesian_reflex".into()] });
-
-    let m = mock(MockMode::Lockstep, Faults { user_stop_at: Some(30), ..Faults::default() }, 12);
-    let mut robot = connect(&m);
-    assert_eq!(robot.start_cartesian_velocity(&cfg).unwrap().join().unwrap_err(), RobotError::UserStop);
+    let e = robot
+        .start_cartesian_velocity(&cfg)
+        .unwrap()
+        .join()
+        .unwrap_err();
+    assert_eq!(
+        e,
+        RobotError::Reflex {
+            reasons: vec!["cartesian_reflex".into()]
+        }
+    );
 
     let m = mock(
         MockMode::Lockstep,
-        Faults { reject_move: Some(MoveStatus::CommandNotPossibleRejected), ..Faults::default() },
+        Faults {
+            user_stop_at: Some(30),
+            ..Faults::default()
+        },
+        12,
+    );
+    let mut robot = connect(&m);
+    assert_eq!(
+        robot
+            .start_cartesian_velocity(&cfg)
+            .unwrap()
+            .join()
+            .unwrap_err(),
+        RobotError::UserStop
+    );
+
+    let m = mock(
+        MockMode::Lockstep,
+        Faults {
+            reject_move: Some(MoveStatus::CommandNotPossibleRejected),
+            ..Faults::default()
+        },
         13,
     );
     let mut robot = connect(&m);
     match robot.start_cartesian_velocity(&cfg) {
-        Err(RobotError::Rejected(msg)) => assert!(msg.contains("CommandNotPossibleRejected"), "{msg}"),
+        Err(RobotError::Rejected(msg)) => {
+            assert!(msg.contains("CommandNotPossibleRejected"), "{msg}")
+        }
         Err(e) => panic!("{e}"),
         Ok(_) => panic!("Move was accepted"),
     }
 
     for len in [100usize, 2400] {
-        let m = mock(MockMode::Lockstep, Faults { malformed_state_at: Some((30, len)), ..Faults::default() }, 14);
+        let m = mock(
+            MockMode::Lockstep,
+            Faults {
+                malformed_state_at: Some((30, len)),
+                ..Faults::default()
+            },
+            14,
+        );
         let mut robot = connect(&m);
-        let e = robot.start_cartesian_velocity(&cfg).unwrap().join().unwrap_err();
-        assert!(matches!(&e, RobotError::Protocol(msg) if msg.contains(&format!("{len} bytes"))), "{e}");
+        let e = robot
+            .start_cartesian_velocity(&cfg)
+            .unwrap()
+            .join()
+            .unwrap_err();
+        assert!(
+            matches!(&e, RobotError::Protocol(msg) if msg.contains(&format!("{len} bytes"))),
+            "{e}"
+        );
     }
 }
 
@@ -314,8 +422,13 @@ fn free_running_mode_streams_at_one_kilohertz() {
     let dt_robot = robot.read_state().unwrap().time - t0;
     let dt_wall = wall.elapsed().as_secs_f64();
     // The robot clock follows the wall clock (generous margins: a loaded machine lags).
-    assert!(dt_robot > 0.5 * dt_wall && dt_robot < 1.2 * dt_wall + 0.01, "{dt_robot} vs {dt_wall}");
-    let motion = robot.start_cartesian_velocity(&CartesianVelocityConfig::default()).unwrap();
+    assert!(
+        dt_robot > 0.5 * dt_wall && dt_robot < 1.2 * dt_wall + 0.01,
+        "{dt_robot} vs {dt_wall}"
+    );
+    let motion = robot
+        .start_cartesian_velocity(&CartesianVelocityConfig::default())
+        .unwrap();
     motion.set_target(Twist::linear(0.02, 0.0, 0.0)).unwrap();
     std::thread::sleep(Duration::from_millis(500));
     let result = finish(motion);
@@ -323,6 +436,11 @@ fn free_running_mode_streams_at_one_kilohertz() {
     assert!(s.commands_applied >= 100, "{s:?}");
     // Only a communication reflex (a stalled machine) is an acceptable end besides success.
     if let Err(e) = result {
-        assert_eq!(e, RobotError::Reflex { reasons: vec!["communication_constraints_violation".into()] });
+        assert_eq!(
+            e,
+            RobotError::Reflex {
+                reasons: vec!["communication_constraints_violation".into()]
+            }
+        );
     }
 }

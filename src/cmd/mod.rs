@@ -2,6 +2,7 @@
 //! them into clap.
 
 mod list;
+mod robot;
 
 use clap::{Parser, Subcommand};
 
@@ -17,11 +18,14 @@ pub struct Cli {
 enum Command {
     /// List registered plugins (envs, critics, recoveries, learners, robots).
     List(list::ListArgs),
+    /// Real arms: the mock Franka server, driving tasks through RobotEnv, the 1 kHz loop benchmark.
+    Robot(robot::RobotArgs),
 }
 
 /// Dispatches a parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::List(args) => list::run(args),
+        Command::Robot(args) => robot::run(args),
     }
 }

@@ -23,9 +23,9 @@ use serde::Deserialize;
 
 use super::protocol::service::{FrameReader, Poll};
 use super::protocol::{
-    CollisionBehavior, ControllerMode, MotionGeneratorMode, MoveDeviation, MoveRequest,
-    MoveStatus, Request, Response, RobotCommand, RobotMode, RobotState, SetterStatus,
-    PROTOCOL_VERSION, ROBOT_COMMAND_SIZE, ROBOT_STATE_SIZE,
+    CollisionBehavior, ControllerMode, MotionGeneratorMode, MoveDeviation, MoveRequest, MoveStatus,
+    Request, Response, RobotCommand, RobotMode, RobotState, SetterStatus, PROTOCOL_VERSION,
+    ROBOT_COMMAND_SIZE, ROBOT_STATE_SIZE,
 };
 use crate::kinematics;
 use crate::safety::{twist_to_vec, vec_to_twist, ShaperInput, TargetSlot, TwistShaper};
@@ -117,7 +117,9 @@ impl Connection {
                 }
                 Ok(Poll::Pending) => {}
                 Ok(Poll::Closed) => {
-                    return Err(RobotError::Network("robot closed the TCP connection".into()))
+                    return Err(RobotError::Network(
+                        "robot closed the TCP connection".into(),
+                    ))
                 }
                 Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {
                     return Err(RobotError::Network("no service response in time".into()))
@@ -130,11 +132,9 @@ impl Connection {
     fn setter(&mut self, req: Request) -> Result<(), RobotError> {
         match self.request(req)? {
             (_, Response::Status(_, SetterStatus::Success)) => Ok(()),
-            (_, Response::Status(c, s)) => Err(RobotError::Rejected(format!(
-                "{}: {}",
-                c.name(),
-                s.name()
-            ))),
+            (_, Response::Status(c, s)) => {
+                Err(RobotError::Rejected(format!("{}: {}", c.name(), s.name())))
+            }
             (_, other) => Err(RobotError::Protocol(format!(
                 "unexpected response {other:?} to {:?}",
                 req.command()
@@ -145,7 +145,12 @@ impl Connection {
     /// Waits for a state newer than `after` from the robot, then drains the socket keeping the
     /// newest. Wrong-size datagrams from the robot are protocol errors; datagrams from other
     /// addresses are ignored. Does not allocate.
-    fn recv_newer(&mut self, after: u64, out: &mut RobotState, watch_tcp: bool) -> Result<(), RobotError> {
+    fn recv_newer(
+        &mut self,
+        after: u64,
+        out: &mut RobotState,
+        watch_tcp: bool,
+    ) -> Result<(), RobotError> {
         let start = Instant::now();
         let mut got = false;
         while !got {
@@ -198,7 +203,12 @@ impl Connection {
         drained
     }
 
-    fn take_if_newer(&self, n: usize, after: u64, out: &mut RobotState) -> Result<bool, RobotError> {
+    fn take_if_newer(
+        &self,
+        n: usize,
+        after: u64,
+        out: &mut RobotState,
+    ) -> Result<bool, RobotError> {
         if n != ROBOT_STATE_SIZE {
             return Err(RobotError::Protocol(format!(
                 "robot state datagram of {n} bytes (expected {ROBOT_STATE_SIZE})"
@@ -256,7 +266,11 @@ pub struct FrankaMotion {
 impl FrankaMotion {
     /// Cycle timing recorded so far (complete after `join`).
     pub fn timing(&self) -> LoopTiming {
-        self.shared.timing.lock().unwrap_or_else(|p| p.into_inner()).clone()
+        self.shared
+            .timing
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
     }
 
     /// Whether the real-time loop is still running.
@@ -290,7 +304,11 @@ impl MotionHandle for FrankaMotion {
         self.wait()
     }
     fn poll_error(&self) -> Option<RobotError> {
-        self.shared.error.lock().unwrap_or_else(|p| p.into_inner()).clone()
+        self.shared
+            .error
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
     }
 }
 
@@ -353,10 +371,15 @@ impl Franka {
     }
 
     /// Starts a Cartesian-velocity motion; the concrete handle also exposes loop timing.
-    pub fn start_motion(&mut self, config: &CartesianVelocityConfig) -> Result<FrankaMotion, RobotError> {
+    pub fn start_motion(
+        &mut self,
+        config: &CartesianVelocityConfig,
+    ) -> Result<FrankaMotion, RobotError> {
         let shaper = TwistShaper::new(config, &self.limits)?;
         if self.motion_running() {
-            return Err(RobotError::InvalidCommand("a motion is already running".into()));
+            return Err(RobotError::InvalidCommand(
+                "a motion is already running".into(),
+            ));
         }
         let mut conn = self
             .conn
@@ -387,7 +410,9 @@ impl Franka {
             match resp {
                 Response::Move(MoveStatus::MotionStarted) => Ok(id),
                 Response::Move(s) => Err(RobotError::Rejected(format!("Move: {}", s.name()))),
-                other => Err(RobotError::Protocol(format!("unexpected response {other:?} to Move"))),
+                other => Err(RobotError::Protocol(format!(
+                    "unexpected response {other:?} to Move"
+                ))),
             }
         })();
         let move_id = match started {
@@ -436,7 +461,12 @@ impl Franka {
 }
 
 /// Reads the final Move response and turns it into how the motion ended.
-fn motion_end(conn: &mut Connection, move_id: u32, state: &RobotState, finishing: bool) -> Result<(), RobotError> {
+fn motion_end(
+    conn: &mut Connection,
+    move_id: u32,
+    state: &RobotState,
+    finishing: bool,
+) -> Result<(), RobotError> {
     if state.robot_mode == RobotMode::UserStopped {
         // Consume the response so the channel stays in sync; the mode says it all.
         let _ = conn.read_response(move_id);
@@ -444,12 +474,20 @@ fn motion_end(conn: &mut Connection, move_id: u32, state: &RobotState, finishing
     }
     let status = match conn.read_response(move_id)? {
         Response::Move(s) => s,
-        other => return Err(RobotError::Protocol(format!("unexpected response {other:?} to Move"))),
+        other => {
+            return Err(RobotError::Protocol(format!(
+                "unexpected response {other:?} to Move"
+            )))
+        }
     };
     end_from_status(status, state, finishing)
 }
 
-fn end_from_status(status: MoveStatus, state: &RobotState, finishing: bool) -> Result<(), RobotError> {
+fn end_from_status(
+    status: MoveStatus,
+    state: &RobotState,
+    finishing: bool,
+) -> Result<(), RobotError> {
     match status {
         MoveStatus::Success if finishing => Ok(()),
         MoveStatus::Success => Err(RobotError::Protocol(
@@ -498,7 +536,9 @@ fn realtime_loop(
         let t0 = Instant::now();
         if let Some(prev) = last_start {
             if timing.period_ns.len() < timing.period_ns.capacity() {
-                timing.period_ns.push((t0 - prev).as_nanos().min(u32::MAX as u128) as u32);
+                timing
+                    .period_ns
+                    .push((t0 - prev).as_nanos().min(u32::MAX as u128) as u32);
             }
         }
         last_start = Some(t0);
@@ -513,7 +553,8 @@ fn realtime_loop(
                 // Leave it for motion_end (read_response) unless it is a stray frame.
                 let decoded = Response::decode(conn.reader.frame(n));
                 match decoded {
-                    Ok((h, Response::Move(s))) if h.command_id == move_id && s != MoveStatus::MotionStarted => {}
+                    Ok((h, Response::Move(s)))
+                        if h.command_id == move_id && s != MoveStatus::MotionStarted => {}
                     Ok(_) => conn.reader.consume(n),
                     Err(e) => return Err(e.into()),
                 }
@@ -561,7 +602,9 @@ fn realtime_loop(
             .send_to(&out, conn.robot_udp)
             .map_err(|e| net("sending a command", e))?;
         if timing.compute_ns.len() < timing.compute_ns.capacity() {
-            timing.compute_ns.push(t0.elapsed().as_nanos().min(u32::MAX as u128) as u32);
+            timing
+                .compute_ns
+                .push(t0.elapsed().as_nanos().min(u32::MAX as u128) as u32);
         }
     }
 }
@@ -590,15 +633,19 @@ impl Robot for Franka {
             .to_socket_addrs()
             .map_err(|e| net(&format!("resolving `{}`", self.cfg.addr), e))?
             .next()
-            .ok_or_else(|| RobotError::Network(format!("`{}` resolves to nothing", self.cfg.addr)))?;
+            .ok_or_else(|| {
+                RobotError::Network(format!("`{}` resolves to nothing", self.cfg.addr))
+            })?;
         let tcp = TcpStream::connect_timeout(&addr, service_timeout)
             .map_err(|e| net(&format!("connecting to {addr}"), e))?;
         tcp.set_nodelay(true).map_err(|e| net("TCP_NODELAY", e))?;
         let local_ip = tcp.local_addr().map_err(|e| net("local address", e))?.ip();
-        let udp = UdpSocket::bind(SocketAddr::new(local_ip, 0)).map_err(|e| net("binding UDP", e))?;
+        let udp =
+            UdpSocket::bind(SocketAddr::new(local_ip, 0)).map_err(|e| net("binding UDP", e))?;
         let udp_port = udp.local_addr().map_err(|e| net("UDP address", e))?.port();
         let udp_timeout = Duration::from_millis(self.cfg.udp_timeout_ms.max(1));
-        udp.set_read_timeout(Some(udp_timeout)).map_err(|e| net("UDP timeout", e))?;
+        udp.set_read_timeout(Some(udp_timeout))
+            .map_err(|e| net("UDP timeout", e))?;
         let mut conn = Connection {
             tcp,
             reader: FrameReader::default(),
@@ -616,14 +663,19 @@ impl Robot for Franka {
             udp_port,
         })? {
             (_, Response::Connect { status, version })
-                if status == super::protocol::ConnectStatus::Success && version == PROTOCOL_VERSION => {}
+                if status == super::protocol::ConnectStatus::Success
+                    && version == PROTOCOL_VERSION => {}
             (_, Response::Connect { version, .. }) => {
                 return Err(RobotError::IncompatibleVersion {
                     server: version,
                     client: PROTOCOL_VERSION,
                 })
             }
-            (_, other) => return Err(RobotError::Protocol(format!("unexpected response {other:?} to Connect"))),
+            (_, other) => {
+                return Err(RobotError::Protocol(format!(
+                    "unexpected response {other:?} to Connect"
+                )))
+            }
         }
         // The first state from the robot's IP tells us where commands go.
         let start = Instant::now();
@@ -637,7 +689,11 @@ impl Robot for Franka {
                     break;
                 }
                 Ok(_) => {}
-                Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {}
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                    ) => {}
                 Err(e) => return Err(net("waiting for the first robot state", e)),
             }
             if start.elapsed() > udp_timeout {
@@ -687,7 +743,9 @@ impl Robot for Franka {
             let deadline = Instant::now() + Duration::from_secs(5);
             while m.running.load(Ordering::SeqCst) {
                 if Instant::now() > deadline {
-                    return Err(RobotError::Network("motion did not finish within 5 s".into()));
+                    return Err(RobotError::Network(
+                        "motion did not finish within 5 s".into(),
+                    ));
                 }
                 std::thread::sleep(Duration::from_millis(1));
             }

@@ -7,9 +7,7 @@ pub mod model;
 
 pub use model::{PandaModel, Violation};
 
-use nalgebra::{
-    Isometry3, Matrix6, SMatrix, Translation3, UnitQuaternion, Vector3, Vector6,
-};
+use nalgebra::{Isometry3, Matrix6, SMatrix, Translation3, UnitQuaternion, Vector3, Vector6};
 
 /// Joint count.
 pub const DOF: usize = 7;
@@ -41,7 +39,9 @@ pub const READY_Q: [f64; DOF] = [
 ];
 
 /// Joint lower limits, rad (DESIGN §7.2).
-pub const Q_MIN: [f64; DOF] = [-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973];
+pub const Q_MIN: [f64; DOF] = [
+    -2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973,
+];
 /// Joint upper limits, rad.
 pub const Q_MAX: [f64; DOF] = [2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973];
 /// Joint velocity limits, rad/s.
@@ -154,7 +154,9 @@ mod tests {
     #[test]
     fn zero_configuration_flange_matches_the_dh_table() {
         // At q = 0 the arm stands straight up: x = a4 + a5 + a7, z = d1 + d3 + d5 - d_flange.
-        let p = forward(&[0.0; DOF], &Isometry3::identity()).translation.vector;
+        let p = forward(&[0.0; DOF], &Isometry3::identity())
+            .translation
+            .vector;
         assert!((p - Vector3::new(0.088, 0.0, 0.926)).norm() < 1e-9, "{p}");
     }
 
@@ -162,9 +164,15 @@ mod tests {
     fn ready_pose_hand_points_down_in_front_of_the_base() {
         let ee = forward(&READY_Q, &hand_transform());
         let p = ee.translation.vector;
-        assert!((p.x - 0.307).abs() < 2e-3 && p.y.abs() < 1e-6 && (p.z - 0.487).abs() < 2e-3, "{p}");
+        assert!(
+            (p.x - 0.307).abs() < 2e-3 && p.y.abs() < 1e-6 && (p.z - 0.487).abs() < 2e-3,
+            "{p}"
+        );
         let z = ee.rotation * Vector3::z();
-        assert!((z - Vector3::new(0.0, 0.0, -1.0)).norm() < 1e-6, "tool z {z}");
+        assert!(
+            (z - Vector3::new(0.0, 0.0, -1.0)).norm() < 1e-6,
+            "tool z {z}"
+        );
     }
 
     #[test]
@@ -200,7 +208,10 @@ mod tests {
             }
         }
         let moved = forward(&q, &tool).translation.vector - start;
-        assert!((moved - Vector3::new(0.1, -0.05, 0.02)).norm() < 2e-3, "{moved}");
+        assert!(
+            (moved - Vector3::new(0.1, -0.05, 0.02)).norm() < 2e-3,
+            "{moved}"
+        );
     }
 
     #[test]

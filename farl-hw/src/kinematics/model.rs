@@ -107,7 +107,8 @@ impl PandaModel {
             || over(peaks.acceleration[1], l.max_angular_acceleration)
         {
             Err(Violation::CartesianAcceleration)
-        } else if over(peaks.jerk[0], l.max_linear_jerk) || over(peaks.jerk[1], l.max_angular_jerk) {
+        } else if over(peaks.jerk[0], l.max_linear_jerk) || over(peaks.jerk[1], l.max_angular_jerk)
+        {
             Err(Violation::CartesianJerk)
         } else {
             self.integrate(v)
@@ -127,7 +128,11 @@ impl PandaModel {
 
     fn integrate(&mut self, v: &Vector6<f64>) -> Result<(), Violation> {
         let dq = dls_velocity(&jacobian(&self.q, &self.tool), v, IK_DAMPING);
-        if dq.iter().zip(self.limits.dq_max.iter()).any(|(x, m)| x.abs() > *m) {
+        if dq
+            .iter()
+            .zip(self.limits.dq_max.iter())
+            .any(|(x, m)| x.abs() > *m)
+        {
             return Err(Violation::JointVelocity);
         }
         let mut next = self.q;

@@ -23,8 +23,14 @@ impl std::str::FromStr for Burst {
             .split_once(':')
             .ok_or_else(|| format!("burst `{s}` is not AT:LEN"))?;
         Ok(Burst {
-            at: at.trim().parse().map_err(|e| format!("burst tick `{at}`: {e}"))?,
-            len: len.trim().parse().map_err(|e| format!("burst length `{len}`: {e}"))?,
+            at: at
+                .trim()
+                .parse()
+                .map_err(|e| format!("burst tick `{at}`: {e}"))?,
+            len: len
+                .trim()
+                .parse()
+                .map_err(|e| format!("burst length `{len}`: {e}"))?,
         })
     }
 }
@@ -101,7 +107,9 @@ impl Faults {
             ("duplicate_prob", self.duplicate_prob),
         ] {
             if !(0.0..=1.0).contains(&p) {
-                return Err(format!("fault `{name}` must be a probability in [0, 1], got {p}"));
+                return Err(format!(
+                    "fault `{name}` must be a probability in [0, 1], got {p}"
+                ));
             }
         }
         Ok(())

@@ -29,8 +29,8 @@ use crate::franka::protocol::realtime::{error_name, ERR_CARTESIAN_REFLEX, ERR_CO
 use crate::franka::protocol::service::{FrameReader, Poll};
 use crate::franka::protocol::{
     Command, ConnectStatus, ControllerModeState, MotionGeneratorMode, MotionGeneratorModeState,
-    MoveStatus, Request, Response, RobotCommand, RobotMode, RobotState, SetterStatus,
-    NUM_ERRORS, ROBOT_COMMAND_SIZE, ROBOT_STATE_SIZE,
+    MoveStatus, Request, Response, RobotCommand, RobotMode, RobotState, SetterStatus, NUM_ERRORS,
+    ROBOT_COMMAND_SIZE, ROBOT_STATE_SIZE,
 };
 use crate::kinematics::{self, PandaModel, Violation, DOF};
 use crate::safety::MotionPeaks;
@@ -167,7 +167,11 @@ impl MockFranka {
 
     /// A copy of the counters.
     pub fn stats(&self) -> MockStats {
-        self.shared.stats.lock().unwrap_or_else(|p| p.into_inner()).clone()
+        self.shared
+            .stats
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
     }
 
     /// Blocks until the server thread ends (it serves until dropped: for the CLI).
@@ -192,7 +196,11 @@ fn serve(listener: TcpListener, udp: UdpSocket, cfg: MockConfig, shared: Arc<Sha
     while !shared.stop.load(Ordering::SeqCst) {
         match listener.accept() {
             Ok((stream, peer)) => {
-                shared.stats.lock().unwrap_or_else(|p| p.into_inner()).sessions += 1;
+                shared
+                    .stats
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .sessions += 1;
                 if let Err(e) = Session::new(stream, peer, &udp, &cfg, &shared, &mut rng)
                     .and_then(|mut s| s.run())
                 {
@@ -412,7 +420,10 @@ impl<'a> Session<'a> {
                         SetterStatus::Success
                     }
                 };
-                self.reply(id, Response::Status(Command::AutomaticErrorRecovery, status))
+                self.reply(
+                    id,
+                    Response::Status(Command::AutomaticErrorRecovery, status),
+                )
             }
             other => {
                 let finite = match other {
@@ -464,7 +475,9 @@ impl<'a> Session<'a> {
             self.arm.reflex_reason[b] = true;
         }
         self.arm.model.reset_motion();
-        self.stats().reflexes.push(bits.iter().map(|&b| error_name(b)).collect());
+        self.stats()
+            .reflexes
+            .push(bits.iter().map(|&b| error_name(b)).collect());
         self.end_motion(RobotMode::Reflex, MoveStatus::ReflexAborted)
     }
 
@@ -688,10 +701,14 @@ impl<'a> Session<'a> {
             }
             let f = &self.cfg.faults;
             let t = self.motion_tick.saturating_sub(1);
-            if self.random_burst_left == 0 && f.random_burst_len > 0 && self.rng.gen_bool(f.random_burst_prob) {
+            if self.random_burst_left == 0
+                && f.random_burst_len > 0
+                && self.rng.gen_bool(f.random_burst_prob)
+            {
                 self.random_burst_left = f.random_burst_len;
             }
-            let mut dropped = Faults::in_burst(&f.command_bursts, t) || self.rng.gen_bool(f.command_drop_prob);
+            let mut dropped =
+                Faults::in_burst(&f.command_bursts, t) || self.rng.gen_bool(f.command_drop_prob);
             if self.random_burst_left > 0 {
                 self.random_burst_left -= 1;
                 dropped = true;

@@ -297,7 +297,14 @@ mod tests {
     use super::*;
     use crate::kinematics::panda_limits;
 
-    fn run(shaper: &TwistShaper, target: Vector6<f64>, steps: usize, d: &mut MotionDerivatives, peaks: &mut MotionPeaks, pos: Vector3<f64>) {
+    fn run(
+        shaper: &TwistShaper,
+        target: Vector6<f64>,
+        steps: usize,
+        d: &mut MotionDerivatives,
+        peaks: &mut MotionPeaks,
+        pos: Vector3<f64>,
+    ) {
         for _ in 0..steps {
             let v = shaper
                 .step(&ShaperInput {
@@ -333,7 +340,11 @@ mod tests {
             let clipped = {
                 let mut c = t;
                 for p in [0, 3] {
-                    let max = if p == 0 { cfg.max_linear_speed } else { cfg.max_angular_speed };
+                    let max = if p == 0 {
+                        cfg.max_linear_speed
+                    } else {
+                        cfg.max_angular_speed
+                    };
                     let n = c.fixed_rows::<3>(p).norm();
                     if n > max {
                         c.fixed_rows_mut::<3>(p).scale_mut(max / n);
@@ -341,23 +352,46 @@ mod tests {
                 }
                 c
             };
-            assert!((d.v - clipped).norm() < 1e-6, "converged to {:?}, want {:?}", d.v, clipped);
+            assert!(
+                (d.v - clipped).norm() < 1e-6,
+                "converged to {:?}, want {:?}",
+                d.v,
+                clipped
+            );
         }
-        assert!(peaks.velocity[0] <= cfg.max_linear_speed + 1e-9, "{peaks:?}");
-        assert!(peaks.velocity[1] <= cfg.max_angular_speed + 1e-9, "{peaks:?}");
-        assert!(peaks.acceleration[0] <= limits.max_linear_acceleration, "{peaks:?}");
-        assert!(peaks.acceleration[1] <= limits.max_angular_acceleration, "{peaks:?}");
+        assert!(
+            peaks.velocity[0] <= cfg.max_linear_speed + 1e-9,
+            "{peaks:?}"
+        );
+        assert!(
+            peaks.velocity[1] <= cfg.max_angular_speed + 1e-9,
+            "{peaks:?}"
+        );
+        assert!(
+            peaks.acceleration[0] <= limits.max_linear_acceleration,
+            "{peaks:?}"
+        );
+        assert!(
+            peaks.acceleration[1] <= limits.max_angular_acceleration,
+            "{peaks:?}"
+        );
         assert!(peaks.jerk[0] <= limits.max_linear_jerk, "{peaks:?}");
         assert!(peaks.jerk[1] <= limits.max_angular_jerk, "{peaks:?}");
         // And the limiter is actually doing work (not trivially slow).
-        assert!(peaks.acceleration[0] > 0.5 * limits.max_linear_acceleration, "{peaks:?}");
+        assert!(
+            peaks.acceleration[0] > 0.5 * limits.max_linear_acceleration,
+            "{peaks:?}"
+        );
     }
 
     #[test]
     fn watchdog_and_stop_ramp_to_zero() {
         let limits = panda_limits();
         let shaper = TwistShaper::new(&CartesianVelocityConfig::default(), &limits).unwrap();
-        let mut d = MotionDerivatives { v: Vector6::new(0.2, 0.0, 0.0, 0.0, 0.0, 0.0), a: Vector6::zeros() };
+        let mut d = MotionDerivatives {
+            v: Vector6::new(0.2, 0.0, 0.0, 0.0, 0.0, 0.0),
+            a: Vector6::zeros(),
+        };
         for _ in 0..200 {
             let v = shaper
                 .step(&ShaperInput {
@@ -377,7 +411,8 @@ mod tests {
 
     #[test]
     fn workspace_box_zeroes_the_outward_axis_only() {
-        let shaper = TwistShaper::new(&CartesianVelocityConfig::default(), &panda_limits()).unwrap();
+        let shaper =
+            TwistShaper::new(&CartesianVelocityConfig::default(), &panda_limits()).unwrap();
         let input = ShaperInput {
             target: Vector6::new(0.2, 0.2, 0.0, 0.0, 0.0, 0.0),
             target_age: 0.0,
@@ -390,13 +425,19 @@ mod tests {
         assert_eq!(v[0], 0.0);
         assert!(v[1] > 0.0);
         // Inward is allowed.
-        let v = shaper.step(&ShaperInput { target: Vector6::new(-0.2, 0.0, 0.0, 0.0, 0.0, 0.0), ..input }).unwrap();
+        let v = shaper
+            .step(&ShaperInput {
+                target: Vector6::new(-0.2, 0.0, 0.0, 0.0, 0.0, 0.0),
+                ..input
+            })
+            .unwrap();
         assert!(v[0] < 0.0);
     }
 
     #[test]
     fn non_finite_inputs_never_produce_non_finite_output() {
-        let shaper = TwistShaper::new(&CartesianVelocityConfig::default(), &panda_limits()).unwrap();
+        let shaper =
+            TwistShaper::new(&CartesianVelocityConfig::default(), &panda_limits()).unwrap();
         let base = ShaperInput {
             target: Vector6::new(f64::NAN, 0.0, 0.0, 0.0, 0.0, 0.0),
             target_age: 0.0,
@@ -406,10 +447,22 @@ mod tests {
             last_acceleration: Vector6::zeros(),
         };
         assert!(shaper.step(&base).unwrap().iter().all(|x| x.is_finite()));
-        let bad_state = ShaperInput { target: Vector6::zeros(), last_velocity: Vector6::repeat(f64::INFINITY), ..base };
-        assert!(matches!(shaper.step(&bad_state), Err(RobotError::InvalidCommand(_))));
-        assert!(TargetSlot::default().set(Twist::linear(f64::NAN, 0.0, 0.0)).is_err());
-        let bad_cfg = CartesianVelocityConfig { max_linear_speed: f64::NAN, ..Default::default() };
+        let bad_state = ShaperInput {
+            target: Vector6::zeros(),
+            last_velocity: Vector6::repeat(f64::INFINITY),
+            ..base
+        };
+        assert!(matches!(
+            shaper.step(&bad_state),
+            Err(RobotError::InvalidCommand(_))
+        ));
+        assert!(TargetSlot::default()
+            .set(Twist::linear(f64::NAN, 0.0, 0.0))
+            .is_err());
+        let bad_cfg = CartesianVelocityConfig {
+            max_linear_speed: f64::NAN,
+            ..Default::default()
+        };
         assert!(TwistShaper::new(&bad_cfg, &panda_limits()).is_err());
     }
 }

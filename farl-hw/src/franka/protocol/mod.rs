@@ -64,10 +64,12 @@ pub enum CodecError {
 impl From<CodecError> for farl_core::RobotError {
     fn from(e: CodecError) -> Self {
         match e {
-            CodecError::VersionMismatch { peer, ours } => farl_core::RobotError::IncompatibleVersion {
-                server: peer,
-                client: ours,
-            },
+            CodecError::VersionMismatch { peer, ours } => {
+                farl_core::RobotError::IncompatibleVersion {
+                    server: peer,
+                    client: ours,
+                }
+            }
             other => farl_core::RobotError::Protocol(other.to_string()),
         }
     }

@@ -457,7 +457,10 @@ mod tests {
     fn state_field_table_matches_spec_and_tiles_the_message() {
         assert_eq!(STATE_F64_FIELDS, SPEC_OFFSETS);
         // The fields with the scalars in between cover bytes 8..2280 with no gap or overlap.
-        let mut spans: Vec<(usize, usize)> = SPEC_OFFSETS.iter().map(|&(_, n, o)| (o, o + 8 * n)).collect();
+        let mut spans: Vec<(usize, usize)> = SPEC_OFFSETS
+            .iter()
+            .map(|&(_, n, o)| (o, o + 8 * n))
+            .collect();
         spans.push((776, 784)); // m_ee
         spans.push((880, 888)); // m_load
         spans.sort();
@@ -483,11 +486,43 @@ mod tests {
             ($($f:ident),+) => {$( for x in s.$f.iter_mut() { *x = next(); } )+};
         }
         fill!(
-            o_t_ee, o_t_ee_d, f_t_ee, ee_t_k, f_t_ne, ne_t_ee, i_ee, f_x_cee, i_load, f_x_cload,
-            elbow, elbow_d, tau_j, tau_j_d, dtau_j, q, q_d, dq, dq_d, ddq_d, joint_contact,
-            cartesian_contact, joint_collision, cartesian_collision, tau_ext_hat_filtered,
-            o_f_ext_hat_k, k_f_ext_hat_k, o_dp_ee_d, o_ddp_o, elbow_c, delbow_c, ddelbow_c,
-            o_t_ee_c, o_dp_ee_c, o_ddp_ee_c, theta, dtheta
+            o_t_ee,
+            o_t_ee_d,
+            f_t_ee,
+            ee_t_k,
+            f_t_ne,
+            ne_t_ee,
+            i_ee,
+            f_x_cee,
+            i_load,
+            f_x_cload,
+            elbow,
+            elbow_d,
+            tau_j,
+            tau_j_d,
+            dtau_j,
+            q,
+            q_d,
+            dq,
+            dq_d,
+            ddq_d,
+            joint_contact,
+            cartesian_contact,
+            joint_collision,
+            cartesian_collision,
+            tau_ext_hat_filtered,
+            o_f_ext_hat_k,
+            k_f_ext_hat_k,
+            o_dp_ee_d,
+            o_ddp_o,
+            elbow_c,
+            delbow_c,
+            ddelbow_c,
+            o_t_ee_c,
+            o_dp_ee_c,
+            o_ddp_ee_c,
+            theta,
+            dtheta
         );
         s.m_ee = -1.5;
         s.m_load = -2.5;
@@ -511,7 +546,12 @@ mod tests {
                 assert_eq!(f64_at(&b, 880), -2.5, "m_load @880");
             }
             for i in 0..n {
-                assert_eq!(f64_at(&b, off + 8 * i), expect, "{name}[{i}] @{}", off + 8 * i);
+                assert_eq!(
+                    f64_at(&b, off + 8 * i),
+                    expect,
+                    "{name}[{i}] @{}",
+                    off + 8 * i
+                );
                 expect += 1.0;
             }
         }
@@ -551,13 +591,33 @@ mod tests {
         c.encode(&mut b);
         assert_eq!(&b[0..8], &77u64.to_le_bytes());
         assert_eq!((f64_at(&b, 8), f64_at(&b, 56)), (100.0, 106.0), "q_c @8");
-        assert_eq!((f64_at(&b, 64), f64_at(&b, 112)), (200.0, 206.0), "dq_c @64");
-        assert_eq!((f64_at(&b, 120), f64_at(&b, 240)), (400.0, 415.0), "O_T_EE_c @120");
-        assert_eq!((f64_at(&b, 248), f64_at(&b, 288)), (500.0, 505.0), "O_dP_EE_c @8+240");
-        assert_eq!((f64_at(&b, 296), f64_at(&b, 304)), (600.0, 601.0), "elbow_c @296");
+        assert_eq!(
+            (f64_at(&b, 64), f64_at(&b, 112)),
+            (200.0, 206.0),
+            "dq_c @64"
+        );
+        assert_eq!(
+            (f64_at(&b, 120), f64_at(&b, 240)),
+            (400.0, 415.0),
+            "O_T_EE_c @120"
+        );
+        assert_eq!(
+            (f64_at(&b, 248), f64_at(&b, 288)),
+            (500.0, 505.0),
+            "O_dP_EE_c @8+240"
+        );
+        assert_eq!(
+            (f64_at(&b, 296), f64_at(&b, 304)),
+            (600.0, 601.0),
+            "elbow_c @296"
+        );
         assert_eq!(b[312], 1, "valid_elbow @8+304");
         assert_eq!(b[313], 1, "motion_generation_finished @8+305");
-        assert_eq!((f64_at(&b, 314), f64_at(&b, 362)), (300.0, 306.0), "tau_J_d @314");
+        assert_eq!(
+            (f64_at(&b, 314), f64_at(&b, 362)),
+            (300.0, 306.0),
+            "tau_J_d @314"
+        );
         assert_eq!(RobotCommand::decode(&b).unwrap(), c);
     }
 
@@ -575,7 +635,10 @@ mod tests {
         );
         let mut long = b.to_vec();
         long.push(0);
-        assert!(matches!(RobotState::decode(&long), Err(CodecError::WrongSize { got: 2374, .. })));
+        assert!(matches!(
+            RobotState::decode(&long),
+            Err(CodecError::WrongSize { got: 2374, .. })
+        ));
         let mut bad = b;
         bad[2364] = 9;
         assert_eq!(
@@ -587,14 +650,29 @@ mod tests {
         );
         let mut bad = b;
         bad[2280] = 5;
-        assert!(matches!(RobotState::decode(&bad), Err(CodecError::UnknownEnum { what: "MotionGeneratorModeState", .. })));
+        assert!(matches!(
+            RobotState::decode(&bad),
+            Err(CodecError::UnknownEnum {
+                what: "MotionGeneratorModeState",
+                ..
+            })
+        ));
         let mut bad = b;
         bad[2290] = 2;
-        assert!(matches!(RobotState::decode(&bad), Err(CodecError::InvalidBool { value: 2, .. })));
+        assert!(matches!(
+            RobotState::decode(&bad),
+            Err(CodecError::InvalidBool { value: 2, .. })
+        ));
         let mut c = [0u8; ROBOT_COMMAND_SIZE];
         RobotCommand::default().encode(&mut c);
-        assert!(matches!(RobotCommand::decode(&c[..369]), Err(CodecError::WrongSize { expected: 370, .. })));
+        assert!(matches!(
+            RobotCommand::decode(&c[..369]),
+            Err(CodecError::WrongSize { expected: 370, .. })
+        ));
         c[313] = 3;
-        assert!(matches!(RobotCommand::decode(&c), Err(CodecError::InvalidBool { .. })));
+        assert!(matches!(
+            RobotCommand::decode(&c),
+            Err(CodecError::InvalidBool { .. })
+        ));
     }
 }

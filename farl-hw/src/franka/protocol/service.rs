@@ -325,8 +325,9 @@ impl Request {
     /// Decodes a whole request message (header included).
     pub fn decode(buf: &[u8]) -> Result<(Header, Request), CodecError> {
         let header = Header::decode(buf)?;
-        let expected = Request::size_of(header.command)
-            .ok_or(CodecError::Unexpected("request for a command this server does not carry"))?;
+        let expected = Request::size_of(header.command).ok_or(CodecError::Unexpected(
+            "request for a command this server does not carry",
+        ))?;
         check_size("request", expected, header.size as usize)?;
         check_size("request", expected, buf.len())?;
         let req = match header.command {
@@ -511,10 +512,12 @@ impl FrameReader {
 
     fn complete(&self) -> std::io::Result<Option<usize>> {
         match self.declared_size() {
-            Some(size) if !(HEADER_SIZE..=self.buf.len()).contains(&size) => Err(std::io::Error::new(
-                std::io::ErrorKind::InvalidData,
-                format!("service frame declares {size} bytes (allowed 12..=512)"),
-            )),
+            Some(size) if !(HEADER_SIZE..=self.buf.len()).contains(&size) => {
+                Err(std::io::Error::new(
+                    std::io::ErrorKind::InvalidData,
+                    format!("service frame declares {size} bytes (allowed 12..=512)"),
+                ))
+            }
             Some(size) if self.len >= size => Ok(Some(size)),
             _ => Ok(None),
         }
@@ -603,7 +606,10 @@ mod tests {
             version: 5,
         };
         assert_eq!(connect.encode(1).len(), 15);
-        assert_eq!(Response::Move(MoveStatus::MotionStarted).encode(1).len(), 13);
+        assert_eq!(
+            Response::Move(MoveStatus::MotionStarted).encode(1).len(),
+            13
+        );
         for c in [
             Command::StopMove,
             Command::SetCollisionBehavior,
@@ -611,7 +617,10 @@ mod tests {
             Command::SetCartesianImpedance,
             Command::AutomaticErrorRecovery,
         ] {
-            assert_eq!(Response::Status(c, SetterStatus::Success).encode(1).len(), 13);
+            assert_eq!(
+                Response::Status(c, SetterStatus::Success).encode(1).len(),
+                13
+            );
         }
     }
 
@@ -626,8 +635,16 @@ mod tests {
 
         let m = sample_requests()[1].encode(3);
         assert_eq!(&m[0..4], &1u32.to_le_bytes());
-        assert_eq!(&m[12..16], &1u32.to_le_bytes(), "controller_mode @12 = CartImp");
-        assert_eq!(&m[16..20], &3u32.to_le_bytes(), "motion_generator_mode @16 = CartVel");
+        assert_eq!(
+            &m[12..16],
+            &1u32.to_le_bytes(),
+            "controller_mode @12 = CartImp"
+        );
+        assert_eq!(
+            &m[16..20],
+            &3u32.to_le_bytes(),
+            "motion_generator_mode @16 = CartVel"
+        );
         let f = |o: usize| f64::from_le_bytes(m[o..o + 8].try_into().unwrap());
         assert_eq!(
             [f(20), f(28), f(36), f(44), f(52), f(60)],
@@ -688,7 +705,11 @@ mod tests {
         m.pop();
         assert!(matches!(
             Request::decode(&m),
-            Err(CodecError::WrongSize { expected: 68, got: 67, .. })
+            Err(CodecError::WrongSize {
+                expected: 68,
+                got: 67,
+                ..
+            })
         ));
         let mut bad_cmd = Request::StopMove.encode(1);
         bad_cmd[0] = 99;
@@ -719,7 +740,11 @@ mod tests {
         ));
         assert!(matches!(
             Header::decode(&[0u8; 5]),
-            Err(CodecError::WrongSize { expected: 12, got: 5, .. })
+            Err(CodecError::WrongSize {
+                expected: 12,
+                got: 5,
+                ..
+            })
         ));
     }
 

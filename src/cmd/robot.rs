@@ -1,0 +1,201 @@
+//! `farl robot ...`: the hardware side (DESIGN §7). `mock-franka` serves a mock Franka on
+//! loopback, `drive` runs episodes of a Franka-twin task on a robot through `RobotEnv`, `bench`
+//! measures the 1 kHz loop against an in-process mock.
+
+use std::net::SocketAddr;
+
+use anyhow::{bail, Context};
+use clap::{Args, Subcommand};
+use farl_hw::franka::bench::run_loop_benchmark;
+use farl_hw::franka::protocol::MoveStatus;
+use farl_hw::mock::{Burst, Faults, MockConfig, MockFranka, MockMode};
+
+#[derive(Args, Debug)]
+pub struct RobotArgs {
+    #[command(subcommand)]
+    command: RobotCommand,
+}
+
+#[derive(Subcommand, Debug)]
+enum RobotCommand {
+    /// Serve a mock Franka (FCI-style protocol v5) with optional fault injection.
+    MockFranka(MockArgs),
+    /// Run episodes of a Franka-twin task on a robot and print returns, failures, interventions.
+    Drive(DriveArgs),
+    /// Benchmark the 1 kHz loop (per-cycle compute time, jitter) against an in-process mock.
+    Bench(BenchArgs),
+}
+
+#[derive(Args, Debug)]
+struct MockArgs {
+    /// Address to listen on (loopback; port 0 picks a free one and prints it).
+    #[arg(long, default_value = "127.0.0.1:1337")]
+    listen: SocketAddr,
+    /// Advance one tick per command instead of every millisecond.
+    #[arg(long)]
+    lockstep: bool,
+    /// Seed of the random faults.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Probability a state datagram is dropped.
+    #[arg(long, default_value_t = 0.0)]
+    state_drop: f64,
+    /// Probability a command is discarded as lost.
+    #[arg(long, default_value_t = 0.0)]
+    command_drop: f64,
+    /// Burst of dropped states, AT:LEN in motion ticks (repeatable).
+    #[arg(long)]
+    state_burst: Vec<Burst>,
+    /// Burst of discarded commands, AT:LEN in motion ticks (repeatable).
+    #[arg(long)]
+    command_burst: Vec<Burst>,
+    /// Probability per tick that a random command burst starts.
+    #[arg(long, default_value_t = 0.0)]
+    random_burst_prob: f64,
+    /// Length of random command bursts.
+    #[arg(long, default_value_t = 0)]
+    random_burst_len: u64,
+    /// Delay before each state, µs.
+    #[arg(long, default_value_t = 0)]
+    delay_us: u64,
+    /// Probability a state is sent after the next one.
+    #[arg(long, default_value_t = 0.0)]
+    reorder: f64,
+    /// Probability a state is sent twice.
+    #[arg(long, default_value_t = 0.0)]
+    duplicate: f64,
+    /// Stop the state stream at this motion tick.
+    #[arg(long)]
+    stop_stream_at: Option<u64>,
+    /// Send a datagram of LEN bytes instead of the state at motion tick AT (AT:LEN).
+    #[arg(long)]
+    malformed_at: Option<Burst>,
+    /// Close the TCP connection at this motion tick.
+    #[arg(long)]
+    tcp_close_at: Option<u64>,
+    /// Force a Cartesian reflex at this motion tick.
+    #[arg(long)]
+    reflex_at: Option<u64>,
+    /// Press the user stop at this motion tick.
+    #[arg(long)]
+    user_stop_at: Option<u64>,
+    /// Reject every Move with this status (e.g. CommandNotPossibleRejected).
+    #[arg(long)]
+    reject_move: Option<String>,
+    /// Protocol version the server speaks.
+    #[arg(long, default_value_t = farl_hw::franka::protocol::PROTOCOL_VERSION)]
+    version: u16,
+}
+
+#[derive(Args, Debug)]
+struct BenchArgs {
+    /// Robot seconds to run.
+    #[arg(long, default_value_t = 10.0)]
+    seconds: f64,
+    /// Also run against a lockstep mock (compute time without the 1 kHz pacing).
+    #[arg(long)]
+    lockstep: bool,
+}
+
+#[derive(Args, Debug)]
+struct DriveArgs {
+    /// Registered robot (`franka`, `sim-panda`, ...).
+    #[arg(long, default_value = "franka")]
+    robot: String,
+    /// Robot address (franka).
+    #[arg(long)]
+    addr: Option<String>,
+    /// Franka-twin task.
+    #[arg(long, default_value = "franka-fragile-push-wall")]
+    task: String,
+    /// `expert` (the task's scripted expert) or a policy checkpoint folder.
+    #[arg(long, default_value = "expert")]
+    policy: String,
+    /// Episodes to run.
+    #[arg(long, default_value_t = 10)]
+    episodes: usize,
+    /// Seed of the episodes.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+pub fn run(args: RobotArgs) -> anyhow::Result<()> {
+    match args.command {
+        RobotCommand::MockFranka(a) => mock_franka(a),
+        RobotCommand::Bench(a) => bench(a),
+        RobotCommand::Drive(a) => drive(a),
+    }
+}
+
+fn parse_move_status(name: &str) -> anyhow::Result<MoveStatus> {
+    MoveStatus::ALL
+        .iter()
+        .copied()
+        .find(|s| s.name() == name)
+        .with_context(|| {
+            let names: Vec<&str> = MoveStatus::ALL.iter().map(|s| s.name()).collect();
+            format!("unknown Move status `{name}`; one of {}", names.join(", "))
+        })
+}
+
+fn mock_franka(a: MockArgs) -> anyhow::Result<()> {
+    if !a.listen.ip().is_loopback() {
+        bail!("the mock listens on loopback only, got {}", a.listen);
+    }
+    let faults = Faults {
+        state_drop_prob: a.state_drop,
+        command_drop_prob: a.command_drop,
+        state_bursts: a.state_burst,
+        command_bursts: a.command_burst,
+        random_burst_prob: a.random_burst_prob,
+        random_burst_len: a.random_burst_len,
+        delay_us: a.delay_us,
+        reorder_prob: a.reorder,
+        duplicate_prob: a.duplicate,
+        stop_stream_at: a.stop_stream_at,
+        malformed_state_at: a.malformed_at.map(|b| (b.at, b.len as usize)),
+        tcp_close_at: a.tcp_close_at,
+        reflex_at: a.reflex_at,
+        user_stop_at: a.user_stop_at,
+        reject_move: a
+            .reject_move
+            .as_deref()
+            .map(parse_move_status)
+            .transpose()?,
+        version: a.version,
+    };
+    faults.validate().map_err(anyhow::Error::msg)?;
+    let mode = if a.lockstep {
+        MockMode::Lockstep
+    } else {
+        MockMode::FreeRunning
+    };
+    let mock = MockFranka::start(MockConfig {
+        mode,
+        faults,
+        seed: a.seed,
+        listen: a.listen,
+        ..MockConfig::default()
+    })
+    .with_context(|| format!("starting the mock on {}", a.listen))?;
+    // Scripts wait for this line to learn the port.
+    println!("mock-franka listening on {} ({mode:?})", mock.addr());
+    mock.wait();
+    Ok(())
+}
+
+fn bench(a: BenchArgs) -> anyhow::Result<()> {
+    let mut modes = vec![MockMode::FreeRunning];
+    if a.lockstep {
+        modes.push(MockMode::Lockstep);
+    }
+    for mode in modes {
+        let report = run_loop_benchmark(a.seconds, mode)?;
+        println!("{report}\n");
+    }
+    Ok(())
+}
+
+fn drive(_a: DriveArgs) -> anyhow::Result<()> {
+    bail!("`farl robot drive` is not implemented yet")
+}
