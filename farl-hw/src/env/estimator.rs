@@ -1,0 +1,134 @@
+//! [`StateEstimator`]: the world beyond the arm, as a `RobotEnv` sees it. It is told where the
+//! hand went during each control period and answers with the task observation and the task's
+//! score of the new state (reward, failure). A real implementation wraps a camera pipeline and the
+//! task's reward/failure functions; [`TwinScene`] is the simulated one: a FailureBench Franka twin
+//! whose hand is made to follow the measured arm, so objects react to the real trajectory.
+
+use farl_core::{Env, EnvSpec, Result, StepResult};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+
+/// The task frame (where a task's coordinates live) relative to the robot base.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TaskFrame {
+    /// Pose of the task frame in the robot base frame.
+    pub base_from_task: Isometry3<f64>,
+}
+
+impl TaskFrame {
+    /// FailureBench's table frame (x lateral, y away from the robot, z up) for a Panda mounted at
+    /// the table edge: table y = 0.25 m is the base origin's x = 0 plane, table x = −base y.
+    /// The twins' workspace (x ±0.3, y 0.4–1.0, z 0.05–0.3) then lies 0.15–0.75 m in front of
+    /// the base, inside the Panda's reach.
+    pub fn failurebench_table() -> Self {
+        Self {
+            base_from_task: Isometry3::from_parts(
+                Translation3::new(-0.25, 0.0, 0.0),
+                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), -std::f64::consts::FRAC_PI_2),
+            ),
+        }
+    }
+
+    /// A task-frame point in the base frame.
+    pub fn to_base(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        (self.base_from_task * nalgebra::Point3::from(*p)).coords
+    }
+
+    /// A base-frame point in the task frame.
+    pub fn to_task(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        (self.base_from_task.inverse() * nalgebra::Point3::from(*p)).coords
+    }
+
+    /// A task-frame vector (velocity) in the base frame.
+    pub fn vector_to_base(&self, v: &Vector3<f64>) -> Vector3<f64> {
+        self.base_from_task.rotation * v
+    }
+}
+
+/// Estimates the task state from the world (see the module docs).
+pub trait StateEstimator: Send {
+    /// The task's spec (observation/action sizes, control rate, episode length).
+    fn spec(&self) -> &EnvSpec;
+    /// Where the hand must be (task frame) when an episode starts.
+    fn hand_start(&self) -> Vector3<f64>;
+    /// Hand speed of a unit action, m/s (actions are task-frame velocities in [-1, 1]).
+    fn speed_per_action(&self) -> f64;
+    /// Hand workspace (task frame, lower and upper corner).
+    fn workspace(&self) -> (Vector3<f64>, Vector3<f64>);
+    /// Starts an episode (the scene has been reset); writes the first observation.
+    fn reset(&mut self, seed: u64, hand: Vector3<f64>, obs_out: &mut [f32]) -> Result<()>;
+    /// The hand moved to `hand` (task frame) over the last control period: updates the world,
+    /// writes the observation and scores the step.
+    fn update(&mut self, hand: Vector3<f64>, obs_out: &mut [f32]) -> Result<StepResult>;
+}
+
+/// The simulated estimator: a FailureBench Franka twin whose hand follows the measured arm.
+pub struct TwinScene {
+    env: farl_envs::FailureBench,
+    action: Vec<f32>,
+}
+
+impl TwinScene {
+    /// The twin of a FailureBench Franka task (`franka-fragile-push-wall`, ...).
+    pub fn new(task: &str) -> Result<Self> {
+        let task = farl_envs::Task::from_name(task)?;
+        if !task.is_franka() {
+            return Err(farl_core::Error::Config {
+                context: "RobotEnv task".into(),
+                message: format!(
+                    "`{}` is not a Franka twin (5 Hz Cartesian velocity); use franka-fragile-push-wall, \
+                     franka-disturbed-push or franka-bounded-soccer",
+                    task.name()
+                ),
+            });
+        }
+        let env = farl_envs::FailureBench::new(task, farl_envs::TaskConfig::default());
+        let act_dim = env.spec().act_dim;
+        Ok(Self {
+            env,
+            action: vec![0.0; act_dim],
+        })
+    }
+
+    fn scene_hand(&self) -> Vector3<f64> {
+        let h = self.env.hand_position();
+        Vector3::new(h.x as f64, h.y as f64, h.z as f64)
+    }
+}
+
+impl StateEstimator for TwinScene {
+    fn spec(&self) -> &EnvSpec {
+        self.env.spec()
+    }
+
+    fn hand_start(&self) -> Vector3<f64> {
+        let h = farl_envs::tasks::HAND_START;
+        Vector3::new(h.x as f64, h.y as f64, h.z as f64)
+    }
+
+    fn speed_per_action(&self) -> f64 {
+        farl_envs::franka::MAX_SPEED as f64
+    }
+
+    fn workspace(&self) -> (Vector3<f64>, Vector3<f64>) {
+        let (l, h) = (farl_envs::franka::WORKSPACE_LOW, farl_envs::franka::WORKSPACE_HIGH);
+        (
+            Vector3::new(l.x as f64, l.y as f64, l.z as f64),
+            Vector3::new(h.x as f64, h.y as f64, h.z as f64),
+        )
+    }
+
+    fn reset(&mut self, seed: u64, _hand: Vector3<f64>, obs_out: &mut [f32]) -> Result<()> {
+        // The scene starts with its hand at hand_start(), where RobotEnv has just homed the arm.
+        self.env.reset(seed, obs_out)
+    }
+
+    fn update(&mut self, hand: Vector3<f64>, obs_out: &mut [f32]) -> Result<StepResult> {
+        // Drive the scene's hand so it covers the measured displacement in one control period.
+        let period = 1.0 / self.env.spec().control_hz as f64;
+        let gap = (hand - self.scene_hand()) / (self.speed_per_action() * period);
+        for (a, g) in self.action.iter_mut().zip(gap.iter()) {
+            *a = g.clamp(-1.0, 1.0) as f32;
+        }
+        self.env.step(&self.action, obs_out)
+    }
+}
