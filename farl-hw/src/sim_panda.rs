@@ -16,6 +16,10 @@ use serde::Deserialize;
 use crate::kinematics::{self, PandaModel, DOF};
 use crate::safety::{twist_to_vec, vec_to_twist, ShaperInput, TargetSlot, TwistShaper, DT};
 
+/// Share of the joint velocity limits a target may need (see
+/// [`kinematics::joint_velocity_scale`]); the rest is headroom for the rate limiter's overshoot.
+pub const JOINT_VELOCITY_FRACTION: f64 = 0.5;
+
 /// Typed config of `sim-panda`.
 #[derive(Clone, Debug, Default, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -65,8 +69,15 @@ impl Core {
             m.current = twist_to_vec(&tw);
         }
         let pos = self.model.pose().translation.vector;
+        let scale = kinematics::joint_velocity_scale(
+            &self.model.q,
+            &self.model.tool,
+            &m.current,
+            &kinematics::DQ_MAX,
+            JOINT_VELOCITY_FRACTION,
+        );
         let shaped = m.shaper.step(&ShaperInput {
-            target: m.current,
+            target: m.current * scale,
             target_age: now - m.target_time,
             stopping: m.stop,
             ee_position: pos,

@@ -101,3 +101,60 @@ fn expert_against_the_mock_franka_in_lockstep() {
     assert!(s.commands_applied as usize > ep.steps * 150, "{s:?}");
     let _ = ep.success;
 }
+
+/// Counts the scene resets it is asked for.
+struct CountingOperator(std::sync::Arc<std::sync::atomic::AtomicUsize>);
+
+impl farl_hw::env::Operator for CountingOperator {
+    fn reset_scene(&mut self, _episode: usize, reason: &str) -> farl_core::Result<()> {
+        assert_eq!(reason, "constraint violated");
+        self.0.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        Ok(())
+    }
+}
+
+#[test]
+fn a_failure_calls_the_operator_and_counts_an_intervention() {
+    let calls = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let mut env = RobotEnv::new(
+        Box::new(SimPanda::new(&SimPandaConfig::default())),
+        Box::new(TwinScene::new("franka-fragile-push-wall").unwrap()),
+        Box::new(CountingOperator(calls.clone())),
+        TaskFrame::failurebench_table(),
+        RobotEnvConfig::default(),
+    )
+    .unwrap();
+    let mut obs = vec![0.0; env.spec().obs_dim];
+    // Behind the puck, then push it straight at the wall's centre.
+    env.reset(0, &mut obs).unwrap();
+    let puck = [obs[3], obs[4]];
+    let wall = farl_envs::tasks::WALL_CENTER;
+    let (dx, dy) = (wall[0] - puck[0], wall[1] - puck[1]);
+    let n = (dx * dx + dy * dy).sqrt();
+    let dir = [dx / n, dy / n];
+    let behind = [puck[0] - 0.07 * dir[0], puck[1] - 0.07 * dir[1], 0.05];
+    let mut failed = false;
+    let mut pushing = false;
+    for _ in 0..100 {
+        let hand = [obs[0], obs[1], obs[2]];
+        let err = [behind[0] - hand[0], behind[1] - hand[1], behind[2] - hand[2]];
+        pushing |= err.iter().map(|e| e * e).sum::<f32>().sqrt() < 0.01;
+        let act = if pushing {
+            [dir[0], dir[1], -0.2]
+        } else {
+            [(err[0] * 8.0).clamp(-1.0, 1.0), (err[1] * 8.0).clamp(-1.0, 1.0), (err[2] * 8.0).clamp(-1.0, 1.0)]
+        };
+        let r = env.step(&act, &mut obs).unwrap();
+        if r.is_failure() {
+            assert!(r.terminated, "a failure ends the episode");
+            failed = true;
+            break;
+        }
+    }
+    assert!(failed, "pushing the puck into the wall is a failure");
+    assert_eq!(env.interventions(), 0, "counted when the scene is reset");
+    env.reset(1, &mut obs).unwrap();
+    assert_eq!((env.interventions(), calls.load(std::sync::atomic::Ordering::SeqCst)), (1, 1));
+    // Stepping a finished episode is refused; NaN actions never reach the robot.
+    assert!(env.step(&[f32::NAN, 0.0, 0.0], &mut obs).is_err());
+}

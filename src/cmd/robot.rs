@@ -117,6 +117,9 @@ struct DriveArgs {
     /// Seed of the episodes.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Who resets the scene after a failure: `auto` (simulated scene) or `terminal` (a person).
+    #[arg(long, default_value = "auto")]
+    operator: String,
 }
 
 pub fn run(args: RobotArgs) -> anyhow::Result<()> {
@@ -196,6 +199,93 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn drive(_a: DriveArgs) -> anyhow::Result<()> {
-    bail!("`farl robot drive` is not implemented yet")
+fn drive(a: DriveArgs) -> anyhow::Result<()> {
+    use farl_core::{ActMode, Env};
+    use farl_hw::env::{AutoOperator, Operator, RobotEnv, RobotEnvConfig, TaskFrame, TerminalOperator, TwinScene};
+
+    let task = farl_envs::Task::from_name(&a.task)?;
+    let policy = match a.policy.as_str() {
+        "expert" | "recovery" | "random" => farl_envs::scripted::by_name(task, &a.policy)?,
+        path => bail!(
+            "--policy `{path}`: loading policy checkpoints is not wired into `farl robot drive` yet \
+             (it needs farl-algos' checkpoint loader); use expert, recovery or random"
+        ),
+    };
+    let mut table = toml::Table::new();
+    match (a.robot.as_str(), &a.addr) {
+        ("franka", addr) => {
+            let addr = addr.clone().unwrap_or_else(|| "127.0.0.1:1337".into());
+            table.insert("addr".into(), toml::Value::String(addr));
+        }
+        (_, Some(_)) => bail!("--addr applies to the franka robot only"),
+        _ => {}
+    }
+    let robot = farl_core::registry::build_robot(
+        &a.robot,
+        &table,
+        &farl_core::BuildContext::with_seed(a.seed),
+    )?;
+    let operator: Box<dyn Operator> = match a.operator.as_str() {
+        "auto" => Box::new(AutoOperator),
+        "terminal" => Box::new(TerminalOperator),
+        other => bail!("--operator `{other}`: use auto or terminal"),
+    };
+    let mut env = RobotEnv::new(
+        robot,
+        Box::new(TwinScene::new(&a.task)?),
+        operator,
+        TaskFrame::failurebench_table(),
+        RobotEnvConfig::default(),
+    )
+    .with_context(|| format!("connecting robot `{}`", a.robot))?;
+    let mut rng = farl_core::rng::rng_from_seed(a.seed);
+    let mut obs = vec![0.0; env.spec().obs_dim];
+    let mut act = vec![0.0; env.spec().act_dim];
+    let (mut returns, mut failures, mut successes) = (Vec::new(), 0usize, 0usize);
+    for ep in 0..a.episodes {
+        let seed = farl_core::rng::derive_seed(a.seed, ep as u64);
+        env.reset(seed, &mut obs)
+            .with_context(|| format!("episode {ep}: reset"))?;
+        let (mut ret, mut steps, mut failed, mut success) = (0.0f32, 0usize, false, false);
+        let outcome = loop {
+            policy.act(&obs, ActMode::Mean, &mut rng, &mut act)?;
+            match env.step(&act, &mut obs) {
+                Ok(r) => {
+                    ret += r.reward;
+                    steps += 1;
+                    failed |= r.is_failure();
+                    success = r.success;
+                    if r.done() {
+                        break None;
+                    }
+                }
+                Err(e) => break Some(e),
+            }
+        };
+        if let Some(e) = &outcome {
+            failed = true;
+            println!("episode {ep}: robot error after {steps} steps: {e}");
+        }
+        failures += usize::from(failed);
+        successes += usize::from(success);
+        returns.push(ret);
+        println!(
+            "episode {ep}: return {ret:8.2}  steps {steps:3}  failure {}  success {}  interventions so far {}",
+            if failed { "yes" } else { "no " },
+            if success { "yes" } else { "no " },
+            env.interventions()
+        );
+    }
+    env.close()?;
+    let mean = returns.iter().sum::<f32>() / returns.len().max(1) as f32;
+    println!(
+        "{} episodes of {} on {}: mean return {mean:.2}, failure episodes {failures}, successes {successes}, interventions {}",
+        a.episodes,
+        a.task,
+        a.robot,
+        // Counted when the operator resets the scene before the next episode, so a failure in
+        // the last episode is not among them.
+        env.interventions()
+    );
+    Ok(())
 }

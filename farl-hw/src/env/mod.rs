@@ -24,6 +24,11 @@ pub struct RobotEnvConfig {
     pub motion: CartesianVelocityConfig,
     /// Slack around the task workspace for the arm's hard box, m.
     pub box_margin: f64,
+    /// Where the arm can work with the hand pointing down (base frame); the hard box is the
+    /// task workspace intersected with it. The default fits a Panda: closer than 0.30 m to the
+    /// base the DLS solution runs into joint limits, beyond ~0.78 m it nears the stretched
+    /// singularity.
+    pub reach: (Vector3<f64>, Vector3<f64>),
     /// Homing ends when the hand is this close to the start, m.
     pub homing_tolerance: f64,
     /// Homing gives up after this much robot time, s.
@@ -39,6 +44,7 @@ impl Default for RobotEnvConfig {
         Self {
             motion: CartesianVelocityConfig::default(),
             box_margin: 0.03,
+            reach: (Vector3::new(0.30, -0.32, 0.03), Vector3::new(0.78, 0.32, 0.60)),
             homing_tolerance: 0.005,
             homing_timeout: 20.0,
             homing_gain: 2.0,
@@ -76,8 +82,20 @@ impl RobotEnv {
         let (lo, hi) = estimator.workspace();
         let (a, b) = (frame.to_base(&lo), frame.to_base(&hi));
         let m = Vector3::repeat(cfg.box_margin);
-        cfg.motion.workspace_min = a.inf(&b) - m;
-        cfg.motion.workspace_max = a.sup(&b) + m;
+        cfg.motion.workspace_min = (a.inf(&b) - m).sup(&cfg.reach.0);
+        cfg.motion.workspace_max = (a.sup(&b) + m).inf(&cfg.reach.1);
+        if (0..3).any(|k| cfg.motion.workspace_min[k] >= cfg.motion.workspace_max[k]) {
+            return Err(Error::Config {
+                context: "RobotEnv".into(),
+                message: format!(
+                    "task workspace {:?}..{:?} (base frame) does not overlap the arm's reach {:?}..{:?}",
+                    a.inf(&b).as_slice(),
+                    a.sup(&b).as_slice(),
+                    cfg.reach.0.as_slice(),
+                    cfg.reach.1.as_slice()
+                ),
+            });
+        }
         cfg.motion.policy_hz = estimator.spec().control_hz as f64;
         let mut spec = estimator.spec().clone();
         spec.name = format!("robot:{}", spec.name);

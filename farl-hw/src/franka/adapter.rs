@@ -530,6 +530,7 @@ fn realtime_loop(
     let mut target = Vector6::zeros();
     let mut target_time = 0.0f64;
     let mut last_start: Option<Instant> = None;
+    let mut tool = kinematics::hand_transform();
     loop {
         let after = state.message_id;
         conn.recv_newer(after, &mut state, true)?;
@@ -572,6 +573,8 @@ fn realtime_loop(
         if !started {
             started = true;
             target_time = now;
+            // The end-effector frame the robot reports, for the joint-velocity envelope.
+            tool = kinematics::from_column_major(&state.f_t_ee);
         }
         if let Some((tw, seq)) = shared.target.try_get() {
             if seq != seen_seq {
@@ -583,8 +586,15 @@ fn realtime_loop(
         let stopping = shared.stop.load(Ordering::Relaxed);
         let last_v = Vector6::from_column_slice(&state.o_dp_ee_c);
         let last_a = Vector6::from_column_slice(&state.o_ddp_ee_c);
+        let scale = kinematics::joint_velocity_scale(
+            &state.q,
+            &tool,
+            &target,
+            &kinematics::DQ_MAX,
+            crate::sim_panda::JOINT_VELOCITY_FRACTION,
+        );
         let v = shaper.step(&ShaperInput {
-            target,
+            target: target * scale,
             target_age: now - target_time,
             stopping,
             ee_position: Vector3::new(state.o_t_ee[12], state.o_t_ee[13], state.o_t_ee[14]),

@@ -129,6 +129,30 @@ pub fn dls_velocity(j: &SMatrix<f64, 6, DOF>, twist: &Vector6<f64>, damping: f64
     out
 }
 
+/// Factor in (0, 1] by which to scale `twist` so that its joint velocities (by the same DLS the
+/// arm uses) stay within `fraction` of `dq_max`. Applied to the *target* before rate limiting,
+/// so near singularities the arm slows down smoothly instead of tripping a joint-velocity reflex.
+pub fn joint_velocity_scale(
+    q: &[f64; DOF],
+    flange_to_ee: &Isometry3<f64>,
+    twist: &Vector6<f64>,
+    dq_max: &[f64],
+    fraction: f64,
+) -> f64 {
+    let dq = dls_velocity(&jacobian(q, flange_to_ee), twist, model::IK_DAMPING);
+    dq.iter()
+        .zip(dq_max)
+        .map(|(v, m)| {
+            let allowed = m * fraction;
+            if v.abs() > allowed {
+                allowed / v.abs()
+            } else {
+                1.0
+            }
+        })
+        .fold(1.0, f64::min)
+}
+
 /// Column-major 4×4 matrix of a pose (the wire format of `O_T_EE`).
 pub fn to_column_major(pose: &Isometry3<f64>) -> [f64; 16] {
     let m = pose.to_homogeneous();

@@ -14,7 +14,7 @@ use crate::franka::protocol::realtime::{
 use crate::safety::{MotionDerivatives, MotionPeaks, DT};
 
 /// Damping of the IK, chosen so that near-singular poses give bounded joint velocities.
-const IK_DAMPING: f64 = 0.02;
+pub(crate) const IK_DAMPING: f64 = 0.02;
 
 /// Why a command stopped the arm.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
