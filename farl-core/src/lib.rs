@@ -36,6 +36,10 @@ pub use robot::{
     ArmMode, ArmState, CartesianVelocityConfig, MotionHandle, Robot, RobotError, RobotLimits, Twist,
 };
 
+/// Re-exported because [`Twist`], [`ArmState`] and the robot configs speak nalgebra: a downstream
+/// robot implementation uses exactly this version through `farl_core::nalgebra`.
+pub use nalgebra;
+
 /// Re-exported so the registration macros work from any downstream crate without it naming
 /// `inventory` itself.
 #[doc(hidden)]

@@ -20,7 +20,12 @@ fn run_episode(env: &mut RobotEnv, seed: u64) -> Episode {
     let mut obs = vec![0.0; env.spec().obs_dim];
     let mut act = vec![0.0; env.spec().act_dim];
     env.reset(seed, &mut obs).unwrap();
-    let mut ep = Episode { ret: 0.0, steps: 0, failure: false, success: false };
+    let mut ep = Episode {
+        ret: 0.0,
+        steps: 0,
+        failure: false,
+        success: false,
+    };
     loop {
         policy.act(&obs, ActMode::Mean, &mut rng, &mut act).unwrap();
         let r = env.step(&act, &mut obs).unwrap();
@@ -69,11 +74,19 @@ fn expert_on_sim_panda_is_deterministic_and_close_to_the_simulation() {
     let mut env = make();
     let a = run_episode(&mut env, 3);
     let b = run_episode(&mut make(), 3);
-    assert_eq!((a.ret, a.steps), (b.ret, b.steps), "same seed, same episode");
+    assert_eq!(
+        (a.ret, a.steps),
+        (b.ret, b.steps),
+        "same seed, same episode"
+    );
     let sim = sim_return(3);
     assert!(a.steps > 10, "{} steps", a.steps);
     // The arm lags the ideal hand by the filter and the rate limiter, so returns differ a little.
-    assert!((a.ret - sim).abs() < 0.25 * sim.abs().max(1.0), "robot {} vs sim {sim}", a.ret);
+    assert!(
+        (a.ret - sim).abs() < 0.25 * sim.abs().max(1.0),
+        "robot {} vs sim {sim}",
+        a.ret
+    );
     assert!(!a.failure, "expert failed on sim-panda");
     let _second = run_episode(&mut env, 4);
     assert_eq!(env.episodes(), 2);
@@ -82,9 +95,16 @@ fn expert_on_sim_panda_is_deterministic_and_close_to_the_simulation() {
 
 #[test]
 fn expert_against_the_mock_franka_in_lockstep() {
-    let mock = MockFranka::start(MockConfig { mode: MockMode::Lockstep, faults: Faults::default(), ..MockConfig::default() })
-        .unwrap();
-    let robot = Franka::new(FrankaConfig { addr: mock.addr().to_string(), ..FrankaConfig::default() });
+    let mock = MockFranka::start(MockConfig {
+        mode: MockMode::Lockstep,
+        faults: Faults::default(),
+        ..MockConfig::default()
+    })
+    .unwrap();
+    let robot = Franka::new(FrankaConfig {
+        addr: mock.addr().to_string(),
+        ..FrankaConfig::default()
+    });
     let mut env = RobotEnv::new(
         Box::new(robot),
         Box::new(TwinScene::new("franka-fragile-push-wall").unwrap()),
@@ -96,7 +116,12 @@ fn expert_against_the_mock_franka_in_lockstep() {
     let ep = run_episode(&mut env, 3);
     env.close().unwrap();
     let s = mock.stats();
-    assert!(ep.steps > 10 && !ep.failure, "{} steps, failure {}", ep.steps, ep.failure);
+    assert!(
+        ep.steps > 10 && !ep.failure,
+        "{} steps, failure {}",
+        ep.steps,
+        ep.failure
+    );
     assert!(s.reflexes.is_empty() && s.stale_id_commands == 0, "{s:?}");
     assert!(s.commands_applied as usize > ep.steps * 150, "{s:?}");
     let _ = ep.success;
@@ -137,12 +162,20 @@ fn a_failure_calls_the_operator_and_counts_an_intervention() {
     let mut pushing = false;
     for _ in 0..100 {
         let hand = [obs[0], obs[1], obs[2]];
-        let err = [behind[0] - hand[0], behind[1] - hand[1], behind[2] - hand[2]];
+        let err = [
+            behind[0] - hand[0],
+            behind[1] - hand[1],
+            behind[2] - hand[2],
+        ];
         pushing |= err.iter().map(|e| e * e).sum::<f32>().sqrt() < 0.01;
         let act = if pushing {
             [dir[0], dir[1], -0.2]
         } else {
-            [(err[0] * 8.0).clamp(-1.0, 1.0), (err[1] * 8.0).clamp(-1.0, 1.0), (err[2] * 8.0).clamp(-1.0, 1.0)]
+            [
+                (err[0] * 8.0).clamp(-1.0, 1.0),
+                (err[1] * 8.0).clamp(-1.0, 1.0),
+                (err[2] * 8.0).clamp(-1.0, 1.0),
+            ]
         };
         let r = env.step(&act, &mut obs).unwrap();
         if r.is_failure() {
@@ -154,7 +187,13 @@ fn a_failure_calls_the_operator_and_counts_an_intervention() {
     assert!(failed, "pushing the puck into the wall is a failure");
     assert_eq!(env.interventions(), 0, "counted when the scene is reset");
     env.reset(1, &mut obs).unwrap();
-    assert_eq!((env.interventions(), calls.load(std::sync::atomic::Ordering::SeqCst)), (1, 1));
+    assert_eq!(
+        (
+            env.interventions(),
+            calls.load(std::sync::atomic::Ordering::SeqCst)
+        ),
+        (1, 1)
+    );
     // Stepping a finished episode is refused; NaN actions never reach the robot.
     assert!(env.step(&[f32::NAN, 0.0, 0.0], &mut obs).is_err());
 }

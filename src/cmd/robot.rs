@@ -201,7 +201,9 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
 
 fn drive(a: DriveArgs) -> anyhow::Result<()> {
     use farl_core::{ActMode, Env};
-    use farl_hw::env::{AutoOperator, Operator, RobotEnv, RobotEnvConfig, TaskFrame, TerminalOperator, TwinScene};
+    use farl_hw::env::{
+        AutoOperator, Operator, RobotEnv, RobotEnvConfig, TaskFrame, TerminalOperator, TwinScene,
+    };
 
     let task = farl_envs::Task::from_name(&a.task)?;
     let policy = match a.policy.as_str() {

@@ -110,7 +110,10 @@ impl StateEstimator for TwinScene {
     }
 
     fn workspace(&self) -> (Vector3<f64>, Vector3<f64>) {
-        let (l, h) = (farl_envs::franka::WORKSPACE_LOW, farl_envs::franka::WORKSPACE_HIGH);
+        let (l, h) = (
+            farl_envs::franka::WORKSPACE_LOW,
+            farl_envs::franka::WORKSPACE_HIGH,
+        );
         (
             Vector3::new(l.x as f64, l.y as f64, l.z as f64),
             Vector3::new(h.x as f64, h.y as f64, h.z as f64),

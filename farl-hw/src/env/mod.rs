@@ -44,7 +44,10 @@ impl Default for RobotEnvConfig {
         Self {
             motion: CartesianVelocityConfig::default(),
             box_margin: 0.03,
-            reach: (Vector3::new(0.30, -0.32, 0.03), Vector3::new(0.78, 0.32, 0.60)),
+            reach: (
+                Vector3::new(0.30, -0.32, 0.03),
+                Vector3::new(0.78, 0.32, 0.60),
+            ),
             homing_tolerance: 0.005,
             homing_timeout: 20.0,
             homing_gain: 2.0,
