@@ -275,7 +275,7 @@ impl Robot for SimPanda {
             m.stop = true;
         }
         for _ in 0..10_000 {
-            if !c.motion.as_ref().is_some_and(|m| m.result.is_none()) {
+            if c.motion.as_ref().is_none_or(|m| m.result.is_some()) {
                 return Ok(());
             }
             c.cycle();

@@ -19,7 +19,7 @@ pub struct RobotArgs {
 #[derive(Subcommand, Debug)]
 enum RobotCommand {
     /// Serve a mock Franka (FCI-style protocol v5) with optional fault injection.
-    MockFranka(MockArgs),
+    MockFranka(Box<MockArgs>),
     /// Run episodes of a Franka-twin task on a robot and print returns, failures, interventions.
     Drive(DriveArgs),
     /// Benchmark the 1 kHz loop (per-cycle compute time, jitter) against an in-process mock.
@@ -124,7 +124,7 @@ struct DriveArgs {
 
 pub fn run(args: RobotArgs) -> anyhow::Result<()> {
     match args.command {
-        RobotCommand::MockFranka(a) => mock_franka(a),
+        RobotCommand::MockFranka(a) => mock_franka(*a),
         RobotCommand::Bench(a) => bench(a),
         RobotCommand::Drive(a) => drive(a),
     }

@@ -130,14 +130,14 @@ impl Connection {
     }
 
     fn setter(&mut self, req: Request) -> Result<(), RobotError> {
+        let command = req.command();
         match self.request(req)? {
             (_, Response::Status(_, SetterStatus::Success)) => Ok(()),
             (_, Response::Status(c, s)) => {
                 Err(RobotError::Rejected(format!("{}: {}", c.name(), s.name())))
             }
             (_, other) => Err(RobotError::Protocol(format!(
-                "unexpected response {other:?} to {:?}",
-                req.command()
+                "unexpected response {other:?} to {command:?}"
             ))),
         }
     }
@@ -711,7 +711,7 @@ impl Robot for Franka {
             }
         }
         if let Some((torque, force)) = self.cfg.collision_thresholds {
-            conn.setter(Request::SetCollisionBehavior(CollisionBehavior {
+            conn.setter(Request::SetCollisionBehavior(Box::new(CollisionBehavior {
                 lower_torque_thresholds_acceleration: [torque; 7],
                 upper_torque_thresholds_acceleration: [torque; 7],
                 lower_torque_thresholds_nominal: [torque; 7],
@@ -720,7 +720,7 @@ impl Robot for Franka {
                 upper_force_thresholds_acceleration: [force; 6],
                 lower_force_thresholds_nominal: [force; 6],
                 upper_force_thresholds_nominal: [force; 6],
-            }))?;
+            })))?;
         }
         if let Some(k) = self.cfg.joint_impedance {
             conn.setter(Request::SetJointImpedance(k))?;

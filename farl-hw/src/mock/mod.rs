@@ -426,7 +426,7 @@ impl<'a> Session<'a> {
                 )
             }
             other => {
-                let finite = match other {
+                let finite = match &other {
                     Request::SetJointImpedance(k) => k.iter().all(|v| v.is_finite() && *v >= 0.0),
                     Request::SetCartesianImpedance(k) => {
                         k.iter().all(|v| v.is_finite() && *v >= 0.0)
@@ -537,8 +537,10 @@ impl<'a> Session<'a> {
     }
 
     fn build_state(&self) -> RobotState {
-        let mut s = RobotState::default();
-        s.message_id = self.tick;
+        let mut s = RobotState {
+            message_id: self.tick,
+            ..RobotState::default()
+        };
         let m = &self.arm.model;
         s.q = m.q;
         s.q_d = m.q;

@@ -475,8 +475,10 @@ mod tests {
     /// Fills every field with a value unique to it and checks it lands at the spec offset.
     #[test]
     fn golden_state_offsets_every_field() {
-        let mut s = RobotState::default();
-        s.message_id = 0x0102_0304_0506_0708;
+        let mut s = RobotState {
+            message_id: 0x0102_0304_0506_0708,
+            ..RobotState::default()
+        };
         let mut v = 1.0;
         let mut next = || {
             v += 1.0;

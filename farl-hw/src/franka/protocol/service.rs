@@ -216,7 +216,7 @@ pub struct CollisionBehavior {
 
 /// A client-to-robot service request (the subset this client sends; other commands decode to an
 /// error naming them).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq)]
 pub enum Request {
     /// Handshake with the client's protocol version and UDP port.
     Connect {
@@ -229,8 +229,8 @@ pub enum Request {
     Move(MoveRequest),
     /// Stop the running motion.
     StopMove,
-    /// Set contact/collision thresholds.
-    SetCollisionBehavior(CollisionBehavior),
+    /// Set contact/collision thresholds (boxed: it is by far the largest request).
+    SetCollisionBehavior(Box<CollisionBehavior>),
     /// Joint stiffness, N·m/rad.
     SetJointImpedance([f64; 7]),
     /// Cartesian stiffness (3 translational N/m, 3 rotational N·m/rad).
@@ -343,16 +343,18 @@ impl Request {
             }),
             Command::StopMove => Request::StopMove,
             Command::AutomaticErrorRecovery => Request::AutomaticErrorRecovery,
-            Command::SetCollisionBehavior => Request::SetCollisionBehavior(CollisionBehavior {
-                lower_torque_thresholds_acceleration: get_f64s(buf, 12),
-                upper_torque_thresholds_acceleration: get_f64s(buf, 68),
-                lower_torque_thresholds_nominal: get_f64s(buf, 124),
-                upper_torque_thresholds_nominal: get_f64s(buf, 180),
-                lower_force_thresholds_acceleration: get_f64s(buf, 236),
-                upper_force_thresholds_acceleration: get_f64s(buf, 284),
-                lower_force_thresholds_nominal: get_f64s(buf, 332),
-                upper_force_thresholds_nominal: get_f64s(buf, 380),
-            }),
+            Command::SetCollisionBehavior => {
+                Request::SetCollisionBehavior(Box::new(CollisionBehavior {
+                    lower_torque_thresholds_acceleration: get_f64s(buf, 12),
+                    upper_torque_thresholds_acceleration: get_f64s(buf, 68),
+                    lower_torque_thresholds_nominal: get_f64s(buf, 124),
+                    upper_torque_thresholds_nominal: get_f64s(buf, 180),
+                    lower_force_thresholds_acceleration: get_f64s(buf, 236),
+                    upper_force_thresholds_acceleration: get_f64s(buf, 284),
+                    lower_force_thresholds_nominal: get_f64s(buf, 332),
+                    upper_force_thresholds_nominal: get_f64s(buf, 380),
+                }))
+            }
             Command::SetJointImpedance => Request::SetJointImpedance(get_f64s(buf, 12)),
             Command::SetCartesianImpedance => Request::SetCartesianImpedance(get_f64s(buf, 12)),
             _ => unreachable!("size_of returned None above"),
@@ -572,7 +574,7 @@ mod tests {
                 max_goal_pose_deviation: dev(0.2),
             }),
             Request::StopMove,
-            Request::SetCollisionBehavior(cb),
+            Request::SetCollisionBehavior(Box::new(cb)),
             Request::SetJointImpedance([1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0]),
             Request::SetCartesianImpedance([1.0, 2.0, 3.0, 4.0, 5.0, 6.0]),
             Request::AutomaticErrorRecovery,
