@@ -204,6 +204,27 @@ fn ten_percent_drops_and_short_bursts_still_complete() {
 }
 
 #[test]
+fn random_bursts_and_delays_stay_separate_and_bounded() {
+    let faults = Faults {
+        random_burst_prob: 0.02,
+        random_burst_len: 12,
+        delay_us: 50,
+        ..Faults::default()
+    };
+    let m = mock(MockMode::Lockstep, faults, 16);
+    let mut robot = connect(&m);
+    let motion = robot
+        .start_cartesian_velocity(&CartesianVelocityConfig::default())
+        .unwrap();
+    motion.set_target(Twist::linear(0.0, 0.0, 0.03)).unwrap();
+    run_for(&mut robot, motion.as_ref(), 800);
+    finish(motion).expect("bursts of 12 are survivable");
+    let s = m.stats();
+    assert_eq!(s.max_consecutive_lost, 12, "{s:?}");
+    assert!(s.lost_commands >= 24 && s.lost_commands % 12 == 0, "{s:?}");
+}
+
+#[test]
 fn a_burst_of_twenty_is_the_communication_reflex_and_recovery_works() {
     let faults = Faults {
         command_bursts: vec![Burst { at: 100, len: 20 }],

@@ -703,7 +703,10 @@ impl<'a> Session<'a> {
             }
             let f = &self.cfg.faults;
             let t = self.motion_tick.saturating_sub(1);
+            // A random burst starts only after an answered tick, so bursts never merge into a
+            // longer run than `random_burst_len`.
             if self.random_burst_left == 0
+                && self.lost_run == 0
                 && f.random_burst_len > 0
                 && self.rng.gen_bool(f.random_burst_prob)
             {
