@@ -35,6 +35,9 @@ pub struct LoopReport {
     pub commands_applied: u64,
     /// Cycles the mock saw without a valid command.
     pub lost_commands: u64,
+    /// How the motion ended: `ok`, or the error (on a loaded, non-real-time machine a stall of
+    /// 20 ms ends it with the communication reflex, exactly as a real Panda would).
+    pub outcome: String,
 }
 
 impl std::fmt::Display for LoopReport {
@@ -51,11 +54,12 @@ impl std::fmt::Display for LoopReport {
             "cycle period        mean {:.1} us   std {:.1} us   jitter p99.9 {:.1} us   max {:.1} us",
             self.period_mean_us, self.period_std_us, self.jitter_p999_us, self.jitter_max_us
         )?;
-        write!(
+        writeln!(
             f,
             "mock                applied {} commands, {} cycles without one",
             self.commands_applied, self.lost_commands
-        )
+        )?;
+        write!(f, "motion ended        {}", self.outcome)
     }
 }
 
@@ -85,11 +89,15 @@ pub fn run_loop_benchmark(seconds: f64, mode: MockMode) -> Result<LoopReport, Ro
     let steps = (seconds * 5.0).ceil() as usize;
     for k in 0..steps {
         let s = if k % 2 == 0 { 0.05 } else { -0.05 };
-        motion.set_target(Twist::linear(s, -s, 0.0))?;
-        robot.wait_for(0.2)?;
+        if motion.set_target(Twist::linear(s, -s, 0.0)).is_err() || robot.wait_for(0.2).is_err() {
+            break;
+        }
     }
     motion.stop()?;
-    motion.wait()?;
+    let outcome = match motion.wait() {
+        Ok(()) => "ok".to_string(),
+        Err(e) => e.to_string(),
+    };
     let timing = motion.timing();
     let mut compute: Vec<f64> = timing.compute_ns.iter().map(|&n| n as f64 / 1e3).collect();
     compute.sort_by(f64::total_cmp);
@@ -112,5 +120,6 @@ pub fn run_loop_benchmark(seconds: f64, mode: MockMode) -> Result<LoopReport, Ro
         jitter_max_us: dev.last().copied().unwrap_or(f64::NAN),
         commands_applied: stats.commands_applied,
         lost_commands: stats.lost_commands,
+        outcome,
     })
 }
