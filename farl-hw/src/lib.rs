@@ -10,6 +10,8 @@
 //! - [`sim_panda`]: the `sim-panda` robot, in-process, no network;
 //! - [`env`]: `RobotEnv` = Robot + state estimator + task at 5 Hz = an [`farl_core::Env`].
 
+#![warn(missing_docs)]
+
 pub mod env;
 pub mod franka;
 pub mod kinematics;
