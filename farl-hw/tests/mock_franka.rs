@@ -221,7 +221,10 @@ fn random_bursts_and_delays_stay_separate_and_bounded() {
     finish(motion).expect("bursts of 12 are survivable");
     let s = m.stats();
     assert_eq!(s.max_consecutive_lost, 12, "{s:?}");
-    assert!(s.lost_commands >= 24 && s.lost_commands.is_multiple_of(12), "{s:?}");
+    assert!(
+        s.lost_commands >= 24 && s.lost_commands.is_multiple_of(12),
+        "{s:?}"
+    );
 }
 
 #[test]

@@ -135,3 +135,23 @@ impl StateEstimator for TwinScene {
         self.env.step(&self.action, obs_out)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn table_frame_maps_the_twin_workspace_in_front_of_the_base() {
+        let f = TaskFrame::failurebench_table();
+        let start = f.to_base(&Vector3::new(0.0, 0.6, 0.2));
+        assert!(
+            (start - Vector3::new(0.35, 0.0, 0.2)).norm() < 1e-12,
+            "{start}"
+        );
+        // Table +x is the robot's right (−y); table +y is away from the robot (+x).
+        assert!((f.vector_to_base(&Vector3::x()) - Vector3::new(0.0, -1.0, 0.0)).norm() < 1e-12);
+        assert!((f.vector_to_base(&Vector3::y()) - Vector3::x()).norm() < 1e-12);
+        let p = Vector3::new(0.123, 0.789, 0.05);
+        assert!((f.to_task(&f.to_base(&p)) - p).norm() < 1e-12);
+    }
+}
