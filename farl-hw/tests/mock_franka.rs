@@ -468,3 +468,35 @@ fn free_running_mode_streams_at_one_kilohertz() {
         );
     }
 }
+
+#[test]
+fn an_invalid_realtime_priority_is_refused_at_connect() {
+    let m = mock(MockMode::Lockstep, Faults::default(), 17);
+    let mut robot = Franka::new(FrankaConfig {
+        addr: m.addr().to_string(),
+        realtime_priority: Some(0),
+        ..FrankaConfig::default()
+    });
+    match robot.connect() {
+        Err(RobotError::InvalidCommand(msg)) => assert!(msg.contains("1..=99"), "{msg}"),
+        other => panic!("{other:?}"),
+    }
+    // A valid priority either is granted (the loop then runs SCHED_FIFO) or is refused with a
+    // message that says what to do; which one depends on the machine's permissions.
+    let mut robot = Franka::new(FrankaConfig {
+        addr: m.addr().to_string(),
+        realtime_priority: Some(10),
+        ..FrankaConfig::default()
+    });
+    match robot.connect() {
+        Ok(()) => {
+            let motion = robot
+                .start_cartesian_velocity(&CartesianVelocityConfig::default())
+                .unwrap();
+            run_for(&mut robot, motion.as_ref(), 50);
+            finish(motion).unwrap();
+        }
+        Err(RobotError::InvalidCommand(msg)) => assert!(msg.contains("CAP_SYS_NICE"), "{msg}"),
+        Err(e) => panic!("{e}"),
+    }
+}

@@ -95,6 +95,9 @@ struct BenchArgs {
     /// Also run against a lockstep mock (compute time without the 1 kHz pacing).
     #[arg(long)]
     lockstep: bool,
+    /// SCHED_FIFO priority of the real-time thread (needs CAP_SYS_NICE).
+    #[arg(long)]
+    rt_priority: Option<i32>,
 }
 
 #[derive(Args, Debug)]
@@ -193,7 +196,7 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
         modes.push(MockMode::Lockstep);
     }
     for mode in modes {
-        let report = run_loop_benchmark(a.seconds, mode)?;
+        let report = run_loop_benchmark(a.seconds, mode, a.rt_priority)?;
         println!("{report}\n");
     }
     Ok(())

@@ -46,6 +46,9 @@ pub struct FrankaConfig {
     pub cartesian_impedance: Option<[f64; 6]>,
     /// Uniform contact/collision torque (N·m) and force (N) thresholds sent at connect, if set.
     pub collision_thresholds: Option<(f64, f64)>,
+    /// SCHED_FIFO priority (1..=99) of the real-time thread; None keeps the OS default. On a real
+    /// arm set it (with CAP_SYS_NICE or an rtprio limit): `connect` checks it can be granted.
+    pub realtime_priority: Option<i32>,
 }
 
 impl Default for FrankaConfig {
@@ -57,8 +60,31 @@ impl Default for FrankaConfig {
             joint_impedance: None,
             cartesian_impedance: None,
             collision_thresholds: None,
+            realtime_priority: None,
         }
     }
+}
+
+/// Gives the calling thread SCHED_FIFO `priority`.
+fn set_realtime_priority(priority: i32) -> Result<(), RobotError> {
+    if !(1..=99).contains(&priority) {
+        return Err(RobotError::InvalidCommand(format!(
+            "realtime_priority must be in 1..=99, got {priority}"
+        )));
+    }
+    let param = libc::sched_param {
+        sched_priority: priority,
+    };
+    // SAFETY: pthread_self() is the calling thread and `param` outlives the call.
+    let rc = unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
+    if rc != 0 {
+        return Err(RobotError::InvalidCommand(format!(
+            "cannot give the real-time thread SCHED_FIFO priority {priority}: {} \
+             (needs CAP_SYS_NICE or an rtprio limit; or unset realtime_priority)",
+            std::io::Error::from_raw_os_error(rc)
+        )));
+    }
+    Ok(())
 }
 
 fn tcp_lost() -> RobotError {
@@ -432,9 +458,15 @@ impl Franka {
         });
         let sh = shared.clone();
         let home = self.conn.clone();
+        let priority = self.cfg.realtime_priority;
         let thread = std::thread::Builder::new()
             .name("franka-rt".into())
             .spawn(move || {
+                if let Some(p) = priority {
+                    // Checked at connect, so this succeeds; if it does not, run unprioritised
+                    // rather than abandon a motion the robot has already started.
+                    let _ = set_realtime_priority(p);
+                }
                 let mut timing = LoopTiming {
                     compute_ns: Vec::with_capacity(TIMING_CAPACITY),
                     period_ns: Vec::with_capacity(TIMING_CAPACITY),
@@ -635,6 +667,12 @@ impl Robot for Franka {
     fn connect(&mut self) -> Result<(), RobotError> {
         if self.motion_running() {
             return Err(RobotError::InvalidCommand("a motion is running".into()));
+        }
+        if let Some(p) = self.cfg.realtime_priority {
+            // Probe on a throwaway thread so a refusal surfaces now, not mid-motion.
+            std::thread::spawn(move || set_realtime_priority(p))
+                .join()
+                .map_err(|_| RobotError::Protocol("priority probe panicked".into()))??;
         }
         let service_timeout = Duration::from_millis(self.cfg.service_timeout_ms.max(1));
         let addr: SocketAddr = self

@@ -71,8 +71,13 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[i]
 }
 
-/// Runs the loop for `seconds` of robot time against a fresh mock in `mode`.
-pub fn run_loop_benchmark(seconds: f64, mode: MockMode) -> Result<LoopReport, RobotError> {
+/// Runs the loop for `seconds` of robot time against a fresh mock in `mode`, the real-time
+/// thread at SCHED_FIFO `realtime_priority` if given.
+pub fn run_loop_benchmark(
+    seconds: f64,
+    mode: MockMode,
+    realtime_priority: Option<i32>,
+) -> Result<LoopReport, RobotError> {
     let mock = MockFranka::start(MockConfig {
         mode,
         faults: Faults::default(),
@@ -81,6 +86,7 @@ pub fn run_loop_benchmark(seconds: f64, mode: MockMode) -> Result<LoopReport, Ro
     .map_err(|e| RobotError::Network(format!("starting the mock: {e}")))?;
     let mut robot = Franka::new(FrankaConfig {
         addr: mock.addr().to_string(),
+        realtime_priority,
         ..FrankaConfig::default()
     });
     robot.connect()?;
