@@ -706,25 +706,11 @@ impl Robot for Franka {
             service_timeout,
             buf: Box::new([0u8; 4096]),
         };
-        match conn.request(Request::Connect {
+        let (_, resp) = conn.request(Request::Connect {
             version: PROTOCOL_VERSION,
             udp_port,
-        })? {
-            (_, Response::Connect { status, version })
-                if status == super::protocol::ConnectStatus::Success
-                    && version == PROTOCOL_VERSION => {}
-            (_, Response::Connect { version, .. }) => {
-                return Err(RobotError::IncompatibleVersion {
-                    server: version,
-                    client: PROTOCOL_VERSION,
-                })
-            }
-            (_, other) => {
-                return Err(RobotError::Protocol(format!(
-                    "unexpected response {other:?} to Connect"
-                )))
-            }
-        }
+        })?;
+        resp.check_connect()?;
         // The first state from the robot's IP tells us where commands go.
         let start = Instant::now();
         loop {

@@ -2,7 +2,7 @@
 //! size u32}` (size counts the header) followed by a body whose length the command fixes.
 
 use super::wire::*;
-use super::{wire_enum, CodecError};
+use super::{wire_enum, CodecError, PROTOCOL_VERSION};
 
 /// Length of the message header.
 pub const HEADER_SIZE: usize = 12;
@@ -364,6 +364,22 @@ impl Request {
 }
 
 impl Response {
+    /// For a Connect response: Ok when the server accepted and speaks [`PROTOCOL_VERSION`],
+    /// [`CodecError::VersionMismatch`] otherwise.
+    pub fn check_connect(&self) -> Result<(), CodecError> {
+        match *self {
+            Response::Connect {
+                status: ConnectStatus::Success,
+                version: PROTOCOL_VERSION,
+            } => Ok(()),
+            Response::Connect { version, .. } => Err(CodecError::VersionMismatch {
+                peer: version,
+                ours: PROTOCOL_VERSION,
+            }),
+            _ => Err(CodecError::Unexpected("expected a Connect response")),
+        }
+    }
+
     /// Total encoded length of a response to `command` (header included).
     pub fn size_of(command: Command) -> usize {
         match command {
@@ -529,7 +545,6 @@ impl FrameReader {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::franka::protocol::PROTOCOL_VERSION;
 
     fn dev(t: f64) -> MoveDeviation {
         MoveDeviation {
@@ -748,6 +763,36 @@ mod tests {
                 ..
             })
         ));
+    }
+
+    #[test]
+    fn version_mismatch_is_a_typed_error() {
+        let ok = Response::Connect {
+            status: ConnectStatus::Success,
+            version: 5,
+        };
+        assert_eq!(ok.check_connect(), Ok(()));
+        for (status, version) in [
+            (ConnectStatus::IncompatibleLibraryVersion, 4),
+            (ConnectStatus::Success, 6),
+        ] {
+            let r = Response::Connect { status, version };
+            assert_eq!(
+                r.check_connect(),
+                Err(CodecError::VersionMismatch {
+                    peer: version,
+                    ours: 5
+                })
+            );
+            let e: farl_core::RobotError = r.check_connect().unwrap_err().into();
+            assert_eq!(
+                e,
+                farl_core::RobotError::IncompatibleVersion {
+                    server: version,
+                    client: 5
+                }
+            );
+        }
     }
 
     #[test]
