@@ -59,7 +59,8 @@ pub struct MockConfig {
     pub seed: u64,
     /// Starting joint configuration.
     pub initial_q: [f64; DOF],
-    /// Lockstep only: how long to wait for a command before counting it lost.
+    /// Lockstep only: how long to wait for a command before counting it lost. Long, so that a
+    /// stalled test machine never turns into lost commands (the lockstep results stay exact).
     pub lockstep_timeout: Duration,
     /// Address to listen on (use port 0 for an ephemeral port).
     pub listen: SocketAddr,
@@ -72,7 +73,7 @@ impl Default for MockConfig {
             faults: Faults::default(),
             seed: 0,
             initial_q: kinematics::READY_Q,
-            lockstep_timeout: Duration::from_secs(2),
+            lockstep_timeout: Duration::from_secs(10),
             listen: SocketAddr::from(([127, 0, 0, 1], 0)),
         }
     }
