@@ -655,7 +655,10 @@ impl<'a> Session<'a> {
         };
         self.udp.set_nonblocking(!blocking)?;
         if blocking {
-            self.udp.set_read_timeout(Some(self.cfg.lockstep_timeout))?;
+            // Wake up now and then to notice a shutdown while the client is silent.
+            self.udp.set_read_timeout(Some(
+                self.cfg.lockstep_timeout.min(Duration::from_millis(50)),
+            ))?;
         }
         loop {
             let now = Instant::now();
@@ -671,7 +674,10 @@ impl<'a> Session<'a> {
                     ) =>
                 {
                     if blocking {
-                        return Ok(());
+                        if self.shared.stop.load(Ordering::SeqCst) {
+                            return Ok(());
+                        }
+                        continue;
                     }
                     std::thread::sleep((deadline - now).min(Duration::from_micros(50)));
                     continue;
