@@ -42,6 +42,8 @@ const EXPECTED: &[(&str, &str)] = &[
     ("envs", "franka-fragile-push-wall"),
     ("envs", "franka-disturbed-push"),
     ("envs", "franka-bounded-soccer"),
+    ("robots", "franka"),
+    ("robots", "sim-panda"),
 ];
 
 #[test]

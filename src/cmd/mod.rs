@@ -5,6 +5,7 @@ mod collect;
 mod data;
 mod env;
 mod list;
+mod robot;
 
 use clap::{Parser, Subcommand};
 
@@ -26,6 +27,8 @@ enum Command {
     Collect(collect::CollectArgs),
     /// Inspect datasets: `info`.
     Data(data::DataArgs),
+    /// Real arms: the mock Franka server, driving tasks through RobotEnv, the 1 kHz loop benchmark.
+    Robot(robot::RobotArgs),
 }
 
 /// Dispatches a parsed command line.
@@ -35,5 +38,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Env(args) => env::run(args),
         Command::Collect(args) => collect::run(args),
         Command::Data(args) => data::run(args),
+        Command::Robot(args) => robot::run(args),
     }
 }
