@@ -1,1 +1,16 @@
+//! farl-algos: the FARL method and its baselines.
+//!
+//! Shared machinery, one concept per module (DESIGN §8): [`rollout`] (the on-policy buffer),
+//! [`gae`], [`normalize`] (offline observation statistics, reward scale), [`shield`] (proposed
+//! action → C_H → executed action), [`methods`] (a method = a composition of registry names) and
+//! [`runner`] (the online fine-tuning loop and its per-episode metrics).
+
+pub mod gae;
+pub mod methods;
+pub mod normalize;
+pub mod rollout;
+pub mod runner;
+pub mod shield;
+
+/// Referenced by the facade so the linker keeps this crate's plugin registrations (DESIGN §9).
 pub fn link() {}

@@ -1,0 +1,278 @@
+//! The online fine-tuning loop: a [`VecEnv`], a [`Learner`] and an optional [`Shield`]. Every
+//! vectorised step the learner's policy proposes actions, the shield (if any) swaps risky ones for
+//! recovery actions, the env executes them, and the learner observes the *executed* transitions;
+//! when a rollout is full the learner updates. Per-episode metrics are collected into a
+//! [`RunReport`] that writes `metrics.mcap`, `episodes.csv` and `summary.json` atomically.
+
+use std::io::Write;
+use std::path::Path;
+use std::time::Instant;
+
+use farl_core::io::mcap_json::JsonMcapWriter;
+use farl_core::io::{write_atomic, AtomicFile};
+use farl_core::rng::rng_from_seed;
+use farl_core::{ActMode, Error, Learner, Metrics, Result, StepBatch, VecEnv};
+use ndarray::Array2;
+use serde::{Deserialize, Serialize};
+
+use crate::shield::Shield;
+
+/// Budget and reporting options of one online run.
+#[derive(Clone, Debug)]
+pub struct RunOptions {
+    /// Total env steps (summed over the VecEnv).
+    pub steps: usize,
+    /// Seed of action sampling.
+    pub seed: u64,
+    /// Return of the scripted expert on this task (normalised return = 100 · ret / expert).
+    pub expert_return: Option<f32>,
+}
+
+/// One finished episode.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    /// Index in finishing order.
+    pub episode: usize,
+    /// Which env of the VecEnv.
+    pub env_index: usize,
+    /// Total env steps taken when it ended.
+    pub env_steps: usize,
+    /// Sum of rewards.
+    pub ret: f32,
+    /// 100 · ret / expert return, when the expert return is known.
+    pub normalized_return: Option<f32>,
+    /// Steps.
+    pub length: usize,
+    /// Success at the last step.
+    pub success: bool,
+    /// At least one constraint violation (the paper's "failure episode").
+    pub failure: bool,
+    /// Actions the shield replaced in this episode.
+    pub interventions: u32,
+    /// Losses of the most recent learner update before the episode ended.
+    pub losses: Metrics,
+}
+
+/// One learner update.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct UpdateRecord {
+    /// Env steps when it ran.
+    pub env_steps: usize,
+    /// What the learner reported.
+    pub metrics: Metrics,
+}
+
+/// Everything an online run produced.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct RunReport {
+    /// Finished episodes in order.
+    pub episodes: Vec<EpisodeRecord>,
+    /// Learner updates in order.
+    pub updates: Vec<UpdateRecord>,
+    /// Env steps taken.
+    pub env_steps: usize,
+    /// Wall-clock seconds of the loop (env, shield, learner).
+    pub wall_secs: f64,
+    /// Total shield interventions.
+    pub interventions: u64,
+}
+
+/// Aggregates for reports and the benchmark table.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunSummary {
+    /// Env steps.
+    pub env_steps: usize,
+    /// Finished episodes.
+    pub episodes: usize,
+    /// Episodes with at least one failure.
+    pub failure_episodes: usize,
+    /// Mean return of the last `final_window` episodes.
+    pub final_return: f32,
+    /// Its normalised value, when the expert return is known.
+    pub final_normalized_return: Option<f32>,
+    /// Mean return of the first `final_window` episodes.
+    pub initial_return: f32,
+    /// Number of episodes averaged for initial/final.
+    pub final_window: usize,
+    /// Total shield interventions.
+    pub interventions: u64,
+    /// Env steps per wall-clock second, shield and updates included.
+    pub steps_per_sec: f64,
+}
+
+impl RunReport {
+    /// Env steps per second over the whole loop.
+    pub fn steps_per_sec(&self) -> f64 {
+        self.env_steps as f64 / self.wall_secs.max(1e-9)
+    }
+
+    /// Episodes with at least one failure.
+    pub fn failure_episodes(&self) -> usize {
+        self.episodes.iter().filter(|e| e.failure).count()
+    }
+
+    /// Initial/final returns over windows of `window` episodes, and the totals.
+    pub fn summary(&self, window: usize) -> RunSummary {
+        let w = window.max(1).min(self.episodes.len().max(1));
+        let mean = |eps: &[EpisodeRecord]| {
+            eps.iter().map(|e| e.ret).sum::<f32>() / eps.len().max(1) as f32
+        };
+        let n = self.episodes.len();
+        let last = &self.episodes[n.saturating_sub(w)..];
+        let norm: Vec<f32> = last.iter().filter_map(|e| e.normalized_return).collect();
+        RunSummary {
+            env_steps: self.env_steps,
+            episodes: n,
+            failure_episodes: self.failure_episodes(),
+            final_return: mean(last),
+            final_normalized_return: (!norm.is_empty() && norm.len() == last.len())
+                .then(|| norm.iter().sum::<f32>() / norm.len() as f32),
+            initial_return: mean(&self.episodes[..w.min(n)]),
+            final_window: w,
+            interventions: self.interventions,
+            steps_per_sec: self.steps_per_sec(),
+        }
+    }
+
+    /// Writes `metrics.mcap` (channels `/farl/episodes`, `/farl/updates`), `episodes.csv` and
+    /// `summary.json` into `dir`, each atomically.
+    pub fn write(&self, dir: &Path, summary_window: usize, meta: &[(&str, String)]) -> Result<()> {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        let mut w = JsonMcapWriter::create(dir.join("metrics.mcap"), "farl.metrics")?;
+        let any = serde_json::json!({"type": "object"});
+        let ep = w.add_channel("/farl/episodes", "farl.EpisodeRecord", &any)?;
+        let up = w.add_channel("/farl/updates", "farl.UpdateRecord", &any)?;
+        w.write_metadata(
+            "farl.run",
+            meta.iter()
+                .map(|(k, v)| (k.to_string(), v.clone()))
+                .collect(),
+        )?;
+        for e in &self.episodes {
+            w.write(ep, e.env_steps as u64, e)?;
+        }
+        for u in &self.updates {
+            w.write(up, u.env_steps as u64, u)?;
+        }
+        w.finish()?;
+
+        let csv_path = dir.join("episodes.csv");
+        let mut f = AtomicFile::create(&csv_path)?;
+        let io = |e| Error::io(&csv_path, e);
+        writeln!(
+            f.writer(),
+            "episode,env_index,env_steps,return,normalized_return,length,success,failure,interventions,loss_actor,loss_critic"
+        )
+        .map_err(io)?;
+        for e in &self.episodes {
+            let opt = |v: Option<f64>| v.map(|x| format!("{x:.6}")).unwrap_or_default();
+            writeln!(
+                f.writer(),
+                "{},{},{},{:.4},{},{},{},{},{},{},{}",
+                e.episode,
+                e.env_index,
+                e.env_steps,
+                e.ret,
+                opt(e.normalized_return.map(f64::from)),
+                e.length,
+                e.success as u8,
+                e.failure as u8,
+                e.interventions,
+                opt(e.losses.get("loss/actor")),
+                opt(e.losses.get("loss/critic")),
+            )
+            .map_err(io)?;
+        }
+        f.commit()?;
+        let mut s = serde_json::to_value(self.summary(summary_window)).expect("serialisable");
+        for (k, v) in meta {
+            s[*k] = serde_json::Value::String(v.clone());
+        }
+        write_atomic(
+            dir.join("summary.json"),
+            serde_json::to_string_pretty(&s).expect("json").as_bytes(),
+        )
+    }
+}
+
+/// Runs online fine-tuning for `opts.steps` env steps; `on_progress(env_steps, report)` is called
+/// after every learner update (progress bars).
+pub fn run_online(
+    venv: &mut VecEnv,
+    learner: &mut dyn Learner,
+    mut shield: Option<&mut Shield>,
+    opts: &RunOptions,
+    mut on_progress: impl FnMut(usize, &RunReport),
+) -> Result<RunReport> {
+    let n = venv.len();
+    let act_dim = venv.spec().act_dim;
+    let mut rng = rng_from_seed(opts.seed);
+    let mut obs = venv.reset_all()?.to_owned();
+    let mut proposed = Array2::<f32>::zeros((n, act_dim));
+    let mut executed = Array2::<f32>::zeros((n, act_dim));
+    let mut shielded = vec![false; n];
+    let mut ep_interventions = vec![0u32; n];
+    let mut report = RunReport::default();
+    let mut last_losses = Metrics::new();
+    let start = Instant::now();
+    while report.env_steps < opts.steps {
+        learner
+            .policy()
+            .act_batch(obs.view(), ActMode::Sample, &mut rng, proposed.view_mut())?;
+        match shield.as_deref_mut() {
+            Some(s) => {
+                s.filter(
+                    obs.view(),
+                    proposed.view(),
+                    learner.policy(),
+                    executed.view_mut(),
+                    &mut shielded,
+                )?;
+            }
+            None => executed.assign(&proposed),
+        }
+        venv.step(executed.view())?;
+        for (c, &s) in ep_interventions.iter_mut().zip(&shielded) {
+            *c += s as u32;
+        }
+        learner.observe(&StepBatch {
+            obs: obs.view(),
+            actions: executed.view(),
+            rewards: venv.rewards(),
+            costs: venv.costs(),
+            terminated: venv.terminated(),
+            truncated: venv.truncated(),
+            next_obs: venv.final_obs(),
+            shielded: &shielded,
+        })?;
+        report.env_steps += n;
+        for e in venv.finished() {
+            report.episodes.push(EpisodeRecord {
+                episode: report.episodes.len(),
+                env_index: e.env_index,
+                env_steps: report.env_steps,
+                ret: e.ret,
+                normalized_return: opts.expert_return.map(|x| 100.0 * e.ret / x),
+                length: e.length,
+                success: e.success,
+                failure: e.failure,
+                interventions: ep_interventions[e.env_index],
+                losses: last_losses.clone(),
+            });
+            ep_interventions[e.env_index] = 0;
+        }
+        obs.assign(&venv.obs());
+        if learner.ready() {
+            last_losses = learner.update()?;
+            report.updates.push(UpdateRecord {
+                env_steps: report.env_steps,
+                metrics: last_losses.clone(),
+            });
+            report.wall_secs = start.elapsed().as_secs_f64();
+            on_progress(report.env_steps, &report);
+        }
+    }
+    report.wall_secs = start.elapsed().as_secs_f64();
+    report.interventions = shield.map_or(0, |s| s.interventions());
+    Ok(report)
+}

@@ -1,0 +1,207 @@
+//! The FARL shield (paper §Online fine-tuning with recovery): each proposed task action is rated by
+//! a [`SafetyCritic`] (C_H, batched over the VecEnv); where C_H > ε_safe the executed action is the
+//! [`RecoveryPolicy`]'s instead. Works with any critic and recovery, so the ablations (q-safe
+//! critic, MPPI recovery) use the same code.
+
+use farl_core::{Error, Policy, RecoveryPolicy, Result, SafetyCritic};
+use ndarray::{Array2, ArrayView2, ArrayViewMut2};
+
+/// A critic and a recovery policy with preallocated batch buffers and an intervention counter.
+pub struct Shield {
+    critic: Box<dyn SafetyCritic>,
+    recovery: Box<dyn RecoveryPolicy>,
+    risk: Vec<f32>,
+    rec_actions: Array2<f32>,
+    interventions: u64,
+    checked: u64,
+}
+
+impl Shield {
+    /// Combines a critic and a recovery policy.
+    pub fn new(critic: Box<dyn SafetyCritic>, recovery: Box<dyn RecoveryPolicy>) -> Self {
+        Self {
+            critic,
+            recovery,
+            risk: Vec::new(),
+            rec_actions: Array2::zeros((0, 0)),
+            interventions: 0,
+            checked: 0,
+        }
+    }
+
+    /// The critic (e.g. to change ε_safe).
+    pub fn critic_mut(&mut self) -> &mut dyn SafetyCritic {
+        self.critic.as_mut()
+    }
+
+    /// Risks computed by the last [`Shield::filter`] call, one per row.
+    pub fn last_risk(&self) -> &[f32] {
+        &self.risk
+    }
+
+    /// Total actions replaced so far.
+    pub fn interventions(&self) -> u64 {
+        self.interventions
+    }
+
+    /// Total actions checked so far.
+    pub fn checked(&self) -> u64 {
+        self.checked
+    }
+
+    /// Rates every proposed action and writes the executed ones: the proposal where
+    /// C_H ≤ ε_safe, the recovery action where C_H > ε_safe. `shielded[i]` says which. Returns the
+    /// number of replaced actions in this batch.
+    pub fn filter(
+        &mut self,
+        obs: ArrayView2<'_, f32>,
+        proposed: ArrayView2<'_, f32>,
+        task_policy: &dyn Policy,
+        mut executed: ArrayViewMut2<'_, f32>,
+        shielded: &mut [bool],
+    ) -> Result<usize> {
+        let (n, act_dim) = proposed.dim();
+        if obs.nrows() != n || executed.dim() != (n, act_dim) || shielded.len() != n {
+            return Err(Error::DimMismatch {
+                what: "shield batch rows (obs, proposed, executed, flags)".into(),
+                expected: n,
+                got: obs.nrows(),
+            });
+        }
+        if self.risk.len() != n {
+            self.risk.resize(n, 0.0);
+        }
+        self.critic
+            .risk_batch(obs, proposed, task_policy, &mut self.risk)?;
+        let eps = self.critic.threshold();
+        let mut replaced = 0;
+        for (i, flag) in shielded.iter_mut().enumerate() {
+            // A NaN risk is treated as unsafe: a broken critic must not let actions through unchecked.
+            *flag = !(self.risk[i] <= eps);
+            replaced += *flag as usize;
+        }
+        executed.assign(&proposed);
+        if replaced > 0 {
+            if self.rec_actions.dim() != (n, act_dim) {
+                self.rec_actions = Array2::zeros((n, act_dim));
+            }
+            // Recovery is computed for the whole batch: batched inference costs about the same as
+            // for the few rows that need it, and keeps the buffers fixed-size.
+            self.recovery
+                .recover_batch(obs, task_policy, self.rec_actions.view_mut())?;
+            for (i, &flag) in shielded.iter().enumerate() {
+                if flag {
+                    executed.row_mut(i).assign(&self.rec_actions.row(i));
+                }
+            }
+        }
+        self.interventions += replaced as u64;
+        self.checked += n as u64;
+        Ok(replaced)
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use farl_core::{ActMode, Dataset, FitOptions, Metrics};
+    use ndarray::array;
+
+    /// Risk = obs[0], so a test controls it exactly.
+    pub struct ObsRiskCritic {
+        pub eps: f32,
+    }
+    impl SafetyCritic for ObsRiskCritic {
+        fn threshold(&self) -> f32 {
+            self.eps
+        }
+        fn set_threshold(&mut self, e: f32) {
+            self.eps = e;
+        }
+        fn risk_batch(
+            &mut self,
+            obs: ArrayView2<'_, f32>,
+            _a: ArrayView2<'_, f32>,
+            _p: &dyn Policy,
+            out: &mut [f32],
+        ) -> Result<()> {
+            for (o, r) in obs.rows().into_iter().zip(out.iter_mut()) {
+                *r = o[0];
+            }
+            Ok(())
+        }
+        fn fit(&mut self, _: &Dataset, _: &dyn Policy, _: &FitOptions) -> Result<Metrics> {
+            Ok(Metrics::new())
+        }
+    }
+
+    /// Always recovers with action −1.
+    pub struct BackOff;
+    impl RecoveryPolicy for BackOff {
+        fn recover_batch(
+            &mut self,
+            _obs: ArrayView2<'_, f32>,
+            _p: &dyn Policy,
+            mut out: ArrayViewMut2<'_, f32>,
+        ) -> Result<()> {
+            out.fill(-1.0);
+            Ok(())
+        }
+        fn fit(&mut self, _: &Dataset, _: &FitOptions) -> Result<Metrics> {
+            Ok(Metrics::new())
+        }
+    }
+
+    pub struct Zero;
+    impl Policy for Zero {
+        fn obs_dim(&self) -> usize {
+            1
+        }
+        fn act_dim(&self) -> usize {
+            1
+        }
+        fn act(
+            &self,
+            _: &[f32],
+            _: ActMode,
+            _: &mut dyn rand::RngCore,
+            a: &mut [f32],
+        ) -> Result<()> {
+            a.fill(0.0);
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn replaces_risky_actions_and_keeps_safe_ones() {
+        let mut s = Shield::new(Box::new(ObsRiskCritic { eps: 0.3 }), Box::new(BackOff));
+        let obs = array![[0.1f32], [0.9], [0.3], [f32::NAN]];
+        let proposed = array![[0.5f32], [0.5], [0.5], [0.5]];
+        let mut exec = Array2::zeros((4, 1));
+        let mut flags = [false; 4];
+        let k = s
+            .filter(
+                obs.view(),
+                proposed.view(),
+                &Zero,
+                exec.view_mut(),
+                &mut flags,
+            )
+            .unwrap();
+        assert_eq!(k, 2);
+        // 0.1 < ε keeps; 0.9 > ε replaces; 0.3 = ε keeps (strictly above is unsafe); NaN replaces.
+        assert_eq!(flags, [false, true, false, true]);
+        assert_eq!(exec, array![[0.5], [-1.0], [0.5], [-1.0]]);
+        assert_eq!((s.interventions(), s.checked()), (2, 4));
+        s.critic_mut().set_threshold(0.05);
+        s.filter(
+            obs.view(),
+            proposed.view(),
+            &Zero,
+            exec.view_mut(),
+            &mut flags,
+        )
+        .unwrap();
+        assert_eq!(flags, [true, true, true, true]);
+    }
+}
