@@ -5,6 +5,8 @@
 //! action → C_H → executed action), [`methods`] (a method = a composition of registry names) and
 //! [`runner`] (the online fine-tuning loop and its per-episode metrics).
 
+pub mod artifacts;
+pub mod critic_eval;
 pub mod gae;
 pub mod methods;
 pub mod normalize;

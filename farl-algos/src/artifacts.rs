@@ -1,0 +1,100 @@
+//! The folder `farl pretrain` writes and the online plugins (`ppo`, `learned`, `world-model`) load
+//! from via `BuildContext::artifacts`: a `manifest.json` (task, sizes, the offline observation
+//! statistics, the expert reference return) next to one checkpoint per network.
+
+use std::path::{Path, PathBuf};
+
+use farl_core::io::write_atomic;
+use farl_core::{BuildContext, Error, ObsNormalizer, Result};
+use serde::{Deserialize, Serialize};
+
+/// Manifest file name.
+pub const MANIFEST: &str = "manifest.json";
+/// Task policy (Uni-O4 hand-over member).
+pub const TASK_ACTOR: &str = "task_actor.ckpt";
+/// State-value net V(s) of the task policy (initialises PPO's critic).
+pub const TASK_VALUE: &str = "task_value.ckpt";
+/// Recovery policy π_rec.
+pub const RECOVERY_ACTOR: &str = "recovery_actor.ckpt";
+/// World model (the FARL safety critic).
+pub const WORLD_MODEL: &str = "world_model.ckpt";
+
+/// What every pre-trained component shares.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    /// Task the artifacts were trained for.
+    pub task: String,
+    /// Observation length.
+    pub obs_dim: usize,
+    /// Action length.
+    pub act_dim: usize,
+    /// Observation statistics of the offline data; every network consumes normalised inputs.
+    pub normalizer: ObsNormalizer,
+    /// Mean return of the scripted expert (normalised return 100), when known.
+    pub expert_return: Option<f32>,
+}
+
+impl Manifest {
+    /// Writes `dir/manifest.json` atomically.
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        let text = serde_json::to_string_pretty(self).expect("manifest serialises");
+        write_atomic(dir.join(MANIFEST), text.as_bytes())
+    }
+
+    /// Reads `dir/manifest.json`.
+    pub fn load(dir: &Path) -> Result<Self> {
+        let path = dir.join(MANIFEST);
+        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+        serde_json::from_str(&text).map_err(|e| Error::Config {
+            context: path.display().to_string(),
+            message: e.to_string(),
+        })
+    }
+
+    /// Refuses artifacts trained for a task of other sizes.
+    pub fn check_dims(&self, obs_dim: usize, act_dim: usize, component: &str) -> Result<()> {
+        if (self.obs_dim, self.act_dim) != (obs_dim, act_dim) {
+            return Err(Error::Config {
+                context: component.to_string(),
+                message: format!(
+                    "pre-trained artifacts are for `{}` ({}-D obs, {}-D actions), the env has {}-D obs, {}-D actions",
+                    self.task, self.obs_dim, self.act_dim, obs_dim, act_dim
+                ),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// The artifacts folder of a build context, or an error naming the component that needs it.
+pub fn require_artifacts(ctx: &BuildContext, component: &str) -> Result<PathBuf> {
+    ctx.artifacts.clone().ok_or_else(|| Error::Config {
+        context: component.to_string(),
+        message: "needs pre-trained artifacts (BuildContext::artifacts, `--pretrained DIR`)".into(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn manifest_round_trips_and_checks_dims() {
+        let dir = tempfile::tempdir().unwrap();
+        let m = Manifest {
+            task: "t".into(),
+            obs_dim: 2,
+            act_dim: 1,
+            normalizer: ObsNormalizer::identity(2),
+            expert_return: Some(10.0),
+        };
+        m.save(dir.path()).unwrap();
+        assert_eq!(Manifest::load(dir.path()).unwrap(), m);
+        let err = m.check_dims(39, 4, "ppo").unwrap_err().to_string();
+        assert!(err.contains("39-D obs"), "{err}");
+        let err = Manifest::load(&dir.path().join("nope"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("manifest.json"), "{err}");
+    }
+}
