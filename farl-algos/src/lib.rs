@@ -7,6 +7,7 @@
 
 pub mod artifacts;
 pub mod critic_eval;
+pub mod finetune;
 pub mod gae;
 pub mod methods;
 pub mod normalize;

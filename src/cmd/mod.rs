@@ -1,6 +1,7 @@
 //! Subcommands of the `farl` CLI (DESIGN §6). Each lives in its own module; this file only wires
 //! them into clap.
 
+mod finetune;
 mod list;
 
 use clap::{Parser, Subcommand};
@@ -17,11 +18,14 @@ pub struct Cli {
 enum Command {
     /// List registered plugins (envs, critics, recoveries, learners, robots).
     List(list::ListArgs),
+    /// Online fine-tuning of the pre-trained task policy with a method (farl, uni-o4, ...).
+    Finetune(finetune::FinetuneArgs),
 }
 
 /// Dispatches a parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::List(args) => list::run(args),
+        Command::Finetune(args) => finetune::run(args),
     }
 }
