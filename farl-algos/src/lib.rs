@@ -6,14 +6,18 @@
 //! [`runner`] (the online fine-tuning loop and its per-episode metrics).
 
 pub mod artifacts;
+pub mod checkpoint;
 pub mod critic_eval;
 pub mod finetune;
 pub mod gae;
 pub mod methods;
 pub mod normalize;
+pub mod ppo;
 pub mod rollout;
 pub mod runner;
 pub mod shield;
+#[cfg(test)]
+mod toy;
 
 /// Referenced by the facade so the linker keeps this crate's plugin registrations (DESIGN §9).
 pub fn link() {}

@@ -1,0 +1,389 @@
+//! Online PPO (DESIGN §5.2, Uni-O4's online phase), CleanRL-style: the whole algorithm reads top to
+//! bottom here, its hyperparameters in [`PpoConfig`] with the design's defaults.
+//!
+//! Actor and critic start from the offline Uni-O4 networks (loaded from the pre-trained artifacts),
+//! observations are normalised with the offline statistics (inside the networks), rewards are
+//! scaled by 0.1, advantages come from GAE with truncation bootstrapping and are normalised, and
+//! the clipped surrogate is optimised for a few epochs of minibatches per rollout.
+//! PPO trains on the *executed* transitions: where the shield swapped in a recovery action, the
+//! log-probability is that of the recovery action under the task policy.
+
+use std::path::Path;
+
+use dfdx::prelude::*;
+use farl_core::rng::{rng_from_seed, FarlRng};
+use farl_core::{BuildContext, Error, Learner, Metrics, Policy, Result, StepBatch};
+use farl_models::nets::{GaussianPolicy, GaussianPolicyConfig, StdMode, ValueNet, ValueNetConfig};
+use farl_models::nn::{trace, Adam, AdamConfig};
+use ndarray::ArrayView2;
+use rand::seq::SliceRandom;
+use serde::{Deserialize, Serialize};
+
+use crate::artifacts::{require_artifacts, Manifest, TASK_ACTOR, TASK_VALUE};
+use crate::checkpoint;
+use crate::gae::{compute_gae, normalize_advantages, GaeParams};
+use crate::normalize::RewardScale;
+use crate::rollout::RolloutBuffer;
+
+/// PPO hyperparameters (DESIGN §5.2 defaults).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    /// Transitions per rollout, summed over envs (rounded up to a multiple of the env count).
+    pub rollout_steps: usize,
+    /// Minibatch size.
+    pub minibatch: usize,
+    /// Passes over each rollout.
+    pub epochs: usize,
+    /// Clip range ε of the ratio.
+    pub clip: f32,
+    /// Actor learning rate.
+    pub lr_actor: f32,
+    /// Critic learning rate.
+    pub lr_critic: f32,
+    /// Discount γ.
+    pub gamma: f32,
+    /// GAE λ.
+    pub lambda: f32,
+    /// Multiplier on rewards before GAE.
+    pub reward_scale: f32,
+    /// Global gradient-norm clip.
+    pub max_grad_norm: f32,
+    /// Entropy bonus coefficient.
+    pub ent_coef: f32,
+    /// Stop the epochs of an update early when the approximate KL exceeds this.
+    pub target_kl: Option<f32>,
+    /// Hidden widths of fresh networks (used only without pre-trained artifacts).
+    pub hidden: Vec<usize>,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            rollout_steps: 2048,
+            minibatch: 256,
+            epochs: 10,
+            clip: 0.1,
+            lr_actor: 2e-5,
+            lr_critic: 2e-4,
+            gamma: 0.99,
+            lambda: 0.95,
+            reward_scale: 0.1,
+            max_grad_norm: 0.5,
+            ent_coef: 0.0,
+            target_kl: None,
+            hidden: vec![64, 64],
+        }
+    }
+}
+
+/// The PPO learner: actor, critic, their optimisers and the rollout buffer.
+pub struct PpoLearner {
+    cfg: PpoConfig,
+    actor: GaussianPolicy,
+    critic: ValueNet,
+    adam_actor: Adam,
+    adam_critic: Adam,
+    buf: Option<RolloutBuffer>,
+    rng: FarlRng,
+    updates: u64,
+}
+
+impl PpoLearner {
+    /// A learner around given networks (e.g. the offline Uni-O4 actor and V).
+    pub fn new(cfg: PpoConfig, actor: GaussianPolicy, critic: ValueNet, seed: u64) -> Self {
+        let adam = |lr| Adam::new(AdamConfig::default().lr(lr).clip(cfg.max_grad_norm));
+        Self {
+            adam_actor: adam(cfg.lr_actor),
+            adam_critic: adam(cfg.lr_critic),
+            cfg,
+            actor,
+            critic,
+            buf: None,
+            rng: rng_from_seed(seed),
+            updates: 0,
+        }
+    }
+
+    /// Fresh, randomly initialised networks for an env of these sizes (tests, PPO from scratch).
+    pub fn from_scratch(cfg: PpoConfig, obs_dim: usize, act_dim: usize, seed: u64) -> Result<Self> {
+        let actor = GaussianPolicy::try_new(
+            GaussianPolicyConfig::new(obs_dim, act_dim)
+                .hidden(&cfg.hidden)
+                .std_mode(StdMode::Parameter),
+            farl_core::rng::derive_seed(seed, 1),
+        )?;
+        let critic = ValueNet::new(
+            ValueNetConfig::new(obs_dim).hidden(&cfg.hidden),
+            farl_core::rng::derive_seed(seed, 2),
+        )?;
+        Ok(Self::new(cfg, actor, critic, seed))
+    }
+
+    /// The actor.
+    pub fn actor(&self) -> &GaussianPolicy {
+        &self.actor
+    }
+
+    /// The critic.
+    pub fn critic(&self) -> &ValueNet {
+        &self.critic
+    }
+
+    /// log π(a|s) of every row under the current actor, without a tape.
+    fn log_probs(
+        &self,
+        obs: ArrayView2<'_, f32>,
+        actions: ArrayView2<'_, f32>,
+    ) -> Result<Vec<f32>> {
+        let x = self.actor.obs_tensor(obs)?;
+        let a = farl_models::nn::mat_from_view(self.actor.dev(), actions);
+        Ok(self.actor.dist(x).log_prob(&a).as_vec())
+    }
+
+    fn update_inner(&mut self) -> Result<Metrics> {
+        let buf = self.buf.as_ref().expect("update only after observe");
+        let n = buf.len();
+        let (od, ad) = (self.actor.obs_dim(), self.actor.act_dim());
+        // Values of the reached states, batched once per rollout (truncation bootstrap, last step).
+        let next_values = self.critic.predict(buf.next_obs_view())?;
+        let mut rewards = vec![0.0; n];
+        RewardScale(self.cfg.reward_scale).apply(&buf.rewards[..n], &mut rewards);
+        let mut adv = vec![0.0; n];
+        let mut ret = vec![0.0; n];
+        compute_gae(
+            GaeParams {
+                gamma: self.cfg.gamma,
+                lambda: self.cfg.lambda,
+            },
+            buf.n_envs(),
+            &rewards,
+            &buf.values[..n],
+            &next_values,
+            &buf.terminated[..n],
+            &buf.truncated[..n],
+            &mut adv,
+            &mut ret,
+        );
+        normalize_advantages(&mut adv);
+
+        let mb = self.cfg.minibatch.clamp(1, n);
+        let mut idx: Vec<usize> = (0..n).collect();
+        let (mut sum_pl, mut sum_vl, mut sum_ent, mut sum_kl, mut sum_cf) =
+            (0.0, 0.0, 0.0, 0.0, 0.0);
+        let mut batches = 0usize;
+        let (mut o, mut a, mut lp, mut av, mut rv) = (vec![], vec![], vec![], vec![], vec![]);
+        let dev = self.actor.dev().clone();
+        let clip = self.cfg.clip;
+        'epochs: for _ in 0..self.cfg.epochs {
+            idx.shuffle(&mut self.rng);
+            let mut epoch_kl = 0.0f32;
+            let mut epoch_batches = 0usize;
+            for chunk in idx.chunks(mb) {
+                let rows = chunk.len();
+                gather(&buf.obs, od, chunk, &mut o);
+                gather(&buf.actions, ad, chunk, &mut a);
+                gather(&buf.log_probs, 1, chunk, &mut lp);
+                gather(&adv, 1, chunk, &mut av);
+                gather(&ret, 1, chunk, &mut rv);
+                let obs_v = ArrayView2::from_shape((rows, od), &o[..]).expect("gathered");
+
+                // Actor: clipped surrogate  −E[min(r·A, clip(r, 1±ε)·A)] − c_ent·H.
+                let x = self.actor.obs_tensor(obs_v)?;
+                let act_t = dev.tensor_from_vec(a.clone(), (rows, ad));
+                let old_t = dev.tensor_from_vec(lp.clone(), (rows, 1));
+                let adv_t = dev.tensor_from_vec(av.clone(), (rows, 1));
+                let (new_lp, ent) = self.actor.dist(trace(x)).log_prob_and_entropy(&act_t);
+                let log_ratio = new_lp - old_t;
+                let lr_vals = log_ratio.as_vec();
+                let ratio = log_ratio.exp();
+                let surr1 = ratio.with_empty_tape() * adv_t.clone();
+                let surr2 = ratio.clamp(1.0 - clip, 1.0 + clip) * adv_t;
+                let policy_loss = surr1.minimum(surr2).mean().negate();
+                let ent_mean = ent.mean();
+                let ent_val = ent_mean.array();
+                let pl_val = policy_loss.array();
+                let loss = policy_loss - ent_mean * self.cfg.ent_coef;
+                let mut grads = loss.backward();
+                self.adam_actor.step(self.actor.store_mut(), &mut grads);
+
+                // Critic: ½·E[(V(s) − R)²].
+                let xv = self.critic.obs_tensor(obs_v)?;
+                let ret_t = dev.tensor_from_vec(rv.clone(), (rows, 1));
+                let v = self.critic.forward(trace(xv));
+                let vloss = (v - ret_t).square().mean() * 0.5;
+                let vl_val = vloss.array();
+                let mut grads = vloss.backward();
+                self.adam_critic.step(self.critic.store_mut(), &mut grads);
+
+                // Diagnostics: KL(old‖new) ≈ E[(r − 1) − log r], clip fraction.
+                let kl = lr_vals.iter().map(|&l| l.exp() - 1.0 - l).sum::<f32>() / rows as f32;
+                let cf = lr_vals
+                    .iter()
+                    .filter(|&&l| (l.exp() - 1.0).abs() > clip)
+                    .count() as f32
+                    / rows as f32;
+                sum_pl += pl_val;
+                sum_vl += vl_val;
+                sum_ent += ent_val;
+                sum_kl += kl;
+                sum_cf += cf;
+                batches += 1;
+                epoch_kl += kl;
+                epoch_batches += 1;
+            }
+            if let Some(t) = self.cfg.target_kl {
+                if epoch_kl / epoch_batches.max(1) as f32 > t {
+                    break 'epochs;
+                }
+            }
+        }
+        let b = batches.max(1) as f64;
+        let shielded = buf.shielded_fraction();
+        let mean_target = ret.iter().sum::<f32>() / n as f32;
+        self.updates += 1;
+        self.buf.as_mut().expect("present").clear();
+        Ok(Metrics::new()
+            .with("loss/actor", sum_pl as f64 / b)
+            .with("loss/critic", sum_vl as f64 / b)
+            .with("policy/entropy", sum_ent as f64 / b)
+            .with("policy/approx_kl", sum_kl as f64 / b)
+            .with("policy/clip_frac", sum_cf as f64 / b)
+            .with("rollout/shielded_frac", shielded as f64)
+            .with("rollout/mean_return_target", mean_target as f64)
+            .with("updates", self.updates as f64))
+    }
+}
+
+/// Copies rows `idx` of a flat `(?, width)` buffer into `out`.
+fn gather(src: &[f32], width: usize, idx: &[usize], out: &mut Vec<f32>) {
+    out.clear();
+    for &i in idx {
+        out.extend_from_slice(&src[i * width..(i + 1) * width]);
+    }
+}
+
+impl Learner for PpoLearner {
+    fn policy(&self) -> &dyn Policy {
+        &self.actor
+    }
+
+    fn observe(&mut self, b: &StepBatch<'_>) -> Result<()> {
+        let n = b.obs.nrows();
+        if self.buf.as_ref().is_none_or(|buf| buf.n_envs() != n) {
+            let steps = self.cfg.rollout_steps.div_ceil(n.max(1)).max(1);
+            self.buf = Some(RolloutBuffer::new(
+                n,
+                steps,
+                self.actor.obs_dim(),
+                self.actor.act_dim(),
+            ));
+        }
+        let lp = self.log_probs(b.obs, b.actions)?;
+        let v = self.critic.predict(b.obs)?;
+        self.buf.as_mut().expect("just made").push(b, &lp, &v)
+    }
+
+    fn ready(&self) -> bool {
+        self.buf.as_ref().is_some_and(|b| b.is_full())
+    }
+
+    fn update(&mut self) -> Result<Metrics> {
+        if !self.ready() {
+            return Err(Error::Unsupported {
+                component: "ppo".into(),
+                operation: "update before a full rollout".into(),
+            });
+        }
+        self.update_inner()
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        checkpoint::save_policy(&self.actor, &dir.join(TASK_ACTOR))?;
+        checkpoint::save_value(&self.critic, &dir.join(TASK_VALUE))
+    }
+}
+
+fn build(cfg: PpoConfig, ctx: &BuildContext) -> Result<Box<dyn Learner>> {
+    let spec = ctx.require_spec("learner `ppo`")?;
+    match &ctx.artifacts {
+        Some(_) => {
+            let dir = require_artifacts(ctx, "learner `ppo`")?;
+            let m = Manifest::load(&dir)?;
+            m.check_dims(spec.obs_dim, spec.act_dim, "learner `ppo`")?;
+            let actor = checkpoint::load_policy(&dir.join(TASK_ACTOR))?;
+            let critic = checkpoint::load_value(&dir.join(TASK_VALUE))?;
+            Ok(Box::new(PpoLearner::new(cfg, actor, critic, ctx.seed)))
+        }
+        None => Ok(Box::new(PpoLearner::from_scratch(
+            cfg,
+            spec.obs_dim,
+            spec.act_dim,
+            ctx.seed,
+        )?)),
+    }
+}
+
+farl_core::register_learner!(
+    "ppo",
+    "online PPO-clip with GAE, initialised from the offline actor and critic (DESIGN §5.2)",
+    PpoConfig,
+    build
+);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::runner::{run_online, RunOptions};
+    use crate::toy::reach_vec;
+
+    fn cfg() -> PpoConfig {
+        PpoConfig {
+            rollout_steps: 512,
+            minibatch: 128,
+            epochs: 4,
+            clip: 0.2,
+            lr_actor: 1e-3,
+            lr_critic: 1e-3,
+            reward_scale: 1.0,
+            ..PpoConfig::default()
+        }
+    }
+
+    #[test]
+    fn ppo_improves_return_on_a_simple_task() {
+        let mut venv = reach_vec(8, 1);
+        let mut ppo = PpoLearner::from_scratch(cfg(), 2, 1, 3).unwrap();
+        let opts = RunOptions {
+            steps: 30_000,
+            seed: 4,
+            expert_return: None,
+        };
+        let report = run_online(&mut venv, &mut ppo, None, &opts, |_, _| {}).unwrap();
+        let eps = &report.episodes;
+        let mean = |e: &[crate::runner::EpisodeRecord]| {
+            e.iter().map(|x| x.ret).sum::<f32>() / e.len() as f32
+        };
+        let first = mean(&eps[..50]);
+        let last = mean(&eps[eps.len() - 50..]);
+        assert!(report.updates.len() >= 50, "{}", report.updates.len());
+        assert!(
+            last > first + 3.0,
+            "return did not improve enough: first {first:.2}, last {last:.2}"
+        );
+    }
+
+    #[test]
+    fn update_before_full_rollout_is_refused_and_checkpoint_round_trips() {
+        let mut ppo = PpoLearner::from_scratch(cfg(), 2, 1, 3).unwrap();
+        assert!(!ppo.ready());
+        assert!(ppo.update().is_err());
+        let dir = tempfile::tempdir().unwrap();
+        ppo.save(dir.path()).unwrap();
+        let actor = checkpoint::load_policy(&dir.path().join(TASK_ACTOR)).unwrap();
+        let critic = checkpoint::load_value(&dir.path().join(TASK_VALUE)).unwrap();
+        assert_eq!(actor.store().flat(), ppo.actor().store().flat());
+        assert_eq!(critic.store().flat(), ppo.critic().store().flat());
+    }
+}
