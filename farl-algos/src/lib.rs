@@ -18,6 +18,7 @@ pub mod runner;
 pub mod shield;
 #[cfg(test)]
 mod toy;
+pub mod uni_o4;
 
 /// Referenced by the facade so the linker keeps this crate's plugin registrations (DESIGN §9).
 pub fn link() {}

@@ -1,0 +1,565 @@
+//! Uni-O4's offline phase (DESIGN §5.1), used for both the task policy (task demos) and the
+//! recovery policy (recovery demos). Top to bottom:
+//! 1. V(s) fitted to discounted Monte-Carlo returns; Q(s, a) (twin) by SARSA targets
+//!    r + γ·Q'(s', a') with a Polyak target;
+//! 2. an ensemble of Gaussian policies behaviour-cloned with the diversity term
+//!    −log π_i(a|s) − α·(log π_i(a|s) − max_j log π_j(a|s)) (max over members, not differentiated);
+//! 3. a dynamics ensemble for off-policy evaluation (OPE);
+//! 4. per member, PPO-clip improvement on actions sampled from π_old with A = Q(s,a) − V(s)
+//!    normalised, clip and lr decayed to 0; every `ope_every` updates the candidate is scored by
+//!    OPE (rollouts in the dynamics ensemble from dataset states, score = mean Q(s, π(s))) and
+//!    π_old advances only if the score improved;
+//! 5. hand-over of the member with the best OPE score.
+//!
+//! Rewards are scaled by `reward_scale` (0.1, as online PPO) so the V handed to PPO is on its scale.
+
+use dfdx::prelude::*;
+use farl_core::rng::{derive_seed, rng_from_seed, FarlRng};
+use farl_core::{ActMode, Dataset, Error, Metrics, ObsNormalizer, Policy, Result};
+use farl_models::nn::{polyak_update, trace, Adam, AdamConfig};
+use farl_models::{
+    DynamicsEnsemble, DynamicsEnsembleConfig, GaussianPolicy, GaussianPolicyConfig, QNet,
+    QNetConfig, ValueNet, ValueNetConfig,
+};
+use ndarray::Array2;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+/// Uni-O4 hyperparameters. Step counts are small defaults that fit the 2-core budget; the paper's
+/// reference code trains far longer.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct UniO4Config {
+    /// Policy trunk widths (DESIGN: 3×256 ReLU).
+    pub policy_hidden: Vec<usize>,
+    /// V and Q widths.
+    pub value_hidden: Vec<usize>,
+    /// Discount γ.
+    pub gamma: f32,
+    /// Reward multiplier (matches online PPO's reward scale).
+    pub reward_scale: f32,
+    /// Polyak rate of the Q target.
+    pub tau: f32,
+    /// Minibatch of V, Q, BC and dynamics fitting.
+    pub batch: usize,
+    /// Gradient steps of V.
+    pub value_steps: usize,
+    /// Gradient steps of Q.
+    pub q_steps: usize,
+    /// Learning rate of V and Q.
+    pub value_lr: f32,
+    /// Ensemble members.
+    pub members: usize,
+    /// BC gradient steps (each trains every member).
+    pub bc_steps: usize,
+    /// BC learning rate.
+    pub bc_lr: f32,
+    /// Diversity weight α.
+    pub alpha: f32,
+    /// Dynamics-ensemble gradient steps.
+    pub dyn_steps: usize,
+    /// Improvement steps per member (0 = BC only).
+    pub improve_steps: usize,
+    /// Improvement minibatch.
+    pub improve_batch: usize,
+    /// Initial improvement learning rate (decayed linearly to 0).
+    pub improve_lr: f32,
+    /// Initial PPO clip (decayed linearly to 0).
+    pub clip: f32,
+    /// Gradient-norm clip.
+    pub max_grad_norm: f32,
+    /// OPE every this many improvement steps.
+    pub ope_every: usize,
+    /// OPE rollouts (start states).
+    pub ope_starts: usize,
+    /// OPE rollout length.
+    pub ope_horizon: usize,
+}
+
+impl Default for UniO4Config {
+    fn default() -> Self {
+        Self {
+            policy_hidden: vec![256, 256, 256],
+            value_hidden: vec![256, 256],
+            gamma: 0.99,
+            reward_scale: 0.1,
+            tau: 0.005,
+            batch: 256,
+            value_steps: 1500,
+            q_steps: 1500,
+            value_lr: 1e-3,
+            members: 4,
+            bc_steps: 1500,
+            bc_lr: 1e-3,
+            alpha: 0.1,
+            dyn_steps: 800,
+            improve_steps: 300,
+            improve_batch: 512,
+            improve_lr: 1e-4,
+            clip: 0.25,
+            max_grad_norm: 0.5,
+            ope_every: 100,
+            ope_starts: 32,
+            ope_horizon: 20,
+        }
+    }
+}
+
+/// What the offline phase hands over.
+pub struct UniO4Output {
+    /// The best member after improvement.
+    pub policy: GaussianPolicy,
+    /// V(s) on the online reward scale (initialises PPO's critic).
+    pub value: ValueNet,
+    /// Losses, log-likelihoods and OPE scores.
+    pub metrics: Metrics,
+}
+
+/// Column views of a dataset used by every stage.
+struct Batches<'a> {
+    data: &'a Dataset,
+    od: usize,
+    ad: usize,
+}
+
+impl Batches<'_> {
+    fn gather(&self, idx: &[usize], next: bool) -> (Array2<f32>, Array2<f32>) {
+        let src = if next {
+            self.data.next_obs()
+        } else {
+            self.data.obs()
+        };
+        let acts = self.data.actions();
+        let mut o = Array2::zeros((idx.len(), self.od));
+        let mut a = Array2::zeros((idx.len(), self.ad));
+        for (r, &i) in idx.iter().enumerate() {
+            o.row_mut(r).assign(&src.row(i));
+            a.row_mut(r).assign(&acts.row(i));
+        }
+        (o, a)
+    }
+}
+
+fn sample_idx(rng: &mut FarlRng, n: usize, k: usize) -> Vec<usize> {
+    (0..k).map(|_| rng.gen_range(0..n)).collect()
+}
+
+/// Discounted Monte-Carlo returns of scaled rewards, per episode.
+fn mc_returns(data: &Dataset, gamma: f32, scale: f32) -> Vec<f32> {
+    let r = data.rewards();
+    let mut g = vec![0.0; data.len()];
+    for ep in data.episodes() {
+        let mut acc = 0.0;
+        for i in ep.range.rev() {
+            acc = scale * r[i] + gamma * acc;
+            g[i] = acc;
+        }
+    }
+    g
+}
+
+/// Mean log π(a|s) over (up to 4096 evenly spaced) transitions: the BC fit.
+pub fn mean_log_likelihood(pi: &GaussianPolicy, data: &Dataset) -> Result<f64> {
+    let n = data.len();
+    let step = (n / 4096).max(1);
+    let idx: Vec<usize> = (0..n).step_by(step).collect();
+    let b = Batches {
+        data,
+        od: data.obs_dim(),
+        ad: data.act_dim(),
+    };
+    let (o, a) = b.gather(&idx, false);
+    let x = pi.obs_tensor(o.view())?;
+    let at = farl_models::nn::mat_from_view(pi.dev(), a.view());
+    let lp = pi.dist(x).log_prob(&at).as_vec();
+    Ok(lp.iter().map(|&v| v as f64).sum::<f64>() / lp.len().max(1) as f64)
+}
+
+/// Runs the whole offline phase on `data` (one demo kind).
+pub fn train(
+    data: &Dataset,
+    norm: &ObsNormalizer,
+    cfg: &UniO4Config,
+    seed: u64,
+    log: &mut dyn FnMut(&str),
+) -> Result<UniO4Output> {
+    if data.len() < 2 {
+        return Err(Error::Config {
+            context: "uni-o4".into(),
+            message: format!("needs at least 2 transitions, got {}", data.len()),
+        });
+    }
+    let (od, ad) = (data.obs_dim(), data.act_dim());
+    let n = data.len();
+    let b = Batches { data, od, ad };
+    let mut rng = rng_from_seed(seed);
+    let mut metrics = Metrics::new();
+
+    // 1a. V(s) ← discounted MC return.
+    let returns = mc_returns(data, cfg.gamma, cfg.reward_scale);
+    let mut value = ValueNet::new(
+        ValueNetConfig::new(od)
+            .hidden(&cfg.value_hidden)
+            .normalizer(norm.clone()),
+        derive_seed(seed, 1),
+    )?;
+    let mut adam = Adam::new(AdamConfig::default().lr(cfg.value_lr));
+    let dev = value.dev().clone();
+    let mut vloss = 0.0;
+    for _ in 0..cfg.value_steps {
+        let idx = sample_idx(&mut rng, n, cfg.batch);
+        let (o, _) = b.gather(&idx, false);
+        let y = dev.tensor_from_vec(idx.iter().map(|&i| returns[i]).collect(), (idx.len(), 1));
+        let v = value.forward(trace(value.obs_tensor(o.view())?));
+        let loss = (v - y).square().mean();
+        vloss = loss.array();
+        let mut g = loss.backward();
+        adam.step(value.store_mut(), &mut g);
+    }
+    metrics.insert("value/mse", vloss as f64);
+    log(&format!("V fitted: mse {vloss:.4}"));
+
+    // 1b. Q(s, a) ← r + γ Q'(s', a') (SARSA, twin, Polyak target).
+    let (next_idx, bootstrap_v) = sarsa_links(data, &value)?;
+    let qcfg = QNetConfig::new(od, ad)
+        .hidden(&cfg.value_hidden)
+        .normalizer(norm.clone());
+    let mut q = QNet::new(qcfg.clone(), derive_seed(seed, 2))?;
+    let mut q_target = QNet::new(qcfg, derive_seed(seed, 2))?;
+    q_target.store_mut().copy_from_store(q.store())?;
+    let qids: Vec<_> = q.store().ids().collect();
+    let mut adam = Adam::new(AdamConfig::default().lr(cfg.value_lr));
+    let rewards = data.rewards();
+    let mut qloss = 0.0;
+    for _ in 0..cfg.q_steps {
+        let idx = sample_idx(&mut rng, n, cfg.batch);
+        let (o, a) = b.gather(&idx, false);
+        let nxt: Vec<usize> = idx.iter().map(|&i| next_idx[i].unwrap_or(i)).collect();
+        let (o2, a2) = b.gather(&nxt, false);
+        let q_next = q_target.predict_min(o2.view(), a2.view())?;
+        let y: Vec<f32> = idx
+            .iter()
+            .zip(&q_next)
+            .map(|(&i, &qn)| {
+                let r = cfg.reward_scale * rewards[i];
+                match (next_idx[i], data.terminated()[i]) {
+                    (_, true) => r,
+                    (Some(_), false) => r + cfg.gamma * qn,
+                    (None, false) => r + cfg.gamma * bootstrap_v[i],
+                }
+            })
+            .collect();
+        let yt = dev.tensor_from_vec(y, (idx.len(), 1));
+        let outs = q.forward_all(trace(q.input_tensor(o.view(), a.view())?));
+        let mut loss: Option<Tensor<(), f32, Cpu, _>> = None;
+        for out in outs {
+            let l = (out - yt.clone()).square().mean();
+            loss = Some(match loss {
+                None => l,
+                Some(acc) => acc + l,
+            });
+        }
+        let loss = loss.expect("at least one member");
+        qloss = loss.array();
+        let mut g = loss.backward();
+        adam.step(q.store_mut(), &mut g);
+        polyak_update(q_target.store_mut(), &qids, q.store(), &qids, cfg.tau);
+    }
+    metrics.insert("q/mse", qloss as f64);
+    log(&format!("Q fitted (SARSA): mse {qloss:.4}"));
+
+    // 2. Ensemble BC with the diversity term.
+    let members = cfg.members.max(1);
+    let mut pis: Vec<GaussianPolicy> = (0..members)
+        .map(|m| {
+            GaussianPolicy::try_new(
+                GaussianPolicyConfig::new(od, ad)
+                    .hidden(&cfg.policy_hidden)
+                    .normalizer(norm.clone()),
+                derive_seed(seed, 10 + m as u64),
+            )
+        })
+        .collect::<std::result::Result<_, _>>()?;
+    metrics.insert("bc/loglik_before", mean_log_likelihood(&pis[0], data)?);
+    let mut adams: Vec<Adam> = (0..members)
+        .map(|_| Adam::new(AdamConfig::default().lr(cfg.bc_lr)))
+        .collect();
+    let mut bc_loss = 0.0;
+    for _ in 0..cfg.bc_steps {
+        let idx = sample_idx(&mut rng, n, cfg.batch);
+        let (o, a) = b.gather(&idx, false);
+        let x = pis[0].obs_tensor(o.view())?;
+        let at = farl_models::nn::mat_from_view(&dev, a.view());
+        let lps: Vec<Vec<f32>> = pis
+            .iter()
+            .map(|p| p.dist(x.clone()).log_prob(&at).as_vec())
+            .collect();
+        bc_loss = 0.0;
+        for (i, p) in pis.iter_mut().enumerate() {
+            // Per-row weight: the α terms cancel for the member that is already the most likely.
+            let w: Vec<f32> = (0..idx.len())
+                .map(|r| {
+                    let best = (0..members)
+                        .max_by(|&j, &k| lps[j][r].total_cmp(&lps[k][r]))
+                        .expect("members");
+                    if best == i {
+                        1.0
+                    } else {
+                        1.0 + cfg.alpha
+                    }
+                })
+                .collect();
+            let wt = dev.tensor_from_vec(w, (idx.len(), 1));
+            let lp = p.dist(trace(x.clone())).log_prob(&at);
+            let loss = (lp * wt).mean().negate();
+            bc_loss += loss.array() / members as f32;
+            let mut g = loss.backward();
+            adams[i].step(p.store_mut(), &mut g);
+        }
+    }
+    let ll_bc: Vec<f64> = pis
+        .iter()
+        .map(|p| mean_log_likelihood(p, data))
+        .collect::<Result<_>>()?;
+    metrics.insert("bc/loss", bc_loss as f64);
+    metrics.insert(
+        "bc/loglik_after",
+        ll_bc.iter().sum::<f64>() / ll_bc.len() as f64,
+    );
+    log(&format!(
+        "BC ensemble of {members}: log-likelihood {:.2} -> {:.2}",
+        metrics.get("bc/loglik_before").unwrap_or(0.0),
+        metrics.get("bc/loglik_after").unwrap_or(0.0)
+    ));
+
+    // 3. Dynamics ensemble for OPE.
+    let mut dyn_cfg = DynamicsEnsembleConfig::new(od, ad);
+    dyn_cfg.members = 3;
+    dyn_cfg.hidden = vec![200, 200];
+    dyn_cfg.normalizer = Some(norm.clone());
+    let mut dynamics = DynamicsEnsemble::new(dyn_cfg, derive_seed(seed, 3))?;
+    let mut dyn_loss = 0.0;
+    if cfg.improve_steps > 0 {
+        for _ in 0..cfg.dyn_steps {
+            let idx = sample_idx(&mut rng, n, cfg.batch);
+            let (o, a) = b.gather(&idx, false);
+            let (o2, _) = b.gather(&idx, true);
+            let r: Vec<f32> = idx.iter().map(|&i| rewards[i] * cfg.reward_scale).collect();
+            dyn_loss = dynamics.train_step(
+                o.view(),
+                a.view(),
+                o2.view(),
+                ndarray::ArrayView1::from(&r),
+            )?;
+        }
+        metrics.insert("dynamics/mse", dyn_loss as f64);
+        log(&format!("dynamics ensemble fitted: mse {dyn_loss:.4}"));
+    }
+
+    // 4. OPE-gated PPO-clip improvement, per member.
+    let starts = ope_start_states(data, cfg.ope_starts, &mut rng);
+    let mut best_member = 0;
+    let mut best_score = f32::NEG_INFINITY;
+    let mut handed: Vec<GaussianPolicy> = Vec::with_capacity(members);
+    for (m, pi_bc) in pis.into_iter().enumerate() {
+        let base = ope_score(&pi_bc, &dynamics, &q, &starts, cfg.ope_horizon)?;
+        let mut best = base;
+        let mut pi_old = pi_bc.clone();
+        let mut pi = pi_bc;
+        let mut adam = Adam::new(
+            AdamConfig::default()
+                .lr(cfg.improve_lr)
+                .clip(cfg.max_grad_norm),
+        );
+        let mut accepted = 0;
+        for k in 0..cfg.improve_steps {
+            let frac = 1.0 - k as f32 / cfg.improve_steps as f32;
+            adam.cfg.lr = cfg.improve_lr * frac;
+            let clip = cfg.clip * frac;
+            let idx = sample_idx(&mut rng, n, cfg.improve_batch);
+            let (o, _) = b.gather(&idx, false);
+            let rows = idx.len();
+            let mut a = Array2::zeros((rows, ad));
+            pi_old.act_batch(o.view(), ActMode::Sample, &mut rng, a.view_mut())?;
+            let at = farl_models::nn::mat_from_view(&dev, a.view());
+            let x = pi.obs_tensor(o.view())?;
+            let old_lp = pi_old.dist(x.clone()).log_prob(&at);
+            let qv = q.predict_min(o.view(), a.view())?;
+            let vv = value.predict(o.view())?;
+            let mut adv: Vec<f32> = qv.iter().zip(&vv).map(|(q, v)| q - v).collect();
+            crate::gae::normalize_advantages(&mut adv);
+            let adv_t = dev.tensor_from_vec(adv, (rows, 1));
+            let ratio = (pi.dist(trace(x)).log_prob(&at) - old_lp).exp();
+            let s1 = ratio.with_empty_tape() * adv_t.clone();
+            let s2 = ratio.clamp(1.0 - clip, 1.0 + clip) * adv_t;
+            let loss = s1.minimum(s2).mean().negate();
+            let mut g = loss.backward();
+            adam.step(pi.store_mut(), &mut g);
+            if (k + 1) % cfg.ope_every.max(1) == 0 || k + 1 == cfg.improve_steps {
+                let s = ope_score(&pi, &dynamics, &q, &starts, cfg.ope_horizon)?;
+                if s > best {
+                    best = s;
+                    pi_old = pi.clone();
+                    accepted += 1;
+                }
+            }
+        }
+        metrics.insert(format!("ope/member{m}_bc"), base as f64);
+        metrics.insert(format!("ope/member{m}_final"), best as f64);
+        metrics.insert(format!("ope/member{m}_accepted"), accepted as f64);
+        log(&format!(
+            "member {m}: OPE {base:.3} -> {best:.3} ({accepted} accepted updates)"
+        ));
+        if best > best_score {
+            best_score = best;
+            best_member = m;
+        }
+        handed.push(pi_old);
+    }
+    metrics.insert("handover/member", best_member as f64);
+    metrics.insert("handover/ope", best_score as f64);
+    let policy = handed.swap_remove(best_member);
+    metrics.insert("policy/loglik", mean_log_likelihood(&policy, data)?);
+    Ok(UniO4Output {
+        policy,
+        value,
+        metrics,
+    })
+}
+
+/// For each transition: the index of the next transition of its episode (the SARSA a'), and V(s')
+/// for episode ends that are not terminal (truncated demos bootstrap from V).
+fn sarsa_links(data: &Dataset, value: &ValueNet) -> Result<(Vec<Option<usize>>, Vec<f32>)> {
+    let mut next = vec![None; data.len()];
+    for ep in data.episodes() {
+        for i in ep.range.start..ep.range.end.saturating_sub(1) {
+            next[i] = Some(i + 1);
+        }
+    }
+    let v_next = value.predict(data.next_obs())?;
+    Ok((next, v_next))
+}
+
+/// Episode start states first, then random dataset states, up to `k`.
+fn ope_start_states(data: &Dataset, k: usize, rng: &mut FarlRng) -> Array2<f32> {
+    let mut rows: Vec<usize> = data.episodes().iter().map(|e| e.range.start).collect();
+    rows.truncate(k);
+    while rows.len() < k {
+        rows.push(rng.gen_range(0..data.len()));
+    }
+    let obs = data.obs();
+    let mut out = Array2::zeros((rows.len(), data.obs_dim()));
+    for (r, &i) in rows.iter().enumerate() {
+        out.row_mut(r).assign(&obs.row(i));
+    }
+    out
+}
+
+/// OPE score: mean Q(s_t, π(s_t)) along model rollouts of the mean policy, members taken in turn.
+fn ope_score(
+    pi: &GaussianPolicy,
+    dynamics: &DynamicsEnsemble,
+    q: &QNet,
+    starts: &Array2<f32>,
+    horizon: usize,
+) -> Result<f32> {
+    let (rows, od) = starts.dim();
+    let mut s = starts.clone();
+    let mut a = Array2::zeros((rows, pi.act_dim()));
+    let mut total = 0.0f64;
+    let mut count = 0usize;
+    let mut rng = rng_from_seed(0);
+    for t in 0..horizon.max(1) {
+        pi.act_batch(s.view(), ActMode::Mean, &mut rng, a.view_mut())?;
+        let qv = q.predict_min(s.view(), a.view())?;
+        total += qv.iter().map(|&v| v as f64).sum::<f64>();
+        count += qv.len();
+        let (next, _) = dynamics.predict(t % dynamics.num_members(), s.view(), a.view())?;
+        s = Array2::from_shape_vec((rows, od), next).expect("dynamics rows");
+        // Model rollouts can diverge far from the data; keep them finite.
+        s.mapv_inplace(|v| {
+            if v.is_finite() {
+                v.clamp(-10.0, 10.0)
+            } else {
+                0.0
+            }
+        });
+    }
+    Ok((total / count.max(1) as f64) as f32)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::toy::Reach;
+    use farl_core::{DemoKind, Env, TransitionRef};
+    use rand_distr::{Distribution, Normal};
+
+    /// Demos of a noisy proportional controller on the toy reach task.
+    pub(crate) fn reach_demos(episodes: u32, seed: u64) -> Dataset {
+        let mut env = Reach::new();
+        let mut d = Dataset::new("toy-reach", 2, 1);
+        let mut rng = rng_from_seed(seed);
+        let noise = Normal::new(0.0f32, 0.2).unwrap();
+        let (mut o, mut o2) = ([0.0f32; 2], [0.0f32; 2]);
+        for e in 0..episodes {
+            env.reset(derive_seed(seed, e as u64), &mut o).unwrap();
+            loop {
+                let a = [(5.0 * (o[1] - o[0])).clamp(-1.0, 1.0) + noise.sample(&mut rng)];
+                let r = env.step(&a, &mut o2).unwrap();
+                d.push(TransitionRef {
+                    obs: &o,
+                    action: &a,
+                    reward: r.reward,
+                    cost: r.cost,
+                    next_obs: &o2,
+                    terminated: r.terminated,
+                    truncated: r.truncated,
+                    episode: e,
+                    kind: DemoKind::Task,
+                })
+                .unwrap();
+                o = o2;
+                if r.done() {
+                    break;
+                }
+            }
+        }
+        d
+    }
+
+    #[test]
+    fn bc_drives_log_likelihood_up_and_handover_keeps_it() {
+        let data = reach_demos(20, 1);
+        let cfg = UniO4Config {
+            policy_hidden: vec![32, 32],
+            value_hidden: vec![32, 32],
+            members: 2,
+            value_steps: 50,
+            q_steps: 50,
+            bc_steps: 300,
+            dyn_steps: 30,
+            improve_steps: 20,
+            improve_batch: 64,
+            batch: 64,
+            ope_every: 10,
+            ope_starts: 8,
+            ope_horizon: 5,
+            ..UniO4Config::default()
+        };
+        let out = train(&data, &data.obs_normalizer(), &cfg, 3, &mut |_| {}).unwrap();
+        let before = out.metrics.get("bc/loglik_before").unwrap();
+        let after = out.metrics.get("bc/loglik_after").unwrap();
+        // Demo noise σ = 0.2 bounds the attainable mean log-likelihood at
+        // −ln 0.2 − ½ln 2π − ½ ≈ 0.19; the untrained policy (σ = e^−0.5) scores ≈ −0.7.
+        assert!(
+            after > before + 0.5 && after > 0.0,
+            "log-likelihood {before:.3} -> {after:.3}"
+        );
+        assert!(out.metrics.get("policy/loglik").unwrap() > 0.0);
+        assert!(out.metrics.get("ope/member0_final").unwrap().is_finite());
+        // The handed-over V predicts the scaled returns' sign and size roughly (rewards ≤ 1).
+        let v = out.value.predict(data.obs()).unwrap();
+        assert!(v.iter().all(|x| x.is_finite() && x.abs() < 5.0));
+    }
+}
