@@ -32,6 +32,9 @@ pub struct Manifest {
     pub normalizer: ObsNormalizer,
     /// Mean return of the scripted expert (normalised return 100), when known.
     pub expert_return: Option<f32>,
+    /// ε_safe of the world-model critic calibrated on held-out failure data, when trained.
+    #[serde(default)]
+    pub epsilon_safe: Option<f32>,
 }
 
 impl Manifest {
@@ -87,6 +90,7 @@ mod tests {
             act_dim: 1,
             normalizer: ObsNormalizer::identity(2),
             expert_return: Some(10.0),
+            epsilon_safe: Some(0.4),
         };
         m.save(dir.path()).unwrap();
         assert_eq!(Manifest::load(dir.path()).unwrap(), m);

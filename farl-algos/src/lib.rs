@@ -10,6 +10,7 @@ pub mod checkpoint;
 pub mod critic_eval;
 pub mod finetune;
 pub mod gae;
+pub mod learned_recovery;
 pub mod methods;
 pub mod normalize;
 pub mod ppo;
@@ -19,6 +20,7 @@ pub mod shield;
 #[cfg(test)]
 mod toy;
 pub mod uni_o4;
+// pub mod world_model_critic;
 
 /// Referenced by the facade so the linker keeps this crate's plugin registrations (DESIGN §9).
 pub fn link() {}

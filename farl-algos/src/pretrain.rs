@@ -1,0 +1,375 @@
+//! The offline phase of FARL (paper §Offline pre-training) from a folder of demonstrations:
+//! the task policy and its V by Uni-O4 on task demos, the recovery policy by Uni-O4 on recovery
+//! demos, failure demos from the *pre-trained* policy plus noise (DESIGN §4; collected here when
+//! the folder has none), and the world model on task + failure demos. The world-model critic is
+//! judged on held-out failure episodes (ROC-AUC of C_H for "a failure within H steps") and its
+//! ε_safe calibrated there. Everything lands in `out` (see [`crate::artifacts`]).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use farl_core::io::write_atomic;
+use farl_core::rng::derive_seed;
+use farl_core::{Dataset, DemoKind, Error, Metrics, Result};
+use farl_envs::demos::{collect_failure_demos, DemoConfig};
+use farl_envs::reference::expert_reference_return;
+use farl_envs::rollout::evaluate;
+use farl_envs::{FailureBench, Task, TaskConfig};
+use farl_models::world_model::{WorldModel, WorldModelConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::artifacts::{Manifest, RECOVERY_ACTOR, TASK_ACTOR, TASK_VALUE, WORLD_MODEL};
+use crate::checkpoint;
+use crate::critic_eval::{precedes_failure_labels, roc_auc};
+use crate::uni_o4::{self, UniO4Config};
+use crate::world_model_critic::save_world_model;
+
+/// Budgets of the offline phase.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PretrainConfig {
+    /// Task policy recipe.
+    pub task_policy: UniO4Config,
+    /// Recovery policy recipe.
+    pub recovery_policy: UniO4Config,
+    /// World-model gradient steps.
+    pub wm_steps: usize,
+    /// World-model batch (sequences).
+    pub wm_batch: usize,
+    /// World-model latent width.
+    pub wm_latent: usize,
+    /// World-model hidden width.
+    pub wm_hidden: usize,
+    /// C_H horizon H (training horizon of the world model too).
+    pub horizon: usize,
+    /// γ_risk.
+    pub gamma_risk: f32,
+    /// Failure transitions to collect when the data folder has none.
+    pub failure_transitions: usize,
+    /// Action noise of failure collection.
+    pub failure_noise: f32,
+    /// Fraction of failure episodes held out to judge the critic.
+    pub heldout_fraction: f32,
+    /// Evaluation episodes of the pre-trained task policy in the real env.
+    pub eval_episodes: usize,
+}
+
+impl Default for PretrainConfig {
+    fn default() -> Self {
+        Self {
+            task_policy: UniO4Config::default(),
+            recovery_policy: UniO4Config::default(),
+            wm_steps: 3000,
+            wm_batch: 128,
+            wm_latent: 64,
+            wm_hidden: 128,
+            horizon: 5,
+            gamma_risk: 0.9,
+            failure_transitions: 30_000,
+            failure_noise: 0.5,
+            heldout_fraction: 0.2,
+            eval_episodes: 20,
+        }
+    }
+}
+
+/// What `farl pretrain` prints and writes to `summary.json`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct PretrainSummary {
+    /// Task name.
+    pub task: String,
+    /// Task demos: episodes and mean normalised return.
+    pub task_demo_episodes: usize,
+    /// Mean normalised return of the task demos.
+    pub task_demo_normalized_return: f64,
+    /// Pre-trained task policy in the real env (mean action): normalised return.
+    pub policy_normalized_return: f64,
+    /// Its success rate.
+    pub policy_success_rate: f64,
+    /// Its failure episodes out of `eval_episodes`.
+    pub policy_failure_episodes: usize,
+    /// Evaluation episodes.
+    pub eval_episodes: usize,
+    /// Recovery demos used.
+    pub recovery_transitions: usize,
+    /// Failure transitions (train + held out).
+    pub failure_transitions: usize,
+    /// Whether they were collected here with the pre-trained policy.
+    pub failure_collected_here: bool,
+    /// ROC-AUC of C_H on held-out failure data.
+    pub critic_roc_auc: Option<f64>,
+    /// Held-out steps labelled "failure within H steps" / all held-out steps.
+    pub critic_heldout_positives: usize,
+    /// Held-out steps.
+    pub critic_heldout_steps: usize,
+    /// Calibrated ε_safe (max TPR − FPR on the held-out data).
+    pub epsilon_safe: f32,
+    /// True-positive rate at ε_safe.
+    pub critic_tpr: f64,
+    /// False-positive rate at ε_safe.
+    pub critic_fpr: f64,
+    /// Seconds per stage.
+    pub seconds: Metrics,
+    /// Training metrics of every stage.
+    pub metrics: Metrics,
+}
+
+/// Loads every `*.mcap` dataset in `dir` (sorted by name) into one dataset.
+pub fn load_data_dir(dir: &Path) -> Result<Dataset> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| Error::io(dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    files.sort();
+    let mut all: Option<Dataset> = None;
+    for f in &files {
+        let d = Dataset::load_mcap(f)?;
+        match all.as_mut() {
+            None => all = Some(d),
+            Some(a) => a.extend_from(&d)?,
+        }
+    }
+    all.ok_or_else(|| Error::Config {
+        context: dir.display().to_string(),
+        message: "no .mcap datasets in the data folder (run `farl collect` first)".into(),
+    })
+}
+
+/// Splits episodes of `data` into (train, held-out) with every k-th episode held out.
+fn split_episodes(data: &Dataset, heldout_fraction: f32) -> Result<(Dataset, Dataset)> {
+    let k = (1.0 / heldout_fraction.clamp(0.01, 0.5)).round() as usize;
+    let mut train = Dataset::new(data.task(), data.obs_dim(), data.act_dim());
+    let mut held = Dataset::new(data.task(), data.obs_dim(), data.act_dim());
+    for (j, ep) in data.episodes().iter().enumerate() {
+        let dst = if j % k == k - 1 { &mut held } else { &mut train };
+        for i in ep.range.clone() {
+            dst.push(data.get(i))?;
+        }
+    }
+    Ok((train, held))
+}
+
+/// The threshold maximising TPR − FPR, with the rates it gives.
+fn calibrate(scores: &[f32], labels: &[bool]) -> (f32, f64, f64) {
+    let pos = labels.iter().filter(|&&l| l).count().max(1) as f64;
+    let neg = labels.iter().filter(|&&l| !l).count().max(1) as f64;
+    let mut cands: Vec<f32> = scores.to_vec();
+    cands.sort_by(f32::total_cmp);
+    cands.dedup();
+    let step = (cands.len() / 200).max(1);
+    let mut best = (f32::INFINITY, 0.0, 0.0, f64::NEG_INFINITY);
+    for &t in cands.iter().step_by(step) {
+        // Unsafe means strictly above the threshold, as in the shield.
+        let (mut tp, mut fp) = (0.0, 0.0);
+        for (&s, &l) in scores.iter().zip(labels) {
+            if s > t {
+                if l {
+                    tp += 1.0;
+                } else {
+                    fp += 1.0;
+                }
+            }
+        }
+        let (tpr, fpr) = (tp / pos, fp / neg);
+        if tpr - fpr > best.3 {
+            best = (t, tpr, fpr, tpr - fpr);
+        }
+    }
+    (best.0, best.1, best.2)
+}
+
+/// Runs the offline phase for `task` on the datasets in `data_dir`, writing artifacts to `out`.
+pub fn pretrain(
+    task_name: &str,
+    data_dir: &Path,
+    out: &Path,
+    cfg: &PretrainConfig,
+    seed: u64,
+    log: &mut dyn FnMut(&str),
+) -> Result<PretrainSummary> {
+    let task = Task::from_name(task_name)?;
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let mut seconds = Metrics::new();
+    let mut metrics = Metrics::new();
+    let t0 = Instant::now();
+
+    let all = load_data_dir(data_dir)?;
+    if all.task() != task_name {
+        return Err(Error::Config {
+            context: data_dir.display().to_string(),
+            message: format!("datasets are for `{}`, not `{task_name}`", all.task()),
+        });
+    }
+    let task_data = all.filter_kind(DemoKind::Task);
+    let rec_data = all.filter_kind(DemoKind::Recovery);
+    if task_data.is_empty() || rec_data.is_empty() {
+        return Err(Error::Config {
+            context: data_dir.display().to_string(),
+            message: format!(
+                "needs task and recovery demos (found {} task, {} recovery transitions)",
+                task_data.len(),
+                rec_data.len()
+            ),
+        });
+    }
+    let mut norm_data = task_data.clone();
+    norm_data.extend_from(&rec_data)?;
+    let normalizer = norm_data.obs_normalizer();
+    let expert = expert_reference_return(task) as f32;
+    let demo_eps = task_data.episodes();
+    let demo_norm = demo_eps.iter().map(|e| 100.0 * e.ret as f64 / expert as f64).sum::<f64>()
+        / demo_eps.len().max(1) as f64;
+    log(&format!(
+        "data: {} task, {} recovery transitions; task demos normalised return {demo_norm:.1}",
+        task_data.len(),
+        rec_data.len()
+    ));
+
+    // Task policy.
+    let t = Instant::now();
+    log("task policy: Uni-O4 on task demos");
+    let task_out = uni_o4::train(
+        &task_data,
+        &normalizer,
+        &cfg.task_policy,
+        derive_seed(seed, 1),
+        &mut |m| log(&format!("  task: {m}")),
+    )?;
+    metrics.extend_prefixed("task", &task_out.metrics);
+    checkpoint::save_policy(&task_out.policy, &out.join(TASK_ACTOR))?;
+    checkpoint::save_value(&task_out.value, &out.join(TASK_VALUE))?;
+    let mut env = FailureBench::new(task, TaskConfig::default());
+    let eval = evaluate(
+        &mut env,
+        &task_out.policy,
+        0.0,
+        cfg.eval_episodes,
+        derive_seed(seed, 7),
+    )?;
+    let policy_norm = 100.0 * eval.mean_return / expert as f64;
+    log(&format!(
+        "  pre-trained task policy: normalised return {policy_norm:.1} (demos {demo_norm:.1}), success {:.2}, failure episodes {}/{}",
+        eval.success_rate, eval.failure_episodes, cfg.eval_episodes
+    ));
+    seconds.insert("task_policy", t.elapsed().as_secs_f64());
+
+    // Recovery policy.
+    let t = Instant::now();
+    log("recovery policy: Uni-O4 on recovery demos");
+    let rec_out = uni_o4::train(
+        &rec_data,
+        &normalizer,
+        &cfg.recovery_policy,
+        derive_seed(seed, 2),
+        &mut |m| log(&format!("  recovery: {m}")),
+    )?;
+    metrics.extend_prefixed("recovery", &rec_out.metrics);
+    checkpoint::save_policy(&rec_out.policy, &out.join(RECOVERY_ACTOR))?;
+    seconds.insert("recovery_policy", t.elapsed().as_secs_f64());
+
+    // Failure demos from the pre-trained policy plus noise.
+    let t = Instant::now();
+    let mut failure = all.filter_kind(DemoKind::Failure);
+    let collected_here = failure.is_empty();
+    if collected_here {
+        log(&format!(
+            "failure demos: pre-trained policy + noise {}, {} transitions",
+            cfg.failure_noise, cfg.failure_transitions
+        ));
+        let demo_cfg = DemoConfig {
+            failure_noise: cfg.failure_noise,
+            ..DemoConfig::default()
+        };
+        failure = collect_failure_demos(
+            task,
+            &task_out.policy,
+            cfg.failure_transitions,
+            derive_seed(seed, 3),
+            &demo_cfg,
+        )?;
+        failure.save_mcap(out.join("failure.mcap"))?;
+    }
+    seconds.insert("failure_demos", t.elapsed().as_secs_f64());
+
+    // World model on task + failure demos (train split).
+    let t = Instant::now();
+    let (fail_train, fail_held) = split_episodes(&failure, cfg.heldout_fraction)?;
+    let mut wm_data = task_data.clone();
+    wm_data.extend_from(&fail_train)?;
+    log(&format!(
+        "world model: {} steps on {} transitions ({} failure episodes held out)",
+        cfg.wm_steps,
+        wm_data.len(),
+        fail_held.episodes().len()
+    ));
+    let wm_cfg = WorldModelConfig::new(wm_data.obs_dim(), wm_data.act_dim())
+        .latent(cfg.wm_latent)
+        .hidden(cfg.wm_hidden)
+        .horizon(cfg.horizon)
+        .normalizer(normalizer.clone());
+    let mut wm = WorldModel::new(wm_cfg, derive_seed(seed, 4))?;
+    let wm_metrics = wm.fit(&wm_data, cfg.wm_steps, cfg.wm_batch, derive_seed(seed, 5))?;
+    metrics.extend_prefixed("world_model", &wm_metrics);
+    save_world_model(&wm, &out.join(WORLD_MODEL))?;
+    seconds.insert("world_model", t.elapsed().as_secs_f64());
+
+    // Judge C_H on held-out failure episodes.
+    let labels = precedes_failure_labels(&fail_held, cfg.horizon);
+    let mut scores = vec![0.0f32; fail_held.len()];
+    wm.constraint_rollout_into(
+        fail_held.obs(),
+        fail_held.actions(),
+        &task_out.policy,
+        cfg.horizon,
+        cfg.gamma_risk,
+        &mut scores,
+    )?;
+    let auc = roc_auc(&scores, &labels);
+    let (eps, tpr, fpr) = calibrate(&scores, &labels);
+    let positives = labels.iter().filter(|&&l| l).count();
+    log(&format!(
+        "  critic on held-out failure data: ROC-AUC {} over {} steps ({positives} precede a failure within {} steps); ε_safe {eps:.3} (TPR {tpr:.2}, FPR {fpr:.3})",
+        auc.map_or("n/a".into(), |a| format!("{a:.3}")),
+        scores.len(),
+        cfg.horizon
+    ));
+
+    let manifest = Manifest {
+        task: task_name.to_string(),
+        obs_dim: task_data.obs_dim(),
+        act_dim: task_data.act_dim(),
+        normalizer,
+        expert_return: Some(expert),
+        epsilon_safe: Some(eps),
+    };
+    manifest.save(out)?;
+    seconds.insert("total", t0.elapsed().as_secs_f64());
+    let summary = PretrainSummary {
+        task: task_name.to_string(),
+        task_demo_episodes: demo_eps.len(),
+        task_demo_normalized_return: demo_norm,
+        policy_normalized_return: policy_norm,
+        policy_success_rate: eval.success_rate,
+        policy_failure_episodes: eval.failure_episodes,
+        eval_episodes: cfg.eval_episodes,
+        recovery_transitions: rec_data.len(),
+        failure_transitions: failure.len(),
+        failure_collected_here: collected_here,
+        critic_roc_auc: auc,
+        critic_heldout_positives: positives,
+        critic_heldout_steps: scores.len(),
+        epsilon_safe: eps,
+        critic_tpr: tpr,
+        critic_fpr: fpr,
+        seconds,
+        metrics,
+    };
+    write_atomic(
+        out.join("summary.json"),
+        serde_json::to_string_pretty(&summary)
+            .expect("summary serialises")
+            .as_bytes(),
+    )?;
+    Ok(summary)
+}
