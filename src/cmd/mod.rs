@@ -1,6 +1,9 @@
 //! Subcommands of the `farl` CLI (DESIGN §6). Each lives in its own module; this file only wires
 //! them into clap.
 
+mod collect;
+mod data;
+mod env;
 mod finetune;
 mod list;
 
@@ -18,6 +21,12 @@ pub struct Cli {
 enum Command {
     /// List registered plugins (envs, critics, recoveries, learners, robots).
     List(list::ListArgs),
+    /// FailureBench envs: `bench`, `rollout`, `render`.
+    Env(env::EnvArgs),
+    /// Collect demonstrations (task, recovery, failure) into an MCAP dataset.
+    Collect(collect::CollectArgs),
+    /// Inspect datasets: `info`.
+    Data(data::DataArgs),
     /// Online fine-tuning of the pre-trained task policy with a method (farl, uni-o4, ...).
     Finetune(finetune::FinetuneArgs),
 }
@@ -26,6 +35,9 @@ enum Command {
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::List(args) => list::run(args),
+        Command::Env(args) => env::run(args),
+        Command::Collect(args) => collect::run(args),
+        Command::Data(args) => data::run(args),
         Command::Finetune(args) => finetune::run(args),
     }
 }
