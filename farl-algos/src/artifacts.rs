@@ -69,6 +69,18 @@ impl Manifest {
     }
 }
 
+/// The pre-trained task policy of `dir`, checked against the task it is meant for.
+pub fn load_task_policy(dir: &Path, task: &str) -> Result<farl_models::GaussianPolicy> {
+    let m = Manifest::load(dir)?;
+    if m.task != task {
+        return Err(Error::Config {
+            context: dir.display().to_string(),
+            message: format!("artifacts were pre-trained for `{}`, not `{task}`", m.task),
+        });
+    }
+    crate::checkpoint::load_policy(&dir.join(TASK_ACTOR))
+}
+
 /// The artifacts folder of a build context, or an error naming the component that needs it.
 pub fn require_artifacts(ctx: &BuildContext, component: &str) -> Result<PathBuf> {
     ctx.artifacts.clone().ok_or_else(|| Error::Config {

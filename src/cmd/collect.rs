@@ -1,13 +1,12 @@
 //! `farl collect --task T --kind task|recovery|failure --out FILE.mcap`: demonstrations
-//! (DESIGN §4). Failure demos use the noisy scripted expert until a pre-trained policy exists;
-//! `farl_envs::demos::collect_failure_demos` takes any policy.
+//! (DESIGN §4). Failure demos deploy the pre-trained task policy (`--pretrained DIR`) plus noise.
 
 use std::path::PathBuf;
 
 use clap::Args;
 use farl_core::DemoKind;
 use farl_envs::demos::{self, DemoConfig};
-use farl_envs::{scripted, Task};
+use farl_envs::Task;
 
 #[derive(Args, Debug)]
 pub struct CollectArgs {
@@ -32,6 +31,9 @@ pub struct CollectArgs {
     /// Action noise (default: 0.3 for task demos, 0.5 for near-failure search and failure demos).
     #[arg(long)]
     noise: Option<f32>,
+    /// Failure demos: folder of `farl pretrain` artifacts whose task policy (plus noise) is deployed.
+    #[arg(long)]
+    pretrained: Option<PathBuf>,
 }
 
 pub fn run(args: CollectArgs) -> anyhow::Result<()> {
@@ -57,9 +59,14 @@ pub fn run(args: CollectArgs) -> anyhow::Result<()> {
             d
         }
         DemoKind::Failure => {
-            // Seam for the pre-training issue: replace the expert by the pre-trained task policy.
-            let policy = scripted::expert(task);
-            demos::collect_failure_demos(task, policy.as_ref(), args.transitions, args.seed, &cfg)?
+            // DESIGN §4: failures of the *offline pre-trained* policy plus noise.
+            let dir = args.pretrained.as_ref().ok_or_else(|| {
+                anyhow::anyhow!(
+                    "--kind failure deploys the pre-trained task policy: pass --pretrained DIR (from `farl pretrain`)"
+                )
+            })?;
+            let policy = farl_algos::artifacts::load_task_policy(dir, task.name())?;
+            demos::collect_failure_demos(task, &policy, args.transitions, args.seed, &cfg)?
         }
         DemoKind::Online => anyhow::bail!("`online` transitions come from fine-tuning, not from `farl collect`"),
     };
