@@ -78,7 +78,8 @@ pub fn load_task_policy(dir: &Path, task: &str) -> Result<farl_models::GaussianP
             message: format!("artifacts were pre-trained for `{}`, not `{task}`", m.task),
         });
     }
-    crate::checkpoint::load_policy(&dir.join(TASK_ACTOR))
+    use farl_models::checkpoint::Checkpoint;
+    Ok(farl_models::GaussianPolicy::load(dir.join(TASK_ACTOR))?)
 }
 
 /// The artifacts folder of a build context, or an error naming the component that needs it.

@@ -12,7 +12,7 @@ use ndarray::{ArrayView2, ArrayViewMut2};
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{Manifest, RECOVERY_ACTOR};
-use crate::checkpoint;
+use farl_models::checkpoint::Checkpoint;
 use crate::uni_o4::{self, UniO4Config};
 
 /// Options of the `learned` recovery.
@@ -74,7 +74,7 @@ impl RecoveryPolicy for LearnedRecovery {
 
     fn save(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        checkpoint::save_policy(self.trained()?, &dir.join(RECOVERY_ACTOR))
+        Ok(self.trained()?.save(dir.join(RECOVERY_ACTOR))?)
     }
 }
 
@@ -84,7 +84,7 @@ fn build(cfg: LearnedRecoveryConfig, ctx: &BuildContext) -> Result<Box<dyn Recov
             if let Some(spec) = &ctx.env_spec {
                 Manifest::load(dir)?.check_dims(spec.obs_dim, spec.act_dim, "recovery `learned`")?;
             }
-            Some(checkpoint::load_policy(&dir.join(RECOVERY_ACTOR))?)
+            Some(GaussianPolicy::load(&dir.join(RECOVERY_ACTOR))?)
         }
         None => None,
     };

@@ -6,7 +6,6 @@
 //! [`runner`] (the online fine-tuning loop and its per-episode metrics).
 
 pub mod artifacts;
-pub mod checkpoint;
 pub mod critic_eval;
 pub mod finetune;
 pub mod gae;
@@ -14,13 +13,14 @@ pub mod learned_recovery;
 pub mod methods;
 pub mod normalize;
 pub mod ppo;
+pub mod pretrain;
 pub mod rollout;
 pub mod runner;
 pub mod shield;
 #[cfg(test)]
 mod toy;
 pub mod uni_o4;
-// pub mod world_model_critic;
+pub mod world_model_critic;
 
 /// Referenced by the facade so the linker keeps this crate's plugin registrations (DESIGN §9).
 pub fn link() {}

@@ -20,7 +20,7 @@ use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{require_artifacts, Manifest, TASK_ACTOR, TASK_VALUE};
-use crate::checkpoint;
+use farl_models::checkpoint::Checkpoint;
 use crate::gae::{compute_gae, normalize_advantages, GaeParams};
 use crate::normalize::RewardScale;
 use crate::rollout::RolloutBuffer;
@@ -300,8 +300,8 @@ impl Learner for PpoLearner {
 
     fn save(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        checkpoint::save_policy(&self.actor, &dir.join(TASK_ACTOR))?;
-        checkpoint::save_value(&self.critic, &dir.join(TASK_VALUE))
+        self.actor.save(dir.join(TASK_ACTOR))?;
+        Ok(self.critic.save(dir.join(TASK_VALUE))?)
     }
 }
 
@@ -312,8 +312,8 @@ fn build(cfg: PpoConfig, ctx: &BuildContext) -> Result<Box<dyn Learner>> {
             let dir = require_artifacts(ctx, "learner `ppo`")?;
             let m = Manifest::load(&dir)?;
             m.check_dims(spec.obs_dim, spec.act_dim, "learner `ppo`")?;
-            let actor = checkpoint::load_policy(&dir.join(TASK_ACTOR))?;
-            let critic = checkpoint::load_value(&dir.join(TASK_VALUE))?;
+            let actor = GaussianPolicy::load(&dir.join(TASK_ACTOR))?;
+            let critic = ValueNet::load(&dir.join(TASK_VALUE))?;
             Ok(Box::new(PpoLearner::new(cfg, actor, critic, ctx.seed)))
         }
         None => Ok(Box::new(PpoLearner::from_scratch(
@@ -381,8 +381,8 @@ mod tests {
         assert!(ppo.update().is_err());
         let dir = tempfile::tempdir().unwrap();
         ppo.save(dir.path()).unwrap();
-        let actor = checkpoint::load_policy(&dir.path().join(TASK_ACTOR)).unwrap();
-        let critic = checkpoint::load_value(&dir.path().join(TASK_VALUE)).unwrap();
+        let actor = GaussianPolicy::load(&dir.path().join(TASK_ACTOR)).unwrap();
+        let critic = ValueNet::load(&dir.path().join(TASK_VALUE)).unwrap();
         assert_eq!(actor.store().flat(), ppo.actor().store().flat());
         assert_eq!(critic.store().flat(), ppo.critic().store().flat());
     }

@@ -15,14 +15,13 @@ use farl_envs::demos::{collect_failure_demos, DemoConfig};
 use farl_envs::reference::expert_reference_return;
 use farl_envs::rollout::evaluate;
 use farl_envs::{FailureBench, Task, TaskConfig};
-use farl_models::world_model::{WorldModel, WorldModelConfig};
+use farl_models::{WorldModel, WorldModelConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{Manifest, RECOVERY_ACTOR, TASK_ACTOR, TASK_VALUE, WORLD_MODEL};
-use crate::checkpoint;
+use farl_models::checkpoint::Checkpoint;
 use crate::critic_eval::{precedes_failure_labels, roc_auc};
 use crate::uni_o4::{self, UniO4Config};
-use crate::world_model_critic::save_world_model;
 
 /// Budgets of the offline phase.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -136,6 +135,17 @@ pub fn load_data_dir(dir: &Path) -> Result<Dataset> {
     })
 }
 
+/// The episodes of `data` without a cost-1 step (all of `data` if every episode has one).
+fn without_failed_episodes(data: &Dataset) -> Result<Dataset> {
+    let mut out = Dataset::new(data.task(), data.obs_dim(), data.act_dim());
+    for ep in data.episodes().iter().filter(|e| !e.has_failure()) {
+        for i in ep.range.clone() {
+            out.push(data.get(i))?;
+        }
+    }
+    Ok(if out.is_empty() { data.clone() } else { out })
+}
+
 /// Splits episodes of `data` into (train, held-out) with every k-th episode held out.
 fn split_episodes(data: &Dataset, heldout_fraction: f32) -> Result<(Dataset, Dataset)> {
     let k = (1.0 / heldout_fraction.clamp(0.01, 0.5)).round() as usize;
@@ -202,7 +212,10 @@ pub fn pretrain(
         });
     }
     let task_data = all.filter_kind(DemoKind::Task);
-    let rec_data = all.filter_kind(DemoKind::Recovery);
+    let rec_all = all.filter_kind(DemoKind::Recovery);
+    // Clone only the recoveries that avoided the failure: BC on the failed ones would teach π_rec
+    // to fail too. Falls back to all of them when none succeeded.
+    let rec_data = without_failed_episodes(&rec_all)?;
     if task_data.is_empty() || rec_data.is_empty() {
         return Err(Error::Config {
             context: data_dir.display().to_string(),
@@ -221,9 +234,11 @@ pub fn pretrain(
     let demo_norm = demo_eps.iter().map(|e| 100.0 * e.ret as f64 / expert as f64).sum::<f64>()
         / demo_eps.len().max(1) as f64;
     log(&format!(
-        "data: {} task, {} recovery transitions; task demos normalised return {demo_norm:.1}",
+        "data: {} task transitions, {} recovery transitions ({} of {} recovery episodes avoided the failure and are cloned); task demos normalised return {demo_norm:.1}",
         task_data.len(),
-        rec_data.len()
+        rec_data.len(),
+        rec_data.episodes().len(),
+        rec_all.episodes().len()
     ));
 
     // Task policy.
@@ -237,8 +252,8 @@ pub fn pretrain(
         &mut |m| log(&format!("  task: {m}")),
     )?;
     metrics.extend_prefixed("task", &task_out.metrics);
-    checkpoint::save_policy(&task_out.policy, &out.join(TASK_ACTOR))?;
-    checkpoint::save_value(&task_out.value, &out.join(TASK_VALUE))?;
+    task_out.policy.save(out.join(TASK_ACTOR))?;
+    task_out.value.save(out.join(TASK_VALUE))?;
     let mut env = FailureBench::new(task, TaskConfig::default());
     let eval = evaluate(
         &mut env,
@@ -265,7 +280,7 @@ pub fn pretrain(
         &mut |m| log(&format!("  recovery: {m}")),
     )?;
     metrics.extend_prefixed("recovery", &rec_out.metrics);
-    checkpoint::save_policy(&rec_out.policy, &out.join(RECOVERY_ACTOR))?;
+    rec_out.policy.save(out.join(RECOVERY_ACTOR))?;
     seconds.insert("recovery_policy", t.elapsed().as_secs_f64());
 
     // Failure demos from the pre-trained policy plus noise.
@@ -311,7 +326,7 @@ pub fn pretrain(
     let mut wm = WorldModel::new(wm_cfg, derive_seed(seed, 4))?;
     let wm_metrics = wm.fit(&wm_data, cfg.wm_steps, cfg.wm_batch, derive_seed(seed, 5))?;
     metrics.extend_prefixed("world_model", &wm_metrics);
-    save_world_model(&wm, &out.join(WORLD_MODEL))?;
+    wm.save(out.join(WORLD_MODEL))?;
     seconds.insert("world_model", t.elapsed().as_secs_f64());
 
     // Judge C_H on held-out failure episodes.

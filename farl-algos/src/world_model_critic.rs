@@ -8,12 +8,12 @@ use std::path::Path;
 use farl_core::{
     BuildContext, Dataset, Error, FitOptions, Metrics, Policy, Result, SafetyCritic,
 };
-use farl_models::world_model::{WorldModel, WorldModelConfig};
+use farl_models::{WorldModel, WorldModelConfig};
 use ndarray::ArrayView2;
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{Manifest, WORLD_MODEL};
-use crate::checkpoint;
+use farl_models::checkpoint::Checkpoint;
 
 /// Options of the `world-model` critic.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -72,19 +72,6 @@ impl WorldModelCritic {
     }
 }
 
-/// Saves a world model.
-pub fn save_world_model(m: &WorldModel, path: &Path) -> Result<()> {
-    checkpoint::save_store("world-model", m.config(), m.store(), path)
-}
-
-/// Loads a world model.
-pub fn load_world_model(path: &Path) -> Result<WorldModel> {
-    let (cfg, loaded) = checkpoint::load_store::<WorldModelConfig>("world-model", path)?;
-    let mut m = WorldModel::new(cfg, 0)?;
-    loaded.fill(m.store_mut())?;
-    Ok(m)
-}
-
 impl SafetyCritic for WorldModelCritic {
     fn threshold(&self) -> f32 {
         self.epsilon
@@ -121,7 +108,7 @@ impl SafetyCritic for WorldModelCritic {
 
     fn save(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        save_world_model(self.trained()?, &dir.join(WORLD_MODEL))
+        Ok(self.trained()?.save(dir.join(WORLD_MODEL))?)
     }
 }
 
@@ -133,7 +120,7 @@ fn build(cfg: WorldModelCriticConfig, ctx: &BuildContext) -> Result<Box<dyn Safe
                 manifest.check_dims(spec.obs_dim, spec.act_dim, "critic `world-model`")?;
             }
             (
-                Some(load_world_model(&dir.join(WORLD_MODEL))?),
+                Some(WorldModel::load(dir.join(WORLD_MODEL))?),
                 manifest.epsilon_safe,
                 None,
             )
