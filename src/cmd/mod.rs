@@ -6,6 +6,7 @@ mod data;
 mod env;
 mod finetune;
 mod list;
+mod pretrain;
 
 use clap::{Parser, Subcommand};
 
@@ -27,6 +28,8 @@ enum Command {
     Collect(collect::CollectArgs),
     /// Inspect datasets: `info`.
     Data(data::DataArgs),
+    /// Offline pre-training: task policy, recovery policy, world model (the FARL offline phase).
+    Pretrain(pretrain::PretrainArgs),
     /// Online fine-tuning of the pre-trained task policy with a method (farl, uni-o4, ...).
     Finetune(finetune::FinetuneArgs),
 }
@@ -38,6 +41,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Env(args) => env::run(args),
         Command::Collect(args) => collect::run(args),
         Command::Data(args) => data::run(args),
+        Command::Pretrain(args) => pretrain::run(args),
         Command::Finetune(args) => finetune::run(args),
     }
 }
