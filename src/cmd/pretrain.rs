@@ -2,6 +2,7 @@
 //! failure demos from the pre-trained policy when DIR has none, world model, critic check), with
 //! a progress spinner per stage and a summary at the end.
 
+use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -46,7 +47,13 @@ pub fn run(args: PretrainArgs) -> anyhow::Result<()> {
     bar.enable_steady_tick(std::time::Duration::from_millis(200));
     let start = Instant::now();
     let s = pretrain(&args.task, &args.data, &args.out, &cfg, args.seed, &mut |m| {
-        bar.println(format!("[{:>6.1}s] {m}", start.elapsed().as_secs_f64()));
+        let line = format!("[{:>6.1}s] {m}", start.elapsed().as_secs_f64());
+        // indicatif draws nothing when stderr is not a terminal; keep the log in files too.
+        if std::io::stderr().is_terminal() {
+            bar.println(line);
+        } else if !args.json {
+            eprintln!("{line}");
+        }
         bar.set_message(m.to_string());
     })?;
     bar.finish_and_clear();

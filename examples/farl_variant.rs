@@ -1,0 +1,84 @@
+//! A FARL variant composed from registry names in code: the `world-model` critic with a stricter
+//! ε_safe and a longer horizon, the `learned` recovery, and a `ppo` learner with a short rollout,
+//! then a tiny online fine-tune on `bounded-push`.
+//!
+//! `cargo run --release --example farl_variant -- [PRETRAINED_DIR]`. Without a folder it first
+//! collects small demo sets and pre-trains on them with tiny budgets (about a minute), so the
+//! numbers it prints only show that the pieces fit together.
+
+use std::path::PathBuf;
+
+use farl::algos::finetune::finetune;
+use farl::algos::pretrain::{pretrain, PretrainConfig};
+use farl::algos::uni_o4::UniO4Config;
+use farl::core::{ExperimentConfig, PluginRef};
+use farl::envs::demos::{collect_recovery_demos, collect_task_demos, DemoConfig};
+use farl::envs::Task;
+
+fn tiny_pretrain(dir: &std::path::Path) -> anyhow::Result<PathBuf> {
+    let data = dir.join("data");
+    std::fs::create_dir_all(&data)?;
+    let cfg = DemoConfig::default();
+    collect_task_demos(Task::BoundedPush, 5, 0, &cfg)?.save_mcap(data.join("task.mcap"))?;
+    collect_recovery_demos(Task::BoundedPush, 20, 0, &cfg)?
+        .0
+        .save_mcap(data.join("recovery.mcap"))?;
+    let tiny = UniO4Config {
+        policy_hidden: vec![64, 64],
+        value_hidden: vec![64, 64],
+        members: 2,
+        value_steps: 100,
+        q_steps: 100,
+        bc_steps: 200,
+        dyn_steps: 50,
+        improve_steps: 20,
+        ..UniO4Config::default()
+    };
+    let cfg = PretrainConfig {
+        task_policy: tiny.clone(),
+        recovery_policy: tiny,
+        wm_steps: 100,
+        failure_transitions: 2_000,
+        eval_episodes: 2,
+        ..PretrainConfig::default()
+    };
+    let out = dir.join("pretrained");
+    pretrain("bounded-push", &data, &out, &cfg, 0, &mut |m| println!("  {m}"))?;
+    Ok(out)
+}
+
+fn main() -> anyhow::Result<()> {
+    farl::link_all();
+    let tmp = tempfile::tempdir()?;
+    let pretrained = match std::env::args().nth(1) {
+        Some(p) => PathBuf::from(p),
+        None => tiny_pretrain(tmp.path())?,
+    };
+
+    // The variant: every part is a registry name plus its TOML options.
+    let critic: toml::Table = toml::from_str("threshold = 0.2\nhorizon = 8")?;
+    let learner: toml::Table = toml::from_str("rollout_steps = 1024\nepochs = 4")?;
+    let cfg = ExperimentConfig {
+        task: "bounded-push".into(),
+        method: "farl-strict-h8".into(),
+        seed: 0,
+        env: Default::default(),
+        learner: PluginRef {
+            name: "ppo".into(),
+            config: learner,
+        },
+        critic: Some(PluginRef {
+            name: "world-model".into(),
+            config: critic,
+        }),
+        recovery: Some(PluginRef::named("learned")),
+    };
+    println!("{}", cfg.to_toml_string());
+    let report = finetune(&cfg, &pretrained, 4_096, 8, None, |_, _| {})?;
+    let s = report.summary(10);
+    println!(
+        "{}: {} episodes, {} failure episodes, {} shield interventions, {:.0} env steps/s",
+        cfg.method, s.episodes, s.failure_episodes, s.interventions, s.steps_per_sec
+    );
+    Ok(())
+}
