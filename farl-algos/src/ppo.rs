@@ -25,6 +25,9 @@ use crate::gae::{compute_gae, normalize_advantages, GaeParams};
 use crate::normalize::RewardScale;
 use crate::rollout::RolloutBuffer;
 
+/// Bound on |log π/π_old| before exponentiation.
+pub const MAX_LOG_RATIO: f32 = 20.0;
+
 /// PPO hyperparameters (DESIGN §5.2 defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -194,7 +197,10 @@ impl PpoLearner {
                 let old_t = dev.tensor_from_vec(lp.clone(), (rows, 1));
                 let adv_t = dev.tensor_from_vec(av.clone(), (rows, 1));
                 let (new_lp, ent) = self.actor.dist(trace(x)).log_prob_and_entropy(&act_t);
-                let log_ratio = new_lp - old_t;
+                // Recovery actions can sit far in the task policy's tail, where a small change of
+                // σ moves log π by thousands; clamping log r keeps exp finite (outside the clip
+                // range the surrogate has no gradient anyway).
+                let log_ratio = (new_lp - old_t).clamp(-MAX_LOG_RATIO, MAX_LOG_RATIO);
                 let lr_vals = log_ratio.as_vec();
                 let ratio = log_ratio.exp();
                 let surr1 = ratio.with_empty_tape() * adv_t.clone();

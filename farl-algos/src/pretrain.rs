@@ -15,7 +15,7 @@ use farl_envs::demos::{collect_failure_demos, DemoConfig};
 use farl_envs::reference::expert_reference_return;
 use farl_envs::rollout::evaluate;
 use farl_envs::{FailureBench, Task, TaskConfig};
-use farl_models::{WorldModel, WorldModelConfig};
+use farl_models::{GaussianPolicy, WorldModel, WorldModelConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{Manifest, RECOVERY_ACTOR, TASK_ACTOR, TASK_VALUE, WORLD_MODEL};
@@ -51,6 +51,9 @@ pub struct PretrainConfig {
     pub heldout_fraction: f32,
     /// Evaluation episodes of the pre-trained task policy in the real env.
     pub eval_episodes: usize,
+    /// ε_safe calibration: the lowest threshold whose false-positive rate on held-out safe steps
+    /// is at most this (a shield that fires on many safe steps costs return).
+    pub max_fpr: f64,
 }
 
 impl Default for PretrainConfig {
@@ -58,7 +61,7 @@ impl Default for PretrainConfig {
         Self {
             task_policy: UniO4Config::default(),
             recovery_policy: UniO4Config::default(),
-            wm_steps: 3000,
+            wm_steps: 1200,
             wm_batch: 128,
             wm_latent: 64,
             wm_hidden: 128,
@@ -68,6 +71,7 @@ impl Default for PretrainConfig {
             failure_noise: 0.5,
             heldout_fraction: 0.2,
             eval_episodes: 20,
+            max_fpr: 0.05,
         }
     }
 }
@@ -101,7 +105,7 @@ pub struct PretrainSummary {
     pub critic_heldout_positives: usize,
     /// Held-out steps.
     pub critic_heldout_steps: usize,
-    /// Calibrated ε_safe (max TPR − FPR on the held-out data).
+    /// Calibrated ε_safe (lowest threshold with FPR ≤ `max_fpr` on the held-out data).
     pub epsilon_safe: f32,
     /// True-positive rate at ε_safe.
     pub critic_tpr: f64,
@@ -160,33 +164,30 @@ fn split_episodes(data: &Dataset, heldout_fraction: f32) -> Result<(Dataset, Dat
     Ok((train, held))
 }
 
-/// The threshold maximising TPR − FPR, with the rates it gives.
-fn calibrate(scores: &[f32], labels: &[bool]) -> (f32, f64, f64) {
-    let pos = labels.iter().filter(|&&l| l).count().max(1) as f64;
-    let neg = labels.iter().filter(|&&l| !l).count().max(1) as f64;
-    let mut cands: Vec<f32> = scores.to_vec();
-    cands.sort_by(f32::total_cmp);
-    cands.dedup();
-    let step = (cands.len() / 200).max(1);
-    let mut best = (f32::INFINITY, 0.0, 0.0, f64::NEG_INFINITY);
-    for &t in cands.iter().step_by(step) {
-        // Unsafe means strictly above the threshold, as in the shield.
-        let (mut tp, mut fp) = (0.0, 0.0);
-        for (&s, &l) in scores.iter().zip(labels) {
-            if s > t {
-                if l {
-                    tp += 1.0;
-                } else {
-                    fp += 1.0;
-                }
-            }
-        }
-        let (tpr, fpr) = (tp / pos, fp / neg);
-        if tpr - fpr > best.3 {
-            best = (t, tpr, fpr, tpr - fpr);
-        }
+/// The smallest threshold whose false-positive rate is at most `max_fpr` (unsafe = strictly
+/// above it, as in the shield), with the TPR and FPR it gives.
+fn calibrate(scores: &[f32], labels: &[bool], max_fpr: f64) -> (f32, f64, f64) {
+    let mut neg: Vec<f32> = scores
+        .iter()
+        .zip(labels)
+        .filter(|(_, &l)| !l)
+        .map(|(&s, _)| s)
+        .collect();
+    neg.sort_by(f32::total_cmp);
+    if neg.is_empty() {
+        return (0.0, 1.0, 0.0);
     }
-    (best.0, best.1, best.2)
+    let k = ((1.0 - max_fpr.clamp(0.0, 1.0)) * neg.len() as f64).ceil() as usize;
+    let t = neg[k.min(neg.len()) .saturating_sub(1)];
+    let rate = |want: bool| {
+        let (hit, all) = scores
+            .iter()
+            .zip(labels)
+            .filter(|(_, &l)| l == want)
+            .fold((0usize, 0usize), |(h, a), (&s, _)| (h + (s > t) as usize, a + 1));
+        hit as f64 / all.max(1) as f64
+    };
+    (t, rate(true), rate(false))
 }
 
 /// Runs the offline phase for `task` on the datasets in `data_dir`, writing artifacts to `out`.
@@ -242,22 +243,29 @@ pub fn pretrain(
     ));
 
     // Task policy.
+    // Stages whose checkpoint is already in `out` are loaded, not redone (a killed run resumes).
     let t = Instant::now();
-    log("task policy: Uni-O4 on task demos");
-    let task_out = uni_o4::train(
-        &task_data,
-        &normalizer,
-        &cfg.task_policy,
-        derive_seed(seed, 1),
-        &mut |m| log(&format!("  task: {m}")),
-    )?;
-    metrics.extend_prefixed("task", &task_out.metrics);
-    task_out.policy.save(out.join(TASK_ACTOR))?;
-    task_out.value.save(out.join(TASK_VALUE))?;
+    let task_policy = if out.join(TASK_ACTOR).exists() && out.join(TASK_VALUE).exists() {
+        log("task policy: reusing the checkpoint in the output folder");
+        GaussianPolicy::load(out.join(TASK_ACTOR))?
+    } else {
+        log("task policy: Uni-O4 on task demos");
+        let task_out = uni_o4::train(
+            &task_data,
+            &normalizer,
+            &cfg.task_policy,
+            derive_seed(seed, 1),
+            &mut |m| log(&format!("  task: {m}")),
+        )?;
+        metrics.extend_prefixed("task", &task_out.metrics);
+        task_out.value.save(out.join(TASK_VALUE))?;
+        task_out.policy.save(out.join(TASK_ACTOR))?;
+        task_out.policy
+    };
     let mut env = FailureBench::new(task, TaskConfig::default());
     let eval = evaluate(
         &mut env,
-        &task_out.policy,
+        &task_policy,
         0.0,
         cfg.eval_episodes,
         derive_seed(seed, 7),
@@ -271,21 +279,30 @@ pub fn pretrain(
 
     // Recovery policy.
     let t = Instant::now();
-    log("recovery policy: Uni-O4 on recovery demos");
-    let rec_out = uni_o4::train(
-        &rec_data,
-        &normalizer,
-        &cfg.recovery_policy,
-        derive_seed(seed, 2),
-        &mut |m| log(&format!("  recovery: {m}")),
-    )?;
-    metrics.extend_prefixed("recovery", &rec_out.metrics);
-    rec_out.policy.save(out.join(RECOVERY_ACTOR))?;
+    if out.join(RECOVERY_ACTOR).exists() {
+        log("recovery policy: reusing the checkpoint in the output folder");
+    } else {
+        log("recovery policy: Uni-O4 on recovery demos");
+        let rec_out = uni_o4::train(
+            &rec_data,
+            &normalizer,
+            &cfg.recovery_policy,
+            derive_seed(seed, 2),
+            &mut |m| log(&format!("  recovery: {m}")),
+        )?;
+        metrics.extend_prefixed("recovery", &rec_out.metrics);
+        rec_out.policy.save(out.join(RECOVERY_ACTOR))?;
+    }
     seconds.insert("recovery_policy", t.elapsed().as_secs_f64());
 
     // Failure demos from the pre-trained policy plus noise.
     let t = Instant::now();
     let mut failure = all.filter_kind(DemoKind::Failure);
+    let collected_path = out.join("failure.mcap");
+    if failure.is_empty() && collected_path.exists() {
+        log("failure demos: reusing failure.mcap in the output folder");
+        failure = Dataset::load_mcap(&collected_path)?;
+    }
     let collected_here = failure.is_empty();
     if collected_here {
         log(&format!(
@@ -298,12 +315,12 @@ pub fn pretrain(
         };
         failure = collect_failure_demos(
             task,
-            &task_out.policy,
+            &task_policy,
             cfg.failure_transitions,
             derive_seed(seed, 3),
             &demo_cfg,
         )?;
-        failure.save_mcap(out.join("failure.mcap"))?;
+        failure.save_mcap(&collected_path)?;
     }
     seconds.insert("failure_demos", t.elapsed().as_secs_f64());
 
@@ -323,10 +340,16 @@ pub fn pretrain(
         .hidden(cfg.wm_hidden)
         .horizon(cfg.horizon)
         .normalizer(normalizer.clone());
-    let mut wm = WorldModel::new(wm_cfg, derive_seed(seed, 4))?;
-    let wm_metrics = wm.fit(&wm_data, cfg.wm_steps, cfg.wm_batch, derive_seed(seed, 5))?;
-    metrics.extend_prefixed("world_model", &wm_metrics);
-    wm.save(out.join(WORLD_MODEL))?;
+    let wm = if out.join(WORLD_MODEL).exists() {
+        log("  reusing world_model.ckpt in the output folder");
+        WorldModel::load(out.join(WORLD_MODEL))?
+    } else {
+        let mut wm = WorldModel::new(wm_cfg, derive_seed(seed, 4))?;
+        let wm_metrics = wm.fit(&wm_data, cfg.wm_steps, cfg.wm_batch, derive_seed(seed, 5))?;
+        metrics.extend_prefixed("world_model", &wm_metrics);
+        wm.save(out.join(WORLD_MODEL))?;
+        wm
+    };
     seconds.insert("world_model", t.elapsed().as_secs_f64());
 
     // Judge C_H on held-out failure episodes.
@@ -335,16 +358,16 @@ pub fn pretrain(
     wm.constraint_rollout_into(
         fail_held.obs(),
         fail_held.actions(),
-        &task_out.policy,
+        &task_policy,
         cfg.horizon,
         cfg.gamma_risk,
         &mut scores,
     )?;
     let auc = roc_auc(&scores, &labels);
-    let (eps, tpr, fpr) = calibrate(&scores, &labels);
+    let (eps, tpr, fpr) = calibrate(&scores, &labels, cfg.max_fpr);
     let positives = labels.iter().filter(|&&l| l).count();
     log(&format!(
-        "  critic on held-out failure data: ROC-AUC {} over {} steps ({positives} precede a failure within {} steps); ε_safe {eps:.3} (TPR {tpr:.2}, FPR {fpr:.3})",
+        "  critic on held-out failure data: ROC-AUC {} over {} steps ({positives} precede a failure within {} steps); ε_safe {eps:.4} (TPR {tpr:.2}, FPR {fpr:.3})",
         auc.map_or("n/a".into(), |a| format!("{a:.3}")),
         scores.len(),
         cfg.horizon

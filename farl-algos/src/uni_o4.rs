@@ -389,7 +389,9 @@ pub fn train(
             let mut adv: Vec<f32> = qv.iter().zip(&vv).map(|(q, v)| q - v).collect();
             crate::gae::normalize_advantages(&mut adv);
             let adv_t = dev.tensor_from_vec(adv, (rows, 1));
-            let ratio = (pi.dist(trace(x)).log_prob(&at) - old_lp).exp();
+            let ratio = (pi.dist(trace(x)).log_prob(&at) - old_lp)
+                .clamp(-crate::ppo::MAX_LOG_RATIO, crate::ppo::MAX_LOG_RATIO)
+                .exp();
             let s1 = ratio.with_empty_tape() * adv_t.clone();
             let s2 = ratio.clamp(1.0 - clip, 1.0 + clip) * adv_t;
             let loss = s1.minimum(s2).mean().negate();
