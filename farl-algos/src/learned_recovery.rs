@@ -12,8 +12,8 @@ use ndarray::{ArrayView2, ArrayViewMut2};
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{Manifest, RECOVERY_ACTOR};
-use farl_models::checkpoint::Checkpoint;
 use crate::uni_o4::{self, UniO4Config};
+use farl_models::checkpoint::Checkpoint;
 
 /// Options of the `learned` recovery.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -82,7 +82,11 @@ fn build(cfg: LearnedRecoveryConfig, ctx: &BuildContext) -> Result<Box<dyn Recov
     let policy = match &ctx.artifacts {
         Some(dir) => {
             if let Some(spec) = &ctx.env_spec {
-                Manifest::load(dir)?.check_dims(spec.obs_dim, spec.act_dim, "recovery `learned`")?;
+                Manifest::load(dir)?.check_dims(
+                    spec.obs_dim,
+                    spec.act_dim,
+                    "recovery `learned`",
+                )?;
             }
             Some(GaussianPolicy::load(&dir.join(RECOVERY_ACTOR))?)
         }

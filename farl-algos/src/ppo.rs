@@ -20,10 +20,10 @@ use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{require_artifacts, Manifest, TASK_ACTOR, TASK_VALUE};
-use farl_models::checkpoint::Checkpoint;
 use crate::gae::{compute_gae, normalize_advantages, GaeParams};
 use crate::normalize::RewardScale;
 use crate::rollout::RolloutBuffer;
+use farl_models::checkpoint::Checkpoint;
 
 /// Bound on |log π/π_old| before exponentiation.
 pub const MAX_LOG_RATIO: f32 = 20.0;

@@ -19,9 +19,9 @@ use farl_models::{GaussianPolicy, WorldModel, WorldModelConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{Manifest, RECOVERY_ACTOR, TASK_ACTOR, TASK_VALUE, WORLD_MODEL};
-use farl_models::checkpoint::Checkpoint;
 use crate::critic_eval::{precedes_failure_labels, roc_auc};
 use crate::uni_o4::{self, UniO4Config};
+use farl_models::checkpoint::Checkpoint;
 
 /// Budgets of the offline phase.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -156,7 +156,11 @@ fn split_episodes(data: &Dataset, heldout_fraction: f32) -> Result<(Dataset, Dat
     let mut train = Dataset::new(data.task(), data.obs_dim(), data.act_dim());
     let mut held = Dataset::new(data.task(), data.obs_dim(), data.act_dim());
     for (j, ep) in data.episodes().iter().enumerate() {
-        let dst = if j % k == k - 1 { &mut held } else { &mut train };
+        let dst = if j % k == k - 1 {
+            &mut held
+        } else {
+            &mut train
+        };
         for i in ep.range.clone() {
             dst.push(data.get(i))?;
         }
@@ -178,13 +182,15 @@ fn calibrate(scores: &[f32], labels: &[bool], max_fpr: f64) -> (f32, f64, f64) {
         return (0.0, 1.0, 0.0);
     }
     let k = ((1.0 - max_fpr.clamp(0.0, 1.0)) * neg.len() as f64).ceil() as usize;
-    let t = neg[k.min(neg.len()) .saturating_sub(1)];
+    let t = neg[k.min(neg.len()).saturating_sub(1)];
     let rate = |want: bool| {
         let (hit, all) = scores
             .iter()
             .zip(labels)
             .filter(|(_, &l)| l == want)
-            .fold((0usize, 0usize), |(h, a), (&s, _)| (h + (s > t) as usize, a + 1));
+            .fold((0usize, 0usize), |(h, a), (&s, _)| {
+                (h + (s > t) as usize, a + 1)
+            });
         hit as f64 / all.max(1) as f64
     };
     (t, rate(true), rate(false))
@@ -232,7 +238,10 @@ pub fn pretrain(
     let normalizer = norm_data.obs_normalizer();
     let expert = expert_reference_return(task) as f32;
     let demo_eps = task_data.episodes();
-    let demo_norm = demo_eps.iter().map(|e| 100.0 * e.ret as f64 / expert as f64).sum::<f64>()
+    let demo_norm = demo_eps
+        .iter()
+        .map(|e| 100.0 * e.ret as f64 / expert as f64)
+        .sum::<f64>()
         / demo_eps.len().max(1) as f64;
     log(&format!(
         "data: {} task transitions, {} recovery transitions ({} of {} recovery episodes avoided the failure and are cloned); task demos normalised return {demo_norm:.1}",

@@ -276,3 +276,118 @@ pub fn run_online(
     report.interventions = shield.map_or(0, |s| s.interventions());
     Ok(report)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ppo::{PpoConfig, PpoLearner};
+    use crate::toy::reach_vec;
+    use farl_core::io::mcap_json::McapFile;
+    use farl_core::{Dataset, FitOptions, Policy, RecoveryPolicy, SafetyCritic};
+    use ndarray::{ArrayView2, ArrayViewMut2};
+
+    /// Risk = |x|: the failure is |x| > 1.
+    struct EdgeCritic;
+    impl SafetyCritic for EdgeCritic {
+        fn threshold(&self) -> f32 {
+            0.8
+        }
+        fn set_threshold(&mut self, _: f32) {}
+        fn risk_batch(
+            &mut self,
+            obs: ArrayView2<'_, f32>,
+            a: ArrayView2<'_, f32>,
+            _: &dyn Policy,
+            out: &mut [f32],
+        ) -> Result<()> {
+            for i in 0..out.len() {
+                out[i] = (obs[(i, 0)] + 0.1 * a[(i, 0)].clamp(-1.0, 1.0)).abs();
+            }
+            Ok(())
+        }
+        fn fit(&mut self, _: &Dataset, _: &dyn Policy, _: &FitOptions) -> Result<Metrics> {
+            Ok(Metrics::new())
+        }
+    }
+
+    /// Steps back towards the centre.
+    struct Centre;
+    impl RecoveryPolicy for Centre {
+        fn recover_batch(
+            &mut self,
+            obs: ArrayView2<'_, f32>,
+            _: &dyn Policy,
+            mut out: ArrayViewMut2<'_, f32>,
+        ) -> Result<()> {
+            for i in 0..out.nrows() {
+                out[(i, 0)] = -obs[(i, 0)].signum();
+            }
+            Ok(())
+        }
+        fn fit(&mut self, _: &Dataset, _: &FitOptions) -> Result<Metrics> {
+            Ok(Metrics::new())
+        }
+    }
+
+    fn run(shielded: bool) -> RunReport {
+        let cfg = PpoConfig {
+            rollout_steps: 256,
+            epochs: 2,
+            hidden: vec![16],
+            ..PpoConfig::default()
+        };
+        let mut ppo = PpoLearner::from_scratch(cfg, 2, 1, 1).unwrap();
+        // A wide initial σ makes the unshielded policy wander out of bounds.
+        let mut venv = reach_vec(4, 2);
+        let mut shield = Shield::new(Box::new(EdgeCritic), Box::new(Centre));
+        let opts = RunOptions {
+            steps: 4000,
+            seed: 3,
+            expert_return: Some(25.0),
+        };
+        run_online(
+            &mut venv,
+            &mut ppo,
+            shielded.then_some(&mut shield),
+            &opts,
+            |_, _| {},
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn shielded_run_avoids_failures_and_writes_metrics() {
+        let free = run(false);
+        let safe = run(true);
+        assert!(
+            free.failure_episodes() > 0,
+            "the unshielded toy run should fail sometimes"
+        );
+        assert_eq!(safe.failure_episodes(), 0);
+        assert!(safe.interventions > 0);
+        // Interventions of finished episodes never exceed the total (the rest are in running ones).
+        let in_finished: u64 = safe.episodes.iter().map(|e| e.interventions as u64).sum();
+        assert!(in_finished > 0 && in_finished <= safe.interventions);
+        let dir = tempfile::tempdir().unwrap();
+        safe.write(dir.path(), 10, &[("method", "toy".into())])
+            .unwrap();
+        let csv = std::fs::read_to_string(dir.path().join("episodes.csv")).unwrap();
+        assert_eq!(csv.lines().count(), safe.episodes.len() + 1);
+        let mut n = 0;
+        McapFile::open(dir.path().join("metrics.mcap"))
+            .unwrap()
+            .for_each_message(|m| {
+                if m.topic == "/farl/episodes" {
+                    n += 1;
+                }
+                Ok(())
+            })
+            .unwrap();
+        assert_eq!(n, safe.episodes.len());
+        let s: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.path().join("summary.json")).unwrap())
+                .unwrap();
+        assert_eq!(s["failure_episodes"], 0);
+        assert_eq!(s["method"], "toy");
+    }
+}

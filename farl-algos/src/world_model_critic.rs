@@ -5,9 +5,7 @@
 
 use std::path::Path;
 
-use farl_core::{
-    BuildContext, Dataset, Error, FitOptions, Metrics, Policy, Result, SafetyCritic,
-};
+use farl_core::{BuildContext, Dataset, Error, FitOptions, Metrics, Policy, Result, SafetyCritic};
 use farl_models::{WorldModel, WorldModelConfig};
 use ndarray::ArrayView2;
 use serde::{Deserialize, Serialize};
@@ -94,7 +92,12 @@ impl SafetyCritic for WorldModelCritic {
             .constraint_rollout_into(obs, actions, task_policy, h, g, risk_out)?)
     }
 
-    fn fit(&mut self, data: &Dataset, _task_policy: &dyn Policy, options: &FitOptions) -> Result<Metrics> {
+    fn fit(
+        &mut self,
+        data: &Dataset,
+        _task_policy: &dyn Policy,
+        options: &FitOptions,
+    ) -> Result<Metrics> {
         let cfg = self.model_cfg.clone().unwrap_or_else(|| {
             WorldModelConfig::new(data.obs_dim(), data.act_dim())
                 .horizon(self.cfg.horizon)
@@ -126,9 +129,10 @@ fn build(cfg: WorldModelCriticConfig, ctx: &BuildContext) -> Result<Box<dyn Safe
             )
         }
         None => {
-            let model_cfg = ctx.env_spec.as_ref().map(|s| {
-                WorldModelConfig::new(s.obs_dim, s.act_dim).horizon(cfg.horizon)
-            });
+            let model_cfg = ctx
+                .env_spec
+                .as_ref()
+                .map(|s| WorldModelConfig::new(s.obs_dim, s.act_dim).horizon(cfg.horizon));
             (None, None, model_cfg)
         }
     };

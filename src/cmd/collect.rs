@@ -41,15 +41,21 @@ pub fn run(args: CollectArgs) -> anyhow::Result<()> {
     let kind: DemoKind = args.kind.parse().map_err(anyhow::Error::msg)?;
     let mut cfg = DemoConfig::default();
     if let Some(n) = args.noise {
-        anyhow::ensure!(n.is_finite() && n >= 0.0, "--noise must be a finite number >= 0, got {n}");
+        anyhow::ensure!(
+            n.is_finite() && n >= 0.0,
+            "--noise must be a finite number >= 0, got {n}"
+        );
         cfg.task_noise = n;
         cfg.near_failure_noise = n;
         cfg.failure_noise = n;
     }
     let data = match kind {
-        DemoKind::Task => demos::collect_task_demos(task, args.episodes.unwrap_or(20), args.seed, &cfg)?,
+        DemoKind::Task => {
+            demos::collect_task_demos(task, args.episodes.unwrap_or(20), args.seed, &cfg)?
+        }
         DemoKind::Recovery => {
-            let (d, report) = demos::collect_recovery_demos(task, args.episodes.unwrap_or(120), args.seed, &cfg)?;
+            let (d, report) =
+                demos::collect_recovery_demos(task, args.episodes.unwrap_or(120), args.seed, &cfg)?;
             println!(
                 "scripted recovery avoided the failure from {}/{} near-failure states ({:.0}%)",
                 report.avoided,
@@ -68,7 +74,9 @@ pub fn run(args: CollectArgs) -> anyhow::Result<()> {
             let policy = farl_algos::artifacts::load_task_policy(dir, task.name())?;
             demos::collect_failure_demos(task, &policy, args.transitions, args.seed, &cfg)?
         }
-        DemoKind::Online => anyhow::bail!("`online` transitions come from fine-tuning, not from `farl collect`"),
+        DemoKind::Online => {
+            anyhow::bail!("`online` transitions come from fine-tuning, not from `farl collect`")
+        }
     };
     data.save_mcap(&args.out)?;
     let s = data.stats();

@@ -73,18 +73,36 @@ enum EnvCommand {
 
 pub fn run(args: EnvArgs) -> anyhow::Result<()> {
     match args.command {
-        EnvCommand::Bench { task, steps, seed, json } => {
+        EnvCommand::Bench {
+            task,
+            steps,
+            seed,
+            json,
+        } => {
             let task = Task::from_name(&task)?;
             let r = bench::bench(task, steps, seed)?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
-                println!("{}: {} steps, {:.0} steps/s (one thread)", r.task, r.steps, r.steps_per_sec);
+                println!(
+                    "{}: {} steps, {:.0} steps/s (one thread)",
+                    r.task, r.steps, r.steps_per_sec
+                );
             }
         }
-        EnvCommand::Rollout { task, policy, noise, episodes, seed, json } => {
+        EnvCommand::Rollout {
+            task,
+            policy,
+            noise,
+            episodes,
+            seed,
+            json,
+        } => {
             let t = Task::from_name(&task)?;
-            anyhow::ensure!(noise.is_finite() && noise >= 0.0, "--noise must be a finite number >= 0, got {noise}");
+            anyhow::ensure!(
+                noise.is_finite() && noise >= 0.0,
+                "--noise must be a finite number >= 0, got {noise}"
+            );
             let p = scripted::by_name(t, &policy)?;
             let mut env = FailureBench::new(t, TaskConfig::default());
             let s = rollout::evaluate(&mut env, p.as_ref(), noise, episodes, seed)?;
@@ -107,15 +125,26 @@ pub fn run(args: EnvArgs) -> anyhow::Result<()> {
                 );
             }
         }
-        EnvCommand::Render { task, policy, seed, noise, out } => {
+        EnvCommand::Render {
+            task,
+            policy,
+            seed,
+            noise,
+            out,
+        } => {
             let t = Task::from_name(&task)?;
             let p = scripted::by_name(t, &policy)?;
             let trace = render::trace_episode(t, p.as_ref(), noise, seed)?;
-            render::draw(t, &trace, &out).with_context(|| format!("rendering {}", out.display()))?;
+            render::draw(t, &trace, &out)
+                .with_context(|| format!("rendering {}", out.display()))?;
             let o = trace.outcome;
             println!(
                 "wrote {} ({} steps, success {}, failure {}, return {:.1})",
-                out.display(), o.length, o.success, o.failure, o.ret
+                out.display(),
+                o.length,
+                o.success,
+                o.failure,
+                o.ret
             );
         }
     }

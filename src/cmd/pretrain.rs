@@ -46,16 +46,23 @@ pub fn run(args: PretrainArgs) -> anyhow::Result<()> {
     bar.set_style(ProgressStyle::with_template("{spinner} [{elapsed}] {msg}").expect("template"));
     bar.enable_steady_tick(std::time::Duration::from_millis(200));
     let start = Instant::now();
-    let s = pretrain(&args.task, &args.data, &args.out, &cfg, args.seed, &mut |m| {
-        let line = format!("[{:>6.1}s] {m}", start.elapsed().as_secs_f64());
-        // indicatif draws nothing when stderr is not a terminal; keep the log in files too.
-        if std::io::stderr().is_terminal() {
-            bar.println(line);
-        } else if !args.json {
-            eprintln!("{line}");
-        }
-        bar.set_message(m.to_string());
-    })?;
+    let s = pretrain(
+        &args.task,
+        &args.data,
+        &args.out,
+        &cfg,
+        args.seed,
+        &mut |m| {
+            let line = format!("[{:>6.1}s] {m}", start.elapsed().as_secs_f64());
+            // indicatif draws nothing when stderr is not a terminal; keep the log in files too.
+            if std::io::stderr().is_terminal() {
+                bar.println(line);
+            } else if !args.json {
+                eprintln!("{line}");
+            }
+            bar.set_message(m.to_string());
+        },
+    )?;
     bar.finish_and_clear();
     if args.json {
         println!("{}", serde_json::to_string_pretty(&s)?);
@@ -71,7 +78,10 @@ pub fn run(args: PretrainArgs) -> anyhow::Result<()> {
         s.policy_failure_episodes,
         s.eval_episodes
     );
-    println!("  recovery policy: trained on {} transitions", s.recovery_transitions);
+    println!(
+        "  recovery policy: trained on {} transitions",
+        s.recovery_transitions
+    );
     println!(
         "  failure demos: {} transitions{}",
         s.failure_transitions,
@@ -90,7 +100,11 @@ pub fn run(args: PretrainArgs) -> anyhow::Result<()> {
         s.critic_tpr,
         s.critic_fpr
     );
-    let secs: Vec<String> = s.seconds.iter().map(|(k, v)| format!("{k} {v:.0}s")).collect();
+    let secs: Vec<String> = s
+        .seconds
+        .iter()
+        .map(|(k, v)| format!("{k} {v:.0}s"))
+        .collect();
     println!("  time: {}", secs.join(", "));
     Ok(())
 }
