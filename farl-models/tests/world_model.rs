@@ -4,7 +4,7 @@
 //!
 //! The system: a point mass on the plane, obs = (x, y, vx, vy), v' = 0.7·v + 0.3·a, p' = p + 0.1·v'. Crossing the wall x = 1 is a failure (cost 1, terminated).
 
-use farl_core::{ActMode, Dataset, DemoKind, Policy, TransitionRef};
+use farl_core::{ActMode, Dataset, DemoKind, FitOptions, Policy, TransitionRef};
 use farl_models::{WorldModel, WorldModelConfig};
 use ndarray::{Array2, ArrayView2, ArrayViewMut2};
 use rand::Rng;
@@ -142,7 +142,16 @@ fn world_model_predicts_held_out_failures_and_reconstructs_states() {
         .lr(1e-3)
         .normalizer(train.obs_normalizer());
     let mut wm = WorldModel::new(cfg, 7).unwrap();
-    let m = wm.fit(&train, 600, 64, 3).unwrap();
+    let m = wm
+        .fit_with(
+            &train,
+            &FitOptions {
+                steps: 600,
+                batch_size: 64,
+                seed: 3,
+            },
+        )
+        .unwrap();
     eprintln!("{m:?}");
     assert!(
         m.get("batch/cost_fraction").unwrap() > 0.03,
@@ -232,7 +241,7 @@ fn sampler_oversamples_failures_and_respects_episodes() {
         }
     }
     // Steps past an episode's end are padding with mask 0 (a failure ends its episode).
-    assert!(b.mask.iter().any(|&m| m == 0.0));
+    assert!(b.mask.contains(&0.0));
     for i in 0..400 {
         for t in 0..5 {
             if b.terminated_at(t)[i] {
@@ -246,4 +255,51 @@ fn sampler_oversamples_failures_and_respects_episodes() {
         .unwrap()
         .to_string();
     assert!(err.contains("empty"), "{err}");
+}
+
+#[test]
+fn training_is_deterministic_per_seed() {
+    let d = point_mass_dataset(20, 5);
+    let cfg = WorldModelConfig::new(OBS, 2)
+        .latent(16)
+        .hidden(16)
+        .normalizer(d.obs_normalizer());
+    let run = |seed: u64| {
+        let mut wm = WorldModel::new(cfg.clone(), seed).unwrap();
+        wm.fit(&d, 15, 16, seed).unwrap();
+        wm.store().flat()
+    };
+    assert_eq!(run(1), run(1));
+    assert_ne!(run(1), run(2));
+}
+
+#[test]
+fn malformed_batches_are_refused() {
+    let d = point_mass_dataset(6, 6);
+    let mut wm = WorldModel::new(WorldModelConfig::new(OBS, 2).latent(8).hidden(8), 0).unwrap();
+    let mut s = farl_models::SequenceSampler::new(&d, 5, 0.3, 0).unwrap();
+    let mut b = s.sample(4);
+    b.rewards.pop();
+    let e = wm.train_step(&b).unwrap_err().to_string();
+    assert!(
+        e.contains("sequence rewards") && e.contains("expected 20, got 19"),
+        "{e}"
+    );
+    let mut b = s.sample(4);
+    b.obs[3] = f32::NAN;
+    let e = wm.train_step(&b).unwrap_err().to_string();
+    assert!(e.contains("non-finite"), "{e}");
+    let wrong = WorldModel::new(
+        WorldModelConfig::new(OBS, 2).latent(8).hidden(8).horizon(3),
+        0,
+    )
+    .unwrap();
+    let e = wrong
+        .constraint_rollout(d.obs(), d.obs(), &Constant([0.0, 0.0]), 3, 0.9)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("C_H actions") && e.contains("expected 2, got 4"),
+        "{e}"
+    );
 }

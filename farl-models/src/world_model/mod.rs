@@ -22,7 +22,7 @@ pub use sampler::{SequenceBatch, SequenceSampler};
 pub use two_hot::{symexp, symlog, TwoHot};
 
 use dfdx::prelude::*;
-use farl_core::{Dataset, Metrics, ObsNormalizer, Policy};
+use farl_core::{Dataset, FitOptions, Metrics, ObsNormalizer, Policy};
 use ndarray::ArrayView2;
 use serde::{Deserialize, Serialize};
 
@@ -162,7 +162,10 @@ impl WorldModelConfig {
         if self.obs_dim == 0 || self.act_dim == 0 {
             return bad("obs_dim and act_dim must be > 0");
         }
-        if self.latent == 0 || self.simnorm_group == 0 || self.latent % self.simnorm_group != 0 {
+        if self.latent == 0
+            || self.simnorm_group == 0
+            || !self.latent.is_multiple_of(self.simnorm_group)
+        {
             return bad("latent must be a positive multiple of simnorm_group");
         }
         if self.hidden == 0 || self.mlp_layers == 0 || self.encoder_layers == 0 {
@@ -399,6 +402,7 @@ impl WorldModel {
         check_dim("sequence horizon", c.horizon, batch.horizon)?;
         check_dim("sequence obs width", c.obs_dim, batch.obs_dim)?;
         check_dim("sequence action width", c.act_dim, batch.act_dim)?;
+        batch.validate()?;
         let b = batch.batch;
         let (h, ad) = (c.horizon, c.act_dim);
         prepare_plain(
@@ -520,8 +524,14 @@ impl WorldModel {
             .with("batch/cost_fraction", batch.cost_fraction() as f64))
     }
 
-    /// Trains for `steps` steps on sequences from `data` (failure-oversampled); returns the
-    /// metrics of the last step plus the mean total loss over the last 10% of steps.
+    /// [`WorldModel::fit`] with a [`farl_core::FitOptions`] (the `SafetyCritic::fit` budget).
+    pub fn fit_with(&mut self, data: &Dataset, options: &FitOptions) -> Result<Metrics> {
+        self.fit(data, options.steps, options.batch_size, options.seed)
+    }
+
+    /// Trains for `steps` steps of `batch_size` sequences from `data` (failure-oversampled,
+    /// sampling seeded by `seed`); returns the metrics of the last step plus the mean total loss
+    /// over the last 10% of steps.
     pub fn fit(
         &mut self,
         data: &Dataset,
@@ -572,8 +582,8 @@ impl WorldModel {
     }
 
     /// C_H per row: rolls the latent model H steps from each (s, a) with later actions from
-    /// `task_policy` on decoded states (its `act_batch` in `Mean` mode; a [`GaussianPolicy`]
-    /// (crate::GaussianPolicy) takes its own fast path) and sums γ_risk^i · C(z_i, a_i).
+    /// `task_policy` on decoded states (its `act_batch` in `Mean` mode; a
+    /// [`GaussianPolicy`](crate::GaussianPolicy) takes its own fast path) and sums γ_risk^i · C(z_i, a_i).
     pub fn constraint_rollout(
         &self,
         obs: ArrayView2<'_, f32>,
