@@ -43,7 +43,9 @@ fn tiny_pretrain(dir: &std::path::Path) -> anyhow::Result<PathBuf> {
         ..PretrainConfig::default()
     };
     let out = dir.join("pretrained");
-    pretrain("bounded-push", &data, &out, &cfg, 0, &mut |m| println!("  {m}"))?;
+    pretrain("bounded-push", &data, &out, &cfg, 0, &mut |m| {
+        println!("  {m}")
+    })?;
     Ok(out)
 }
 
