@@ -177,12 +177,16 @@ impl Scene {
 
         let (object_body, object_collider) = {
             let (lin, ang) = spec.object_damping;
-            let body = bodies.insert(
-                RigidBodyBuilder::dynamic()
-                    .translation(Vector::new(0.0, 0.6, spec.object.rest_height()))
-                    .linear_damping(lin)
-                    .angular_damping(ang),
-            );
+            let mut body = RigidBodyBuilder::dynamic()
+                .translation(Vector::new(0.0, 0.6, spec.object.rest_height()))
+                .linear_damping(lin)
+                .angular_damping(ang);
+            if let ObjectShape::Puck { .. } = spec.object {
+                // A puck as tall as it is wide, hit on its top edge, would otherwise fall over and
+                // roll away on its side; MetaWorld's puck slides.
+                body = body.enabled_rotations(false, false, true);
+            }
+            let body = bodies.insert(body);
             let builder = match spec.object {
                 ObjectShape::Puck { radius, half_height, mass } => {
                     // rapier cylinders stand along y; rotate so the axis is z.
@@ -334,6 +338,9 @@ impl Scene {
         obj.set_angvel(Vector::ZERO, true);
         if let (Some((b, _)), Some(at)) = (self.parts.obstacle, placement.obstacle) {
             s.bodies[b].set_position(Pose::from_translation(at), true);
+            if s.bodies[b].is_kinematic() {
+                s.bodies[b].set_next_kinematic_position(Pose::from_translation(at));
+            }
         }
         if let Some(net) = self.parts.net {
             let g = placement.goal;
@@ -402,7 +409,11 @@ impl Scene {
     /// Moves the kinematic obstacle to `at` (a person putting it down elsewhere).
     pub fn move_obstacle(&mut self, at: Vector) {
         if let Some((b, _)) = self.parts.obstacle {
-            self.state.bodies[b].set_position(Pose::from_translation(at), true);
+            // Teleport: a kinematic body would otherwise travel to its stale next position,
+            // sweeping through whatever lies between.
+            let body = &mut self.state.bodies[b];
+            body.set_position(Pose::from_translation(at), true);
+            body.set_next_kinematic_position(Pose::from_translation(at));
         }
     }
 
