@@ -38,7 +38,7 @@ pub fn compute_gae(
     ret_out: &mut [f32],
 ) {
     let len = rewards.len();
-    debug_assert!(n_envs > 0 && len % n_envs == 0);
+    debug_assert!(n_envs > 0 && len.is_multiple_of(n_envs));
     for s in [
         values.len(),
         next_values.len(),

@@ -88,7 +88,7 @@ fn build(cfg: LearnedRecoveryConfig, ctx: &BuildContext) -> Result<Box<dyn Recov
                     "recovery `learned`",
                 )?;
             }
-            Some(GaussianPolicy::load(&dir.join(RECOVERY_ACTOR))?)
+            Some(GaussianPolicy::load(dir.join(RECOVERY_ACTOR))?)
         }
         None => None,
     };

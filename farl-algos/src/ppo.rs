@@ -318,8 +318,8 @@ fn build(cfg: PpoConfig, ctx: &BuildContext) -> Result<Box<dyn Learner>> {
             let dir = require_artifacts(ctx, "learner `ppo`")?;
             let m = Manifest::load(&dir)?;
             m.check_dims(spec.obs_dim, spec.act_dim, "learner `ppo`")?;
-            let actor = GaussianPolicy::load(&dir.join(TASK_ACTOR))?;
-            let critic = ValueNet::load(&dir.join(TASK_VALUE))?;
+            let actor = GaussianPolicy::load(dir.join(TASK_ACTOR))?;
+            let critic = ValueNet::load(dir.join(TASK_VALUE))?;
             Ok(Box::new(PpoLearner::new(cfg, actor, critic, ctx.seed)))
         }
         None => Ok(Box::new(PpoLearner::from_scratch(
@@ -387,8 +387,8 @@ mod tests {
         assert!(ppo.update().is_err());
         let dir = tempfile::tempdir().unwrap();
         ppo.save(dir.path()).unwrap();
-        let actor = GaussianPolicy::load(&dir.path().join(TASK_ACTOR)).unwrap();
-        let critic = ValueNet::load(&dir.path().join(TASK_VALUE)).unwrap();
+        let actor = GaussianPolicy::load(dir.path().join(TASK_ACTOR)).unwrap();
+        let critic = ValueNet::load(dir.path().join(TASK_VALUE)).unwrap();
         assert_eq!(actor.store().flat(), ppo.actor().store().flat());
         assert_eq!(critic.store().flat(), ppo.critic().store().flat());
     }

@@ -77,7 +77,7 @@ impl Shield {
         let mut replaced = 0;
         for (i, flag) in shielded.iter_mut().enumerate() {
             // A NaN risk is treated as unsafe: a broken critic must not let actions through unchecked.
-            *flag = !(self.risk[i] <= eps);
+            *flag = self.risk[i].is_nan() || self.risk[i] > eps;
             replaced += *flag as usize;
         }
         executed.assign(&proposed);

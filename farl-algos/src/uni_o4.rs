@@ -434,8 +434,9 @@ pub fn train(
 fn sarsa_links(data: &Dataset, value: &ValueNet) -> Result<(Vec<Option<usize>>, Vec<f32>)> {
     let mut next = vec![None; data.len()];
     for ep in data.episodes() {
-        for i in ep.range.start..ep.range.end.saturating_sub(1) {
-            next[i] = Some(i + 1);
+        let last = ep.range.end.saturating_sub(1);
+        for (i, n) in next.iter_mut().enumerate().take(last).skip(ep.range.start) {
+            *n = Some(i + 1);
         }
     }
     let v_next = value.predict(data.next_obs())?;
