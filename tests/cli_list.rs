@@ -44,6 +44,9 @@ const EXPECTED: &[(&str, &str)] = &[
     ("envs", "franka-bounded-soccer"),
     ("robots", "franka"),
     ("robots", "sim-panda"),
+    ("learners", "ppo"),
+    ("critics", "world-model"),
+    ("recoveries", "learned"),
 ];
 
 #[test]

@@ -4,8 +4,10 @@
 mod collect;
 mod data;
 mod env;
+mod finetune;
 mod list;
 mod robot;
+mod pretrain;
 
 use clap::{Parser, Subcommand};
 
@@ -29,6 +31,10 @@ enum Command {
     Data(data::DataArgs),
     /// Real arms: the mock Franka server, driving tasks through RobotEnv, the 1 kHz loop benchmark.
     Robot(robot::RobotArgs),
+    /// Offline pre-training: task policy, recovery policy, world model (the FARL offline phase).
+    Pretrain(pretrain::PretrainArgs),
+    /// Online fine-tuning of the pre-trained task policy with a method (farl, uni-o4, ...).
+    Finetune(finetune::FinetuneArgs),
 }
 
 /// Dispatches a parsed command line.
@@ -39,5 +45,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Collect(args) => collect::run(args),
         Command::Data(args) => data::run(args),
         Command::Robot(args) => robot::run(args),
+        Command::Pretrain(args) => pretrain::run(args),
+        Command::Finetune(args) => finetune::run(args),
     }
 }
