@@ -16,6 +16,7 @@ pub mod normalize;
 pub mod ppo;
 pub mod rollout;
 pub mod runner;
+pub mod safe_rl;
 pub mod shield;
 #[cfg(test)]
 mod toy;

@@ -130,6 +130,12 @@ impl PpoLearner {
         &self.critic
     }
 
+    /// The actor and critic, consuming the learner (the safe-RL learners start from PPO's
+    /// networks, built the same way).
+    pub fn into_networks(self) -> (GaussianPolicy, ValueNet) {
+        (self.actor, self.critic)
+    }
+
     /// log π(a|s) of every row under the current actor, without a tape.
     fn log_probs(
         &self,

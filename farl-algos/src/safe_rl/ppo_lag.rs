@@ -1,0 +1,206 @@
+//! PPO-Lagrangian (Ray et al. 2019, DESIGN §5.5): PPO-clip on the combined advantage
+//! (A_r − λ·A_c)/(1 + λ), with the multiplier λ ≥ 0 raised by Adam while the rollout's mean episode
+//! cost J_c exceeds the budget d and lowered (down to 0) while it is under it.
+
+use std::path::Path;
+
+use dfdx::prelude::*;
+use farl_core::{BuildContext, Learner, Metrics, Policy, Result, StepBatch};
+use farl_models::nn::{trace, Adam, AdamConfig, ParamId, ParamStore};
+use serde::{Deserialize, Serialize};
+
+use super::{ActorObjective, CostConfig, SafeRlCore};
+use crate::ppo::PpoConfig;
+
+/// `ppo-lag` options.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoLagConfig {
+    /// PPO hyperparameters (DESIGN §5.2), as a `[learner.ppo]` table.
+    pub ppo: PpoConfig,
+    /// Cost budget and cost critic, as a `[learner.cost]` table.
+    pub cost: CostConfig,
+    /// Adam learning rate of λ.
+    pub lambda_lr: f32,
+    /// λ at the start of fine-tuning.
+    pub lambda_init: f32,
+}
+
+impl Default for PpoLagConfig {
+    fn default() -> Self {
+        Self {
+            ppo: PpoConfig::default(),
+            cost: CostConfig::default(),
+            lambda_lr: 0.035,
+            lambda_init: 0.0,
+        }
+    }
+}
+
+/// The Lagrange multiplier λ ≥ 0 with its own Adam: gradient ascent on λ·(J_c − d).
+pub struct Lagrangian {
+    store: ParamStore,
+    id: ParamId,
+    adam: Adam,
+}
+
+impl Lagrangian {
+    /// λ = `init` (clamped to ≥ 0), optimised with Adam at `lr`.
+    pub fn new(init: f32, lr: f32) -> Self {
+        let mut store = ParamStore::new();
+        let id = store.add("lambda", 1, 1, vec![init.max(0.0)]);
+        Self {
+            store,
+            id,
+            adam: Adam::new(AdamConfig::default().lr(lr)),
+        }
+    }
+
+    /// Current λ.
+    pub fn value(&self) -> f32 {
+        self.store.values(self.id)[0]
+    }
+
+    /// One Adam step on the loss −λ·(J_c − d), then projection onto λ ≥ 0. Returns the new λ.
+    pub fn update(&mut self, ep_cost: f32, cost_limit: f32) -> Result<f32> {
+        let lam = trace(self.store.get(self.id).clone());
+        let loss = (lam * -(ep_cost - cost_limit)).mean();
+        let mut grads = loss.backward();
+        self.adam.step(&mut self.store, &mut grads);
+        let v = self.value();
+        if v < 0.0 {
+            self.store.set_values(self.id, &[0.0])?;
+        }
+        Ok(self.value())
+    }
+}
+
+/// The `ppo-lag` learner.
+pub struct PpoLagLearner {
+    core: SafeRlCore,
+    lambda: Lagrangian,
+}
+
+impl PpoLagLearner {
+    /// A learner around a built core.
+    pub fn new(core: SafeRlCore, cfg: &PpoLagConfig) -> Self {
+        Self {
+            lambda: Lagrangian::new(cfg.lambda_init, cfg.lambda_lr),
+            core,
+        }
+    }
+
+    /// Current λ.
+    pub fn lambda(&self) -> f32 {
+        self.lambda.value()
+    }
+}
+
+impl Learner for PpoLagLearner {
+    fn policy(&self) -> &dyn Policy {
+        &self.core.actor
+    }
+    fn observe(&mut self, b: &StepBatch<'_>) -> Result<()> {
+        self.core.observe(b)
+    }
+    fn ready(&self) -> bool {
+        self.core.ready()
+    }
+    fn update(&mut self) -> Result<Metrics> {
+        self.core.check_ready("ppo-lag")?;
+        let adv = self.core.advantages()?;
+        // λ first, from this rollout's J_c, so the policy step already uses the updated penalty.
+        let lam = self.lambda.update(adv.ep_cost, self.core.cost.cost_limit)?;
+        let combined: Vec<f32> = adv
+            .reward
+            .iter()
+            .zip(&adv.cost)
+            .map(|(r, c)| (r - lam * c) / (1.0 + lam))
+            .collect();
+        let m = self.core.epochs(&adv, ActorObjective::Clip(&combined))?;
+        Ok(self.core.finish_update(&adv, m.with("cost/lambda", lam as f64)))
+    }
+    fn save(&self, dir: &Path) -> Result<()> {
+        self.core.save(dir)
+    }
+}
+
+fn build(cfg: PpoLagConfig, ctx: &BuildContext) -> Result<Box<dyn Learner>> {
+    let core = SafeRlCore::from_context(cfg.ppo.clone(), cfg.cost.clone(), ctx, "learner `ppo-lag`")?;
+    Ok(Box::new(PpoLagLearner::new(core, &cfg)))
+}
+
+farl_core::register_learner!(
+    "ppo-lag",
+    "PPO-Lagrangian: PPO-clip on (A_r − λA_c)/(1+λ), λ ≥ 0 by Adam on J_c − cost_limit (DESIGN §5.5)",
+    PpoLagConfig,
+    build
+);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::runner::{run_online, RunOptions};
+    use crate::toy::reach_vec;
+
+    #[test]
+    fn multiplier_rises_over_budget_and_returns_to_zero_under_it() {
+        let mut l = Lagrangian::new(0.0, 0.035);
+        let mut prev = l.value();
+        for _ in 0..20 {
+            let v = l.update(2.0, 0.5).unwrap();
+            assert!(v > prev, "λ must rise while J_c > d: {prev} → {v}");
+            prev = v;
+        }
+        assert!(prev > 0.3, "λ after 20 over-budget updates: {prev}");
+        let mut hit_zero = false;
+        for _ in 0..200 {
+            let v = l.update(0.0, 0.5).unwrap();
+            assert!(v >= 0.0);
+            if v == 0.0 {
+                hit_zero = true;
+                break;
+            }
+        }
+        assert!(hit_zero, "λ did not return to 0 under budget: {}", l.value());
+        // At the boundary of the feasible set it stays at 0.
+        assert_eq!(l.update(0.0, 0.5).unwrap(), 0.0);
+    }
+
+    #[test]
+    fn learner_raises_lambda_when_the_toy_task_fails() {
+        let ppo = PpoConfig {
+            rollout_steps: 256,
+            minibatch: 128,
+            epochs: 2,
+            ..PpoConfig::default()
+        };
+        let cfg = PpoLagConfig {
+            ppo: ppo.clone(),
+            cost: CostConfig {
+                cost_limit: 0.0,
+                ..CostConfig::default()
+            },
+            lambda_lr: 0.05,
+            lambda_init: 0.0,
+        };
+        // A wide random initial policy on the toy task leaves |x| > 1 in some episodes.
+        let core = SafeRlCore::from_scratch(ppo, cfg.cost.clone(), 2, 1, 5).unwrap();
+        let mut l = PpoLagLearner::new(core, &cfg);
+        let mut venv = reach_vec(8, 2);
+        let opts = RunOptions {
+            steps: 2048,
+            seed: 1,
+            expert_return: None,
+        };
+        let report = run_online(&mut venv, &mut l, None, &opts, |_, _| {}).unwrap();
+        let fails = report.failure_episodes();
+        let ups = &report.updates;
+        assert_eq!(ups.len(), 8);
+        let lam = ups.last().unwrap().metrics.get("cost/lambda").unwrap();
+        let ep_cost: f64 = ups.iter().map(|u| u.metrics.get("cost/ep_cost").unwrap()).sum();
+        assert!(fails > 0 && ep_cost > 0.0, "toy task should fail sometimes");
+        assert!(lam > 0.0, "λ stayed at {lam} with {fails} failure episodes");
+        assert!(ups[0].metrics.get("loss/cost_critic").unwrap().is_finite());
+    }
+}
