@@ -14,6 +14,7 @@ pub mod learned_recovery;
 pub mod methods;
 pub mod normalize;
 pub mod ppo;
+pub mod q_safe;
 pub mod rollout;
 pub mod runner;
 pub mod safe_rl;
