@@ -19,7 +19,7 @@ pub struct Method {
     pub recovery: Option<&'static str>,
 }
 
-/// Every method this crate knows. Issue 6 adds `ppo-lag`, `p3o`, `cpo`, `rec-rl`, `mppi` here.
+/// Every method this crate knows (the paper's seven: FARL, Uni-O4, three safe-RL baselines, two ablations).
 pub const METHODS: &[Method] = &[
     Method {
         name: "farl",
@@ -35,6 +35,41 @@ pub const METHODS: &[Method] = &[
         learner: "ppo",
         critic: None,
         recovery: None,
+    },
+    Method {
+        name: "ppo-lag",
+        summary: "PPO-Lagrangian fine-tuning of the pre-trained policy, no shield",
+        learner: "ppo-lag",
+        critic: None,
+        recovery: None,
+    },
+    Method {
+        name: "p3o",
+        summary: "P3O (penalised PPO) fine-tuning of the pre-trained policy, no shield",
+        learner: "p3o",
+        critic: None,
+        recovery: None,
+    },
+    Method {
+        name: "cpo",
+        summary: "CPO fine-tuning of the pre-trained policy, no shield",
+        learner: "cpo",
+        critic: None,
+        recovery: None,
+    },
+    Method {
+        name: "rec-rl",
+        summary: "PPO fine-tuning shielded by Recovery RL's Q-safe critic and the learned recovery policy",
+        learner: "ppo",
+        critic: Some("q-safe"),
+        recovery: Some("learned"),
+    },
+    Method {
+        name: "mppi",
+        summary: "PPO fine-tuning shielded by the world-model critic and MPPI planning in the world model",
+        learner: "ppo",
+        critic: Some("world-model"),
+        recovery: Some("mppi"),
     },
 ];
 

@@ -449,6 +449,30 @@ fn gather(src: &[f32], width: usize, idx: &[usize], out: &mut Vec<f32>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use farl_core::registry::build_learner;
+    use farl_core::Env;
+
+    #[test]
+    fn learners_build_from_the_registry_and_refuse_unknown_keys() {
+        let ctx = BuildContext {
+            seed: 1,
+            env_spec: Some(crate::toy::Reach::new().spec().clone()),
+            artifacts: None,
+        };
+        for name in ["ppo-lag", "p3o", "cpo"] {
+            let cfg: toml::Table = toml::from_str("[cost]\ncost_limit = 0.5\n[ppo]\nepochs = 3").unwrap();
+            let l = build_learner(name, &cfg, &ctx).unwrap();
+            assert_eq!(l.policy().obs_dim(), 2);
+            let bad: toml::Table = toml::from_str("cost_limt = 0.5").unwrap();
+            let err = build_learner(name, &bad, &ctx).err().unwrap().to_string();
+            assert!(err.contains("cost_limt"), "{name}: {err}");
+        }
+        let err = build_learner("cpo", &toml::Table::new(), &BuildContext::with_seed(1))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("env spec"), "{err}");
+    }
 
     #[test]
     fn episode_costs_average_finished_episodes_and_fall_back_to_running() {
