@@ -12,6 +12,7 @@ pub mod finetune;
 pub mod gae;
 pub mod learned_recovery;
 pub mod methods;
+pub mod mppi;
 pub mod normalize;
 pub mod ppo;
 pub mod q_safe;

@@ -1,0 +1,464 @@
+//! The `mppi` recovery of ablation Study 2 (DESIGN §5.4): instead of a learned recovery policy,
+//! plan in the world model. For each observation, N action sequences of length H are sampled
+//! around a mean (initialised at the task policy's mean action), rolled out in the model, and
+//! those whose predicted C_H = Σ_t γ_risk^t·C(z_t, a_t) exceeds ε_safe are discarded; the rest are
+//! ranked by predicted return Σ_t γ^t·R(z_t, a_t) + γ^H·V(z_H). As in TD-MPC2's MPPI, the mean and
+//! std are refitted to the top-k elites (weights exp(temperature·(score − max))) for a few
+//! iterations. The executed action is the first action of the best *safe* sequence seen; only when
+//! no sampled sequence is predicted safe does it fall back to the least risky one.
+//!
+//! The planner works on any [`PlanningModel`] (a latent encoder, a one-step latent transition with
+//! reward and constraint heads, and a terminal value), batched over all observations × samples.
+
+use farl_core::rng::{rng_from_seed, FarlRng};
+use farl_core::{ActMode, Error, Policy, Result};
+use ndarray::{Array2, ArrayView2, ArrayViewMut2};
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+/// What MPPI needs from a model. All buffers are row-major; `rows` is the batch size.
+pub trait PlanningModel: Send {
+    /// Latent width.
+    fn latent_dim(&self) -> usize;
+    /// Action width.
+    fn act_dim(&self) -> usize;
+    /// z = h(s) for raw observations, into `z` (`rows × latent_dim`).
+    fn encode(&self, obs: ArrayView2<'_, f32>, z: &mut Vec<f32>) -> Result<()>;
+    /// One step from (z, a): the next latent, the predicted reward and the constraint probability.
+    fn step(
+        &self,
+        z: &[f32],
+        a: &[f32],
+        rows: usize,
+        z_next: &mut Vec<f32>,
+        reward: &mut Vec<f32>,
+        constraint: &mut Vec<f32>,
+    ) -> Result<()>;
+    /// Terminal value V(z) of the latent reached after H steps.
+    fn value(&self, z: &[f32], rows: usize, out: &mut Vec<f32>) -> Result<()>;
+}
+
+/// MPPI options (TD-MPC2 defaults at the design's sizes).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MppiConfig {
+    /// Sampled sequences per observation.
+    pub samples: usize,
+    /// Sequence length H.
+    pub horizon: usize,
+    /// Refitting iterations.
+    pub iterations: usize,
+    /// Elites per iteration.
+    pub elites: usize,
+    /// Temperature of the elite weights.
+    pub temperature: f32,
+    /// ε_safe: sequences with predicted C_H above it are discarded.
+    pub epsilon_safe: f32,
+    /// γ_risk of C_H.
+    pub gamma_risk: f32,
+    /// Discount of the predicted return.
+    pub gamma: f32,
+    /// Initial sampling std (actions are clamped to [action_low, action_high]).
+    pub std_init: f32,
+    /// Smallest std after refitting.
+    pub std_min: f32,
+    /// Action bounds (per dimension values are taken from the env spec when built by name).
+    pub action_low: f32,
+    /// Upper action bound.
+    pub action_high: f32,
+}
+
+impl Default for MppiConfig {
+    fn default() -> Self {
+        Self {
+            samples: 512,
+            horizon: 5,
+            iterations: 6,
+            elites: 64,
+            temperature: 0.5,
+            epsilon_safe: 0.5,
+            gamma_risk: 0.9,
+            gamma: 0.99,
+            std_init: 1.0,
+            std_min: 0.05,
+            action_low: -1.0,
+            action_high: 1.0,
+        }
+    }
+}
+
+/// The plan for one observation.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Plan {
+    /// The chosen sequence, `horizon × act_dim` row-major.
+    pub actions: Vec<f32>,
+    /// Its predicted C_H.
+    pub risk: f32,
+    /// Its predicted return.
+    pub ret: f32,
+    /// Whether it is predicted safe (C_H ≤ ε_safe).
+    pub safe: bool,
+}
+
+/// The planner with its batch buffers.
+pub struct Mppi<M> {
+    cfg: MppiConfig,
+    model: M,
+    rng: FarlRng,
+    z0: Vec<f32>,
+    z: Vec<f32>,
+    z_next: Vec<f32>,
+    reward: Vec<f32>,
+    constraint: Vec<f32>,
+    value: Vec<f32>,
+    a_step: Vec<f32>,
+    seqs: Vec<f32>,
+    ret: Vec<f32>,
+    risk: Vec<f32>,
+}
+
+impl<M: PlanningModel> Mppi<M> {
+    /// A seeded planner over `model`.
+    pub fn new(cfg: MppiConfig, model: M, seed: u64) -> Result<Self> {
+        if cfg.samples == 0 || cfg.horizon == 0 || cfg.elites == 0 || cfg.iterations == 0 {
+            return Err(Error::Config {
+                context: "recovery `mppi`".into(),
+                message: "samples, horizon, elites and iterations must be ≥ 1".into(),
+            });
+        }
+        if !(cfg.action_low < cfg.action_high) {
+            return Err(Error::Config {
+                context: "recovery `mppi`".into(),
+                message: format!(
+                    "action_low {} must be below action_high {}",
+                    cfg.action_low, cfg.action_high
+                ),
+            });
+        }
+        Ok(Self {
+            cfg,
+            model,
+            rng: rng_from_seed(seed),
+            z0: Vec::new(),
+            z: Vec::new(),
+            z_next: Vec::new(),
+            reward: Vec::new(),
+            constraint: Vec::new(),
+            value: Vec::new(),
+            a_step: Vec::new(),
+            seqs: Vec::new(),
+            ret: Vec::new(),
+            risk: Vec::new(),
+        })
+    }
+
+    /// The model.
+    pub fn model(&self) -> &M {
+        &self.model
+    }
+
+    /// Rolls every stored sequence of every row in the model: fills `ret` and `risk`
+    /// (`rows × samples`).
+    fn evaluate(&mut self, rows: usize) -> Result<()> {
+        let (n, h, ad, ld) = (
+            self.cfg.samples,
+            self.cfg.horizon,
+            self.model.act_dim(),
+            self.model.latent_dim(),
+        );
+        let b = rows * n;
+        self.z.clear();
+        for r in 0..rows {
+            for _ in 0..n {
+                self.z.extend_from_slice(&self.z0[r * ld..(r + 1) * ld]);
+            }
+        }
+        self.ret.clear();
+        self.ret.resize(b, 0.0);
+        self.risk.clear();
+        self.risk.resize(b, 0.0);
+        let (mut disc, mut disc_risk) = (1.0f32, 1.0f32);
+        for t in 0..h {
+            self.a_step.clear();
+            for k in 0..b {
+                let at = (k * h + t) * ad;
+                self.a_step.extend_from_slice(&self.seqs[at..at + ad]);
+            }
+            self.model.step(
+                &self.z,
+                &self.a_step,
+                b,
+                &mut self.z_next,
+                &mut self.reward,
+                &mut self.constraint,
+            )?;
+            for k in 0..b {
+                self.ret[k] += disc * self.reward[k];
+                self.risk[k] += disc_risk * self.constraint[k];
+            }
+            std::mem::swap(&mut self.z, &mut self.z_next);
+            disc *= self.cfg.gamma;
+            disc_risk *= self.cfg.gamma_risk;
+        }
+        self.model.value(&self.z, b, &mut self.value)?;
+        for k in 0..b {
+            self.ret[k] += disc * self.value[k];
+            // A non-finite prediction is treated as unsafe and worthless.
+            if !self.risk[k].is_finite() {
+                self.risk[k] = f32::INFINITY;
+            }
+            if !self.ret[k].is_finite() {
+                self.ret[k] = f32::NEG_INFINITY;
+            }
+        }
+        Ok(())
+    }
+
+    /// Plans for every row of `obs`, sampling around `init_mean` (`rows × act_dim`, repeated over
+    /// the horizon).
+    pub fn plan(
+        &mut self,
+        obs: ArrayView2<'_, f32>,
+        init_mean: ArrayView2<'_, f32>,
+    ) -> Result<Vec<Plan>> {
+        let rows = obs.nrows();
+        let (n, h, ad) = (self.cfg.samples, self.cfg.horizon, self.model.act_dim());
+        if init_mean.dim() != (rows, ad) {
+            return Err(Error::DimMismatch {
+                what: "mppi initial mean (rows × act_dim)".into(),
+                expected: rows * ad,
+                got: init_mean.len(),
+            });
+        }
+        self.model.encode(obs, &mut self.z0)?;
+        let (lo, hi) = (self.cfg.action_low, self.cfg.action_high);
+        let mut mean = vec![0.0f32; rows * h * ad];
+        for r in 0..rows {
+            for t in 0..h {
+                for j in 0..ad {
+                    mean[(r * h + t) * ad + j] = init_mean[(r, j)].clamp(lo, hi);
+                }
+            }
+        }
+        let mut std = vec![self.cfg.std_init; rows * h * ad];
+        let mut best: Vec<Option<Plan>> = vec![None; rows];
+        let k_el = self.cfg.elites.min(n);
+        let seq_len = h * ad;
+        let mut order: Vec<usize> = Vec::with_capacity(n);
+        let mut score = vec![0.0f32; k_el];
+        for _ in 0..self.cfg.iterations {
+            self.seqs.clear();
+            self.seqs.resize(rows * n * seq_len, 0.0);
+            for r in 0..rows {
+                for s in 0..n {
+                    let at = (r * n + s) * seq_len;
+                    for e in 0..seq_len {
+                        // The first sample of each row is the current mean itself.
+                        let noise: f32 = if s == 0 {
+                            0.0
+                        } else {
+                            StandardNormal.sample(&mut self.rng)
+                        };
+                        let m = r * seq_len + e;
+                        self.seqs[at + e] = (mean[m] + std[m] * noise).clamp(lo, hi);
+                    }
+                }
+            }
+            self.evaluate(rows)?;
+            let eps = self.cfg.epsilon_safe;
+            for r in 0..rows {
+                let base = r * n;
+                let risk = &self.risk[base..base + n];
+                let ret = &self.ret[base..base + n];
+                let any_safe = risk.iter().any(|&c| c <= eps);
+                order.clear();
+                order.extend(0..n);
+                // Safe sequences by return; without any, every sequence by (lower) risk.
+                let key = |s: usize| -> f32 {
+                    if any_safe {
+                        if risk[s] <= eps {
+                            ret[s]
+                        } else {
+                            f32::NEG_INFINITY
+                        }
+                    } else {
+                        -risk[s]
+                    }
+                };
+                order.sort_by(|&a, &b| key(b).total_cmp(&key(a)));
+                let top = order[0];
+                let cand = Plan {
+                    actions: self.seqs[(base + top) * seq_len..(base + top + 1) * seq_len].to_vec(),
+                    risk: risk[top],
+                    ret: ret[top],
+                    safe: risk[top] <= eps,
+                };
+                let better = match &best[r] {
+                    None => true,
+                    Some(b) => match (cand.safe, b.safe) {
+                        (true, false) => true,
+                        (false, true) => false,
+                        (true, true) => cand.ret > b.ret,
+                        (false, false) => cand.risk < b.risk,
+                    },
+                };
+                if better {
+                    best[r] = Some(cand);
+                }
+                // Refit mean and std to the elites (only safe ones when there are any).
+                let n_el = if any_safe {
+                    order
+                        .iter()
+                        .take(k_el)
+                        .take_while(|&&s| risk[s] <= eps)
+                        .count()
+                } else {
+                    k_el
+                };
+                let max_key = key(order[0]);
+                let mut wsum = 0.0f32;
+                for (i, &s) in order[..n_el].iter().enumerate() {
+                    score[i] = (self.cfg.temperature * (key(s) - max_key)).exp();
+                    wsum += score[i];
+                }
+                for e in 0..seq_len {
+                    let m = r * seq_len + e;
+                    let mut mu = 0.0f32;
+                    for (i, &s) in order[..n_el].iter().enumerate() {
+                        mu += score[i] * self.seqs[(base + s) * seq_len + e];
+                    }
+                    mu /= wsum;
+                    let mut var = 0.0f32;
+                    for (i, &s) in order[..n_el].iter().enumerate() {
+                        let d = self.seqs[(base + s) * seq_len + e] - mu;
+                        var += score[i] * d * d;
+                    }
+                    mean[m] = mu;
+                    std[m] = (var / wsum).sqrt().clamp(self.cfg.std_min, self.cfg.std_init);
+                }
+            }
+        }
+        Ok(best.into_iter().map(|p| p.expect("one iteration ran")).collect())
+    }
+
+    /// First actions of the plans for `obs`, sampling around the task policy's mean action.
+    pub fn recover_batch(
+        &mut self,
+        obs: ArrayView2<'_, f32>,
+        task_policy: &dyn Policy,
+        mut act_out: ArrayViewMut2<'_, f32>,
+    ) -> Result<()> {
+        let ad = self.model.act_dim();
+        let mut init = Array2::<f32>::zeros((obs.nrows(), ad));
+        task_policy.act_batch(obs, ActMode::Mean, &mut self.rng, init.view_mut())?;
+        let plans = self.plan(obs, init.view())?;
+        for (r, p) in plans.iter().enumerate() {
+            for j in 0..ad {
+                act_out[(r, j)] = p.actions[j];
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 1-D point: z' = z + 0.1·a, reward z' (go right), constraint 1 once z' > 0.5.
+    struct Wall;
+    impl PlanningModel for Wall {
+        fn latent_dim(&self) -> usize {
+            1
+        }
+        fn act_dim(&self) -> usize {
+            1
+        }
+        fn encode(&self, obs: ArrayView2<'_, f32>, z: &mut Vec<f32>) -> Result<()> {
+            z.clear();
+            z.extend(obs.column(0).iter().copied());
+            Ok(())
+        }
+        fn step(
+            &self,
+            z: &[f32],
+            a: &[f32],
+            rows: usize,
+            zn: &mut Vec<f32>,
+            r: &mut Vec<f32>,
+            c: &mut Vec<f32>,
+        ) -> Result<()> {
+            zn.clear();
+            r.clear();
+            c.clear();
+            for k in 0..rows {
+                let n = z[k] + 0.1 * a[k];
+                zn.push(n);
+                r.push(n);
+                c.push((n > 0.5) as u8 as f32);
+            }
+            Ok(())
+        }
+        fn value(&self, z: &[f32], rows: usize, out: &mut Vec<f32>) -> Result<()> {
+            out.clear();
+            out.extend_from_slice(&z[..rows]);
+            Ok(())
+        }
+    }
+
+    /// C_H of a sequence under the model, recomputed independently of the planner.
+    fn risk_of(z0: f32, seq: &[f32], gamma_risk: f32) -> f32 {
+        let (mut z, mut risk, mut d) = (z0, 0.0, 1.0);
+        for &a in seq {
+            z += 0.1 * a.clamp(-1.0, 1.0);
+            risk += d * (z > 0.5) as u8 as f32;
+            d *= gamma_risk;
+        }
+        risk
+    }
+
+    #[test]
+    fn never_picks_a_predicted_unsafe_sequence_when_a_safe_one_exists() {
+        let cfg = MppiConfig {
+            samples: 64,
+            elites: 8,
+            ..MppiConfig::default()
+        };
+        let eps = cfg.epsilon_safe;
+        for seed in 0..5 {
+            let mut m = Mppi::new(cfg.clone(), Wall, seed).unwrap();
+            // Starts left of the wall (the all −1 sequence is always safe); the initial mean
+            // pushes right, into the wall, as a task policy about to fail would.
+            let starts: Vec<f32> = (0..16).map(|i| -0.3 + 0.05 * i as f32).collect();
+            let obs = Array2::from_shape_vec((16, 1), starts.clone()).unwrap();
+            let init = Array2::from_elem((16, 1), 1.0f32);
+            let plans = m.plan(obs.view(), init.view()).unwrap();
+            for (p, &z0) in plans.iter().zip(&starts) {
+                let r = risk_of(z0, &p.actions, cfg.gamma_risk);
+                assert!(p.safe && r <= eps, "seed {seed}, z0 {z0}: risk {r}");
+                assert!((p.risk - r).abs() < 1e-5);
+                // And it still goes for the return: it ends close to the wall.
+                let end = z0 + 0.1 * p.actions.iter().sum::<f32>();
+                assert!(end > (z0 + 0.5).min(0.5) - 0.12, "z0 {z0}: ends at {end}");
+            }
+        }
+    }
+
+    #[test]
+    fn without_a_safe_sequence_it_takes_the_least_risky_one() {
+        // Just beyond the wall every sequence has C_H ≥ 1 > ε (the first step is a violation
+        // whatever the action); the least risky sequences get back behind it at step 2 (C_H = 1).
+        let mut m = Mppi::new(MppiConfig::default(), Wall, 1).unwrap();
+        let obs = Array2::from_elem((1, 1), 0.62f32);
+        let init = Array2::from_elem((1, 1), 0.0f32);
+        let p = &m.plan(obs.view(), init.view()).unwrap()[0];
+        assert!(!p.safe);
+        assert!((p.risk - 1.0).abs() < 1e-5, "risk {} of {:?}", p.risk, p.actions);
+        assert!((risk_of(0.62, &p.actions, 0.9) - p.risk).abs() < 1e-5);
+        let bad = MppiConfig {
+            samples: 0,
+            ..MppiConfig::default()
+        };
+        assert!(Mppi::new(bad, Wall, 0).is_err());
+    }
+}
