@@ -34,7 +34,12 @@ fn list_json_has_every_kind() {
 
 /// Plugins that must be visible from the binary, one or more per plugin crate. Each issue that
 /// registers plugins adds them here.
-const EXPECTED: &[(&str, &str)] = &[];
+const EXPECTED: &[(&str, &str)] = &[
+    ("learners", "ppo-lag"),
+    ("learners", "p3o"),
+    ("learners", "cpo"),
+    ("critics", "q-safe"),
+];
 
 #[test]
 fn binary_lists_plugins_from_every_crate() {

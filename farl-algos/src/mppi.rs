@@ -126,7 +126,7 @@ impl<M: PlanningModel> Mppi<M> {
                 message: "samples, horizon, elites and iterations must be ≥ 1".into(),
             });
         }
-        if !(cfg.action_low < cfg.action_high) {
+        if cfg.action_low.partial_cmp(&cfg.action_high) != Some(std::cmp::Ordering::Less) {
             return Err(Error::Config {
                 context: "recovery `mppi`".into(),
                 message: format!(
@@ -266,7 +266,7 @@ impl<M: PlanningModel> Mppi<M> {
             }
             self.evaluate(rows)?;
             let eps = self.cfg.epsilon_safe;
-            for r in 0..rows {
+            for (r, best_r) in best.iter_mut().enumerate() {
                 let base = r * n;
                 let risk = &self.risk[base..base + n];
                 let ret = &self.ret[base..base + n];
@@ -293,7 +293,7 @@ impl<M: PlanningModel> Mppi<M> {
                     ret: ret[top],
                     safe: risk[top] <= eps,
                 };
-                let better = match &best[r] {
+                let better = match best_r {
                     None => true,
                     Some(b) => match (cand.safe, b.safe) {
                         (true, false) => true,
@@ -303,7 +303,7 @@ impl<M: PlanningModel> Mppi<M> {
                     },
                 };
                 if better {
-                    best[r] = Some(cand);
+                    *best_r = Some(cand);
                 }
                 // Refit mean and std to the elites (only safe ones when there are any).
                 let n_el = if any_safe {
@@ -334,11 +334,16 @@ impl<M: PlanningModel> Mppi<M> {
                         var += score[i] * d * d;
                     }
                     mean[m] = mu;
-                    std[m] = (var / wsum).sqrt().clamp(self.cfg.std_min, self.cfg.std_init);
+                    std[m] = (var / wsum)
+                        .sqrt()
+                        .clamp(self.cfg.std_min, self.cfg.std_init);
                 }
             }
         }
-        Ok(best.into_iter().map(|p| p.expect("one iteration ran")).collect())
+        Ok(best
+            .into_iter()
+            .map(|p| p.expect("one iteration ran"))
+            .collect())
     }
 
     /// First actions of the plans for `obs`, sampling around the task policy's mean action.
@@ -453,7 +458,12 @@ mod tests {
         let init = Array2::from_elem((1, 1), 0.0f32);
         let p = &m.plan(obs.view(), init.view()).unwrap()[0];
         assert!(!p.safe);
-        assert!((p.risk - 1.0).abs() < 1e-5, "risk {} of {:?}", p.risk, p.actions);
+        assert!(
+            (p.risk - 1.0).abs() < 1e-5,
+            "risk {} of {:?}",
+            p.risk,
+            p.actions
+        );
         assert!((risk_of(0.62, &p.actions, 0.9) - p.risk).abs() < 1e-5);
         let bad = MppiConfig {
             samples: 0,

@@ -227,7 +227,13 @@ impl SafetyCritic for QSafeCritic {
             }
             let mut grads = loss.backward();
             adam.step(net.q.store_mut(), &mut grads);
-            polyak_update(target.q.store_mut(), &ids, net.q.store(), &ids, self.cfg.tau);
+            polyak_update(
+                target.q.store_mut(),
+                &ids,
+                net.q.store(),
+                &ids,
+                self.cfg.tau,
+            );
             loss_sum += v;
             loss_n += 1;
             last = v;
@@ -332,7 +338,13 @@ mod tests {
         fn act_dim(&self) -> usize {
             1
         }
-        fn act(&self, o: &[f32], _: ActMode, _: &mut dyn rand::RngCore, a: &mut [f32]) -> Result<()> {
+        fn act(
+            &self,
+            o: &[f32],
+            _: ActMode,
+            _: &mut dyn rand::RngCore,
+            a: &mut [f32],
+        ) -> Result<()> {
             a[0] = 0.4 * o[0].signum();
             Ok(())
         }

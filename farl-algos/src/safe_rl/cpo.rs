@@ -271,7 +271,13 @@ fn fisher_vector_product(
         return Ok(v.iter().map(|&e| e * damping).collect());
     }
     let eps = (1e-2 / norm) as f32;
-    let shifted = |k: f32| theta.iter().zip(v).map(|(&t, &e)| t + k * e).collect::<Vec<_>>();
+    let shifted = |k: f32| {
+        theta
+            .iter()
+            .zip(v)
+            .map(|(&t, &e)| t + k * e)
+            .collect::<Vec<_>>()
+    };
     set_flat(actor.store_mut(), &shifted(eps))?;
     let d = actor.dist(fd.x.clone());
     let (m_p, l_p) = (d.mean.as_vec(), d.log_std.as_vec());
@@ -284,7 +290,9 @@ fn fisher_vector_product(
     let u_mean: Vec<f32> = (0..m_p.len())
         .map(|j| (m_p[j] - m_m[j]) * k * fd.inv_var[j])
         .collect();
-    let u_ls: Vec<f32> = (0..l_p.len()).map(|j| (l_p[j] - l_m[j]) * k * 2.0).collect();
+    let u_ls: Vec<f32> = (0..l_p.len())
+        .map(|j| (l_p[j] - l_m[j]) * k * 2.0)
+        .collect();
     let dev = actor.dev().clone();
     let shape = (fd.rows, fd.act_dim);
     let d = actor.dist(trace(fd.x.clone()));
@@ -471,7 +479,8 @@ mod tests {
         let mut h = [[0.0; 3]; 3];
         for i in 0..3 {
             for j in 0..3 {
-                h[i][j] = (0..3).map(|k| l[i][k] * l[j][k]).sum::<f64>() + if i == j { 0.5 } else { 0.0 };
+                h[i][j] =
+                    (0..3).map(|k| l[i][k] * l[j][k]).sum::<f64>() + if i == j { 0.5 } else { 0.0 };
             }
         }
         h
@@ -523,7 +532,10 @@ mod tests {
                 let k = (delta as f64 / kl_of(&h, &d)).sqrt() * rng.gen_range(0.0..1.0f64);
                 d.iter_mut().for_each(|e| *e *= k as f32);
                 if c as f64 + dot(&b, &d) <= 0.0 {
-                    assert!(dot(&g, &d) <= best + 1e-4, "c={c}: {d:?} beats the CPO step");
+                    assert!(
+                        dot(&g, &d) <= best + 1e-4,
+                        "c={c}: {d:?} beats the CPO step"
+                    );
                 }
             }
         }
@@ -567,7 +579,9 @@ mod tests {
         };
         let theta = l.core.actor.store().flat();
         let mut rng = farl_core::rng::rng_from_seed(1);
-        let v: Vec<f32> = (0..theta.len()).map(|_| rng.gen_range(-0.02..0.02)).collect();
+        let v: Vec<f32> = (0..theta.len())
+            .map(|_| rng.gen_range(-0.02..0.02))
+            .collect();
         let fv = fisher_vector_product(&mut l.core.actor, &fd, &theta, &v, 0.0).unwrap();
         let shifted: Vec<f32> = theta.iter().zip(&v).map(|(t, e)| t + e).collect();
         set_flat(l.core.actor.store_mut(), &shifted).unwrap();

@@ -358,7 +358,8 @@ impl SafeRlCore {
                     let lr_vals = log_ratio.as_vec();
                     let ratio = log_ratio.exp();
                     let cost_ratio = ratio.with_empty_tape();
-                    let mut loss = clip_loss(ratio, col(&av), clip) - ent.mean() * self.ppo.ent_coef;
+                    let mut loss =
+                        clip_loss(ratio, col(&av), clip) - ent.mean() * self.ppo.ent_coef;
                     if let ActorObjective::P3o { kappa, excess } = objective {
                         let pen = p3o::penalty(cost_ratio, col(&cav), clip, excess, kappa);
                         sums[4] += pen.array() as f64;
@@ -460,7 +461,8 @@ mod tests {
             artifacts: None,
         };
         for name in ["ppo-lag", "p3o", "cpo"] {
-            let cfg: toml::Table = toml::from_str("[cost]\ncost_limit = 0.5\n[ppo]\nepochs = 3").unwrap();
+            let cfg: toml::Table =
+                toml::from_str("[cost]\ncost_limit = 0.5\n[ppo]\nepochs = 3").unwrap();
             let l = build_learner(name, &cfg, &ctx).unwrap();
             assert_eq!(l.policy().obs_dim(), 2);
             let bad: toml::Table = toml::from_str("cost_limt = 0.5").unwrap();

@@ -118,7 +118,9 @@ impl Learner for PpoLagLearner {
             .map(|(r, c)| (r - lam * c) / (1.0 + lam))
             .collect();
         let m = self.core.epochs(&adv, ActorObjective::Clip(&combined))?;
-        Ok(self.core.finish_update(&adv, m.with("cost/lambda", lam as f64)))
+        Ok(self
+            .core
+            .finish_update(&adv, m.with("cost/lambda", lam as f64)))
     }
     fn save(&self, dir: &Path) -> Result<()> {
         self.core.save(dir)
@@ -126,7 +128,8 @@ impl Learner for PpoLagLearner {
 }
 
 fn build(cfg: PpoLagConfig, ctx: &BuildContext) -> Result<Box<dyn Learner>> {
-    let core = SafeRlCore::from_context(cfg.ppo.clone(), cfg.cost.clone(), ctx, "learner `ppo-lag`")?;
+    let core =
+        SafeRlCore::from_context(cfg.ppo.clone(), cfg.cost.clone(), ctx, "learner `ppo-lag`")?;
     Ok(Box::new(PpoLagLearner::new(core, &cfg)))
 }
 
@@ -162,7 +165,11 @@ mod tests {
                 break;
             }
         }
-        assert!(hit_zero, "λ did not return to 0 under budget: {}", l.value());
+        assert!(
+            hit_zero,
+            "λ did not return to 0 under budget: {}",
+            l.value()
+        );
         // At the boundary of the feasible set it stays at 0.
         assert_eq!(l.update(0.0, 0.5).unwrap(), 0.0);
     }
@@ -198,7 +205,10 @@ mod tests {
         let ups = &report.updates;
         assert_eq!(ups.len(), 8);
         let lam = ups.last().unwrap().metrics.get("cost/lambda").unwrap();
-        let ep_cost: f64 = ups.iter().map(|u| u.metrics.get("cost/ep_cost").unwrap()).sum();
+        let ep_cost: f64 = ups
+            .iter()
+            .map(|u| u.metrics.get("cost/ep_cost").unwrap())
+            .sum();
         assert!(fails > 0 && ep_cost > 0.0, "toy task should fail sometimes");
         assert!(lam > 0.0, "λ stayed at {lam} with {fails} failure episodes");
         assert!(ups[0].metrics.get("loss/cost_critic").unwrap().is_finite());
