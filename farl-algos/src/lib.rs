@@ -6,7 +6,6 @@
 //! [`runner`] (the online fine-tuning loop and its per-episode metrics).
 
 pub mod artifacts;
-pub mod checkpoint;
 pub mod critic_eval;
 pub mod finetune;
 pub mod gae;
@@ -15,6 +14,7 @@ pub mod methods;
 pub mod mppi;
 pub mod normalize;
 pub mod ppo;
+pub mod pretrain;
 pub mod q_safe;
 pub mod rollout;
 pub mod runner;
@@ -23,7 +23,7 @@ pub mod shield;
 #[cfg(test)]
 mod toy;
 pub mod uni_o4;
-// pub mod world_model_critic;
+pub mod world_model_critic;
 
 /// Referenced by the facade so the linker keeps this crate's plugin registrations (DESIGN §9).
 pub fn link() {}

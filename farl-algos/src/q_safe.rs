@@ -16,12 +16,12 @@ use farl_core::{
     ActMode, BuildContext, Dataset, Error, FitOptions, Metrics, Policy, Result, SafetyCritic,
 };
 use farl_models::nn::{polyak_update, trace, Adam, AdamConfig};
-use farl_models::{QNetConfig, QSafeNet};
+use farl_models::checkpoint::Checkpoint;
+use farl_models::QSafeNet;
 use ndarray::{Array2, ArrayView2};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::checkpoint;
 
 /// Checkpoint of the trained Q-safe net in the pre-trained artifacts folder.
 pub const Q_SAFE: &str = "q_safe.ckpt";
@@ -100,9 +100,7 @@ impl QSafeCritic {
 
     /// Loads `q_safe.ckpt` from an artifacts folder.
     pub fn load(cfg: QSafeConfig, seed: u64, path: &Path) -> Result<Self> {
-        let (qcfg, loaded) = checkpoint::load_store::<QNetConfig>("q-safe", path)?;
-        let mut net = QSafeNet::new(qcfg, seed)?;
-        loaded.fill(net.q.store_mut())?;
+        let net = QSafeNet::load(path)?;
         Ok(Self {
             cfg,
             seed,
@@ -248,7 +246,7 @@ impl SafetyCritic for QSafeCritic {
     fn save(&self, dir: &Path) -> Result<()> {
         let net = self.trained()?;
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        checkpoint::save_store("q-safe", net.q.config(), net.q.store(), &dir.join(Q_SAFE))
+        Ok(net.save(dir.join(Q_SAFE))?)
     }
 }
 

@@ -16,6 +16,7 @@ use std::path::Path;
 use dfdx::prelude::*;
 use farl_core::rng::{derive_seed, rng_from_seed, FarlRng};
 use farl_core::{BuildContext, Error, Metrics, Policy, Result, StepBatch};
+use farl_models::checkpoint::Checkpoint;
 use farl_models::nets::{GaussianPolicy, ValueNet, ValueNetConfig};
 use farl_models::nn::{mat_from_view, trace, Adam, AdamConfig, Mat, Tp};
 use ndarray::ArrayView2;
@@ -23,7 +24,6 @@ use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{require_artifacts, Manifest, TASK_ACTOR, TASK_VALUE};
-use crate::checkpoint;
 use crate::gae::{compute_gae, normalize_advantages, GaeParams};
 use crate::normalize::RewardScale;
 use crate::ppo::{PpoConfig, PpoLearner};
@@ -214,8 +214,8 @@ impl SafeRlCore {
                 let dir = require_artifacts(ctx, component)?;
                 let m = Manifest::load(&dir)?;
                 m.check_dims(spec.obs_dim, spec.act_dim, component)?;
-                let actor = checkpoint::load_policy(&dir.join(TASK_ACTOR))?;
-                let critic = checkpoint::load_value(&dir.join(TASK_VALUE))?;
+                let actor = GaussianPolicy::load(dir.join(TASK_ACTOR))?;
+                let critic = ValueNet::load(dir.join(TASK_VALUE))?;
                 Self::new(ppo, cost, actor, critic, ctx.seed)
             }
             None => Self::from_scratch(ppo, cost, spec.obs_dim, spec.act_dim, ctx.seed),
@@ -426,9 +426,9 @@ impl SafeRlCore {
     /// Writes actor, reward critic and cost critic into `dir`.
     pub fn save(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        checkpoint::save_policy(&self.actor, &dir.join(TASK_ACTOR))?;
-        checkpoint::save_value(&self.critic, &dir.join(TASK_VALUE))?;
-        checkpoint::save_value(&self.cost_critic, &dir.join(COST_VALUE))
+        self.actor.save(dir.join(TASK_ACTOR))?;
+        self.critic.save(dir.join(TASK_VALUE))?;
+        Ok(self.cost_critic.save(dir.join(COST_VALUE))?)
     }
 }
 
