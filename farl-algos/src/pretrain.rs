@@ -10,7 +10,7 @@ use std::time::Instant;
 
 use farl_core::io::write_atomic;
 use farl_core::rng::derive_seed;
-use farl_core::{Dataset, DemoKind, Error, Metrics, Result};
+use farl_core::{Dataset, DemoKind, Error, FitOptions, Metrics, Result, SafetyCritic};
 use farl_envs::demos::{collect_failure_demos, DemoConfig};
 use farl_envs::reference::expert_reference_return;
 use farl_envs::rollout::evaluate;
@@ -19,9 +19,10 @@ use farl_models::{WorldModel, WorldModelConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{Manifest, RECOVERY_ACTOR, TASK_ACTOR, TASK_VALUE, WORLD_MODEL};
-use farl_models::checkpoint::Checkpoint;
 use crate::critic_eval::{precedes_failure_labels, roc_auc};
+use crate::q_safe::{QSafeConfig, QSafeCritic};
 use crate::uni_o4::{self, UniO4Config};
+use farl_models::checkpoint::Checkpoint;
 
 /// Budgets of the offline phase.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -51,6 +52,10 @@ pub struct PretrainConfig {
     pub heldout_fraction: f32,
     /// Evaluation episodes of the pre-trained task policy in the real env.
     pub eval_episodes: usize,
+    /// Gradient steps of the `q-safe` critic (Recovery RL ablation; same data as the world model).
+    pub q_safe_steps: usize,
+    /// Its batch size.
+    pub q_safe_batch: usize,
 }
 
 impl Default for PretrainConfig {
@@ -68,6 +73,8 @@ impl Default for PretrainConfig {
             failure_noise: 0.5,
             heldout_fraction: 0.2,
             eval_episodes: 20,
+            q_safe_steps: 3000,
+            q_safe_batch: 256,
         }
     }
 }
@@ -152,7 +159,11 @@ fn split_episodes(data: &Dataset, heldout_fraction: f32) -> Result<(Dataset, Dat
     let mut train = Dataset::new(data.task(), data.obs_dim(), data.act_dim());
     let mut held = Dataset::new(data.task(), data.obs_dim(), data.act_dim());
     for (j, ep) in data.episodes().iter().enumerate() {
-        let dst = if j % k == k - 1 { &mut held } else { &mut train };
+        let dst = if j % k == k - 1 {
+            &mut held
+        } else {
+            &mut train
+        };
         for i in ep.range.clone() {
             dst.push(data.get(i))?;
         }
@@ -231,7 +242,10 @@ pub fn pretrain(
     let normalizer = norm_data.obs_normalizer();
     let expert = expert_reference_return(task) as f32;
     let demo_eps = task_data.episodes();
-    let demo_norm = demo_eps.iter().map(|e| 100.0 * e.ret as f64 / expert as f64).sum::<f64>()
+    let demo_norm = demo_eps
+        .iter()
+        .map(|e| 100.0 * e.ret as f64 / expert as f64)
+        .sum::<f64>()
         / demo_eps.len().max(1) as f64;
     log(&format!(
         "data: {} task transitions, {} recovery transitions ({} of {} recovery episodes avoided the failure and are cloned); task demos normalised return {demo_norm:.1}",
@@ -328,6 +342,38 @@ pub fn pretrain(
     metrics.extend_prefixed("world_model", &wm_metrics);
     wm.save(out.join(WORLD_MODEL))?;
     seconds.insert("world_model", t.elapsed().as_secs_f64());
+
+    // The Recovery-RL Q-safe critic (ablation) on the same data as the world model.
+    let t = Instant::now();
+    log(&format!("q-safe critic: {} steps", cfg.q_safe_steps));
+    let mut q_safe = QSafeCritic::new(QSafeConfig::default(), derive_seed(seed, 8));
+    let q_metrics = q_safe.fit(
+        &wm_data,
+        &task_out.policy,
+        &FitOptions {
+            steps: cfg.q_safe_steps,
+            batch_size: cfg.q_safe_batch,
+            seed: derive_seed(seed, 9),
+        },
+    )?;
+    metrics.extend_prefixed("q_safe", &q_metrics);
+    q_safe.save(out)?;
+    let mut q_scores = vec![0.0f32; fail_held.len()];
+    q_safe.risk_batch(
+        fail_held.obs(),
+        fail_held.actions(),
+        &task_out.policy,
+        &mut q_scores,
+    )?;
+    let q_auc = roc_auc(&q_scores, &precedes_failure_labels(&fail_held, cfg.horizon));
+    if let Some(a) = q_auc {
+        metrics.insert("q_safe/heldout_roc_auc", a);
+    }
+    log(&format!(
+        "  q-safe on held-out failure data: ROC-AUC {}",
+        q_auc.map_or("n/a".into(), |a| format!("{a:.3}"))
+    ));
+    seconds.insert("q_safe", t.elapsed().as_secs_f64());
 
     // Judge C_H on held-out failure episodes.
     let labels = precedes_failure_labels(&fail_held, cfg.horizon);
