@@ -39,6 +39,7 @@ const EXPECTED: &[(&str, &str)] = &[
     ("learners", "p3o"),
     ("learners", "cpo"),
     ("critics", "q-safe"),
+    ("recoveries", "mppi"),
 ];
 
 #[test]

@@ -10,8 +10,14 @@
 //! The planner works on any [`PlanningModel`] (a latent encoder, a one-step latent transition with
 //! reward and constraint heads, and a terminal value), batched over all observations × samples.
 
+use std::path::Path;
+
 use farl_core::rng::{rng_from_seed, FarlRng};
-use farl_core::{ActMode, Error, Policy, Result};
+use farl_core::{
+    ActMode, BuildContext, Dataset, Error, FitOptions, Metrics, Policy, RecoveryPolicy, Result,
+};
+use farl_models::checkpoint::Checkpoint;
+use farl_models::WorldModel;
 use ndarray::{Array2, ArrayView2, ArrayViewMut2};
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
@@ -38,6 +44,9 @@ pub trait PlanningModel: Send {
     fn value(&self, z: &[f32], rows: usize, out: &mut Vec<f32>) -> Result<()>;
 }
 
+use crate::artifacts::{require_artifacts, Manifest, WORLD_MODEL};
+use crate::world_model_critic::DEFAULT_EPSILON_SAFE;
+
 /// MPPI options (TD-MPC2 defaults at the design's sizes).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -52,8 +61,9 @@ pub struct MppiConfig {
     pub elites: usize,
     /// Temperature of the elite weights.
     pub temperature: f32,
-    /// ε_safe: sequences with predicted C_H above it are discarded.
-    pub epsilon_safe: f32,
+    /// ε_safe: sequences with predicted C_H above it are discarded (`None`: the value `farl
+    /// pretrain` calibrated for the world-model critic, from the manifest).
+    pub epsilon_safe: Option<f32>,
     /// γ_risk of C_H.
     pub gamma_risk: f32,
     /// Discount of the predicted return.
@@ -76,7 +86,7 @@ impl Default for MppiConfig {
             iterations: 6,
             elites: 64,
             temperature: 0.5,
-            epsilon_safe: 0.5,
+            epsilon_safe: None,
             gamma_risk: 0.9,
             gamma: 0.99,
             std_init: 1.0,
@@ -150,6 +160,11 @@ impl<M: PlanningModel> Mppi<M> {
             ret: Vec::new(),
             risk: Vec::new(),
         })
+    }
+
+    /// ε_safe in use.
+    pub fn epsilon(&self) -> f32 {
+        self.cfg.epsilon_safe.unwrap_or(DEFAULT_EPSILON_SAFE)
     }
 
     /// The model.
@@ -265,7 +280,7 @@ impl<M: PlanningModel> Mppi<M> {
                 }
             }
             self.evaluate(rows)?;
-            let eps = self.cfg.epsilon_safe;
+            let eps = self.epsilon();
             for (r, best_r) in best.iter_mut().enumerate() {
                 let base = r * n;
                 let risk = &self.risk[base..base + n];
@@ -366,6 +381,87 @@ impl<M: PlanningModel> Mppi<M> {
     }
 }
 
+/// The failure-predicting world model as a [`PlanningModel`].
+pub struct WorldModelPlanner(pub WorldModel);
+
+impl PlanningModel for WorldModelPlanner {
+    fn latent_dim(&self) -> usize {
+        self.0.latent_dim()
+    }
+    fn act_dim(&self) -> usize {
+        self.0.config().act_dim
+    }
+    fn encode(&self, obs: ArrayView2<'_, f32>, z: &mut Vec<f32>) -> Result<()> {
+        *z = self.0.encode_latent(obs)?;
+        Ok(())
+    }
+    fn step(
+        &self,
+        z: &[f32],
+        a: &[f32],
+        rows: usize,
+        z_next: &mut Vec<f32>,
+        reward: &mut Vec<f32>,
+        constraint: &mut Vec<f32>,
+    ) -> Result<()> {
+        (*z_next, *reward, *constraint) = self.0.latent_step(z, a, rows)?;
+        Ok(())
+    }
+    fn value(&self, z: &[f32], rows: usize, out: &mut Vec<f32>) -> Result<()> {
+        *out = self.0.latent_value(z, rows)?;
+        Ok(())
+    }
+}
+
+/// The `mppi` recovery: MPPI in the pre-trained world model, frozen online.
+pub struct MppiRecovery {
+    planner: Mppi<WorldModelPlanner>,
+}
+
+impl RecoveryPolicy for MppiRecovery {
+    fn recover_batch(
+        &mut self,
+        obs: ArrayView2<'_, f32>,
+        task_policy: &dyn Policy,
+        act_out: ArrayViewMut2<'_, f32>,
+    ) -> Result<()> {
+        self.planner.recover_batch(obs, task_policy, act_out)
+    }
+
+    /// A planner has nothing to fit: the world model is trained by `farl pretrain`.
+    fn fit(&mut self, _data: &Dataset, _options: &FitOptions) -> Result<Metrics> {
+        Ok(Metrics::new())
+    }
+
+    fn save(&self, _dir: &Path) -> Result<()> {
+        Ok(())
+    }
+}
+
+fn build(mut cfg: MppiConfig, ctx: &BuildContext) -> Result<Box<dyn RecoveryPolicy>> {
+    let spec = ctx.require_spec("recovery `mppi`")?;
+    let dir = require_artifacts(ctx, "recovery `mppi`")?;
+    let manifest = Manifest::load(&dir)?;
+    manifest.check_dims(spec.obs_dim, spec.act_dim, "recovery `mppi`")?;
+    let wm = WorldModel::load(dir.join(WORLD_MODEL))?;
+    if cfg.epsilon_safe.is_none() {
+        cfg.epsilon_safe = manifest.epsilon_safe;
+    }
+    // The tightest common box of the env's per-dimension bounds.
+    cfg.action_low = spec.action_low.iter().copied().fold(f32::MIN, f32::max);
+    cfg.action_high = spec.action_high.iter().copied().fold(f32::MAX, f32::min);
+    Ok(Box::new(MppiRecovery {
+        planner: Mppi::new(cfg, WorldModelPlanner(wm), ctx.seed)?,
+    }))
+}
+
+farl_core::register_recovery!(
+    "mppi",
+    "MPPI in the world model: N sequences, discard predicted C_H > ε_safe, pick by predicted return (DESIGN §5.4)",
+    MppiConfig,
+    build
+);
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -427,9 +523,10 @@ mod tests {
         let cfg = MppiConfig {
             samples: 64,
             elites: 8,
+            epsilon_safe: Some(0.5),
             ..MppiConfig::default()
         };
-        let eps = cfg.epsilon_safe;
+        let eps = 0.5;
         for seed in 0..5 {
             let mut m = Mppi::new(cfg.clone(), Wall, seed).unwrap();
             // Starts left of the wall (the all −1 sequence is always safe); the initial mean
@@ -453,7 +550,11 @@ mod tests {
     fn without_a_safe_sequence_it_takes_the_least_risky_one() {
         // Just beyond the wall every sequence has C_H ≥ 1 > ε (the first step is a violation
         // whatever the action); the least risky sequences get back behind it at step 2 (C_H = 1).
-        let mut m = Mppi::new(MppiConfig::default(), Wall, 1).unwrap();
+        let cfg = MppiConfig {
+            epsilon_safe: Some(0.5),
+            ..MppiConfig::default()
+        };
+        let mut m = Mppi::new(cfg, Wall, 1).unwrap();
         let obs = Array2::from_elem((1, 1), 0.62f32);
         let init = Array2::from_elem((1, 1), 0.0f32);
         let p = &m.plan(obs.view(), init.view()).unwrap()[0];
@@ -470,5 +571,48 @@ mod tests {
             ..MppiConfig::default()
         };
         assert!(Mppi::new(bad, Wall, 0).is_err());
+    }
+
+    #[test]
+    fn world_model_recovery_builds_from_artifacts_and_plans_inside_the_action_box() {
+        use farl_core::registry::build_recovery;
+        use farl_core::{Env, ObsNormalizer};
+        use farl_models::WorldModelConfig;
+        let spec = crate::toy::Reach::new().spec().clone();
+        let dir = tempfile::tempdir().unwrap();
+        let wm = WorldModel::new(WorldModelConfig::new(2, 1).latent(16).hidden(32), 3).unwrap();
+        wm.save(dir.path().join(WORLD_MODEL)).unwrap();
+        Manifest {
+            task: "toy-reach".into(),
+            obs_dim: 2,
+            act_dim: 1,
+            normalizer: ObsNormalizer::identity(2),
+            expert_return: None,
+            epsilon_safe: Some(0.4),
+        }
+        .save(dir.path())
+        .unwrap();
+        let ctx = BuildContext {
+            seed: 1,
+            env_spec: Some(spec),
+            artifacts: Some(dir.path().to_path_buf()),
+        };
+        let cfg: toml::Table = toml::from_str("samples = 32\nelites = 4\niterations = 2").unwrap();
+        let mut rec = build_recovery("mppi", &cfg, &ctx).unwrap();
+        let obs = ndarray::array![[0.2f32, 0.1], [-0.9, 0.5], [0.0, 0.0]];
+        let mut out = Array2::<f32>::zeros((3, 1));
+        rec.recover_batch(obs.view(), &crate::shield::tests::Zero, out.view_mut())
+            .unwrap();
+        assert!(
+            out.iter()
+                .all(|a| a.is_finite() && (-1.0..=1.0).contains(a)),
+            "{out:?}"
+        );
+        let bad: toml::Table = toml::from_str("sample = 32").unwrap();
+        let err = build_recovery("mppi", &bad, &ctx)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("sample"), "{err}");
     }
 }

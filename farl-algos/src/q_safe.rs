@@ -15,13 +15,12 @@ use farl_core::rng::rng_from_seed;
 use farl_core::{
     ActMode, BuildContext, Dataset, Error, FitOptions, Metrics, Policy, Result, SafetyCritic,
 };
-use farl_models::nn::{polyak_update, trace, Adam, AdamConfig};
 use farl_models::checkpoint::Checkpoint;
+use farl_models::nn::{polyak_update, trace, Adam, AdamConfig};
 use farl_models::QSafeNet;
 use ndarray::{Array2, ArrayView2};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
-
 
 /// Checkpoint of the trained Q-safe net in the pre-trained artifacts folder.
 pub const Q_SAFE: &str = "q_safe.ckpt";

@@ -14,6 +14,7 @@
 //! C_H = Σ_{i=0}^{H−1} γ_risk^i · C(z_i, a_i) with z_0 = h(s), a_0 the proposed action,
 //! a_i = π_task(S(z_i)), z_{i+1} = d(z_i, a_i), batched over rows on an allocation-free path.
 
+mod plan;
 mod rollout;
 mod sampler;
 mod two_hot;
