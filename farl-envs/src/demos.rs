@@ -263,7 +263,9 @@ pub fn collect_failure_demos(
             break;
         }
         episode = Dataset::new(task.name(), env.spec().obs_dim, env.spec().act_dim);
-        let id = data.next_episode_id();
+        // `extend_from` renumbers the episode after `data`'s, so it is numbered 0 here (using
+        // `data.next_episode_id()` doubled the ids on every kept episode until they overflowed).
+        let id = 0;
         let mut err = None;
         let o = run_episode(&mut env, policy, cfg.failure_noise, episode_seed(seed, i), &mut bufs, |s| {
             if err.is_none() {
