@@ -35,6 +35,9 @@ fn list_json_has_every_kind() {
 /// Plugins that must be visible from the binary, one or more per plugin crate. Each issue that
 /// registers plugins adds them here.
 const EXPECTED: &[(&str, &str)] = &[
+    ("learners", "ppo"),
+    ("critics", "world-model"),
+    ("recoveries", "learned"),
     ("learners", "ppo-lag"),
     ("learners", "p3o"),
     ("learners", "cpo"),

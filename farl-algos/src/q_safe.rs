@@ -237,9 +237,9 @@ impl SafetyCritic for QSafeCritic {
         }
         self.net = Some(net);
         Ok(Metrics::new()
-            .with("q_safe/loss_mean", loss_sum / loss_n.max(1) as f64)
-            .with("q_safe/loss_last", last)
-            .with("q_safe/failure_transitions", failures.len() as f64))
+            .with("loss_mean", loss_sum / loss_n.max(1) as f64)
+            .with("loss_last", last)
+            .with("failure_transitions", failures.len() as f64))
     }
 
     fn save(&self, dir: &Path) -> Result<()> {
@@ -370,7 +370,7 @@ mod tests {
                 },
             )
             .unwrap();
-        assert!(m.get("q_safe/loss_last").unwrap().is_finite());
+        assert!(m.get("loss_last").unwrap().is_finite());
         let mut risk = vec![0.0; data.len()];
         critic
             .risk_batch(data.obs(), data.actions(), &Outward, &mut risk)

@@ -26,7 +26,7 @@ use serde::{Deserialize, Serialize};
 use crate::artifacts::{require_artifacts, Manifest, TASK_ACTOR, TASK_VALUE};
 use crate::gae::{compute_gae, normalize_advantages, GaeParams};
 use crate::normalize::RewardScale;
-use crate::ppo::{PpoConfig, PpoLearner};
+use crate::ppo::{PpoConfig, PpoLearner, MAX_LOG_RATIO};
 use crate::rollout::RolloutBuffer;
 
 /// Checkpoint of the cost critic V_c, written next to the actor and reward critic.
@@ -354,7 +354,8 @@ impl SafeRlCore {
                     let x = self.actor.obs_tensor(obs_v)?;
                     let act_t = dev.tensor_from_vec(a.clone(), (rows, ad));
                     let (new_lp, ent) = self.actor.dist(trace(x)).log_prob_and_entropy(&act_t);
-                    let log_ratio = new_lp - col(&lp);
+                    // Shielded steps store recovery actions, which can sit far in the policy's tail.
+                    let log_ratio = (new_lp - col(&lp)).clamp(-MAX_LOG_RATIO, MAX_LOG_RATIO);
                     let lr_vals = log_ratio.as_vec();
                     let ratio = log_ratio.exp();
                     let cost_ratio = ratio.with_empty_tape();
