@@ -323,7 +323,11 @@ impl CpoLearner {
         let actor = &self.core.actor;
         let a = actor.dev().tensor_from_vec(adv.to_vec(), (adv.len(), 1));
         let lp = actor.dist(trace(x.clone())).log_prob(act);
-        let loss = ((lp - old_lp.clone()).clamp(-MAX_LOG_RATIO, MAX_LOG_RATIO).exp() * a).mean();
+        let loss = ((lp - old_lp.clone())
+            .clamp(-MAX_LOG_RATIO, MAX_LOG_RATIO)
+            .exp()
+            * a)
+            .mean();
         let mut grads = loss.backward();
         flat_grad(actor.store(), &mut grads)
     }
@@ -390,7 +394,9 @@ impl CpoLearner {
             let lp = self.core.actor.dist(x.clone()).log_prob(&act).as_vec();
             let (mut sr, mut sc) = (0.0f32, 0.0f32);
             for k in 0..n {
-                let ratio = (lp[k] - old_lp_v[k]).clamp(-MAX_LOG_RATIO, MAX_LOG_RATIO).exp();
+                let ratio = (lp[k] - old_lp_v[k])
+                    .clamp(-MAX_LOG_RATIO, MAX_LOG_RATIO)
+                    .exp();
                 sr += ratio * adv.reward[k];
                 sc += ratio * adv.cost[k];
             }
