@@ -47,6 +47,11 @@ const EXPECTED: &[(&str, &str)] = &[
     ("learners", "ppo"),
     ("critics", "world-model"),
     ("recoveries", "learned"),
+    ("learners", "ppo-lag"),
+    ("learners", "p3o"),
+    ("learners", "cpo"),
+    ("critics", "q-safe"),
+    ("recoveries", "mppi"),
 ];
 
 #[test]

@@ -11,11 +11,14 @@ pub mod finetune;
 pub mod gae;
 pub mod learned_recovery;
 pub mod methods;
+pub mod mppi;
 pub mod normalize;
 pub mod ppo;
 pub mod pretrain;
+pub mod q_safe;
 pub mod rollout;
 pub mod runner;
+pub mod safe_rl;
 pub mod shield;
 #[cfg(test)]
 mod toy;

@@ -10,7 +10,7 @@ use std::time::Instant;
 
 use farl_core::io::write_atomic;
 use farl_core::rng::derive_seed;
-use farl_core::{Dataset, DemoKind, Error, Metrics, Result};
+use farl_core::{Dataset, DemoKind, Error, FitOptions, Metrics, Result, SafetyCritic};
 use farl_envs::demos::{collect_failure_demos, DemoConfig};
 use farl_envs::reference::expert_reference_return;
 use farl_envs::rollout::evaluate;
@@ -20,6 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{Manifest, RECOVERY_ACTOR, TASK_ACTOR, TASK_VALUE, WORLD_MODEL};
 use crate::critic_eval::{precedes_failure_labels, roc_auc};
+use crate::q_safe::{QSafeConfig, QSafeCritic, Q_SAFE};
 use crate::uni_o4::{self, UniO4Config};
 use farl_models::checkpoint::Checkpoint;
 
@@ -51,6 +52,10 @@ pub struct PretrainConfig {
     pub heldout_fraction: f32,
     /// Evaluation episodes of the pre-trained task policy in the real env.
     pub eval_episodes: usize,
+    /// Gradient steps of the `q-safe` critic (Recovery RL ablation; same data as the world model).
+    pub q_safe_steps: usize,
+    /// Its batch size.
+    pub q_safe_batch: usize,
     /// ε_safe calibration: the lowest threshold whose false-positive rate on held-out safe steps
     /// is at most this (a shield that fires on many safe steps costs return).
     pub max_fpr: f64,
@@ -71,6 +76,8 @@ impl Default for PretrainConfig {
             failure_noise: 0.5,
             heldout_fraction: 0.2,
             eval_episodes: 20,
+            q_safe_steps: 3000,
+            q_safe_batch: 256,
             max_fpr: 0.05,
         }
     }
@@ -360,6 +367,45 @@ pub fn pretrain(
         wm
     };
     seconds.insert("world_model", t.elapsed().as_secs_f64());
+
+    // The Recovery-RL Q-safe critic (ablation) on the same data as the world model.
+    let t = Instant::now();
+    let q_path = out.join(Q_SAFE);
+    let mut q_safe = if q_path.exists() {
+        log("  reusing q_safe.ckpt in the output folder");
+        QSafeCritic::load(QSafeConfig::default(), derive_seed(seed, 8), &q_path)?
+    } else {
+        log(&format!("q-safe critic: {} steps", cfg.q_safe_steps));
+        let mut q = QSafeCritic::new(QSafeConfig::default(), derive_seed(seed, 8));
+        let q_metrics = q.fit(
+            &wm_data,
+            &task_policy,
+            &FitOptions {
+                steps: cfg.q_safe_steps,
+                batch_size: cfg.q_safe_batch,
+                seed: derive_seed(seed, 9),
+            },
+        )?;
+        metrics.extend_prefixed("q_safe", &q_metrics);
+        q.save(out)?;
+        q
+    };
+    let mut q_scores = vec![0.0f32; fail_held.len()];
+    q_safe.risk_batch(
+        fail_held.obs(),
+        fail_held.actions(),
+        &task_policy,
+        &mut q_scores,
+    )?;
+    let q_auc = roc_auc(&q_scores, &precedes_failure_labels(&fail_held, cfg.horizon));
+    if let Some(a) = q_auc {
+        metrics.insert("q_safe/heldout_roc_auc", a);
+    }
+    log(&format!(
+        "  q-safe on held-out failure data: ROC-AUC {}",
+        q_auc.map_or("n/a".into(), |a| format!("{a:.3}"))
+    ));
+    seconds.insert("q_safe", t.elapsed().as_secs_f64());
 
     // Judge C_H on held-out failure episodes.
     let labels = precedes_failure_labels(&fail_held, cfg.horizon);
