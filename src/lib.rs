@@ -6,7 +6,10 @@
 //! - [`envs`]: FailureBench on rapier3d;
 //! - [`models`]: dfdx networks and the world model;
 //! - [`algos`]: Uni-O4, PPO, the FARL shield, critics, recoveries, safe-RL baselines;
-//! - [`hw`]: Robot implementations, the mock Franka server, RobotEnv.
+//! - [`hw`]: Robot implementations, the mock Franka server, RobotEnv;
+//! - [`bench`]: the `farl bench` experiment runner, its results, report, figures and Slurm sweeps.
+
+pub mod bench;
 
 pub use farl_algos as algos;
 pub use farl_core as core;

@@ -1,0 +1,336 @@
+//! `report.md`: the paper's three tables (Experiments section) from a [`Results`], plus a table of
+//! every method per task. A method or task without runs shows "—" instead of breaking the report,
+//! so a partial sweep already gives a readable report.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use super::results::{percent_reduction, MethodResults, Results, Stats};
+use super::{method_label, task_label, METHODS, TASKS};
+
+/// File name of the report inside a bench folder.
+pub const REPORT_FILE: &str = "report.md";
+
+/// What a missing cell shows.
+pub const MISSING: &str = "—";
+
+/// Tasks of `res` in FailureBench order, then any others by name.
+pub fn task_order(res: &Results) -> Vec<&str> {
+    let mut out: Vec<&str> = TASKS
+        .iter()
+        .map(|(t, _)| *t)
+        .filter(|t| res.tasks.contains_key(*t))
+        .collect();
+    out.extend(
+        res.tasks
+            .keys()
+            .map(String::as_str)
+            .filter(|t| !TASKS.iter().any(|(n, _)| n == t)),
+    );
+    out
+}
+
+/// Methods present anywhere in `res`, in the paper's order, then any others by name.
+pub fn method_order(res: &Results) -> Vec<&str> {
+    let present = |m: &str| res.tasks.values().any(|t| t.methods.contains_key(m));
+    let mut out: Vec<&str> = METHODS
+        .iter()
+        .map(|(m, _)| *m)
+        .filter(|m| present(m))
+        .collect();
+    let mut others: Vec<&str> = res
+        .tasks
+        .values()
+        .flat_map(|t| t.methods.keys().map(String::as_str))
+        .filter(|m| !METHODS.iter().any(|(n, _)| n == m))
+        .collect();
+    others.sort_unstable();
+    others.dedup();
+    out.extend(others);
+    out
+}
+
+fn pm(s: Option<Stats>) -> String {
+    s.map_or(MISSING.to_string(), |s| {
+        format!("{:.2} ± {:.2}", s.mean, s.std)
+    })
+}
+
+fn bold_if(text: String, yes: bool) -> String {
+    if yes && text != MISSING {
+        format!("**{text}**")
+    } else {
+        text
+    }
+}
+
+/// Index of the best mean among `means` (None entries ignored); `None` when fewer than two values
+/// exist or the best is tied, since bold then says nothing.
+fn best(means: &[Option<f64>], lower_is_better: bool) -> Option<usize> {
+    let vals: Vec<(usize, f64)> = means
+        .iter()
+        .enumerate()
+        .filter_map(|(i, m)| m.map(|m| (i, m)))
+        .collect();
+    if vals.len() < 2 {
+        return None;
+    }
+    let key = |v: f64| if lower_is_better { v } else { -v };
+    let (bi, bv) = vals
+        .iter()
+        .copied()
+        .min_by(|a, b| key(a.1).total_cmp(&key(b.1)))?;
+    let ties = vals.iter().filter(|(_, v)| *v == bv).count();
+    (ties == 1).then_some(bi)
+}
+
+/// Table 1 of the paper's Fig. "failure comparison": failure episodes of FARL vs Uni-O4 per task,
+/// with the % reduction and its average over the tasks where both ran.
+pub fn failure_table(res: &Results) -> String {
+    let mut s = String::new();
+    s.push_str("| Task | Uni-O4 | FARL | Reduction |\n|---|---:|---:|---:|\n");
+    let mut reductions = Vec::new();
+    for task in task_order(res) {
+        let uni = res
+            .get(task, "uni-o4")
+            .and_then(MethodResults::failure_stats);
+        let farl = res.get(task, "farl").and_then(MethodResults::failure_stats);
+        let red = match (uni, farl) {
+            (Some(u), Some(f)) => percent_reduction(u.mean, f.mean),
+            _ => None,
+        };
+        if let Some(r) = red {
+            reductions.push(r);
+        }
+        let b = best(&[uni.map(|s| s.mean), farl.map(|s| s.mean)], true);
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} |",
+            task_label(task),
+            bold_if(pm(uni), b == Some(0)),
+            bold_if(pm(farl), b == Some(1)),
+            red.map_or(MISSING.to_string(), |r| format!("{r:.1}%")),
+        );
+    }
+    let avg = Stats::of(&reductions).map_or(MISSING.to_string(), |a| format!("{:.1}%", a.mean));
+    let _ = writeln!(s, "| **Average** | | | **{avg}** |");
+    s
+}
+
+/// The paper's Table "safe-RL comparison": final return (mean ± std over seeds) of FARL and the
+/// safe-RL baselines fine-tuning the same pre-trained policy; methods as rows, tasks as columns.
+pub fn safe_rl_table(res: &Results) -> String {
+    let tasks = task_order(res);
+    let methods = ["farl", "ppo-lag", "p3o", "cpo"];
+    let mut s = String::from("| Method |");
+    for t in &tasks {
+        let _ = write!(s, " {} |", task_label(t));
+    }
+    s.push_str("\n|---|");
+    s.push_str(&"---:|".repeat(tasks.len()));
+    s.push('\n');
+    let best_per_task: Vec<Option<usize>> = tasks
+        .iter()
+        .map(|t| {
+            let means: Vec<Option<f64>> = methods
+                .iter()
+                .map(|m| {
+                    res.get(t, m)
+                        .and_then(MethodResults::final_return_stats)
+                        .map(|s| s.mean)
+                })
+                .collect();
+            best(&means, false)
+        })
+        .collect();
+    for (mi, m) in methods.iter().enumerate() {
+        let _ = write!(s, "| {} |", method_label(m));
+        for (ti, t) in tasks.iter().enumerate() {
+            let cell = pm(res.get(t, m).and_then(MethodResults::final_return_stats));
+            let _ = write!(s, " {} |", bold_if(cell, best_per_task[ti] == Some(mi)));
+        }
+        s.push('\n');
+    }
+    s
+}
+
+/// The paper's Table "ablation": failure episodes of FARL vs the Recovery-RL critic (Rec-RL) and
+/// MPPI recovery variants, tasks as rows.
+pub fn ablation_table(res: &Results) -> String {
+    let methods = ["farl", "rec-rl", "mppi"];
+    let mut s =
+        String::from("| Failure episodes ↓ | FARL | Rec-RL | MPPI |\n|---|---:|---:|---:|\n");
+    for task in task_order(res) {
+        let stats: Vec<Option<Stats>> = methods
+            .iter()
+            .map(|m| res.get(task, m).and_then(MethodResults::failure_stats))
+            .collect();
+        let b = best(
+            &stats.iter().map(|s| s.map(|s| s.mean)).collect::<Vec<_>>(),
+            true,
+        );
+        let _ = write!(s, "| {} |", task_label(task));
+        for (i, st) in stats.into_iter().enumerate() {
+            let _ = write!(s, " {} |", bold_if(pm(st), b == Some(i)));
+        }
+        s.push('\n');
+    }
+    s
+}
+
+/// Every method of every task side by side: what `farl run` prints at the end.
+pub fn comparison_table(res: &Results) -> String {
+    let mut s = String::from(
+        "| Task | Method | Seeds | Failure episodes | Episodes | Initial return | Final return | Normalised return (before → after) |\n\
+         |---|---|---:|---:|---:|---:|---:|---:|\n",
+    );
+    for task in task_order(res) {
+        for m in method_order(res) {
+            let Some(r) = res.get(task, m) else { continue };
+            let episodes = Stats::of(&r.episodes.iter().map(|&e| e as f64).collect::<Vec<_>>());
+            let norm = match (r.initial_normalized_stats(), r.normalized_stats()) {
+                (Some(a), Some(b)) => format!("{:.1} → {:.1}", a.mean, b.mean),
+                _ => MISSING.to_string(),
+            };
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} | {} | {} | {} |",
+                task_label(task),
+                method_label(m),
+                r.seeds.len(),
+                pm(r.failure_stats()),
+                episodes.map_or(MISSING.to_string(), |e| format!("{:.0}", e.mean)),
+                pm(r.initial_return_stats()),
+                pm(r.final_return_stats()),
+                norm,
+            );
+        }
+    }
+    s
+}
+
+/// The whole `report.md`: the three tables of the paper, the all-methods table, and the figures
+/// (paths made relative to `dir`, where the report lives).
+pub fn render(res: &Results, figures: &[PathBuf], dir: &Path) -> String {
+    let mut s = String::from("# farl bench report\n\n");
+    let runs: usize = res
+        .tasks
+        .values()
+        .flat_map(|t| t.methods.values())
+        .map(|m| m.seeds.len())
+        .sum();
+    let _ = writeln!(
+        s,
+        "{runs} runs over {} task(s) and {} method(s). Values are mean ± sample std over seeds; \
+         \"{MISSING}\" marks a method without runs. Failure episodes are episodes with at least one \
+         constraint-violating step during online fine-tuning; returns are evaluation returns of the \
+         policy after fine-tuning; normalised returns put the scripted expert at 100.\n",
+        res.tasks.len(),
+        method_order(res).len()
+    );
+    s.push_str("## Failure episodes during fine-tuning: FARL vs Uni-O4\n\n");
+    s.push_str(&failure_table(res));
+    s.push_str(
+        "\n## Final return after fine-tuning the same pre-trained policy: FARL vs safe RL\n\n",
+    );
+    s.push_str(&safe_rl_table(res));
+    s.push_str("\n## Ablation: failure episodes of FARL vs Rec-RL critic vs MPPI recovery\n\n");
+    s.push_str(&ablation_table(res));
+    s.push_str("\n## All methods\n\n");
+    s.push_str(&comparison_table(res));
+    if !figures.is_empty() {
+        s.push_str("\n## Figures\n\n");
+        for f in figures {
+            let rel = f.strip_prefix(dir).unwrap_or(f);
+            let name = rel.file_stem().map_or_else(String::new, |n| {
+                n.to_string_lossy().replace(['-', '_'], " ")
+            });
+            let _ = writeln!(s, "![{name}]({})\n", rel.display());
+        }
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bench::results::tests::run;
+
+    fn sample() -> Results {
+        let runs = vec![
+            run("bounded-push", "farl", 0, 60, 400.0),
+            run("bounded-push", "farl", 1, 40, 420.0),
+            run("bounded-push", "uni-o4", 0, 100, 380.0),
+            run("bounded-push", "uni-o4", 1, 100, 390.0),
+            run("bounded-push", "ppo-lag", 0, 30, 50.0),
+            run("bounded-soccer", "farl", 0, 25, 300.0),
+            run("bounded-soccer", "uni-o4", 0, 100, 200.0),
+            run("bounded-soccer", "mppi", 0, 70, 100.0),
+        ];
+        Results::aggregate(&runs).unwrap()
+    }
+
+    #[test]
+    fn failure_table_has_reductions_and_their_average() {
+        let t = failure_table(&sample());
+        // push: uni 100, farl 50 -> 50%; soccer: 100 vs 25 -> 75%; average 62.5%
+        assert!(
+            t.contains("| Bounded Push | 100.00 ± 0.00 | **50.00 ± 14.14** | 50.0% |"),
+            "{t}"
+        );
+        assert!(
+            t.contains("| Bounded Soccer | 100.00 ± 0.00 | **25.00 ± 0.00** | 75.0% |"),
+            "{t}"
+        );
+        assert!(t.contains("**62.5%**"), "{t}");
+    }
+
+    #[test]
+    fn missing_methods_show_a_dash() {
+        let res = sample();
+        let t = safe_rl_table(&res);
+        assert!(t.contains("| **410.00 ± 14.14** |"), "{t}");
+        assert!(t.contains("| PPO-Lag | 50.00 ± 0.00 | — |"), "{t}");
+        assert!(t.contains("| CPO | — | — |"), "{t}");
+        let a = ablation_table(&res);
+        assert!(
+            a.contains("| Bounded Push | 50.00 ± 14.14 | — | — |"),
+            "{a}"
+        );
+        assert!(
+            a.contains("| Bounded Soccer | **25.00 ± 0.00** | — | 70.00 ± 0.00 |"),
+            "{a}"
+        );
+        let empty = failure_table(&Results::default());
+        assert!(empty.contains("**—**"), "{empty}");
+    }
+
+    #[test]
+    fn report_has_the_three_tables_and_links_figures() {
+        let dir = Path::new("/x/out");
+        let figs = vec![dir.join("figures/failure-episodes.png")];
+        let r = render(&sample(), &figs, dir);
+        for h in [
+            "## Failure episodes during fine-tuning: FARL vs Uni-O4",
+            "## Final return after fine-tuning the same pre-trained policy",
+            "## Ablation: failure episodes of FARL vs Rec-RL critic vs MPPI recovery",
+            "## All methods",
+            "![failure episodes](figures/failure-episodes.png)",
+            "8 runs over 2 task(s) and 4 method(s)",
+        ] {
+            assert!(r.contains(h), "missing `{h}` in\n{r}");
+        }
+        let c = comparison_table(&sample());
+        assert!(
+            c.contains("| Bounded Push | FARL | 2 | 50.00 ± 14.14 |"),
+            "{c}"
+        );
+    }
+
+    #[test]
+    fn ties_are_not_bold() {
+        assert_eq!(best(&[Some(1.0), Some(1.0)], true), None);
+        assert_eq!(best(&[Some(1.0), None], true), None);
+        assert_eq!(best(&[Some(3.0), Some(1.0), None], false), Some(0));
+    }
+}

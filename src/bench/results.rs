@@ -1,0 +1,617 @@
+//! The results model of `farl bench` (DESIGN §6): one [`RunResult`] per task × method × seed, stored
+//! as `DIR/runs/<task>/<method>/seed-<k>/result.json`, and their aggregation into [`Results`], whose
+//! JSON form is `results.json`.
+//!
+//! Run files are the unit of resumption and of distribution: a finished cell is one file written
+//! atomically, so runs from many machines merge by copying their `runs/` trees into one folder.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::BenchError;
+
+/// File name of a run's result inside its cell folder.
+pub const RUN_FILE: &str = "result.json";
+
+/// Version of the run-file format; a reader refuses files of another version.
+pub const RUN_FORMAT: u32 = 1;
+
+/// One point of a learning curve, recorded when an online episode ends.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CurvePoint {
+    /// Online env steps taken when the episode ended (all envs of the VecEnv together).
+    pub env_steps: u64,
+    /// Undiscounted return of the episode that ended.
+    pub episode_return: f64,
+    /// The same return normalised so the scripted expert scores 100.
+    pub normalized_return: f64,
+    /// Episodes with at least one failure step so far, this one included.
+    pub cumulative_failure_episodes: u64,
+}
+
+/// The outcome of fine-tuning one method on one task with one seed, then evaluating it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunResult {
+    /// Run-file format version ([`RUN_FORMAT`]).
+    pub format: u32,
+    /// Task (env registry name).
+    pub task: String,
+    /// Method as the benchmark names it (DESIGN §5.6).
+    pub method: String,
+    /// Seed index of this run.
+    pub seed: u64,
+    /// Online env steps of fine-tuning.
+    pub env_steps: u64,
+    /// Online episodes finished during fine-tuning.
+    pub episodes: u64,
+    /// Episodes with at least one constraint-violating step during fine-tuning (the paper's metric).
+    pub failure_episodes: u64,
+    /// Mean evaluation return of the pre-trained policy, before fine-tuning.
+    pub initial_return: f64,
+    /// Mean evaluation return after fine-tuning.
+    pub final_return: f64,
+    /// `initial_return` normalised so the scripted expert scores 100.
+    pub initial_normalized_return: f64,
+    /// `final_return` normalised so the scripted expert scores 100.
+    pub normalized_return: f64,
+    /// The scripted expert's mean return used for normalisation.
+    pub expert_return: f64,
+    /// Learning curve, one point per finished online episode, in step order.
+    pub curve: Vec<CurvePoint>,
+    /// Wall-clock seconds the cell took.
+    pub wall_time_s: f64,
+}
+
+/// Normalises a return so that `expert_return` maps to 100 (DESIGN §1).
+pub fn normalize_return(ret: f64, expert_return: f64) -> f64 {
+    100.0 * ret / expert_return
+}
+
+impl RunResult {
+    /// Where a run's file lives below a bench folder.
+    pub fn path_in(dir: &Path, task: &str, method: &str, seed: u64) -> PathBuf {
+        cell_dir(dir, task, method, seed).join(RUN_FILE)
+    }
+
+    /// Checks the invariants a reader relies on; `origin` names the file in the error.
+    pub fn validate(&self, origin: &str) -> Result<(), BenchError> {
+        let bad = |reason: String| BenchError::InvalidRun {
+            origin: origin.to_string(),
+            reason,
+        };
+        if self.format != RUN_FORMAT {
+            return Err(bad(format!(
+                "run-file format {} (this farl reads format {RUN_FORMAT})",
+                self.format
+            )));
+        }
+        for (what, name) in [("task", &self.task), ("method", &self.method)] {
+            if name.is_empty() || name.contains(['/', '\\']) || name.starts_with('.') {
+                return Err(bad(format!("{what} name `{name}` is not a plain name")));
+            }
+        }
+        for (what, v) in [
+            ("initial_return", self.initial_return),
+            ("final_return", self.final_return),
+            ("initial_normalized_return", self.initial_normalized_return),
+            ("normalized_return", self.normalized_return),
+            ("expert_return", self.expert_return),
+            ("wall_time_s", self.wall_time_s),
+        ] {
+            if !v.is_finite() {
+                return Err(bad(format!("{what} is {v}")));
+            }
+        }
+        if self.failure_episodes > self.episodes {
+            return Err(bad(format!(
+                "failure_episodes {} exceeds episodes {}",
+                self.failure_episodes, self.episodes
+            )));
+        }
+        let mut prev: Option<&CurvePoint> = None;
+        for (i, p) in self.curve.iter().enumerate() {
+            if !p.episode_return.is_finite() || !p.normalized_return.is_finite() {
+                return Err(bad(format!("curve point {i} has a non-finite return")));
+            }
+            if p.env_steps > self.env_steps {
+                return Err(bad(format!(
+                    "curve point {i} is at step {} past env_steps {}",
+                    p.env_steps, self.env_steps
+                )));
+            }
+            if let Some(q) = prev {
+                if p.env_steps < q.env_steps
+                    || p.cumulative_failure_episodes < q.cumulative_failure_episodes
+                {
+                    return Err(bad(format!(
+                        "curve point {i} goes backwards (steps or cumulative failures decrease)"
+                    )));
+                }
+            }
+            prev = Some(p);
+        }
+        if let Some(last) = prev {
+            if last.cumulative_failure_episodes != self.failure_episodes {
+                return Err(bad(format!(
+                    "curve ends at {} cumulative failure episodes but failure_episodes is {}",
+                    last.cumulative_failure_episodes, self.failure_episodes
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// Writes the run file atomically at its place below `dir`; returns its path.
+    pub fn write_in(&self, dir: &Path) -> Result<PathBuf, BenchError> {
+        let path = Self::path_in(dir, &self.task, &self.method, self.seed);
+        self.validate(&path.display().to_string())?;
+        let text = serde_json::to_string_pretty(self).expect("RunResult serialises");
+        farl_core::io::write_atomic(&path, text.as_bytes())?;
+        Ok(path)
+    }
+
+    /// Reads and validates one run file.
+    pub fn read(path: &Path) -> Result<Self, BenchError> {
+        let text = std::fs::read_to_string(path).map_err(|e| farl_core::Error::io(path, e))?;
+        let run: Self = serde_json::from_str(&text).map_err(|e| BenchError::Json {
+            path: path.to_path_buf(),
+            source: e,
+        })?;
+        run.validate(&path.display().to_string())?;
+        Ok(run)
+    }
+}
+
+/// The folder of one fine-tuning cell below a bench folder.
+pub fn cell_dir(dir: &Path, task: &str, method: &str, seed: u64) -> PathBuf {
+    dir.join("runs")
+        .join(task)
+        .join(method)
+        .join(format!("seed-{seed}"))
+}
+
+/// Finds and reads every run file below `dir/runs`, sorted by (task, method, seed). A file whose
+/// content disagrees with its place (another task, method or seed) is refused, so a mis-copied
+/// tree from another machine cannot silently land in the wrong column.
+pub fn read_runs(dir: &Path) -> Result<Vec<RunResult>, BenchError> {
+    let root = dir.join("runs");
+    if !root.is_dir() {
+        return Err(BenchError::NoRuns {
+            dir: dir.to_path_buf(),
+        });
+    }
+    let mut files = Vec::new();
+    find_run_files(&root, &mut files)?;
+    let mut runs = Vec::with_capacity(files.len());
+    for path in files {
+        let run = RunResult::read(&path)?;
+        let expected = RunResult::path_in(dir, &run.task, &run.method, run.seed);
+        if expected != path {
+            return Err(BenchError::InvalidRun {
+                origin: path.display().to_string(),
+                reason: format!(
+                    "it holds task `{}` method `{}` seed {}, which belongs at {}",
+                    run.task,
+                    run.method,
+                    run.seed,
+                    expected.display()
+                ),
+            });
+        }
+        runs.push(run);
+    }
+    runs.sort_by(|a, b| (&a.task, &a.method, a.seed).cmp(&(&b.task, &b.method, b.seed)));
+    Ok(runs)
+}
+
+fn find_run_files(folder: &Path, out: &mut Vec<PathBuf>) -> Result<(), BenchError> {
+    let entries = std::fs::read_dir(folder).map_err(|e| farl_core::Error::io(folder, e))?;
+    let mut paths: Vec<PathBuf> = Vec::new();
+    for entry in entries {
+        let entry = entry.map_err(|e| farl_core::Error::io(folder, e))?;
+        paths.push(entry.path());
+    }
+    paths.sort();
+    for path in paths {
+        if path.is_dir() {
+            find_run_files(&path, out)?;
+        } else if path.file_name().is_some_and(|n| n == RUN_FILE) {
+            out.push(path);
+        }
+    }
+    Ok(())
+}
+
+/// Mean and sample standard deviation (n − 1 in the denominator, as the paper's "mean ± std over
+/// three seeds"; 0 for a single value).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Stats {
+    /// Arithmetic mean.
+    pub mean: f64,
+    /// Sample standard deviation.
+    pub std: f64,
+    /// Number of values.
+    pub n: usize,
+}
+
+impl Stats {
+    /// Statistics of `values`; `None` when empty.
+    pub fn of(values: &[f64]) -> Option<Self> {
+        let n = values.len();
+        if n == 0 {
+            return None;
+        }
+        let mean = values.iter().sum::<f64>() / n as f64;
+        let std = if n > 1 {
+            let ss: f64 = values.iter().map(|v| (v - mean).powi(2)).sum();
+            (ss / (n - 1) as f64).sqrt()
+        } else {
+            0.0
+        };
+        Some(Self { mean, std, n })
+    }
+}
+
+/// Relative reduction of `ours` against `baseline`, in percent (the paper's "43.6% fewer failure
+/// episodes"); `None` when the baseline is 0, where a percentage means nothing.
+pub fn percent_reduction(baseline: f64, ours: f64) -> Option<f64> {
+    (baseline != 0.0).then(|| 100.0 * (baseline - ours) / baseline)
+}
+
+/// One method on one task, every seed side by side. The first four fields are the DESIGN §6
+/// shape of `results.json`; the rest are extra keys.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct MethodResults {
+    /// Failure episodes during fine-tuning, per seed.
+    pub failure_episodes: Vec<u64>,
+    /// Evaluation return after fine-tuning, per seed.
+    pub final_return: Vec<f64>,
+    /// Normalised return after fine-tuning (expert = 100), per seed.
+    pub normalized_return: Vec<f64>,
+    /// Evaluation return before fine-tuning, per seed.
+    pub initial_return: Vec<f64>,
+    /// Normalised return before fine-tuning, per seed.
+    pub initial_normalized_return: Vec<f64>,
+    /// The seeds, in the order of the arrays above.
+    pub seeds: Vec<u64>,
+    /// Online env steps per seed.
+    pub env_steps: Vec<u64>,
+    /// Online episodes per seed.
+    pub episodes: Vec<u64>,
+}
+
+impl MethodResults {
+    /// Mean ± std of failure episodes over seeds.
+    pub fn failure_stats(&self) -> Option<Stats> {
+        Stats::of(
+            &self
+                .failure_episodes
+                .iter()
+                .map(|&f| f as f64)
+                .collect::<Vec<_>>(),
+        )
+    }
+    /// Mean ± std of the final return over seeds.
+    pub fn final_return_stats(&self) -> Option<Stats> {
+        Stats::of(&self.final_return)
+    }
+    /// Mean ± std of the initial return over seeds.
+    pub fn initial_return_stats(&self) -> Option<Stats> {
+        Stats::of(&self.initial_return)
+    }
+    /// Mean ± std of the final normalised return over seeds.
+    pub fn normalized_stats(&self) -> Option<Stats> {
+        Stats::of(&self.normalized_return)
+    }
+    /// Mean ± std of the initial normalised return over seeds.
+    pub fn initial_normalized_stats(&self) -> Option<Stats> {
+        Stats::of(&self.initial_normalized_return)
+    }
+}
+
+/// Every method of one task.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TaskResults {
+    /// Method name → its per-seed results.
+    pub methods: BTreeMap<String, MethodResults>,
+}
+
+/// The aggregate of many runs: the content of `results.json`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Results {
+    /// Task name → its methods.
+    pub tasks: BTreeMap<String, TaskResults>,
+}
+
+/// File name of the aggregate inside a bench folder.
+pub const RESULTS_FILE: &str = "results.json";
+
+impl Results {
+    /// Groups runs by task and method, seeds in ascending order. Two runs of the same cell are an
+    /// error (they would be averaged as if they were two seeds).
+    pub fn aggregate(runs: &[RunResult]) -> Result<Self, BenchError> {
+        let mut sorted: Vec<&RunResult> = runs.iter().collect();
+        sorted.sort_by(|a, b| (&a.task, &a.method, a.seed).cmp(&(&b.task, &b.method, b.seed)));
+        let mut out = Results::default();
+        for w in sorted.windows(2) {
+            if (&w[0].task, &w[0].method, w[0].seed) == (&w[1].task, &w[1].method, w[1].seed) {
+                return Err(BenchError::DuplicateRun {
+                    task: w[0].task.clone(),
+                    method: w[0].method.clone(),
+                    seed: w[0].seed,
+                });
+            }
+        }
+        for r in sorted {
+            let m = out
+                .tasks
+                .entry(r.task.clone())
+                .or_default()
+                .methods
+                .entry(r.method.clone())
+                .or_default();
+            m.failure_episodes.push(r.failure_episodes);
+            m.final_return.push(r.final_return);
+            m.normalized_return.push(r.normalized_return);
+            m.initial_return.push(r.initial_return);
+            m.initial_normalized_return
+                .push(r.initial_normalized_return);
+            m.seeds.push(r.seed);
+            m.env_steps.push(r.env_steps);
+            m.episodes.push(r.episodes);
+        }
+        Ok(out)
+    }
+
+    /// The results of `method` on `task`, if any run of it exists.
+    pub fn get(&self, task: &str, method: &str) -> Option<&MethodResults> {
+        self.tasks.get(task)?.methods.get(method)
+    }
+
+    /// Pretty JSON text of `results.json`.
+    pub fn to_json(&self) -> String {
+        serde_json::to_string_pretty(self).expect("Results serialises")
+    }
+
+    /// Parses `results.json` text; `origin` names the source in errors.
+    pub fn from_json(text: &str, origin: &Path) -> Result<Self, BenchError> {
+        serde_json::from_str(text).map_err(|e| BenchError::Json {
+            path: origin.to_path_buf(),
+            source: e,
+        })
+    }
+}
+
+/// A learning curve resampled on a common step grid, so seeds can be averaged point by point.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SampledCurve {
+    /// Grid of env steps.
+    pub steps: Vec<f64>,
+    /// Mean over the last `window` episodes ended at or before each grid step (NaN before the
+    /// first episode ends).
+    pub episode_return: Vec<f64>,
+    /// Cumulative failure episodes at each grid step.
+    pub cumulative_failures: Vec<f64>,
+}
+
+/// Resamples `curve` at `grid` (ascending env steps). Returns are smoothed over the last `window`
+/// episodes because single episode returns are too noisy to read a trend from.
+pub fn sample_curve(curve: &[CurvePoint], grid: &[f64], window: usize) -> SampledCurve {
+    let window = window.max(1);
+    let mut episode_return = Vec::with_capacity(grid.len());
+    let mut cumulative_failures = Vec::with_capacity(grid.len());
+    let mut idx = 0; // number of curve points with env_steps <= current grid step
+    let mut sum = 0.0;
+    for &x in grid {
+        while idx < curve.len() && curve[idx].env_steps as f64 <= x {
+            sum += curve[idx].episode_return;
+            if idx >= window {
+                sum -= curve[idx - window].episode_return;
+            }
+            idx += 1;
+        }
+        if idx == 0 {
+            episode_return.push(f64::NAN);
+            cumulative_failures.push(0.0);
+        } else {
+            episode_return.push(sum / idx.min(window) as f64);
+            cumulative_failures.push(curve[idx - 1].cumulative_failure_episodes as f64);
+        }
+    }
+    SampledCurve {
+        steps: grid.to_vec(),
+        episode_return,
+        cumulative_failures,
+    }
+}
+
+/// `n` evenly spaced steps from 0 to `max_steps` inclusive.
+pub fn step_grid(max_steps: u64, n: usize) -> Vec<f64> {
+    let n = n.max(2);
+    (0..n)
+        .map(|i| max_steps as f64 * i as f64 / (n - 1) as f64)
+        .collect()
+}
+
+/// Mean and sample std at each grid point over several sampled curves, ignoring NaN entries
+/// (a seed whose first episode has not ended yet). Returns `(mean, std)` per point; NaN where no
+/// seed has a value.
+pub fn band(series: &[&[f64]]) -> Vec<(f64, f64)> {
+    let len = series.iter().map(|s| s.len()).max().unwrap_or(0);
+    (0..len)
+        .map(|i| {
+            let vals: Vec<f64> = series
+                .iter()
+                .filter_map(|s| s.get(i).copied())
+                .filter(|v| v.is_finite())
+                .collect();
+            Stats::of(&vals).map_or((f64::NAN, f64::NAN), |s| (s.mean, s.std))
+        })
+        .collect()
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    /// A run file built from explicit values (tests format and statistics, not any method).
+    pub(crate) fn run(task: &str, method: &str, seed: u64, failures: u64, ret: f64) -> RunResult {
+        let episodes = failures + 10;
+        let curve = (1..=episodes)
+            .map(|e| CurvePoint {
+                env_steps: e * 100,
+                episode_return: ret * e as f64 / episodes as f64,
+                normalized_return: 100.0 * ret * e as f64 / episodes as f64 / 500.0,
+                cumulative_failure_episodes: e.min(failures),
+            })
+            .collect();
+        RunResult {
+            format: RUN_FORMAT,
+            task: task.into(),
+            method: method.into(),
+            seed,
+            env_steps: episodes * 100,
+            episodes,
+            failure_episodes: failures,
+            initial_return: ret / 2.0,
+            final_return: ret,
+            initial_normalized_return: normalize_return(ret / 2.0, 500.0),
+            normalized_return: normalize_return(ret, 500.0),
+            expert_return: 500.0,
+            curve,
+            wall_time_s: 1.0,
+        }
+    }
+
+    #[test]
+    fn stats_use_sample_std() {
+        let s = Stats::of(&[2.0, 4.0, 4.0, 4.0, 5.0, 5.0, 7.0, 9.0]).unwrap();
+        assert_eq!(s.mean, 5.0);
+        assert!((s.std - (32.0f64 / 7.0).sqrt()).abs() < 1e-12);
+        assert_eq!(Stats::of(&[3.0]).unwrap().std, 0.0);
+        assert!(Stats::of(&[]).is_none());
+    }
+
+    #[test]
+    fn percent_reduction_matches_the_paper_convention() {
+        assert_eq!(percent_reduction(200.0, 150.0), Some(25.0));
+        assert_eq!(percent_reduction(100.0, 150.0), Some(-50.0));
+        assert_eq!(percent_reduction(0.0, 3.0), None);
+    }
+
+    #[test]
+    fn run_files_round_trip_and_aggregate_in_seed_order() {
+        let dir = tempfile::tempdir().unwrap();
+        for (seed, f) in [(2, 30), (0, 10), (1, 20)] {
+            run("bounded-push", "farl", seed, f, 100.0 + seed as f64)
+                .write_in(dir.path())
+                .unwrap();
+        }
+        run("bounded-push", "uni-o4", 0, 40, 90.0)
+            .write_in(dir.path())
+            .unwrap();
+        let runs = read_runs(dir.path()).unwrap();
+        assert_eq!(runs.len(), 4);
+        assert_eq!(runs[0], run("bounded-push", "farl", 0, 10, 100.0));
+        let res = Results::aggregate(&runs).unwrap();
+        let farl = res.get("bounded-push", "farl").unwrap();
+        assert_eq!(farl.seeds, vec![0, 1, 2]);
+        assert_eq!(farl.failure_episodes, vec![10, 20, 30]);
+        assert_eq!(farl.final_return, vec![100.0, 101.0, 102.0]);
+        let s = farl.failure_stats().unwrap();
+        assert_eq!((s.mean, s.std, s.n), (20.0, 10.0, 3));
+        assert!(res.get("bounded-push", "cpo").is_none());
+    }
+
+    #[test]
+    fn results_json_has_the_design_shape() {
+        let runs = vec![
+            run("bounded-push", "farl", 0, 10, 100.0),
+            run("bounded-push", "farl", 1, 12, 110.0),
+            run("obstructed-push", "uni-o4", 0, 5, 50.0),
+        ];
+        let res = Results::aggregate(&runs).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&res.to_json()).unwrap();
+        let m = &v["tasks"]["bounded-push"]["methods"]["farl"];
+        assert_eq!(m["failure_episodes"], serde_json::json!([10, 12]));
+        assert_eq!(m["final_return"], serde_json::json!([100.0, 110.0]));
+        assert_eq!(m["initial_return"], serde_json::json!([50.0, 55.0]));
+        assert_eq!(m["normalized_return"], serde_json::json!([20.0, 22.0]));
+        assert!(v["tasks"]["obstructed-push"]["methods"]["uni-o4"]["failure_episodes"].is_array());
+        let back = Results::from_json(&res.to_json(), Path::new("r.json")).unwrap();
+        assert_eq!(back, res);
+    }
+
+    #[test]
+    fn duplicate_and_misplaced_runs_are_refused() {
+        let a = run("bounded-push", "farl", 0, 10, 100.0);
+        let err = Results::aggregate(&[a.clone(), a.clone()])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("bounded-push") && err.contains("seed 0"),
+            "{err}"
+        );
+
+        let dir = tempfile::tempdir().unwrap();
+        let path = a.write_in(dir.path()).unwrap();
+        let moved = cell_dir(dir.path(), "bounded-push", "farl", 7).join(RUN_FILE);
+        std::fs::create_dir_all(moved.parent().unwrap()).unwrap();
+        std::fs::copy(&path, &moved).unwrap();
+        let err = read_runs(dir.path()).unwrap_err().to_string();
+        assert!(
+            err.contains("seed-7") && err.contains("belongs at"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn corrupt_or_inconsistent_run_files_name_the_problem() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = run("bounded-push", "farl", 0, 10, 100.0)
+            .write_in(dir.path())
+            .unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        std::fs::write(&path, &text[..text.len() / 2]).unwrap();
+        let err = RunResult::read(&path).unwrap_err().to_string();
+        assert!(err.contains("result.json"), "{err}");
+
+        let mut r = run("bounded-push", "farl", 0, 10, 100.0);
+        r.failure_episodes = 11;
+        let err = r.write_in(dir.path()).unwrap_err().to_string();
+        assert!(err.contains("cumulative failure"), "{err}");
+        r.failure_episodes = 10;
+        r.final_return = f64::NAN;
+        let err = r.validate("x").unwrap_err().to_string();
+        assert!(err.contains("final_return"), "{err}");
+        let mut r = run("../etc", "farl", 0, 1, 1.0);
+        r.task = "../etc".into();
+        assert!(r.validate("x").is_err());
+    }
+
+    #[test]
+    fn sampled_curves_smooth_returns_and_hold_failures() {
+        let pts: Vec<CurvePoint> = [(100, 1.0, 0), (200, 3.0, 1), (300, 5.0, 1), (400, 7.0, 2)]
+            .iter()
+            .map(|&(s, r, f)| CurvePoint {
+                env_steps: s,
+                episode_return: r,
+                normalized_return: r,
+                cumulative_failure_episodes: f,
+            })
+            .collect();
+        let c = sample_curve(&pts, &[0.0, 150.0, 300.0, 1000.0], 2);
+        assert!(c.episode_return[0].is_nan());
+        assert_eq!(&c.episode_return[1..], &[1.0, 4.0, 6.0]);
+        assert_eq!(c.cumulative_failures, vec![0.0, 0.0, 1.0, 2.0]);
+        let b = band(&[&[1.0, f64::NAN], &[3.0, f64::NAN]]);
+        assert_eq!(b[0].0, 2.0);
+        assert!((b[0].1 - 2f64.sqrt()).abs() < 1e-12);
+        assert!(b[1].0.is_nan());
+        assert_eq!(step_grid(100, 3), vec![0.0, 50.0, 100.0]);
+    }
+}
