@@ -29,6 +29,9 @@ pub const BAR_SIZE: (u32, u32) = (1200, 600);
 /// Size of each task's learning-curve figure (two panels side by side), pixels.
 pub const CURVE_SIZE: (u32, u32) = (1400, 550);
 
+/// Width of the legend column of the bar charts, pixels.
+const LEGEND_WIDTH: u32 = 150;
+
 /// Points of the common step grid learning curves are resampled on.
 const CURVE_POINTS: usize = 100;
 
@@ -203,9 +206,13 @@ fn grouped_bars(
 
     let root = BitMapBackend::new(path, BAR_SIZE).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+    let root = root
+        .titled(title, (FONT, 22))
+        .map_err(|e| err(e.to_string()))?;
+    // The legend gets its own column so it never covers a bar.
+    let (plot_area, legend_area) = root.split_horizontally(BAR_SIZE.0 - LEGEND_WIDTH);
     let n = tasks.len().max(1) as f64;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, (FONT, 22))
+    let mut chart = ChartBuilder::on(&plot_area)
         .margin(15)
         .x_label_area_size(40)
         .y_label_area_size(80)
@@ -233,11 +240,7 @@ fn grouped_bars(
             };
             Rectangle::new([(x - bar_w * 0.45, 0.0), (x + bar_w * 0.45, s.mean)], style)
         });
-        chart
-            .draw_series(rects)
-            .map_err(|e| err(e.to_string()))?
-            .label(method_label(m))
-            .legend(move |(x, y)| Rectangle::new([(x, y - 6), (x + 14, y + 6)], c.filled()));
+        chart.draw_series(rects).map_err(|e| err(e.to_string()))?;
         // Error bars: a vertical line and two caps per bar.
         for &&(ti, _, slot, s, _) in &mine {
             if s.std <= 0.0 {
@@ -255,21 +258,31 @@ fn grouped_bars(
                 .map_err(|e| err(e.to_string()))?;
         }
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font((FONT, 15))
-        .draw()
-        .map_err(|e| err(e.to_string()))?;
+    for (mi, m) in methods.iter().enumerate() {
+        let y = 30 + 26 * mi as i32;
+        let c = method_color(m);
+        legend_area
+            .draw(&Rectangle::new([(10, y - 7), (26, y + 7)], c.filled()))
+            .map_err(|e| err(e.to_string()))?;
+        legend_area
+            .draw(&Text::new(
+                method_label(m).to_string(),
+                (34, y),
+                TextStyle::from((FONT, 16).into_font()).pos(Pos::new(HPos::Left, VPos::Center)),
+            ))
+            .map_err(|e| err(e.to_string()))?;
+    }
 
     // Task names under each group, placed in pixel space because the x axis is numeric.
     let label_style =
         TextStyle::from((FONT, 17).into_font()).pos(Pos::new(HPos::Center, VPos::Top));
+    // backend_coord is in image pixels; plot_area.draw wants pixels relative to its corner.
+    let (bx, by) = plot_area.get_base_pixel();
     let (_, y_bottom) = chart.backend_coord(&(0.0, lo));
+    let y_bottom = y_bottom - by;
     for (ti, t) in tasks.iter().enumerate() {
         let (x, _) = chart.backend_coord(&(ti as f64, lo));
+        let x = x - bx;
         root.draw(&Text::new(
             task_label(t).to_string(),
             (x, y_bottom + 10),
@@ -394,7 +407,8 @@ fn panel(
         .label_style((FONT, 15))
         .draw()
         .map_err(|e| e.to_string())?;
-    for c in curves {
+    // FARL is the method of interest: drawn last so it stays on top.
+    for c in curves.iter().rev() {
         let col = method_color(&c.method);
         let pts: Vec<(f64, f64, f64)> = grid
             .iter()

@@ -1,6 +1,7 @@
 //! Subcommands of the `farl` CLI (DESIGN §6). Each lives in its own module; this file only wires
 //! them into clap.
 
+mod bench;
 mod list;
 
 use clap::{Parser, Subcommand};
@@ -17,11 +18,15 @@ pub struct Cli {
 enum Command {
     /// List registered plugins (envs, critics, recoveries, learners, robots).
     List(list::ListArgs),
+    /// The paper's experiments: run the pipeline, aggregate run files into tables and figures, or
+    /// emit a Slurm sweep.
+    Bench(bench::BenchArgs),
 }
 
 /// Dispatches a parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::List(args) => list::run(args),
+        Command::Bench(args) => bench::run(args),
     }
 }
