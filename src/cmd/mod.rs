@@ -20,13 +20,13 @@ enum Command {
     List(list::ListArgs),
     /// The paper's experiments: run the pipeline, aggregate run files into tables and figures, or
     /// emit a Slurm sweep.
-    Bench(bench::BenchArgs),
+    Bench(Box<bench::BenchArgs>),
 }
 
 /// Dispatches a parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::List(args) => list::run(args),
-        Command::Bench(args) => bench::run(args),
+        Command::Bench(args) => bench::run(*args),
     }
 }
