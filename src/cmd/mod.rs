@@ -2,6 +2,7 @@
 //! them into clap.
 
 mod bench;
+mod finetune;
 mod list;
 
 use clap::{Parser, Subcommand};
@@ -21,6 +22,8 @@ enum Command {
     /// The paper's experiments: run the pipeline, aggregate run files into tables and figures, or
     /// emit a Slurm sweep.
     Bench(Box<bench::BenchArgs>),
+    /// Online fine-tuning of the pre-trained task policy with a method (farl, uni-o4, ...).
+    Finetune(finetune::FinetuneArgs),
 }
 
 /// Dispatches a parsed command line.
@@ -28,5 +31,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::List(args) => list::run(args),
         Command::Bench(args) => bench::run(*args),
+        Command::Finetune(args) => finetune::run(args),
     }
 }
