@@ -160,7 +160,12 @@ pub fn write_report(dir: &Path) -> Result<(Results, ReportFiles), BenchError> {
         Err(e) => (Vec::new(), Some(e.to_string())),
     };
     let report_path = dir.join(report::REPORT_FILE);
-    let mut text = report::render(&res, &figures, dir);
+    // The settings a pipeline run recorded (absent when run files were only copied here).
+    let settings: Option<serde_json::Value> =
+        std::fs::read_to_string(dir.join(pipeline::SETTINGS_FILE))
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok());
+    let mut text = report::render(&res, &figures, dir, settings.as_ref());
     if let Some(e) = &figure_error {
         text.push_str(&format!("\nFigures were not written: {e}\n"));
     }

@@ -209,9 +209,14 @@ pub fn comparison_table(res: &Results) -> String {
     s
 }
 
-/// The whole `report.md`: the three tables of the paper, the all-methods table, and the figures
-/// (paths made relative to `dir`, where the report lives).
-pub fn render(res: &Results, figures: &[PathBuf], dir: &Path) -> String {
+/// The whole `report.md`: the three tables of the paper, the all-methods table, the figures
+/// (paths made relative to `dir`, where the report lives) and the settings the runs used.
+pub fn render(
+    res: &Results,
+    figures: &[PathBuf],
+    dir: &Path,
+    settings: Option<&serde_json::Value>,
+) -> String {
     let mut s = String::from("# farl bench report\n\n");
     let runs: usize = res
         .tasks
@@ -246,6 +251,12 @@ pub fn render(res: &Results, figures: &[PathBuf], dir: &Path) -> String {
                 n.to_string_lossy().replace(['-', '_'], " ")
             });
             let _ = writeln!(s, "![{name}]({})\n", rel.display());
+        }
+    }
+    if let Some(obj) = settings.and_then(|v| v.as_object()) {
+        s.push_str("\n## Settings\n\n| Setting | Value |\n|---|---:|\n");
+        for (k, v) in obj {
+            let _ = writeln!(s, "| {k} | {v} |");
         }
     }
     s
@@ -309,7 +320,8 @@ mod tests {
     fn report_has_the_three_tables_and_links_figures() {
         let dir = Path::new("/x/out");
         let figs = vec![dir.join("figures/failure-episodes.png")];
-        let r = render(&sample(), &figs, dir);
+        let settings = serde_json::json!({"steps": 20000});
+        let r = render(&sample(), &figs, dir, Some(&settings));
         for h in [
             "## Failure episodes during fine-tuning: FARL vs Uni-O4",
             "## Final return after fine-tuning the same pre-trained policy",
@@ -317,6 +329,7 @@ mod tests {
             "## All methods",
             "![failure episodes](figures/failure-episodes.png)",
             "8 runs over 2 task(s) and 4 method(s)",
+            "| steps | 20000 |",
         ] {
             assert!(r.contains(h), "missing `{h}` in\n{r}");
         }
