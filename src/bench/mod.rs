@@ -4,6 +4,7 @@
 //! - [`report`]: `report.md` with the paper's three tables;
 //! - [`plots`]: PNG figures (bar charts like the paper's, learning curves with a band over seeds);
 //! - [`slurm`]: a job-array script that runs every cell on a cluster, then aggregates;
+//! - [`stages`]: the real stage table on FailureBench (farl-envs, farl-algos);
 //! - [`pipeline`]: the resumable, parallel orchestration of the stages (collect → pretrain →
 //!   fine-tune → evaluate) behind a small [`pipeline::Stages`] table.
 
@@ -12,6 +13,7 @@ pub mod plots;
 pub mod report;
 pub mod results;
 pub mod slurm;
+pub mod stages;
 
 use std::path::{Path, PathBuf};
 
