@@ -872,6 +872,49 @@ mod tests {
     }
 
     #[test]
+    fn a_sweep_split_like_the_slurm_arrays_aggregates_to_the_same_results() {
+        let whole = tempfile::tempdir().unwrap();
+        run(whole.path(), &plan(2), &Recorder::default(), false).unwrap();
+
+        // The Slurm flow: one prepare job per task, one job per cell, then `--aggregate`.
+        let split = tempfile::tempdir().unwrap();
+        let full = plan(1);
+        for task in &full.tasks {
+            let p = Plan {
+                tasks: vec![task.clone()],
+                only: Only::Prepare,
+                ..full.clone()
+            };
+            run(split.path(), &p, &Recorder::default(), false).unwrap();
+        }
+        for task in &full.tasks {
+            for method in &full.methods {
+                for &seed in &full.seeds {
+                    let p = Plan {
+                        tasks: vec![task.clone()],
+                        methods: vec![method.clone()],
+                        seeds: vec![seed],
+                        only: Only::Cells,
+                        ..full.clone()
+                    };
+                    let rec = Recorder::default();
+                    run(split.path(), &p, &rec, false).unwrap();
+                    // The task was prepared by its own job: a cell job only fine-tunes.
+                    assert_eq!(rec.calls(), vec![format!("{task}/{method}/seed-{seed}")]);
+                }
+            }
+        }
+        assert!(
+            !split.path().join("results.json").exists(),
+            "cells do not aggregate"
+        );
+        let (res, _) = crate::bench::write_report(split.path()).unwrap();
+        let read = |d: &Path| std::fs::read_to_string(d.join("results.json")).unwrap();
+        assert_eq!(read(split.path()), read(whole.path()));
+        assert_eq!(res.tasks.len(), 2);
+    }
+
+    #[test]
     fn profiles_parse_by_name() {
         assert_eq!("paper".parse::<Profile>().unwrap(), Profile::Paper);
         let err = "fast".parse::<Profile>().unwrap_err().to_string();
