@@ -2,6 +2,9 @@
 //! them into clap.
 
 mod bench;
+mod collect;
+mod data;
+mod env;
 mod finetune;
 mod list;
 
@@ -24,6 +27,12 @@ enum Command {
     Bench(Box<bench::BenchArgs>),
     /// Online fine-tuning of the pre-trained task policy with a method (farl, uni-o4, ...).
     Finetune(finetune::FinetuneArgs),
+    /// FailureBench envs: `bench`, `rollout`, `render`.
+    Env(env::EnvArgs),
+    /// Collect demonstrations (task, recovery, failure) into an MCAP dataset.
+    Collect(collect::CollectArgs),
+    /// Inspect datasets: `info`.
+    Data(data::DataArgs),
 }
 
 /// Dispatches a parsed command line.
@@ -32,5 +41,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::List(args) => list::run(args),
         Command::Bench(args) => bench::run(*args),
         Command::Finetune(args) => finetune::run(args),
+        Command::Env(args) => env::run(args),
+        Command::Collect(args) => collect::run(args),
+        Command::Data(args) => data::run(args),
     }
 }
