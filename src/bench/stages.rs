@@ -3,16 +3,17 @@
 //! lives in [`super::pipeline`]; this file only composes the crates' public functions.
 //!
 //! Stages per task, in order:
-//! - `expert`: the scripted expert evaluated on [`ProfileSettings::eval_episodes`] episodes; its
-//!   mean return is the normalisation reference (expert = 100, DESIGN §1);
+//! - `demos`: task and recovery demonstrations (farl-envs' noisy expert and scripted recovery);
 //! - then, per method × seed, a cell: the method's experiment built from the pre-trained
 //!   artifacts (`farl_algos::finetune::build_experiment`), the task policy evaluated, fine-tuned
 //!   online (`farl_algos::runner::run_online`, metrics written to the cell folder), and evaluated
 //!   again.
 //!
-//! Not yet here (the crates do not provide them yet, issues 5 and 6): collecting the task,
-//! recovery and failure demonstrations and pre-training (Uni-O4, recovery policy, world model,
-//! q-safe). [`PRETRAINED_STAGE`] names the folder the cells read the pre-trained artifacts from,
+//! Returns are normalised by farl-envs' expert reference (`farl_envs::reference`), so every crate
+//! reports the same normalised numbers.
+//!
+//! Not yet here (farl-algos does not provide it yet, issues 5 and 6): pre-training (Uni-O4,
+//! recovery policy, failure demos from the pre-trained policy, world model, q-safe). [`PRETRAINED_STAGE`] names the folder the cells read the pre-trained artifacts from,
 //! so adding those stages is adding entries to [`FailureBenchStages::prepare_stages`].
 
 use std::time::Instant;
@@ -22,77 +23,83 @@ use farl_algos::methods::{find_method, METHODS as ALGO_METHODS};
 use farl_algos::runner::{run_online, RunOptions, RunReport};
 use farl_core::rng::derive_seed;
 use farl_core::{Env, Policy};
+use farl_envs::demos::{self, DemoConfig};
+use farl_envs::reference;
 use farl_envs::rollout::{evaluate, RolloutStats};
-use farl_envs::{scripted, FailureBench, Task};
+use farl_envs::{FailureBench, Task};
 use serde::{Deserialize, Serialize};
 
 use super::pipeline::{CellCtx, Progress, StageError, Stages, TaskCtx};
 use super::results::{normalize_return, CurvePoint, RunResult, RUN_FORMAT};
 use super::ProfileSettings;
 
-/// Stage evaluating the scripted expert.
-pub const EXPERT_STAGE: &str = "expert";
-/// File of the expert reference inside its stage folder.
-pub const EXPERT_FILE: &str = "expert.json";
+/// Stage collecting the task and recovery demonstrations (DESIGN §4) into its folder, as
+/// `task.mcap` and `recovery.mcap`: the data folder the offline phase reads.
+pub const DEMOS_STAGE: &str = "demos";
+/// Summary of the demos stage inside its folder.
+pub const DEMOS_SUMMARY: &str = "demos.json";
 /// Stage folder the cells load pre-trained artifacts from (`farl_algos::artifacts::Manifest`).
 pub const PRETRAINED_STAGE: &str = "pretrain";
 
 /// Streams of [`derive_seed`] so every stochastic part of a cell has its own seed.
+const SEED_DEMOS: u64 = 0;
 const SEED_EXPERIMENT: u64 = 1;
 const SEED_EVAL_BEFORE: u64 = 2;
 const SEED_EVAL_AFTER: u64 = 3;
 const SEED_ONLINE: u64 = 4;
 
-/// The scripted expert's numbers on a task: the normalisation reference.
+/// What the demos stage collected.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct ExpertReference {
+pub struct DemosSummary {
     /// Task.
     pub task: String,
-    /// Evaluation episodes.
-    pub episodes: usize,
-    /// Mean return (normalised return 100).
-    pub mean_return: f64,
-    /// Fraction of episodes that succeeded.
-    pub success_rate: f64,
-    /// Episodes with a failure (the expert should have none).
-    pub failure_episodes: usize,
+    /// Task-demo episodes and transitions.
+    pub task_episodes: usize,
+    /// Transitions of the task demos.
+    pub task_transitions: usize,
+    /// Mean normalised return of the task demos (the "medium expert" level, DESIGN §4).
+    pub task_normalized_return: f64,
+    /// Recovery-demo transitions.
+    pub recovery_transitions: usize,
+    /// Near-failure starts the scripted recovery led away from failure.
+    pub recoveries_avoided: usize,
+    /// Near-failure starts tried.
+    pub recovery_starts: usize,
 }
 
-/// Evaluates the scripted expert of `task` (no action noise) over `episodes` episodes.
-pub fn expert_reference(
+/// Collects a task's task and recovery demonstrations into `dir` (`task.mcap`, `recovery.mcap`,
+/// `demos.json`).
+pub fn collect_demos(
     task: &str,
-    episodes: usize,
-    seed: u64,
-) -> farl_core::Result<ExpertReference> {
+    settings: &ProfileSettings,
+    dir: &std::path::Path,
+) -> farl_core::Result<DemosSummary> {
     let t = Task::from_name(task)?;
-    let mut env = FailureBench::by_name(task)?;
-    let expert = scripted::expert(t);
-    let stats = evaluate(&mut env, expert.as_ref(), 0.0, episodes, seed)?;
-    Ok(ExpertReference {
+    let cfg = DemoConfig::default();
+    let seed = derive_seed(settings.data_seed, SEED_DEMOS);
+    let task_data = demos::collect_task_demos(t, settings.task_demos, derive_seed(seed, 0), &cfg)?;
+    task_data.save_mcap(dir.join("task.mcap"))?;
+    let (rec_data, rec) =
+        demos::collect_recovery_demos(t, settings.recovery_demos, derive_seed(seed, 1), &cfg)?;
+    rec_data.save_mcap(dir.join("recovery.mcap"))?;
+    let eps = task_data.episodes();
+    let summary = DemosSummary {
         task: task.to_string(),
-        episodes,
-        mean_return: stats.mean_return,
-        success_rate: stats.success_rate,
-        failure_episodes: stats.failure_episodes,
-    })
-}
-
-/// Reads a task's expert reference written by the `expert` stage.
-pub fn read_expert(ctx: &TaskCtx<'_>) -> Result<ExpertReference, StageError> {
-    let path = ctx.stage_dir(EXPERT_STAGE).join(EXPERT_FILE);
-    let text = std::fs::read_to_string(&path).map_err(|e| farl_core::Error::io(&path, e))?;
-    let r: ExpertReference =
-        serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
-    if !(r.mean_return.is_finite() && r.mean_return > 0.0) {
-        return Err(format!(
-            "{}: expert mean return {} cannot normalise returns",
-            path.display(),
-            r.mean_return
-        )
-        .into());
-    }
-    Ok(r)
+        task_episodes: eps.len(),
+        task_transitions: task_data.len(),
+        task_normalized_return: eps
+            .iter()
+            .map(|e| reference::normalized_return(t, e.ret as f64))
+            .sum::<f64>()
+            / eps.len().max(1) as f64,
+        recovery_transitions: rec_data.len(),
+        recoveries_avoided: rec.avoided,
+        recovery_starts: rec.starts,
+    };
+    let text = serde_json::to_string_pretty(&summary).expect("serialises");
+    farl_core::io::write_atomic(dir.join(DEMOS_SUMMARY), text.as_bytes())?;
+    Ok(summary)
 }
 
 /// Builds a cell's run result from its online report and its two evaluations. The learning curve
@@ -161,7 +168,7 @@ impl FailureBenchStages {
 
 impl Stages for FailureBenchStages {
     fn prepare_stages(&self) -> Vec<&'static str> {
-        vec![EXPERT_STAGE]
+        vec![DEMOS_STAGE]
     }
 
     fn methods(&self) -> Vec<String> {
@@ -170,8 +177,9 @@ impl Stages for FailureBenchStages {
 
     fn prepare_cost(&self, stage: &str, s: &ProfileSettings) -> u64 {
         match stage {
-            // Scripted rollouts of full-length episodes: cheap next to fine-tuning.
-            EXPERT_STAGE => (s.eval_episodes as u64 * 500) / 10,
+            // Scripted rollouts at physics speed (~25k steps/s) are cheap next to fine-tuning,
+            // which also runs networks: count a demo step as a tenth of an online step.
+            DEMOS_STAGE => ((s.task_demos + s.recovery_demos) as u64 * 500) / 10,
             _ => s.steps,
         }
     }
@@ -183,19 +191,12 @@ impl Stages for FailureBenchStages {
         progress: &Progress,
     ) -> Result<(), StageError> {
         match stage {
-            EXPERT_STAGE => {
-                let r =
-                    expert_reference(ctx.task, ctx.settings.eval_episodes, ctx.settings.data_seed)?;
+            DEMOS_STAGE => {
+                let d = collect_demos(ctx.task, ctx.settings, &ctx.stage_dir(DEMOS_STAGE))?;
                 progress.message(format!(
-                    "expert return {:.1}, success {:.0}%",
-                    r.mean_return,
-                    100.0 * r.success_rate
+                    "{} task, {} recovery transitions; demos at {:.0} normalised",
+                    d.task_transitions, d.recovery_transitions, d.task_normalized_return
                 ));
-                let text = serde_json::to_string_pretty(&r).expect("serialises");
-                farl_core::io::write_atomic(
-                    ctx.stage_dir(EXPERT_STAGE).join(EXPERT_FILE),
-                    text.as_bytes(),
-                )?;
                 Ok(())
             }
             other => Err(format!("unknown preparation stage `{other}`").into()),
@@ -204,7 +205,7 @@ impl Stages for FailureBenchStages {
 
     fn finetune(&self, cell: &CellCtx<'_>, progress: &Progress) -> Result<RunResult, StageError> {
         let t0 = Instant::now();
-        let expert = read_expert(&cell.prepared)?;
+        let expert_return = reference::expert_reference_return(Task::from_name(cell.task)?);
         let seed = derive_seed(cell.settings.data_seed, cell.seed);
         let cfg =
             find_method(cell.method)?.experiment(cell.task, derive_seed(seed, SEED_EXPERIMENT));
@@ -220,7 +221,7 @@ impl Stages for FailureBenchStages {
         let opts = RunOptions {
             steps: cell.settings.steps as usize,
             seed: derive_seed(seed, SEED_ONLINE),
-            expert_return: Some(expert.mean_return as f32),
+            expert_return: Some(expert_return as f32),
         };
         let mut reported = 0usize;
         let report = run_online(
@@ -258,7 +259,7 @@ impl Stages for FailureBenchStages {
             &report,
             &before,
             &after,
-            expert.mean_return,
+            expert_return,
             t0.elapsed().as_secs_f64(),
         ))
     }
@@ -270,35 +271,39 @@ mod tests {
     use crate::bench::pipeline::{run, Only, Plan, Profile};
 
     #[test]
-    fn the_expert_stage_runs_for_real_through_the_pipeline_and_resumes() {
+    fn the_demos_stage_runs_for_real_through_the_pipeline_and_resumes() {
         let dir = tempfile::tempdir().unwrap();
         let mut settings = ProfileSettings::preset(Profile::Quick);
-        settings.eval_episodes = 3;
+        (settings.task_demos, settings.recovery_demos) = (2, 3);
         let plan = Plan {
-            tasks: vec!["bounded-push".into(), "bounded-soccer".into()],
+            tasks: vec!["bounded-push".into()],
             methods: vec!["farl".into()],
             seeds: vec![0],
             settings,
-            jobs: 2,
+            jobs: 1,
             only: Only::Prepare,
         };
         let s = run(dir.path(), &plan, &FailureBenchStages, false).unwrap();
-        assert_eq!(s.ran.len(), 2);
-        let path = dir.path().join("work/bounded-push/expert/expert.json");
-        let r: ExpertReference =
-            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-        assert_eq!((r.task.as_str(), r.episodes), ("bounded-push", 3));
-        assert!(r.mean_return.is_finite() && r.mean_return > 0.0, "{r:?}");
-        // Same seed, same reference (deterministic physics and policy).
-        let again = expert_reference("bounded-push", 3, 0).unwrap();
-        assert_eq!(again, r);
+        assert_eq!(s.ran, vec!["bounded-push/demos".to_string()]);
+        let stage = dir.path().join("work/bounded-push/demos");
+        let task = farl_core::Dataset::load_mcap(stage.join("task.mcap")).unwrap();
+        assert_eq!(task.episodes().len(), 2);
+        let rec = farl_core::Dataset::load_mcap(stage.join("recovery.mcap")).unwrap();
+        assert!(!rec.is_empty());
+        let summary: DemosSummary =
+            serde_json::from_str(&std::fs::read_to_string(stage.join(DEMOS_SUMMARY)).unwrap())
+                .unwrap();
+        assert_eq!(summary.task_transitions, task.len());
+        assert!(summary.task_normalized_return.is_finite());
         let s = run(dir.path(), &plan, &FailureBenchStages, false).unwrap();
-        assert!(s.ran.is_empty() && s.skipped.len() == 2, "{s:?}");
+        assert!(s.ran.is_empty() && s.skipped.len() == 1, "{s:?}");
     }
 
     #[test]
     fn unknown_tasks_fail_the_stage_with_the_task_list() {
-        let err = expert_reference("bounded-pull", 1, 0)
+        let settings = ProfileSettings::preset(Profile::Quick);
+        let dir = tempfile::tempdir().unwrap();
+        let err = collect_demos("bounded-pull", &settings, dir.path())
             .unwrap_err()
             .to_string();
         assert!(
