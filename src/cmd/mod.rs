@@ -25,14 +25,14 @@ enum Command {
     /// The paper's experiments: run the pipeline, aggregate run files into tables and figures, or
     /// emit a Slurm sweep.
     Bench(Box<bench::BenchArgs>),
-    /// Online fine-tuning of the pre-trained task policy with a method (farl, uni-o4, ...).
-    Finetune(finetune::FinetuneArgs),
     /// FailureBench envs: `bench`, `rollout`, `render`.
     Env(env::EnvArgs),
     /// Collect demonstrations (task, recovery, failure) into an MCAP dataset.
     Collect(collect::CollectArgs),
     /// Inspect datasets: `info`.
     Data(data::DataArgs),
+    /// Online fine-tuning of the pre-trained task policy with a method (farl, uni-o4, ...).
+    Finetune(finetune::FinetuneArgs),
 }
 
 /// Dispatches a parsed command line.
@@ -40,9 +40,9 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::List(args) => list::run(args),
         Command::Bench(args) => bench::run(*args),
-        Command::Finetune(args) => finetune::run(args),
         Command::Env(args) => env::run(args),
         Command::Collect(args) => collect::run(args),
         Command::Data(args) => data::run(args),
+        Command::Finetune(args) => finetune::run(args),
     }
 }
