@@ -198,7 +198,7 @@ fn unknown_names_are_refused_with_the_known_ones() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        err.contains("unknown method `sac`") && err.contains("ppo-lag"),
+        err.contains("unknown method `sac`") && err.contains("uni-o4"),
         "{err}"
     );
     let out = farl(&["bench", "--profile", "fast", "--out", "/tmp/never"]);

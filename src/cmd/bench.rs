@@ -8,14 +8,15 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
 use clap::Args;
-use farl::bench::{self, pipeline, report, slurm, Profile, ProfileSettings};
+use farl::bench::stages::FailureBenchStages;
+use farl::bench::{self, pipeline, report, slurm, Profile, ProfileSettings, Stages};
 
 #[derive(Args, Debug)]
 pub struct BenchArgs {
     /// Tasks, comma-separated (default: the four FailureBench tasks).
     #[arg(long, value_delimiter = ',')]
     tasks: Vec<String>,
-    /// Methods, comma-separated (default: all seven of the paper).
+    /// Methods, comma-separated (default: every method this build can fine-tune).
     #[arg(long, value_delimiter = ',')]
     methods: Vec<String>,
     /// Seeds per method, seed indices 0..N (default: 2 for quick, 3 for paper).
@@ -80,7 +81,7 @@ fn sweep(args: &BenchArgs) -> anyhow::Result<Sweep> {
     if let Some(steps) = args.steps {
         settings.steps = steps;
     }
-    let or_all = |given: &[String], all: &[(&str, &str)]| {
+    let or_all = |given: &[String], all: &[(&str, &str)]| -> Vec<String> {
         if given.is_empty() {
             all.iter().map(|(n, _)| n.to_string()).collect()
         } else {
@@ -88,9 +89,31 @@ fn sweep(args: &BenchArgs) -> anyhow::Result<Sweep> {
         }
     };
     let tasks = or_all(&args.tasks, bench::TASKS);
-    let methods = or_all(&args.methods, bench::METHODS);
     check_names("task", &tasks, bench::TASKS)?;
-    check_names("method", &methods, bench::METHODS)?;
+    // Methods are those the stage table can fine-tune (farl-algos' method table), listed in the
+    // paper's order.
+    let mut available: Vec<String> = FailureBenchStages.methods();
+    available.sort_by_key(|m| {
+        bench::METHODS
+            .iter()
+            .position(|(n, _)| n == m)
+            .unwrap_or(usize::MAX)
+    });
+    let methods = if args.methods.is_empty() {
+        available
+    } else {
+        for m in &args.methods {
+            if !available.contains(m) {
+                return Err(bench::BenchError::Unknown {
+                    what: "method",
+                    name: m.clone(),
+                    known: available,
+                }
+                .into());
+            }
+        }
+        args.methods.clone()
+    };
     let seeds = match (args.seed_index, args.seeds) {
         (Some(k), _) => vec![k],
         (None, Some(0)) => bail!("--seeds must be at least 1"),
@@ -162,7 +185,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         "cells" => pipeline::Only::Cells,
         other => bail!("unknown --only `{other}`; known: all, prepare, cells"),
     };
-    let _plan = pipeline::Plan {
+    let plan = pipeline::Plan {
         tasks: sw.tasks,
         methods: sw.methods,
         seeds: sw.seeds,
@@ -170,14 +193,52 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         jobs: args.jobs.unwrap_or_else(default_jobs),
         only,
     };
-    // The stage table needs FailureBench (farl-envs) and the FARL loop and baselines
-    // (farl-algos, issues 5 and 6); until they exist, running would mean faking results.
-    bail!(
-        "farl bench cannot run the pipeline into {} yet: the collect/pretrain/fine-tune stages \
-         (farl-envs, farl-algos; issues 5 and 6) are not available in this build. \
-         `farl bench --aggregate DIR` and `--emit slurm DIR` work.",
-        out.display()
-    )
+    if only != pipeline::Only::Prepare {
+        // Pre-training (farl-algos' offline phase, issue 5) is not in the stage table yet; the
+        // cells would only fail on the missing artifacts, so say it up front.
+        bail!(
+            "farl bench cannot fine-tune yet: the pre-training stage (farl-algos, issue 5) is not \
+             available in this build. `--only prepare` (demos), `--aggregate DIR` and \
+             `--emit slurm DIR` work."
+        );
+    }
+    run_pipeline(out, &plan, args.json)
+}
+
+/// Runs the pipeline into `out` and prints the comparison table (or `results.json`).
+pub fn run_pipeline(out: &Path, plan: &pipeline::Plan, json: bool) -> anyhow::Result<()> {
+    if plan.jobs > 1 && std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // Jobs run side by side on the cores; nested thread pools would only contend
+        // (DESIGN §9). No other thread exists yet, so changing the environment is sound.
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let t0 = std::time::Instant::now();
+    let summary = pipeline::run(out, plan, &bench::stages::FailureBenchStages, !json)?;
+    let secs = t0.elapsed().as_secs_f64();
+    if plan.only != pipeline::Only::All {
+        println!(
+            "{} jobs run, {} already done, in {secs:.0}s ({})",
+            summary.ran.len(),
+            summary.skipped.len(),
+            out.display()
+        );
+        return Ok(());
+    }
+    let text = std::fs::read_to_string(out.join(bench::results::RESULTS_FILE))?;
+    let res = bench::Results::from_json(&text, &out.join(bench::results::RESULTS_FILE))?;
+    if json {
+        println!("{}", res.to_json());
+    } else {
+        print!("{}", report::comparison_table(&res));
+        println!(
+            "\n{} jobs run, {} already done, in {secs:.0}s; report: {}",
+            summary.ran.len(),
+            summary.skipped.len(),
+            out.join(report::REPORT_FILE).display()
+        );
+    }
+    Ok(())
 }
 
 fn default_jobs() -> usize {
