@@ -17,6 +17,7 @@ use std::str::FromStr;
 use std::sync::{Condvar, Mutex};
 use std::time::{Duration, Instant};
 
+use farl_algos::pretrain::PretrainConfig;
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
@@ -68,12 +69,9 @@ pub struct ProfileSettings {
     pub task_demos: usize,
     /// Recovery demonstrations (episodes from near-failure states).
     pub recovery_demos: usize,
-    /// Failure-demonstration transitions (deploying the pre-trained policy with noise).
-    pub failure_transitions: usize,
-    /// Offline gradient updates of the task and recovery policies (BC + Uni-O4).
-    pub policy_updates: usize,
-    /// Gradient updates of the world model and the q-safe critic.
-    pub critic_updates: usize,
+    /// The offline phase: Uni-O4 budgets of the task and recovery policies, failure demos from
+    /// the pre-trained policy, the world model (farl-algos' own config, recorded whole).
+    pub pretrain: PretrainConfig,
     /// Evaluation episodes before and after fine-tuning.
     pub eval_episodes: usize,
     /// Parallel envs of the online rollouts.
@@ -90,9 +88,7 @@ impl ProfileSettings {
                 steps: 20_000,
                 task_demos: 20,
                 recovery_demos: 120,
-                failure_transitions: 20_000,
-                policy_updates: 2_000,
-                critic_updates: 2_000,
+                pretrain: PretrainConfig::default(),
                 eval_episodes: 10,
                 num_envs: 4,
                 data_seed: 0,
@@ -102,9 +98,7 @@ impl ProfileSettings {
                 steps: 1_000_000,
                 task_demos: 20,
                 recovery_demos: 120,
-                failure_transitions: 200_000,
-                policy_updates: 100_000,
-                critic_updates: 100_000,
+                pretrain: PretrainConfig::default(),
                 eval_episodes: 50,
                 num_envs: 8,
                 data_seed: 0,
@@ -504,25 +498,39 @@ fn record_settings(dir: &Path, settings: &ProfileSettings) -> Result<(), BenchEr
             path: path.clone(),
             source: e,
         })?;
-        let (Some(was_obj), Some(now_obj)) = (was.as_object(), now.as_object()) else {
-            unreachable!("settings are a JSON object")
-        };
-        for (key, v) in now_obj {
-            let old = was_obj.get(key).cloned().unwrap_or(serde_json::Value::Null);
-            if &old != v {
-                return Err(BenchError::SettingsChanged {
-                    dir: dir.to_path_buf(),
-                    key: key.clone(),
-                    was: old.to_string(),
-                    now: v.to_string(),
-                });
-            }
+        if let Some((key, old, new)) = first_difference("", &was, &now) {
+            return Err(BenchError::SettingsChanged {
+                dir: dir.to_path_buf(),
+                key,
+                was: old,
+                now: new,
+            });
         }
         return Ok(());
     }
     let text = serde_json::to_string_pretty(&now).expect("settings serialise");
     farl_core::io::write_atomic(&path, text.as_bytes())?;
     Ok(())
+}
+
+/// The first leaf where two JSON values differ, as (dotted key, old, new).
+fn first_difference(
+    prefix: &str,
+    was: &serde_json::Value,
+    now: &serde_json::Value,
+) -> Option<(String, String, String)> {
+    match (was.as_object(), now.as_object()) {
+        (Some(a), Some(b)) => b.iter().find_map(|(k, v)| {
+            let key = if prefix.is_empty() {
+                k.clone()
+            } else {
+                format!("{prefix}.{k}")
+            };
+            let old = a.get(k).unwrap_or(&serde_json::Value::Null);
+            first_difference(&key, old, v)
+        }),
+        _ => (was != now).then(|| (prefix.to_string(), was.to_string(), now.to_string())),
+    }
 }
 
 fn task_ctx<'a>(dir: &Path, plan: &'a Plan, task: usize) -> TaskCtx<'a> {
@@ -859,6 +867,12 @@ mod tests {
         let s = run(dir.path(), &p, &rec, false).unwrap();
         assert_eq!(s.ran.len(), 4);
         assert!(!dir.path().join("runs").exists());
+        let w = p.settings.pretrain.wm_steps;
+        p.settings.pretrain.wm_steps += 1;
+        let err = run(dir.path(), &p, &rec, false).unwrap_err().to_string();
+        let expected = format!("pretrain.wm_steps = {w}, now {}", w + 1);
+        assert!(err.contains(&expected), "{err}");
+        p.settings.pretrain.wm_steps -= 1;
         p.settings.steps = 200;
         let err = run(dir.path(), &p, &rec, false).unwrap_err().to_string();
         assert!(err.contains("steps = 100, now 200"), "{err}");

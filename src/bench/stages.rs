@@ -4,6 +4,9 @@
 //!
 //! Stages per task, in order:
 //! - `demos`: task and recovery demonstrations (farl-envs' noisy expert and scripted recovery);
+//! - `pretrain`: farl-algos' offline phase on them (Uni-O4 task and recovery policies, failure
+//!   demos from the pre-trained policy, world model, ε_safe calibration), artifacts and its
+//!   `summary.json` in the stage folder;
 //! - then, per method × seed, a cell: the method's experiment built from the pre-trained
 //!   artifacts (`farl_algos::finetune::build_experiment`), the task policy evaluated, fine-tuned
 //!   online (`farl_algos::runner::run_online`, metrics written to the cell folder), and evaluated
@@ -11,15 +14,12 @@
 //!
 //! Returns are normalised by farl-envs' expert reference (`farl_envs::reference`), so every crate
 //! reports the same normalised numbers.
-//!
-//! Not yet here (farl-algos does not provide it yet, issues 5 and 6): pre-training (Uni-O4,
-//! recovery policy, failure demos from the pre-trained policy, world model, q-safe). [`PRETRAINED_STAGE`] names the folder the cells read the pre-trained artifacts from,
-//! so adding those stages is adding entries to [`FailureBenchStages::prepare_stages`].
 
 use std::time::Instant;
 
 use farl_algos::finetune::{build_experiment, SUMMARY_WINDOW};
 use farl_algos::methods::{find_method, METHODS as ALGO_METHODS};
+use farl_algos::pretrain::pretrain;
 use farl_algos::runner::{run_online, RunOptions, RunReport};
 use farl_core::rng::derive_seed;
 use farl_core::{Env, Policy};
@@ -38,11 +38,13 @@ use super::ProfileSettings;
 pub const DEMOS_STAGE: &str = "demos";
 /// Summary of the demos stage inside its folder.
 pub const DEMOS_SUMMARY: &str = "demos.json";
-/// Stage folder the cells load pre-trained artifacts from (`farl_algos::artifacts::Manifest`).
+/// Stage running farl-algos' offline phase on the demos (failure demos from the pre-trained
+/// policy are collected there); the cells load its artifacts (`farl_algos::artifacts`).
 pub const PRETRAINED_STAGE: &str = "pretrain";
 
 /// Streams of [`derive_seed`] so every stochastic part of a cell has its own seed.
 const SEED_DEMOS: u64 = 0;
+const SEED_PRETRAIN: u64 = 5;
 const SEED_EXPERIMENT: u64 = 1;
 const SEED_EVAL_BEFORE: u64 = 2;
 const SEED_EVAL_AFTER: u64 = 3;
@@ -168,7 +170,7 @@ impl FailureBenchStages {
 
 impl Stages for FailureBenchStages {
     fn prepare_stages(&self) -> Vec<&'static str> {
-        vec![DEMOS_STAGE]
+        vec![DEMOS_STAGE, PRETRAINED_STAGE]
     }
 
     fn methods(&self) -> Vec<String> {
@@ -180,6 +182,9 @@ impl Stages for FailureBenchStages {
             // Scripted rollouts at physics speed (~25k steps/s) are cheap next to fine-tuning,
             // which also runs networks: count a demo step as a tenth of an online step.
             DEMOS_STAGE => ((s.task_demos + s.recovery_demos) as u64 * 500) / 10,
+            // Measured on 2 cores: the offline phase at farl-algos' default budgets takes about
+            // as long as this many online steps (see the README's timing table).
+            PRETRAINED_STAGE => 30_000,
             _ => s.steps,
         }
     }
@@ -197,6 +202,18 @@ impl Stages for FailureBenchStages {
                     "{} task, {} recovery transitions; demos at {:.0} normalised",
                     d.task_transitions, d.recovery_transitions, d.task_normalized_return
                 ));
+                Ok(())
+            }
+            PRETRAINED_STAGE => {
+                let out = ctx.stage_dir(PRETRAINED_STAGE);
+                pretrain(
+                    ctx.task,
+                    &ctx.stage_dir(DEMOS_STAGE),
+                    &out,
+                    &ctx.settings.pretrain,
+                    derive_seed(ctx.settings.data_seed, SEED_PRETRAIN),
+                    &mut |m: &str| progress.message(m.to_string()),
+                )?;
                 Ok(())
             }
             other => Err(format!("unknown preparation stage `{other}`").into()),

@@ -193,15 +193,6 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         jobs: args.jobs.unwrap_or_else(default_jobs),
         only,
     };
-    if only != pipeline::Only::Prepare {
-        // Pre-training (farl-algos' offline phase, issue 5) is not in the stage table yet; the
-        // cells would only fail on the missing artifacts, so say it up front.
-        bail!(
-            "farl bench cannot fine-tune yet: the pre-training stage (farl-algos, issue 5) is not \
-             available in this build. `--only prepare` (demos), `--aggregate DIR` and \
-             `--emit slurm DIR` work."
-        );
-    }
     run_pipeline(out, &plan, args.json)
 }
 
