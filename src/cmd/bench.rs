@@ -90,15 +90,7 @@ fn sweep(args: &BenchArgs) -> anyhow::Result<Sweep> {
     };
     let tasks = or_all(&args.tasks, bench::TASKS);
     check_names("task", &tasks, bench::TASKS)?;
-    // Methods are those the stage table can fine-tune (farl-algos' method table), listed in the
-    // paper's order.
-    let mut available: Vec<String> = FailureBenchStages.methods();
-    available.sort_by_key(|m| {
-        bench::METHODS
-            .iter()
-            .position(|(n, _)| n == m)
-            .unwrap_or(usize::MAX)
-    });
+    let available = available_methods();
     let methods = if args.methods.is_empty() {
         available
     } else {
@@ -232,7 +224,20 @@ pub fn run_pipeline(out: &Path, plan: &pipeline::Plan, json: bool) -> anyhow::Re
     Ok(())
 }
 
-fn default_jobs() -> usize {
+/// The methods the stage table can fine-tune (farl-algos' method table), in the paper's order.
+pub fn available_methods() -> Vec<String> {
+    let mut available: Vec<String> = FailureBenchStages.methods();
+    available.sort_by_key(|m| {
+        bench::METHODS
+            .iter()
+            .position(|(n, _)| n == m)
+            .unwrap_or(usize::MAX)
+    });
+    available
+}
+
+/// Jobs at once by default.
+pub fn default_jobs() -> usize {
     std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1)

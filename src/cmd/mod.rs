@@ -7,6 +7,7 @@ mod data;
 mod env;
 mod finetune;
 mod list;
+mod run;
 
 use clap::{Parser, Subcommand};
 
@@ -22,6 +23,8 @@ pub struct Cli {
 enum Command {
     /// List registered plugins (envs, critics, recoveries, learners, robots).
     List(list::ListArgs),
+    /// The main job: `bench --profile quick` on one task with every method, then the table.
+    Run(run::RunArgs),
     /// The paper's experiments: run the pipeline, aggregate run files into tables and figures, or
     /// emit a Slurm sweep.
     Bench(Box<bench::BenchArgs>),
@@ -39,6 +42,7 @@ enum Command {
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::List(args) => list::run(args),
+        Command::Run(args) => run::run(args),
         Command::Bench(args) => bench::run(*args),
         Command::Env(args) => env::run(args),
         Command::Collect(args) => collect::run(args),

@@ -1,0 +1,48 @@
+//! `farl run`: the README's main job. `farl bench --profile quick` on one task with every method
+//! this build can fine-tune, printing the comparison table at the end (DESIGN §6).
+
+use std::path::PathBuf;
+
+use clap::Args;
+use farl::bench::{pipeline, Profile, ProfileSettings};
+
+use super::bench::{available_methods, default_jobs, run_pipeline};
+
+#[derive(Args, Debug)]
+pub struct RunArgs {
+    /// Task.
+    #[arg(long, default_value = "bounded-push")]
+    task: String,
+    /// Results folder (resumable: run again to continue a killed run).
+    #[arg(long, default_value = "farl-results/run")]
+    out: PathBuf,
+    /// Jobs at once (default: the number of CPUs, at most 2).
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Print results.json instead of the table.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(args: RunArgs) -> anyhow::Result<()> {
+    if !farl::bench::TASKS.iter().any(|(t, _)| *t == args.task) {
+        return Err(farl::bench::BenchError::Unknown {
+            what: "task",
+            name: args.task,
+            known: farl::bench::TASKS
+                .iter()
+                .map(|(t, _)| t.to_string())
+                .collect(),
+        }
+        .into());
+    }
+    let plan = pipeline::Plan {
+        tasks: vec![args.task],
+        methods: available_methods(),
+        seeds: (0..ProfileSettings::default_seeds(Profile::Quick)).collect(),
+        settings: ProfileSettings::preset(Profile::Quick),
+        jobs: args.jobs.unwrap_or_else(default_jobs),
+        only: pipeline::Only::All,
+    };
+    run_pipeline(&args.out, &plan, args.json)
+}
