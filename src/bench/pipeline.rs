@@ -88,7 +88,7 @@ impl ProfileSettings {
                 steps: 20_000,
                 task_demos: 20,
                 recovery_demos: 120,
-                pretrain: PretrainConfig::default(),
+                pretrain: quick_pretrain(),
                 eval_episodes: 10,
                 num_envs: 4,
                 data_seed: 0,
@@ -113,6 +113,23 @@ impl ProfileSettings {
             Profile::Paper => 3,
         }
     }
+}
+
+/// The offline phase at about a third of farl-algos' default budgets, so that `farl run` (one
+/// task, every method, two seeds) fits in 15 minutes on 2 cores.
+fn quick_pretrain() -> PretrainConfig {
+    let mut p = PretrainConfig::default();
+    for u in [&mut p.task_policy, &mut p.recovery_policy] {
+        u.value_steps /= 3;
+        u.q_steps /= 3;
+        u.bc_steps /= 3;
+        u.dyn_steps /= 3;
+        u.improve_steps /= 3;
+    }
+    p.wm_steps /= 3;
+    p.failure_transitions /= 3;
+    p.eval_episodes = 10;
+    p
 }
 
 /// What one `farl bench` invocation does.
