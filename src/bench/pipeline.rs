@@ -115,8 +115,8 @@ impl ProfileSettings {
     }
 }
 
-/// The offline phase at about a third of farl-algos' default budgets, so that `farl run` (one
-/// task, every method, two seeds) fits in 15 minutes on 2 cores.
+/// The offline phase at about a third of farl-algos' default budgets (a sixth of its failure
+/// transitions), aiming at `farl run` (one task, every method, two seeds) in 15 minutes on 2 cores.
 fn quick_pretrain() -> PretrainConfig {
     let mut p = PretrainConfig::default();
     for u in [&mut p.task_policy, &mut p.recovery_policy] {
@@ -127,7 +127,10 @@ fn quick_pretrain() -> PretrainConfig {
         u.improve_steps /= 3;
     }
     p.wm_steps /= 3;
-    p.failure_transitions /= 3;
+    // Failure collection runs the pre-trained policy until it has failed often enough; a good
+    // policy rarely fails, so this budget dominates the offline phase (measured: the default
+    // 30k took over 18 minutes on a loaded 2-core machine).
+    p.failure_transitions = 5_000;
     p.eval_episodes = 10;
     p
 }
