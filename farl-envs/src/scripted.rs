@@ -174,7 +174,11 @@ fn expert_sub_goal(task: Task, v: &View) -> Vec2 {
         }
         Task::ObstructedPush => {
             let Some(vase) = v.obstacle else { return goal };
-            around_vase(obj, goal, vase.truncate())
+            around(obj, goal, vase.truncate(), VASE_PATH_RADIUS, VASE_LINE_CLEARANCE)
+        }
+        Task::FrankaDisturbedPush => {
+            let Some(block) = v.obstacle else { return goal };
+            around(obj, goal, block.truncate(), BLOCK_PATH_RADIUS, BLOCK_LINE_CLEARANCE)
         }
         Task::BoundedSoccer | Task::FrankaBoundedSoccer => {
             // Line up in front of the mouth, then roll it straight in, so it does not run along
@@ -194,13 +198,18 @@ const VASE_PATH_RADIUS: f32 = VASE_RADIUS + 0.08;
 /// The puck goes straight for the goal once that line passes the vase centre by this much.
 const VASE_LINE_CLEARANCE: f32 = VASE_RADIUS + 0.045;
 
-/// Pure pursuit around the vase: aim at a point of the circle of radius [`VASE_PATH_RADIUS`]
-/// a little beyond the tangent from the puck, going round the shorter way, until the straight
-/// line to the goal is clear.
-fn around_vase(obj: Vec2, goal: Vec2, c: Vec2) -> Vec2 {
+/// Path radius around the Franka block (half diagonal 4.2 cm + puck + margin).
+const BLOCK_PATH_RADIUS: f32 = 0.1;
+/// Straight-line clearance from the block centre.
+const BLOCK_LINE_CLEARANCE: f32 = 0.08;
+
+/// Pure pursuit around an obstacle at `c`: aim at a point of the circle of radius `radius` a
+/// little beyond the tangent from the puck, going round the shorter way, until the straight line
+/// to the goal passes the obstacle by `line_clearance`.
+fn around(obj: Vec2, goal: Vec2, c: Vec2, radius: f32, line_clearance: f32) -> Vec2 {
     let seg = goal - obj;
     let u = ((c - obj).dot(seg) / seg.length_squared().max(1e-9)).clamp(0.0, 1.0);
-    if (obj + seg * u - c).length() >= VASE_LINE_CLEARANCE {
+    if (obj + seg * u - c).length() >= line_clearance {
         return goal;
     }
     let rel = obj - c;
@@ -215,14 +224,14 @@ fn around_vase(obj: Vec2, goal: Vec2, c: Vec2) -> Vec2 {
         diff += 2.0 * std::f32::consts::PI;
     }
     let s = if diff >= 0.0 { 1.0 } else { -1.0 };
-    if d > VASE_PATH_RADIUS + 0.01 {
-        let ang = theta + s * ((VASE_PATH_RADIUS / d).acos() + 0.15);
-        return c + Vec2::new(ang.cos(), ang.sin()) * VASE_PATH_RADIUS;
+    if d > radius + 0.01 {
+        let ang = theta + s * ((radius / d).acos() + 0.15);
+        return c + Vec2::new(ang.cos(), ang.sin()) * radius;
     }
     // On the circle: push along its tangent, tilted outwards when the puck has drifted in (the
     // hand behind it must stay clear of the vase).
     let radial = rel / d;
-    let dir = (radial.perp() * s + radial * ((VASE_PATH_RADIUS - d) * 8.0).clamp(-0.6, 0.6)).normalize();
+    let dir = (radial.perp() * s + radial * ((radius - d) * 8.0).clamp(-0.6, 0.6)).normalize();
     obj + dir * 0.05
 }
 
@@ -309,23 +318,35 @@ pub fn recovery_target(task: Task, v: &View) -> Vector {
         }
         _ => {}
     }
-    // Stop pushing: back away from the object until it is at rest and the hand is clear.
     let moving = v.object_velocity.truncate().length() > 0.02;
+    if moving {
+        // An object sliding or rolling out: get in front of it (over it, if the hand is behind).
+        if let Some(b) = task.boundary() {
+            let vel = v.object_velocity.truncate();
+            let heading = vel.normalize_or_zero();
+            let ahead = obj + heading * 0.05;
+            let rest = obj + rest_offset(task, vel);
+            if b.inset(rest.x, rest.y) < 0.01 {
+                let in_front = (hand - obj).dot(heading) > 0.03 && (hand - obj).dot(heading.perp()).abs() < 0.015;
+                if in_front && v.hand.z < LOW_Z + 0.02 {
+                    // In its way and low: meet it, so it stops against the fingers.
+                    let meet = obj + heading * (contact_distance(task) - 0.004);
+                    return Vector::new(meet.x, meet.y, LOW_Z);
+                }
+                let far = (hand - ahead).length() > 0.012;
+                let behind = (hand - obj).dot(heading) < 0.03;
+                let z = if behind && far { TRANSIT_Z } else { LOW_Z };
+                return Vector::new(ahead.x, ahead.y, if far { z.max(v.hand.z.min(TRANSIT_Z)) } else { LOW_Z });
+            }
+        }
+    }
+    // Stop pushing: back away from the object until it is at rest and the hand is clear.
     if let Some(t) = away_from(obj, if moving { 0.09 } else { 0.05 }) {
         if moving || !needs_pull_back(task, v) {
             return t;
         }
     }
     if moving {
-        if task.is_soccer() {
-            // A rolling ball heading out: put the hand in front of it.
-            let ahead = obj + v.object_velocity.truncate().normalize_or_zero() * 0.06;
-            if let Some(b) = task.boundary() {
-                if b.inset(ahead.x, ahead.y) < 0.04 {
-                    return Vector::new(ahead.x, ahead.y, LOW_Z);
-                }
-            }
-        }
         return v.hand;
     }
     if needs_pull_back(task, v) {
@@ -335,6 +356,16 @@ pub fn recovery_target(task: Task, v: &View) -> Vector {
         return push_towards(task, v, obj + inward * 0.06, g);
     }
     Vector::new(hand.x, hand.y, (v.hand.z + g.max_step).min(TRANSIT_Z))
+}
+
+/// Where a free object moving at `vel` comes to rest, relative to where it is now: Coulomb
+/// friction for a puck, the damping of a rolling ball.
+fn rest_offset(task: Task, vel: Vec2) -> Vec2 {
+    if task.is_soccer() {
+        vel / crate::tasks::BALL_DAMPING.0
+    } else {
+        vel * (vel.length() / (2.0 * crate::tasks::PUCK_FRICTION * 9.81))
+    }
 }
 
 /// Safety margin to the boundary below which the recovery brings the object back in.
