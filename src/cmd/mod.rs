@@ -1,6 +1,7 @@
 //! Subcommands of the `farl` CLI (DESIGN §6). Each lives in its own module; this file only wires
 //! them into clap.
 
+mod bench;
 mod collect;
 mod data;
 mod env;
@@ -8,6 +9,7 @@ mod finetune;
 mod list;
 mod robot;
 mod pretrain;
+mod run;
 
 use clap::{Parser, Subcommand};
 
@@ -23,6 +25,11 @@ pub struct Cli {
 enum Command {
     /// List registered plugins (envs, critics, recoveries, learners, robots).
     List(list::ListArgs),
+    /// The main job: `bench --profile quick` on one task with every method, then the table.
+    Run(run::RunArgs),
+    /// The paper's experiments: run the pipeline, aggregate run files into tables and figures, or
+    /// emit a Slurm sweep.
+    Bench(Box<bench::BenchArgs>),
     /// FailureBench envs: `bench`, `rollout`, `render`.
     Env(env::EnvArgs),
     /// Collect demonstrations (task, recovery, failure) into an MCAP dataset.
@@ -41,6 +48,8 @@ enum Command {
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::List(args) => list::run(args),
+        Command::Run(args) => run::run(args),
+        Command::Bench(args) => bench::run(*args),
         Command::Env(args) => env::run(args),
         Command::Collect(args) => collect::run(args),
         Command::Data(args) => data::run(args),
