@@ -46,6 +46,20 @@ impl Default for DemoConfig {
     }
 }
 
+impl DemoConfig {
+    /// Defaults for a task. At 80 Hz, DESIGN's k = 5–20 steps is 60–250 ms: a puck already
+    /// sliding out at 0.8 m/s cannot be stopped by anything in that time, so the simulated tasks
+    /// take near-failure states 20–40 steps (0.25–0.5 s) before the failure; the 5 Hz twins keep
+    /// 5–20 steps (1–4 s).
+    pub fn for_task(task: Task) -> Self {
+        let mut cfg = Self::default();
+        if !task.is_franka() {
+            cfg.steps_before_failure = (20, 40);
+        }
+        cfg
+    }
+}
+
 /// Steps the scripted recovery runs from a near-failure state (1.25 s in the 80 Hz tasks, 3 s in
 /// the 5 Hz twins).
 pub fn recovery_horizon(task: Task) -> usize {
@@ -141,7 +155,7 @@ pub fn near_failure_states(
     let mut obs = vec![0.0; env.spec().obs_dim];
     let mut next = obs.clone();
     let mut act = vec![0.0; env.spec().act_dim];
-    let max_episodes = 200 * n.max(1);
+    let max_episodes = 20 * n.max(1) + 100;
     for ep in 0..max_episodes {
         if out.len() >= n {
             break;

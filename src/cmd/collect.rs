@@ -37,7 +37,7 @@ pub struct CollectArgs {
 pub fn run(args: CollectArgs) -> anyhow::Result<()> {
     let task = Task::from_name(&args.task)?;
     let kind: DemoKind = args.kind.parse().map_err(anyhow::Error::msg)?;
-    let mut cfg = DemoConfig::default();
+    let mut cfg = DemoConfig::for_task(task);
     if let Some(n) = args.noise {
         anyhow::ensure!(
             n.is_finite() && n >= 0.0,
