@@ -2,30 +2,9 @@
 //! (farl-envs demos, farl-algos pre-training and fine-tuning), then the report files parse. The
 //! budgets are far too small for the numbers to mean anything; this checks the wiring end to end.
 
-use farl::bench::pipeline::{run, Only, Plan, Profile, ProfileSettings};
+use farl::bench::pipeline::{run, Only, Plan, ProfileSettings};
 use farl::bench::results::read_runs;
 use farl::bench::stages::FailureBenchStages;
-
-fn tiny() -> ProfileSettings {
-    let mut s = ProfileSettings::preset(Profile::Quick);
-    s.steps = 2_048;
-    s.task_demos = 2;
-    s.recovery_demos = 4;
-    s.eval_episodes = 2;
-    s.num_envs = 4;
-    for p in [&mut s.pretrain.task_policy, &mut s.pretrain.recovery_policy] {
-        p.members = 2;
-        p.value_steps = 20;
-        p.q_steps = 20;
-        p.bc_steps = 20;
-        p.dyn_steps = 10;
-        p.improve_steps = 0;
-    }
-    s.pretrain.wm_steps = 20;
-    s.pretrain.failure_transitions = 2_000;
-    s.pretrain.eval_episodes = 2;
-    s
-}
 
 #[test]
 fn tiny_bench_end_to_end() {
@@ -35,7 +14,7 @@ fn tiny_bench_end_to_end() {
         tasks: vec!["bounded-push".into()],
         methods: vec!["farl".into(), "uni-o4".into()],
         seeds: vec![0],
-        settings: tiny(),
+        settings: ProfileSettings::smoke(),
         jobs: 2,
         only: Only::All,
     };
@@ -59,14 +38,24 @@ fn tiny_bench_end_to_end() {
     let report = std::fs::read_to_string(dir.path().join("report.md")).unwrap();
     assert!(report.contains("## Failure episodes during fine-tuning: FARL vs Uni-O4"));
     assert!(report.contains("| Bounded Push |"), "{report}");
-    for f in ["failure-episodes", "normalized-return", "curves-bounded-push"] {
+    for f in [
+        "failure-episodes",
+        "normalized-return",
+        "curves-bounded-push",
+    ] {
         let bytes = std::fs::read(dir.path().join(format!("figures/{f}.png"))).unwrap();
         assert_eq!(&bytes[..4], b"\x89PNG", "{f}");
     }
     // The cells wrote the fine-tuning metrics next to their result.
-    assert!(dir.path().join("runs/bounded-push/farl/seed-0/metrics.mcap").is_file());
+    assert!(dir
+        .path()
+        .join("runs/bounded-push/farl/seed-0/metrics.mcap")
+        .is_file());
 
     // Resuming a finished folder does nothing.
     let again = run(dir.path(), &plan, &FailureBenchStages, false).unwrap();
-    assert!(again.ran.is_empty() && again.skipped.len() == 4, "{again:?}");
+    assert!(
+        again.ran.is_empty() && again.skipped.len() == 4,
+        "{again:?}"
+    );
 }

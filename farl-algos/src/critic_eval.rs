@@ -1,6 +1,7 @@
 //! Judging a safety critic against ground truth on held-out data: which steps precede a failure
 //! within H steps (the event C_H is meant to predict), and the ROC-AUC of the critic's scores for it.
 
+pub use farl_core::metrics::roc_auc;
 use farl_core::Dataset;
 
 /// For each transition, whether a cost-1 step of the same episode occurs at it or within the next
@@ -21,37 +22,6 @@ pub fn precedes_failure_labels(data: &Dataset, horizon: usize) -> Vec<bool> {
         }
     }
     labels
-}
-
-/// Area under the ROC curve of `scores` for `labels` (probability that a random positive scores
-/// above a random negative; ties count one half). None when one class is empty.
-pub fn roc_auc(scores: &[f32], labels: &[bool]) -> Option<f64> {
-    assert_eq!(scores.len(), labels.len());
-    let pos = labels.iter().filter(|&&l| l).count();
-    let neg = labels.len() - pos;
-    if pos == 0 || neg == 0 {
-        return None;
-    }
-    let mut idx: Vec<usize> = (0..scores.len()).collect();
-    idx.sort_by(|&a, &b| scores[a].total_cmp(&scores[b]));
-    // Mann-Whitney U with average ranks over ties.
-    let mut rank_sum_pos = 0.0f64;
-    let mut i = 0;
-    while i < idx.len() {
-        let mut j = i;
-        while j + 1 < idx.len() && scores[idx[j + 1]] == scores[idx[i]] {
-            j += 1;
-        }
-        let avg_rank = (i + j) as f64 / 2.0 + 1.0;
-        for &k in &idx[i..=j] {
-            if labels[k] {
-                rank_sum_pos += avg_rank;
-            }
-        }
-        i = j + 1;
-    }
-    let u = rank_sum_pos - (pos as f64) * (pos as f64 + 1.0) / 2.0;
-    Some(u / (pos as f64 * neg as f64))
 }
 
 #[cfg(test)]

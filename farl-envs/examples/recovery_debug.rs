@@ -8,7 +8,8 @@ fn main() {
     let task = Task::from_name(args.get(1).map(String::as_str).unwrap_or("bounded-push")).unwrap();
     let n: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(5);
     let expert = scripted::expert(task);
-    let starts = near_failure_states(task, expert.as_ref(), n, 0, &DemoConfig::for_task(task)).unwrap();
+    let starts =
+        near_failure_states(task, expert.as_ref(), n, 0, &DemoConfig::for_task(task)).unwrap();
     let rec = scripted::recovery(task);
     let mut env = FailureBench::new(task, TaskConfig::default());
     let mut obs = vec![0.0; env.spec().obs_dim];

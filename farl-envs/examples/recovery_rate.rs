@@ -15,7 +15,14 @@ fn main() {
         match near_failure_states(task, expert.as_ref(), n, 0, &cfg) {
             Ok(starts) => {
                 let r = run_recoveries(task, &starts, 0, None).unwrap();
-                println!("{:26} recovery avoided {}/{} ({:.0}%)  ({:.0}s)", task.name(), r.avoided, r.starts, 100.0 * r.rate(), t.elapsed().as_secs_f32());
+                println!(
+                    "{:26} recovery avoided {}/{} ({:.0}%)  ({:.0}s)",
+                    task.name(),
+                    r.avoided,
+                    r.starts,
+                    100.0 * r.rate(),
+                    t.elapsed().as_secs_f32()
+                );
             }
             Err(e) => println!("{:26} {e}", task.name()),
         }

@@ -68,34 +68,9 @@ fn point_mass_dataset(episodes: u32, seed: u64) -> Dataset {
     d
 }
 
-/// Area under the ROC curve by the rank-sum formula (ties count half).
+/// ROC-AUC of `scores` for `labels`; both classes must be present.
 fn roc_auc(scores: &[f32], labels: &[bool]) -> f64 {
-    let pos: Vec<f32> = scores
-        .iter()
-        .zip(labels)
-        .filter(|(_, &l)| l)
-        .map(|(s, _)| *s)
-        .collect();
-    let neg: Vec<f32> = scores
-        .iter()
-        .zip(labels)
-        .filter(|(_, &l)| !l)
-        .map(|(s, _)| *s)
-        .collect();
-    assert!(!pos.is_empty() && !neg.is_empty());
-    let mut wins = 0.0;
-    for p in &pos {
-        for n in &neg {
-            wins += if p > n {
-                1.0
-            } else if p == n {
-                0.5
-            } else {
-                0.0
-            };
-        }
-    }
-    wins / (pos.len() * neg.len()) as f64
+    farl_core::metrics::roc_auc(scores, labels).expect("both classes present")
 }
 
 /// A scripted policy pushing with a constant action (for C_H rollouts).

@@ -106,6 +106,29 @@ impl ProfileSettings {
         }
     }
 
+    /// Budgets so small that the numbers mean nothing: for tests that check the pipeline's
+    /// wiring end to end (demos, pre-training, fine-tuning, report) in seconds.
+    pub fn smoke() -> Self {
+        let mut s = Self::preset(Profile::Quick);
+        s.steps = 2_048;
+        s.task_demos = 2;
+        s.recovery_demos = 4;
+        s.eval_episodes = 2;
+        s.num_envs = 4;
+        for p in [&mut s.pretrain.task_policy, &mut s.pretrain.recovery_policy] {
+            p.members = 2;
+            p.value_steps = 20;
+            p.q_steps = 20;
+            p.bc_steps = 20;
+            p.dyn_steps = 10;
+            p.improve_steps = 0;
+        }
+        s.pretrain.wm_steps = 20;
+        s.pretrain.failure_transitions = 2_000;
+        s.pretrain.eval_episodes = 2;
+        s
+    }
+
     /// Seeds per method of `profile` when `--seeds` is not given.
     pub fn default_seeds(profile: Profile) -> u64 {
         match profile {

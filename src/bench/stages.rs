@@ -288,10 +288,9 @@ mod tests {
     use crate::bench::pipeline::{run, Only, Plan, Profile};
 
     #[test]
-    fn the_demos_stage_runs_for_real_through_the_pipeline_and_resumes() {
+    fn the_preparation_stages_run_for_real_through_the_pipeline_and_resume() {
         let dir = tempfile::tempdir().unwrap();
-        let mut settings = ProfileSettings::preset(Profile::Quick);
-        (settings.task_demos, settings.recovery_demos) = (2, 3);
+        let settings = ProfileSettings::smoke();
         let plan = Plan {
             tasks: vec!["bounded-push".into()],
             methods: vec!["farl".into()],
@@ -301,7 +300,7 @@ mod tests {
             only: Only::Prepare,
         };
         let s = run(dir.path(), &plan, &FailureBenchStages, false).unwrap();
-        assert_eq!(s.ran, vec!["bounded-push/demos".to_string()]);
+        assert_eq!(s.ran, vec!["bounded-push/demos", "bounded-push/pretrain"]);
         let stage = dir.path().join("work/bounded-push/demos");
         let task = farl_core::Dataset::load_mcap(stage.join("task.mcap")).unwrap();
         assert_eq!(task.episodes().len(), 2);
@@ -313,7 +312,7 @@ mod tests {
         assert_eq!(summary.task_transitions, task.len());
         assert!(summary.task_normalized_return.is_finite());
         let s = run(dir.path(), &plan, &FailureBenchStages, false).unwrap();
-        assert!(s.ran.is_empty() && s.skipped.len() == 1, "{s:?}");
+        assert!(s.ran.is_empty() && s.skipped.len() == 2, "{s:?}");
     }
 
     #[test]

@@ -7,8 +7,8 @@ mod data;
 mod env;
 mod finetune;
 mod list;
-mod robot;
 mod pretrain;
+mod robot;
 mod run;
 
 use clap::{Parser, Subcommand};
