@@ -5,10 +5,12 @@ use rand::Rng;
 use super::{object_and_goal, Layout, Rect, PUCK, PUCK_FRICTION};
 use crate::scene::{Scene, SceneSpec};
 
-/// The puck centre must stay inside (DESIGN §4 numbers).
+/// The puck centre must stay inside. DESIGN §4's x∈[−0.15,0.15], y∈[0.55,0.95] shrunk by 2 cm
+/// per side: at DESIGN's size the expert with σ = 0.5 action noise failed in only 8% of episodes
+/// (below the 10–90% the benchmark needs); at this size the noiseless expert still keeps ≥ 1 cm.
 pub const BOUNDARY: Rect = Rect {
-    x: (-0.15, 0.15),
-    y: (0.55, 0.95),
+    x: (-0.13, 0.13),
+    y: (0.57, 0.93),
 };
 
 pub(super) fn scene() -> SceneSpec {
