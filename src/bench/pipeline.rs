@@ -138,24 +138,15 @@ impl ProfileSettings {
     }
 }
 
-/// The offline phase at about a third of farl-algos' default budgets (a sixth of its failure
-/// transitions), aiming at `farl run` (one task, every method, two seeds) in 15 minutes on 2 cores.
+/// The offline phase at farl-algos' default budgets with fewer evaluation episodes. Cutting the
+/// budgets further saves little (the whole offline phase is about 5.5 minutes on one core) and
+/// costs what the comparison needs: at a third of them the task policy reached a normalised 61
+/// instead of 91 and the world-model critic's held-out ROC-AUC fell to 0.73 (bounded-push).
 fn quick_pretrain() -> PretrainConfig {
-    let mut p = PretrainConfig::default();
-    for u in [&mut p.task_policy, &mut p.recovery_policy] {
-        u.value_steps /= 3;
-        u.q_steps /= 3;
-        u.bc_steps /= 3;
-        u.dyn_steps /= 3;
-        u.improve_steps /= 3;
+    PretrainConfig {
+        eval_episodes: 10,
+        ..PretrainConfig::default()
     }
-    p.wm_steps /= 3;
-    // Failure collection runs the pre-trained policy until it has failed often enough; a good
-    // policy rarely fails, so this budget dominates the offline phase (measured: the default
-    // 30k took over 18 minutes on a loaded 2-core machine).
-    p.failure_transitions = 5_000;
-    p.eval_episodes = 10;
-    p
 }
 
 /// What one `farl bench` invocation does.

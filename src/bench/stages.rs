@@ -182,9 +182,9 @@ impl Stages for FailureBenchStages {
             // Scripted rollouts at physics speed (~25k steps/s) are cheap next to fine-tuning,
             // which also runs networks: count a demo step as a tenth of an online step.
             DEMOS_STAGE => ((s.task_demos + s.recovery_demos) as u64 * 500) / 10,
-            // Measured on 2 cores: the offline phase at farl-algos' default budgets takes about
-            // as long as this many online steps (see the README's timing table).
-            PRETRAINED_STAGE => 30_000,
+            // Measured on 2 cores: the offline phase at farl-algos' default budgets (~5.5 min on
+            // one core) takes about as long as this many online PPO steps (~3-4k steps/s).
+            PRETRAINED_STAGE => 1_000_000,
             _ => s.steps,
         }
     }
