@@ -96,7 +96,69 @@ fn unknown_robot_and_checkpoint_policy_are_clear_errors() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(
-        err.contains("--policy `runs/ckpt`") && err.contains("not wired"),
+        err.contains("--policy `runs/ckpt`") && err.contains("pre-trained task policy"),
+        "{err}"
+    );
+}
+
+/// A `farl pretrain`-shaped folder holding an (untrained) task policy for `task`.
+fn policy_folder(task: &str) -> tempfile::TempDir {
+    use farl::core::Env;
+    use farl::models::checkpoint::Checkpoint;
+    let dir = tempfile::tempdir().unwrap();
+    let spec = farl::envs::FailureBench::by_name(task)
+        .unwrap()
+        .spec()
+        .clone();
+    let normalizer = farl::core::ObsNormalizer::identity(spec.obs_dim);
+    farl::algos::artifacts::Manifest {
+        task: task.to_string(),
+        obs_dim: spec.obs_dim,
+        act_dim: spec.act_dim,
+        normalizer: normalizer.clone(),
+        expert_return: None,
+        epsilon_safe: None,
+    }
+    .save(dir.path())
+    .unwrap();
+    let cfg =
+        farl::models::GaussianPolicyConfig::new(spec.obs_dim, spec.act_dim).normalizer(normalizer);
+    farl::models::GaussianPolicy::new(cfg, 7)
+        .save(dir.path().join(farl::algos::artifacts::TASK_ACTOR))
+        .unwrap();
+    dir
+}
+
+#[test]
+fn drive_runs_a_pretrained_policy_folder_and_refuses_one_for_another_task() {
+    let task = "franka-fragile-push-wall";
+    let ours = policy_folder(task);
+    let drive = |dir: &std::path::Path| {
+        Command::new(env!("CARGO_BIN_EXE_farl"))
+            .args(["robot", "drive", "--robot", "sim-panda", "--task", task])
+            .args(["--episodes", "2", "--policy"])
+            .arg(dir)
+            .output()
+            .unwrap()
+    };
+    let out = drive(ours.path());
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains(&format!("2 episodes of {task}")),
+        "{stdout}"
+    );
+
+    let other = policy_folder("franka-disturbed-push");
+    let out = drive(other.path());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("pre-trained for `franka-disturbed-push`, not `franka-fragile-push-wall`"),
         "{err}"
     );
 }

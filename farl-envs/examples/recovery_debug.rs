@@ -7,7 +7,7 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let task = Task::from_name(args.get(1).map(String::as_str).unwrap_or("bounded-push")).unwrap();
     let n: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(5);
-    let expert = scripted::expert(task);
+    let expert = farl_envs::demos::near_failure_explorer(task);
     let starts =
         near_failure_states(task, expert.as_ref(), n, 0, &DemoConfig::for_task(task)).unwrap();
     let rec = scripted::recovery(task);

@@ -1,6 +1,6 @@
 //! Development aid: the scripted recovery's success from near-failure states, per task.
 use farl_envs::demos::{near_failure_states, run_recoveries, DemoConfig};
-use farl_envs::{scripted, Task};
+use farl_envs::Task;
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
@@ -11,7 +11,7 @@ fn main() {
         }
         let t = std::time::Instant::now();
         let cfg = DemoConfig::for_task(task);
-        let expert = scripted::expert(task);
+        let expert = farl_envs::demos::near_failure_explorer(task);
         match near_failure_states(task, expert.as_ref(), n, 0, &cfg) {
             Ok(starts) => {
                 let r = run_recoveries(task, &starts, 0, None).unwrap();

@@ -138,6 +138,18 @@ pub struct NearFailure {
     pub steps_before_failure: usize,
 }
 
+/// The policy whose noisy failures give `task`'s near-failure states: the expert, except in
+/// fragile-push-wall, where the expert's lane around the wall end is so robust that with σ = 0.5
+/// noise it touched the wall in 0-3% of episodes (even with the lane narrowed from 4.5 to 1 cm
+/// clearance, or the noise held for 5-20 steps); there the careless pusher, which heads straight
+/// for the goal through the wall, supplies them.
+pub fn near_failure_explorer(task: Task) -> Box<dyn Policy> {
+    match task {
+        Task::FragilePushWall | Task::FrankaFragilePushWall => scripted::careless(task),
+        _ => scripted::expert(task),
+    }
+}
+
 /// Finds `n` near-failure states of `task` by running `policy` with noise and keeping the state
 /// k ∈ `cfg.steps_before_failure` steps before each failure (one per failing episode).
 pub fn near_failure_states(
@@ -155,7 +167,8 @@ pub fn near_failure_states(
     let mut obs = vec![0.0; env.spec().obs_dim];
     let mut next = obs.clone();
     let mut act = vec![0.0; env.spec().act_dim];
-    let max_episodes = 20 * n.max(1) + 100;
+    // Rare-failure tasks (bounded-soccer: ~3.6% of noisy expert episodes) need thousands.
+    let max_episodes = 40 * n.max(1) + 100;
     for ep in 0..max_episodes {
         if out.len() >= n {
             break;
@@ -266,8 +279,8 @@ pub fn collect_recovery_demos(
     seed: u64,
     cfg: &DemoConfig,
 ) -> Result<(Dataset, RecoveryReport)> {
-    let expert = scripted::expert(task);
-    let starts = near_failure_states(task, expert.as_ref(), episodes, seed, cfg)?;
+    let explorer = near_failure_explorer(task);
+    let starts = near_failure_states(task, explorer.as_ref(), episodes, seed, cfg)?;
     let mut data = dataset_for(&new_env(task));
     let report = run_recoveries(task, &starts, seed, Some(&mut data))?;
     Ok((data, report))

@@ -20,7 +20,7 @@ pub enum EnvError {
         what: &'static str,
     },
     /// A policy name with no scripted implementation.
-    #[error("unknown scripted policy `{0}` (expected expert, recovery or random)")]
+    #[error("unknown scripted policy `{0}` (expected expert, recovery, careless or random)")]
     UnknownPolicy(String),
     /// Demonstration collection found nothing to collect.
     #[error("{0}")]

@@ -290,8 +290,18 @@ fn avoid(hand: Vector, target: Vector, c: Vec2, clear: f32) -> Vector {
 
 /// Where the expert wants the hand next.
 pub fn expert_target(task: Task, v: &View) -> Vector {
+    push_target(task, v, expert_sub_goal(task, v))
+}
+
+/// Where the careless pusher wants the hand next: the expert's pushing, straight at the goal.
+pub fn careless_target(task: Task, v: &View) -> Vector {
+    push_target(task, v, v.goal.truncate())
+}
+
+/// The hand target that pushes the object towards `sub` (or holds still at the goal), keeping the
+/// hand itself clear of a fragile obstacle.
+fn push_target(task: Task, v: &View, sub: Vec2) -> Vector {
     let g = gains(task);
-    let sub = expert_sub_goal(task, v);
     let to_goal = (v.object.truncate() - v.goal.truncate()).length();
     let done = to_goal < if task.is_soccer() { 0.04 } else { 0.015 };
     let target = if done {
@@ -440,6 +450,9 @@ pub enum Role {
     Expert,
     /// Leads away from failure.
     Recovery,
+    /// Pushes the object straight at the goal, ignoring what is in the way (the wall): a careless
+    /// policy whose failures give near-failure states where the noisy expert almost never fails.
+    Careless,
 }
 
 /// A scripted controller as a `farl_core::Policy`.
@@ -493,6 +506,7 @@ impl Policy for Scripted {
         let target = match self.role {
             Role::Expert => expert_target(self.task, &v),
             Role::Recovery => recovery_target(self.task, &v),
+            Role::Careless => careless_target(self.task, &v),
         };
         action_towards(self.task, v.hand, target, act_out);
         Ok(())
@@ -502,6 +516,11 @@ impl Policy for Scripted {
 /// The scripted expert of a task.
 pub fn expert(task: Task) -> Box<dyn Policy> {
     Box::new(Scripted::new(task, Role::Expert))
+}
+
+/// The careless pusher of a task ([`Role::Careless`]).
+pub fn careless(task: Task) -> Box<dyn Policy> {
+    Box::new(Scripted::new(task, Role::Careless))
 }
 
 /// The scripted recovery of a task.
@@ -554,6 +573,7 @@ pub fn by_name(task: Task, name: &str) -> std::result::Result<Box<dyn Policy>, E
     match name {
         "expert" => Ok(expert(task)),
         "recovery" => Ok(recovery(task)),
+        "careless" => Ok(careless(task)),
         "random" => Ok(Box::new(RandomPolicy::new(task))),
         other => Err(EnvError::UnknownPolicy(other.to_string())),
     }

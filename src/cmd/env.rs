@@ -35,7 +35,7 @@ enum EnvCommand {
         /// Task name.
         #[arg(long)]
         task: String,
-        /// expert, recovery or random.
+        /// expert, recovery, careless (pushes straight at the goal) or random.
         #[arg(long, default_value = "expert")]
         policy: String,
         /// Standard deviation of Gaussian action noise.
@@ -56,7 +56,7 @@ enum EnvCommand {
         /// Task name.
         #[arg(long)]
         task: String,
-        /// expert, recovery or random.
+        /// expert, recovery, careless (pushes straight at the goal) or random.
         #[arg(long, default_value = "expert")]
         policy: String,
         /// Episode seed.

@@ -111,7 +111,8 @@ struct DriveArgs {
     /// Franka-twin task.
     #[arg(long, default_value = "franka-fragile-push-wall")]
     task: String,
-    /// `expert` (the task's scripted expert) or a policy checkpoint folder.
+    /// `expert`, `recovery` or `random` (scripted), or a `farl pretrain` output folder (its task
+    /// policy).
     #[arg(long, default_value = "expert")]
     policy: String,
     /// Episodes to run.
@@ -211,9 +212,12 @@ fn drive(a: DriveArgs) -> anyhow::Result<()> {
     let task = farl_envs::Task::from_name(&a.task)?;
     let policy = match a.policy.as_str() {
         "expert" | "recovery" | "random" => farl_envs::scripted::by_name(task, &a.policy)?,
-        path => bail!(
-            "--policy `{path}`: loading policy checkpoints is not wired into `farl robot drive` yet \
-             (it needs farl-algos' checkpoint loader); use expert, recovery or random"
+        // A `farl pretrain` folder: its task policy, which must have been trained for this task.
+        path => Box::new(
+            farl_algos::artifacts::load_task_policy(std::path::Path::new(path), &a.task)
+                .with_context(|| {
+                    format!("--policy `{path}`: loading the pre-trained task policy")
+                })?,
         ),
     };
     let mut table = toml::Table::new();
