@@ -203,10 +203,10 @@ fn main() {
         println!("\n# inference GEMM alone (64 x 256 x 256)");
         let (m, k, n) = (64usize, 256usize, 256usize);
         let x = rand_vec(&mut rng, m * k);
-        let w = rand_vec(&mut rng, k * n);
+        let w = farl_models::nn::gemm::PackedMatrix::pack(&rand_vec(&mut rng, k * n), k, n);
         let mut y = vec![0.0; m * n];
         let t = time(
-            || farl_models::nn::gemm::matmul(&x, m, k, &w, n, &mut y),
+            || farl_models::nn::gemm::matmul_packed(&x, m, &w, &mut y),
             200,
             7,
         );

@@ -71,7 +71,7 @@ fn sigmoid_fast(x: f32) -> f32 {
 }
 
 #[inline(always)]
-fn apply_body(act: Activation, v: &mut [f32], deriv: Option<&mut [f32]>) {
+pub(crate) fn apply_body(act: Activation, v: &mut [f32], deriv: Option<&mut [f32]>) {
     match (act, deriv) {
         (Activation::Identity, None) => {}
         (Activation::Identity, Some(d)) => d.fill(1.0),

@@ -1,16 +1,18 @@
 //! Allocation-free batched inference copies of [`Mlp`]s, for the shield and rollouts (DESIGN §9:
 //! copying weights into a plain forward pass is the lean path). Matrix products use
-//! [`super::gemm::matmul`] (pre-laid-out weights, no per-call packing); bias, LayerNorm and activation are fused in one pass per layer.
+//! [`super::gemm::matmul_packed`] (weights packed once, here); bias, LayerNorm and activation are
+//! fused in one pass per layer.
 //! The numbers match the tape forward pass (same kernels for activations).
 
-use super::activation::Activation;
+use super::activation::{apply_body, Activation};
+use super::gemm::{matmul_packed, PackedMatrix};
 use super::mlp::{Mlp, LN_EPS};
 use super::ops::simnorm_in_place;
 use super::params::ParamStore;
 
 #[derive(Clone, Debug)]
 struct FastLayer {
-    w: Vec<f32>,
+    w: PackedMatrix,
     b: Vec<f32>,
     ln: Option<(Vec<f32>, Vec<f32>)>,
     act: Activation,
@@ -40,7 +42,7 @@ impl FastMlp {
             .layers
             .iter()
             .map(|l| FastLayer {
-                w: store.values(l.w),
+                w: PackedMatrix::pack(&store.values(l.w), l.in_dim, l.out_dim),
                 b: store.values(l.b),
                 ln: l.ln.map(|(g, b)| (store.values(g), store.values(b))),
                 act: l.act,
@@ -111,15 +113,15 @@ impl FastMlp {
 
 impl FastLayer {
     fn run(&self, x: &[f32], rows: usize, y: &mut [f32]) {
-        let (k, n) = (self.in_dim, self.out_dim);
-        super::gemm::matmul(x, rows, k, &self.w, n, y);
-        bias_ln_rows(
+        let n = self.out_dim;
+        matmul_packed(x, rows, &self.w, y);
+        epilogue(
             y,
             n,
             &self.b,
             self.ln.as_ref().map(|(g, b)| (&g[..], &b[..])),
+            self.act,
         );
-        self.act.apply(y, None);
     }
 }
 
@@ -138,8 +140,16 @@ fn sum8(v: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + rest
 }
 
+/// Bias, LayerNorm and activation of one row at a time, while the row is in L1 (a whole
+/// 64 × 256 layer output is larger than L1, so separate passes would go through L2 three times).
 #[inline(always)]
-fn bias_ln_body(y: &mut [f32], n: usize, b: &[f32], ln: Option<(&[f32], &[f32])>) {
+fn epilogue_body(
+    y: &mut [f32],
+    n: usize,
+    b: &[f32],
+    ln: Option<(&[f32], &[f32])>,
+    act: Activation,
+) {
     for row in y.chunks_exact_mut(n) {
         row.iter_mut().zip(b).for_each(|(u, bb)| *u += bb);
         if let Some((g, bt)) = ln {
@@ -161,22 +171,49 @@ fn bias_ln_body(y: &mut [f32], n: usize, b: &[f32], ln: Option<(&[f32], &[f32])>
                 *u = (*u - mean) * is * gg + bb;
             }
         }
+        apply_body(act, row, None);
     }
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn bias_ln_avx2(y: &mut [f32], n: usize, b: &[f32], ln: Option<(&[f32], &[f32])>) {
-    bias_ln_body(y, n, b, ln)
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn epilogue_avx512(
+    y: &mut [f32],
+    n: usize,
+    b: &[f32],
+    ln: Option<(&[f32], &[f32])>,
+    act: Activation,
+) {
+    epilogue_body(y, n, b, ln, act)
 }
 
-/// Adds the bias to every row, then LayerNorm (if any), vectorised where the CPU allows.
-fn bias_ln_rows(y: &mut [f32], n: usize, b: &[f32], ln: Option<(&[f32], &[f32])>) {
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn epilogue_avx2(
+    y: &mut [f32],
+    n: usize,
+    b: &[f32],
+    ln: Option<(&[f32], &[f32])>,
+    act: Activation,
+) {
+    epilogue_body(y, n, b, ln, act)
+}
+
+/// Adds the bias to every row, then LayerNorm (if any) and the activation, vectorised as wide
+/// as the CPU allows.
+fn epilogue(y: &mut [f32], n: usize, b: &[f32], ln: Option<(&[f32], &[f32])>, act: Activation) {
     #[cfg(target_arch = "x86_64")]
-    if super::activation::has_avx2() {
-        // SAFETY: features detected at run time.
-        unsafe { bias_ln_avx2(y, n, b, ln) };
-        return;
+    {
+        if std::is_x86_feature_detected!("avx512f") && super::activation::has_avx2() {
+            // SAFETY: features detected at run time.
+            unsafe { epilogue_avx512(y, n, b, ln, act) };
+            return;
+        }
+        if super::activation::has_avx2() {
+            // SAFETY: features detected at run time.
+            unsafe { epilogue_avx2(y, n, b, ln, act) };
+            return;
+        }
     }
-    bias_ln_body(y, n, b, ln)
+    epilogue_body(y, n, b, ln, act)
 }

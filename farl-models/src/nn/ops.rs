@@ -223,6 +223,23 @@ pub fn simnorm<T: Tape<f32, Dev>>(x: Mat<T>, group: usize) -> Mat<T> {
 
 #[inline(always)]
 fn simnorm_body(v: &mut [f32], group: usize) {
+    if group == 8 {
+        // TD-MPC2's group size: fixed-width arrays let the compiler keep each group in one
+        // vector register (the generic loop below carries a serial max and sum).
+        for g in v.chunks_exact_mut(8) {
+            let g: &mut [f32; 8] = g.try_into().expect("group of 8");
+            let m = g.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut e = [0.0f32; 8];
+            for i in 0..8 {
+                e[i] = super::activation::fast_exp(g[i] - m);
+            }
+            let inv = 1.0 / e.iter().sum::<f32>();
+            for i in 0..8 {
+                g[i] = e[i] * inv;
+            }
+        }
+        return;
+    }
     for g in v.chunks_exact_mut(group) {
         let m = g.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         let mut s = 0.0;
