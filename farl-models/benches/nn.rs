@@ -28,11 +28,16 @@ fn cpu_seconds() -> f64 {
     (ticks(11) + ticks(12)) / 100.0
 }
 
-/// Seconds per call of `f`: (wall, CPU). Runs a warm-up, then at least `min_calls` calls and
+/// Seconds per call of `f`: (wall, CPU). Runs a warm-up (≥ 0.2 s of CPU), then at least `min_calls` calls and
 /// at least 0.5 s of CPU time.
 fn time<F: FnMut()>(mut f: F, min_calls: usize, _reps: usize) -> (f64, f64) {
-    for _ in 0..min_calls.clamp(1, 3) {
+    // Warm up for 0.2 s of CPU: the first large allocations page-fault and glibc adapts its
+    // mmap threshold, which made whichever section ran first look 1.5–2× slower.
+    let c0 = cpu_seconds();
+    let mut warm = 0;
+    while warm < min_calls.clamp(1, 3) || cpu_seconds() - c0 < 0.2 {
         f();
+        warm += 1;
     }
     let (w0, c0) = (Instant::now(), cpu_seconds());
     let mut n = 0;
@@ -113,6 +118,12 @@ fn main() {
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into());
     println!("farl-models benchmark (RAYON_NUM_THREADS={threads}); each line: CPU time per op (wall time in brackets; they differ when the machine is shared)");
     let mut rng = farl_core::rng::rng_from_seed(0);
+    // A discarded pass over the training shapes first: without it, whichever section was timed
+    // first read 1.5× slower than the same section timed again (seen with one second of
+    // warm-up steps too; allocator state of the large batches and the host's clock, presumably).
+    for batch in [256, 4096] {
+        mlp_step(Activation::Relu, batch, &mut rng);
+    }
 
     if run("mlp") {
         println!("\n# fwd+bwd+Adam, 39-256-256-8 MLP, MSE loss (PyTorch CPU 2 threads @256: ReLU 1.4 ms, Tanh 1.7 ms, Mish 2.4 ms)");

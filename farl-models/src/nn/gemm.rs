@@ -1,7 +1,9 @@
-//! `y = x·W` for the inference path (shield, C_H rollouts, MPPI). matrixmultiply and dfdx's gemm
-//! pack the weight matrix on every call, which dominates at the shield's batch sizes (1–64 rows);
-//! here the weights are packed once, when a [`PackedMatrix`] is built from a frozen network, into
-//! column panels of [`NR`] floats per input index, so the kernel reads each panel front to back.
+//! `y = A·W` with W packed into column panels of [`NR`] floats per inner index, so the kernel
+//! reads each panel front to back. The inference path (shield, C_H rollouts, MPPI) packs its
+//! weights once, when a frozen network is copied; the training op [`super::ops::matmul_w`] packs
+//! per call (a `k × n` copy against `2·m·k·n` flops) and uses the strided left operand and the
+//! accumulating store for its two backward products. dfdx's own gemm has only AVX2 kernels on
+//! stable Rust and packs on every call, which dominates at the shield's batch sizes (1–64 rows).
 //!
 //! On AVX-512 the micro-kernel keeps an `8 × 32` output tile in 16 zmm registers (2 panel loads
 //! and 8 broadcasts per 16 FMAs); elsewhere a portable tile of the same layout that the compiler
@@ -35,14 +37,37 @@ impl PackedMatrix {
                 data: w.to_vec(),
             };
         }
+        // Row slices copy as blocks (the training op packs every call).
         let strips = n.div_ceil(NR);
         let mut data = vec![0.0; strips * k * NR];
         for s in 0..strips {
             let cols = (n - s * NR).min(NR);
             for kk in 0..k {
-                let dst = (s * k + kk) * NR;
-                let src = kk * n + s * NR;
+                let (dst, src) = ((s * k + kk) * NR, kk * n + s * NR);
                 data[dst..dst + cols].copy_from_slice(&w[src..src + cols]);
+            }
+        }
+        Self { k, n, data }
+    }
+
+    /// Packs the transpose of a row-major `n × k` matrix `w` (so the result is `k × n`: the
+    /// backward product `dY·Wᵀ` without materialising Wᵀ).
+    pub fn pack_transposed(w: &[f32], n: usize, k: usize) -> Self {
+        assert_eq!(w.len(), k * n, "PackedMatrix::pack_transposed sizes");
+        if n == 1 {
+            return Self {
+                k,
+                n,
+                data: w.to_vec(),
+            };
+        }
+        let strips = n.div_ceil(NR);
+        let mut data = vec![0.0; strips * k * NR];
+        // Walk w row by row (its rows are W's columns), scattering into the panels.
+        for (j, wr) in w.chunks_exact(k).enumerate() {
+            let (s, c) = (j / NR, j % NR);
+            for (kk, &v) in wr.iter().enumerate() {
+                data[(s * k + kk) * NR + c] = v;
             }
         }
         Self { k, n, data }
@@ -63,31 +88,85 @@ impl PackedMatrix {
     }
 }
 
+/// The left operand of [`gemm`]: a `rows × k` view whose element `(r, kk)` is
+/// `data[r · rs + kk · cs]`.
+#[derive(Clone, Copy, Debug)]
+pub struct Lhs<'a> {
+    data: &'a [f32],
+    rows: usize,
+    k: usize,
+    rs: usize,
+    cs: usize,
+}
+
+impl<'a> Lhs<'a> {
+    /// A row-major `rows × k` matrix.
+    pub fn rows(data: &'a [f32], rows: usize, k: usize) -> Self {
+        Self::strided(data, rows, k, k, 1)
+    }
+
+    /// The transpose of a row-major `m × k` matrix, i.e. a `k × m` view.
+    pub fn transposed(data: &'a [f32], m: usize, k: usize) -> Self {
+        Self::strided(data, k, m, 1, k)
+    }
+
+    fn strided(data: &'a [f32], rows: usize, k: usize, rs: usize, cs: usize) -> Self {
+        if rows > 0 && k > 0 {
+            assert!(
+                data.len() > (rows - 1) * rs + (k - 1) * cs,
+                "gemm: left operand too short"
+            );
+        }
+        Self {
+            data,
+            rows,
+            k,
+            rs,
+            cs,
+        }
+    }
+}
+
+/// Whether [`gemm`] overwrites `y` or adds to it (gradient accumulation).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Store {
+    /// `y = A·W`.
+    Overwrite,
+    /// `y += A·W`.
+    Accumulate,
+}
+
 /// `y (rows × n) = x (rows × k) · W`, row-major, W packed.
 pub fn matmul_packed(x: &[f32], rows: usize, w: &PackedMatrix, y: &mut [f32]) {
-    let (k, n) = (w.k, w.n);
-    assert!(
-        x.len() >= rows * k && y.len() >= rows * n,
-        "matmul_packed sizes"
-    );
-    if n == 1 {
-        dot_rows(x, rows, k, &w.data, y);
+    gemm(Lhs::rows(x, rows, w.k), w, y, Store::Overwrite)
+}
+
+/// `y (a.rows × n) = A · W` (or `+=`), `y` row-major.
+pub fn gemm(a: Lhs<'_>, w: &PackedMatrix, y: &mut [f32], store: Store) {
+    assert_eq!(a.k, w.k, "gemm inner sizes");
+    assert!(y.len() >= a.rows * w.n, "gemm output too short");
+    if a.rows == 0 || w.n == 0 {
+        return;
+    }
+    let acc = store == Store::Accumulate;
+    if w.n == 1 {
+        column(a, &w.data, y, acc);
         return;
     }
     #[cfg(target_arch = "x86_64")]
     {
         if has_avx512() {
-            // SAFETY: the features were detected at run time; slice bounds checked above.
-            unsafe { avx512::matmul(x, rows, w, y) };
+            // SAFETY: the features were detected at run time; sizes checked above.
+            unsafe { avx512::gemm(a, w, y, acc) };
             return;
         }
         if super::activation::has_avx2() {
             // SAFETY: as above.
-            unsafe { portable_avx2(x, rows, w, y) };
+            unsafe { portable_avx2(a, w, y, acc) };
             return;
         }
     }
-    portable(x, rows, w, y)
+    portable(a, w, y, acc)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -95,73 +174,102 @@ fn has_avx512() -> bool {
     std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("fma")
 }
 
+/// A single output column: dot products when A's rows are contiguous, otherwise (A transposed)
+/// one scaled column of A added per inner index.
 #[inline(always)]
-fn dot_body(x: &[f32], rows: usize, k: usize, w: &[f32], y: &mut [f32]) {
-    for r in 0..rows {
-        let xr = &x[r * k..(r + 1) * k];
-        let mut acc = [0.0f32; 16];
-        let (xc, wc) = (xr.chunks_exact(16), w.chunks_exact(16));
-        let rest: f32 = xc
-            .remainder()
-            .iter()
-            .zip(wc.remainder())
-            .map(|(a, b)| a * b)
-            .sum();
-        for (a, b) in xc.zip(wc) {
-            for i in 0..16 {
-                acc[i] = a[i].mul_add(b[i], acc[i]);
+fn column_body(a: Lhs<'_>, w: &[f32], y: &mut [f32], acc: bool) {
+    let y = &mut y[..a.rows];
+    if !acc {
+        y.fill(0.0);
+    }
+    if a.cs == 1 {
+        for (r, yr) in y.iter_mut().enumerate() {
+            let xr = &a.data[r * a.rs..r * a.rs + a.k];
+            let mut part = [0.0f32; 16];
+            let (xc, wc) = (xr.chunks_exact(16), w.chunks_exact(16));
+            let rest: f32 = xc
+                .remainder()
+                .iter()
+                .zip(wc.remainder())
+                .map(|(p, q)| p * q)
+                .sum();
+            for (p, q) in xc.zip(wc) {
+                for i in 0..16 {
+                    part[i] = p[i].mul_add(q[i], part[i]);
+                }
+            }
+            *yr += part.iter().sum::<f32>() + rest;
+        }
+    } else {
+        assert_eq!(a.rs, 1, "gemm: unsupported left-operand strides");
+        for (kk, &wk) in w.iter().enumerate() {
+            let xc = &a.data[kk * a.cs..kk * a.cs + a.rows];
+            for (yr, &xv) in y.iter_mut().zip(xc) {
+                *yr = xv.mul_add(wk, *yr);
             }
         }
-        y[r] = acc.iter().sum::<f32>() + rest;
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn dot_avx2(x: &[f32], rows: usize, k: usize, w: &[f32], y: &mut [f32]) {
-    dot_body(x, rows, k, w, y)
+unsafe fn column_avx2(a: Lhs<'_>, w: &[f32], y: &mut [f32], acc: bool) {
+    column_body(a, w, y, acc)
 }
 
-fn dot_rows(x: &[f32], rows: usize, k: usize, w: &[f32], y: &mut [f32]) {
+fn column(a: Lhs<'_>, w: &[f32], y: &mut [f32], acc: bool) {
     #[cfg(target_arch = "x86_64")]
     if super::activation::has_avx2() {
         // SAFETY: features detected at run time.
-        unsafe { dot_avx2(x, rows, k, w, y) };
+        unsafe { column_avx2(a, w, y, acc) };
         return;
     }
-    dot_body(x, rows, k, w, y)
+    column_body(a, w, y, acc)
 }
 
-/// One `R × 32` tile of the portable kernel over a packed panel.
+/// One `R × 32` tile of the portable kernel over a packed panel, rows starting at `r0`.
 #[inline(always)]
-fn tile<const R: usize>(x: &[f32], k: usize, panel: &[f32], y: &mut [f32], n: usize, j0: usize) {
-    let mut acc = [[0.0f32; NR]; R];
+fn tile<const R: usize>(
+    a: Lhs<'_>,
+    r0: usize,
+    panel: &[f32],
+    y: &mut [f32],
+    n: usize,
+    j0: usize,
+    acc: bool,
+) {
+    let mut t = [[0.0f32; NR]; R];
     for (kk, wr) in panel.chunks_exact(NR).enumerate() {
-        for r in 0..R {
-            let xv = x[r * k + kk];
+        for (r, tr) in t.iter_mut().enumerate() {
+            let xv = a.data[(r0 + r) * a.rs + kk * a.cs];
             for j in 0..NR {
-                acc[r][j] = xv.mul_add(wr[j], acc[r][j]);
+                tr[j] = xv.mul_add(wr[j], tr[j]);
             }
         }
     }
     let cols = (n - j0).min(NR);
-    for r in 0..R {
-        y[r * n + j0..r * n + j0 + cols].copy_from_slice(&acc[r][..cols]);
+    for (r, tr) in t.iter().enumerate() {
+        let dst = &mut y[(r0 + r) * n + j0..(r0 + r) * n + j0 + cols];
+        if acc {
+            dst.iter_mut().zip(tr).for_each(|(d, v)| *d += v);
+        } else {
+            dst.copy_from_slice(&tr[..cols]);
+        }
     }
 }
 
 #[inline(always)]
-fn portable_body(x: &[f32], rows: usize, w: &PackedMatrix, y: &mut [f32]) {
-    let (k, n) = (w.k, w.n);
+fn portable_body(a: Lhs<'_>, w: &PackedMatrix, y: &mut [f32], acc: bool) {
+    let n = w.n;
     for s in 0..n.div_ceil(NR) {
         let (panel, j0) = (w.panel(s), s * NR);
         let mut r = 0;
-        while r + MR_PORTABLE <= rows {
-            tile::<MR_PORTABLE>(&x[r * k..], k, panel, &mut y[r * n..], n, j0);
+        while r + MR_PORTABLE <= a.rows {
+            tile::<MR_PORTABLE>(a, r, panel, y, n, j0, acc);
             r += MR_PORTABLE;
         }
-        while r < rows {
-            tile::<1>(&x[r * k..], k, panel, &mut y[r * n..], n, j0);
+        while r < a.rows {
+            tile::<1>(a, r, panel, y, n, j0, acc);
             r += 1;
         }
     }
@@ -169,45 +277,56 @@ fn portable_body(x: &[f32], rows: usize, w: &PackedMatrix, y: &mut [f32]) {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn portable_avx2(x: &[f32], rows: usize, w: &PackedMatrix, y: &mut [f32]) {
-    portable_body(x, rows, w, y)
+unsafe fn portable_avx2(a: Lhs<'_>, w: &PackedMatrix, y: &mut [f32], acc: bool) {
+    portable_body(a, w, y, acc)
 }
 
-fn portable(x: &[f32], rows: usize, w: &PackedMatrix, y: &mut [f32]) {
-    portable_body(x, rows, w, y)
+fn portable(a: Lhs<'_>, w: &PackedMatrix, y: &mut [f32], acc: bool) {
+    portable_body(a, w, y, acc)
 }
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::{PackedMatrix, MR, NR};
+    use super::{Lhs, PackedMatrix, MR, NR};
     use std::arch::x86_64::*;
 
-    /// One `R × (16·V)` tile: `V` = 2 for a full 32-column panel, 1 for a last panel of ≤ 16
-    /// columns (half the FMAs). `cols` < 16·V stores through a mask.
-    ///
-    /// # Safety
-    /// AVX-512F and FMA available; `x` holds `R` rows of `k`, `p` a `k × 32` panel, `y` `R` rows
-    /// of `n` with `j0 + cols ≤ n`.
-    #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn tile<const R: usize, const V: usize>(
+    /// Pointers and strides of one product, shared by every tile.
+    #[derive(Clone, Copy)]
+    struct Job {
         x: *const f32,
+        rs: usize,
+        cs: usize,
         k: usize,
-        p: *const f32,
         y: *mut f32,
         n: usize,
+        acc: bool,
+    }
+
+    /// One `R × (16·V)` tile at rows `r0..r0 + R`, columns `j0..j0 + cols`: `V` = 2 for a full
+    /// 32-column panel, 1 for a last panel of ≤ 16 columns (half the FMAs); partial columns
+    /// store through a mask.
+    ///
+    /// # Safety
+    /// AVX-512F and FMA available; the job's pointers cover the rows, columns and panel `p`.
+    #[inline(always)]
+    unsafe fn tile<const R: usize, const V: usize>(
+        job: Job,
+        r0: usize,
+        p: *const f32,
         j0: usize,
         cols: usize,
     ) {
         let mut acc = [[_mm512_setzero_ps(); V]; R];
+        let x = job.x.add(r0 * job.rs);
         let mut pp = p;
-        for kk in 0..k {
+        for kk in 0..job.k {
             let mut wv = [_mm512_setzero_ps(); V];
             for (v, w) in wv.iter_mut().enumerate() {
                 *w = _mm512_loadu_ps(pp.add(16 * v));
             }
+            let xk = x.add(kk * job.cs);
             for (r, row) in acc.iter_mut().enumerate() {
-                let xv = _mm512_set1_ps(*x.add(r * k + kk));
+                let xv = _mm512_set1_ps(*xk.add(r * job.rs));
                 for v in 0..V {
                     row[v] = _mm512_fmadd_ps(xv, wv[v], row[v]);
                 }
@@ -217,61 +336,66 @@ mod avx512 {
         for (r, row) in acc.iter().enumerate() {
             for (v, a) in row.iter().enumerate() {
                 let c = cols.saturating_sub(16 * v).min(16);
-                let dst = y.add(r * n + j0 + 16 * v);
-                if c == 16 {
-                    _mm512_storeu_ps(dst, *a);
-                } else if c > 0 {
-                    _mm512_mask_storeu_ps(dst, ((1u32 << c) - 1) as u16, *a);
+                if c == 0 {
+                    continue;
                 }
+                let dst = job.y.add((r0 + r) * job.n + j0 + 16 * v);
+                let mask = if c == 16 {
+                    0xffff
+                } else {
+                    ((1u32 << c) - 1) as u16
+                };
+                let val = if job.acc {
+                    _mm512_add_ps(*a, _mm512_maskz_loadu_ps(mask, dst))
+                } else {
+                    *a
+                };
+                _mm512_mask_storeu_ps(dst, mask, val);
             }
         }
     }
 
-    /// Rows of one panel: full `MR` tiles, then one tile of the leftover rows.
+    /// Every row of one panel: full `MR` tiles, then one tile of the leftover rows.
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn panel<const V: usize>(
-        x: *const f32,
-        rows: usize,
-        k: usize,
-        p: *const f32,
-        y: *mut f32,
-        n: usize,
-        j0: usize,
-        cols: usize,
-    ) {
+    unsafe fn panel<const V: usize>(job: Job, rows: usize, p: *const f32, j0: usize, cols: usize) {
         let mut r = 0;
         while r + MR <= rows {
-            tile::<MR, V>(x.add(r * k), k, p, y.add(r * n), n, j0, cols);
+            tile::<MR, V>(job, r, p, j0, cols);
             r += MR;
         }
-        let (xr, yr) = (x.add(r * k), y.add(r * n));
         match rows - r {
             0 => {}
-            1 => tile::<1, V>(xr, k, p, yr, n, j0, cols),
-            2 => tile::<2, V>(xr, k, p, yr, n, j0, cols),
-            3 => tile::<3, V>(xr, k, p, yr, n, j0, cols),
-            4 => tile::<4, V>(xr, k, p, yr, n, j0, cols),
-            5 => tile::<5, V>(xr, k, p, yr, n, j0, cols),
-            6 => tile::<6, V>(xr, k, p, yr, n, j0, cols),
-            _ => tile::<7, V>(xr, k, p, yr, n, j0, cols),
+            1 => tile::<1, V>(job, r, p, j0, cols),
+            2 => tile::<2, V>(job, r, p, j0, cols),
+            3 => tile::<3, V>(job, r, p, j0, cols),
+            4 => tile::<4, V>(job, r, p, j0, cols),
+            5 => tile::<5, V>(job, r, p, j0, cols),
+            6 => tile::<6, V>(job, r, p, j0, cols),
+            _ => tile::<7, V>(job, r, p, j0, cols),
         }
     }
 
     /// # Safety
     /// AVX-512F and FMA available; sizes checked by the caller.
     #[target_feature(enable = "avx512f,fma")]
-    pub(super) unsafe fn matmul(x: &[f32], rows: usize, w: &PackedMatrix, y: &mut [f32]) {
-        let (k, n) = (w.k, w.n);
-        let (xp, yp) = (x.as_ptr(), y.as_mut_ptr());
-        for s in 0..n.div_ceil(NR) {
+    pub(super) unsafe fn gemm(a: Lhs<'_>, w: &PackedMatrix, y: &mut [f32], acc: bool) {
+        let job = Job {
+            x: a.data.as_ptr(),
+            rs: a.rs,
+            cs: a.cs,
+            k: a.k,
+            y: y.as_mut_ptr(),
+            n: w.n,
+            acc,
+        };
+        for s in 0..w.n.div_ceil(NR) {
             let j0 = s * NR;
-            let cols = (n - j0).min(NR);
+            let cols = (w.n - j0).min(NR);
             let p = w.panel(s).as_ptr();
             if cols > 16 {
-                panel::<2>(xp, rows, k, p, yp, n, j0, cols);
+                panel::<2>(job, a.rows, p, j0, cols);
             } else {
-                panel::<1>(xp, rows, k, p, yp, n, j0, cols);
+                panel::<1>(job, a.rows, p, j0, cols);
             }
         }
     }
@@ -291,36 +415,70 @@ mod tests {
         y
     }
 
+    fn data(len: usize, a: usize, b: usize, off: f32, scale: f32) -> Vec<f32> {
+        (0..len)
+            .map(|i| ((i * a % b) as f32 - off) * scale)
+            .collect()
+    }
+
     fn check(
         rows: usize,
         k: usize,
         n: usize,
-        f: impl Fn(&[f32], usize, &PackedMatrix, &mut [f32]),
+        f: impl Fn(Lhs<'_>, &PackedMatrix, &mut [f32], Store),
     ) {
-        let x: Vec<f32> = (0..rows * k)
-            .map(|i| ((i * 37 % 11) as f32 - 5.0) * 0.1)
-            .collect();
-        let w: Vec<f32> = (0..k * n)
-            .map(|i| ((i * 53 % 17) as f32 - 8.0) * 0.05)
-            .collect();
+        let x = data(rows * k, 37, 11, 5.0, 0.1);
+        let w = data(k * n, 53, 17, 8.0, 0.05);
+        let e = naive(&x, rows, k, &w, n);
+        let close = |y: &[f32], e: &[f32], what: &str| {
+            for i in 0..rows * n {
+                assert!(
+                    (y[i] - e[i]).abs() < 1e-4,
+                    "{what} ({rows},{k},{n}) [{}, {}]: {} vs {}",
+                    i / n,
+                    i % n,
+                    y[i],
+                    e[i]
+                );
+            }
+        };
         // One extra row of sentinels: nothing may be written past rows × n.
         let mut y = vec![f32::NAN; rows * n + n];
-        f(&x, rows, &PackedMatrix::pack(&w, k, n), &mut y);
-        let e = naive(&x, rows, k, &w, n);
-        for i in 0..rows * n {
-            assert!(
-                (y[i] - e[i]).abs() < 1e-4,
-                "({rows},{k},{n}) [{}, {}]: {} vs {}",
-                i / n,
-                i % n,
-                y[i],
-                e[i]
-            );
-        }
+        f(
+            Lhs::rows(&x, rows, k),
+            &PackedMatrix::pack(&w, k, n),
+            &mut y,
+            Store::Overwrite,
+        );
+        close(&y, &e, "overwrite");
         assert!(
             y[rows * n..].iter().all(|v| v.is_nan()),
             "wrote past the end"
         );
+        // Accumulate onto a known base.
+        let base = data(rows * n, 7, 5, 2.0, 0.5);
+        let mut y = base.clone();
+        f(
+            Lhs::rows(&x, rows, k),
+            &PackedMatrix::pack(&w, k, n),
+            &mut y,
+            Store::Accumulate,
+        );
+        let want: Vec<f32> = e.iter().zip(&base).map(|(a, b)| a + b).collect();
+        close(&y, &want, "accumulate");
+        // Both operands given transposed: (xᵀ)ᵀ · (wᵀ)ᵀ.
+        let xt: Vec<f32> = (0..k * rows)
+            .map(|i| x[(i % rows) * k + i / rows])
+            .collect();
+        let wt: Vec<f32> = (0..n * k).map(|i| w[(i % k) * n + i / k]).collect();
+        let mut y = vec![f32::NAN; rows * n];
+        f(
+            Lhs::transposed(&xt, k, rows),
+            &PackedMatrix::pack_transposed(&wt, n, k),
+            &mut y,
+            Store::Overwrite,
+        );
+        close(&y, &e, "transposed");
     }
 
     const SHAPES: &[(usize, usize, usize)] = &[
@@ -341,11 +499,11 @@ mod tests {
     #[test]
     fn matches_naive_product_for_odd_shapes() {
         for &(rows, k, n) in SHAPES {
-            check(rows, k, n, matmul_packed);
+            check(rows, k, n, gemm);
         }
         // Every leftover-row count of the 8-row tile.
         for rows in 0..=17 {
-            check(rows, 21, 45, matmul_packed);
+            check(rows, 21, 45, gemm);
         }
     }
 
@@ -353,7 +511,9 @@ mod tests {
     fn portable_kernel_matches_naive_product() {
         for &(rows, k, n) in SHAPES {
             if n > 1 {
-                check(rows, k, n, portable);
+                check(rows, k, n, |a, w, y, s| {
+                    portable(a, w, y, s == Store::Accumulate)
+                });
             }
         }
     }

@@ -6,7 +6,7 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use super::activation::Activation;
-use super::ops::{bias_act, layer_norm_act, simnorm};
+use super::ops::{bias_act, layer_norm_act, matmul_w, simnorm};
 use super::params::{ParamId, ParamStore};
 use super::{Dev, Mat};
 
@@ -95,7 +95,7 @@ impl Linear {
     /// Forward pass; the tape of `x` records it.
     pub fn forward<T: Tape<f32, Dev>>(&self, store: &ParamStore, x: Mat<T>) -> Mat<T> {
         assert_eq!(x.shape().1, self.in_dim, "Linear input width");
-        let h = x.matmul(store.get(self.w).clone());
+        let h = matmul_w(x, store.get(self.w));
         match self.ln {
             Some((g, b)) => layer_norm_act(
                 h,

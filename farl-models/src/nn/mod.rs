@@ -6,7 +6,8 @@
 //! parameter gradients are read from the returned `Gradients` by id, and [`Adam`] updates the store.
 //!
 //! The element-wise parts of a layer (bias + activation, LayerNorm + activation, SimNorm) are fused
-//! tape ops ([`ops`]) with hand-written backward passes; matrix products are dfdx's `matmul`.
+//! tape ops ([`ops`]) with hand-written backward passes, and so is the weight product
+//! ([`ops::matmul_w`], farl's packed GEMM in [`gemm`]).
 //! [`fast`] holds an allocation-free inference copy of an [`Mlp`] for hot paths (the shield).
 
 pub mod activation;

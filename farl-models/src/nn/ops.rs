@@ -1,11 +1,12 @@
-//! Fused tape ops with hand-written backward passes: bias + activation, LayerNorm + activation,
-//! SimNorm and column concatenation. dfdx records them like its own ops (`Tape::add_backward_op`),
+//! Fused tape ops with hand-written backward passes: the weight product, bias + activation,
+//! LayerNorm + activation, SimNorm and column concatenation. dfdx records them like its own ops (`Tape::add_backward_op`),
 //! so they compose with `matmul`, losses and `backward()`. One pass over memory each, instead of
 //! dfdx's chain of scalar element-wise kernels.
 
 use dfdx::prelude::*;
 
 use super::activation::Activation;
+use super::gemm::{gemm, Lhs, PackedMatrix, Store};
 use super::{Dev, Grads, Mat};
 
 type DResult<T> = std::result::Result<T, CpuError>;
@@ -31,6 +32,46 @@ fn read(m: &Mat) -> Vec<f32> {
     let mut v = vec![0.0; m.shape().0 * m.shape().1];
     m.copy_into(&mut v);
     v
+}
+
+/// `x · w` for a `(k, n)` parameter `w`, through farl's packed GEMM (AVX-512 where available)
+/// for the forward product and both backward ones (`dx += dy·wᵀ`, `dw += xᵀ·dy`). dfdx's matmul
+/// reaches only AVX2 on stable Rust and was over half of a policy training step.
+pub fn matmul_w<T: Tape<f32, Dev>>(x: Mat<T>, w: &Mat) -> Mat<T> {
+    let (rows, k) = *x.shape();
+    let (wk, n) = *w.shape();
+    assert_eq!(k, wk, "matmul_w: input width {k} vs weight rows {wk}");
+    let (x, mut tape) = x.split_tape();
+    let xv = read(&x);
+    let wv = read(w);
+    let mut y = vec![0.0f32; rows * n];
+    gemm(
+        Lhs::rows(&xv, rows, k),
+        &PackedMatrix::pack(&wv, k, n),
+        &mut y,
+        Store::Overwrite,
+    );
+    let y = x.device().tensor_from_vec(y, (rows, n));
+    if T::OWNS_TAPE {
+        let (xg, wg, yg) = (x.clone(), w.clone(), y.clone());
+        tape.add_backward_op(move |grads| {
+            let gy = take_grad(grads, &yg)?;
+            gemm(
+                Lhs::rows(&gy, rows, n),
+                &PackedMatrix::pack_transposed(&wv, k, n),
+                grad_mut(grads, &xg)?,
+                Store::Accumulate,
+            );
+            gemm(
+                Lhs::transposed(&xv, rows, k),
+                &PackedMatrix::pack(&gy, rows, n),
+                grad_mut(grads, &wg)?,
+                Store::Accumulate,
+            );
+            restore_grad(grads, &yg, gy)
+        });
+    }
+    y.put_tape(tape)
 }
 
 /// `act(x + b)` with `b` a `(1, cols)` row broadcast over the rows of `x`.
