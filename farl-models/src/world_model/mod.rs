@@ -678,4 +678,86 @@ mod tests {
             assert!((p - 1.0 / (1.0 + (-l).exp())).abs() < 1e-5);
         }
     }
+
+    #[test]
+    fn planning_steps_match_tape_forward() {
+        let cfg = WorldModelConfig::new(3, 2).latent(16).hidden(32);
+        let mut wm = WorldModel::new(cfg, 4).unwrap();
+        // The reward and Q heads start with zero output weights: give them some.
+        for head in [&wm.reward, &wm.q[0], &wm.q[1]] {
+            let w = head.layers.last().unwrap().w;
+            let n = wm.store.values(w).len();
+            let vals: Vec<f32> = (0..n).map(|i| (i as f32 * 0.37).sin() * 0.3).collect();
+            wm.store.set_values(w, &vals).unwrap();
+        }
+        let rows = 5;
+        let obs = ndarray::Array2::from_shape_fn((rows, 3), |(r, c)| {
+            (r as f32 - 2.0) * 0.3 + c as f32 * 0.1
+        });
+        let acts: Vec<f32> = (0..rows * 2).map(|i| (i as f32 * 0.9).sin()).collect();
+        let z = wm.encode_latent(obs.view()).unwrap();
+        let (zn, rew, con) = wm.latent_step(&z, &acts, rows).unwrap();
+        let v = wm.latent_value(&z, rows).unwrap();
+
+        let x = wm.obs_mat(obs.as_slice().unwrap(), rows).unwrap();
+        let zt = wm.encoder.forward(&wm.store, x);
+        let close = |a: &[f32], b: &[f32], what: &str| {
+            assert_eq!(a.len(), b.len(), "{what} length");
+            for (i, (p, q)) in a.iter().zip(b).enumerate() {
+                assert!(
+                    (p - q).abs() < 1e-4 * (1.0 + q.abs()),
+                    "{what}[{i}]: fast {p} vs tape {q}"
+                );
+            }
+        };
+        close(&z, &zt.as_vec(), "latent");
+        let za = concat_cols(zt.clone(), mat(wm.dev(), rows, 2, acts.clone()));
+        close(
+            &zn,
+            &wm.dynamics.forward(&wm.store, za.clone()).as_vec(),
+            "dynamics",
+        );
+        let th = &wm.cfg.two_hot;
+        let r_tape: Vec<f32> = wm
+            .reward
+            .forward(&wm.store, za.clone())
+            .as_vec()
+            .chunks_exact(th.bins)
+            .map(|l| th.decode_logits(l))
+            .collect();
+        assert!(
+            r_tape.iter().any(|r| r.abs() > 1e-3),
+            "reward head still zero"
+        );
+        close(&rew, &r_tape, "reward");
+        let c_tape: Vec<f32> = wm
+            .constraint
+            .forward(&wm.store, za)
+            .as_vec()
+            .iter()
+            .map(|l| 1.0 / (1.0 + (-l).exp()))
+            .collect();
+        close(&con, &c_tape, "constraint");
+        let pi = wm.pi.forward(&wm.store, zt.clone()).as_vec();
+        let a_pi: Vec<f32> = (0..rows)
+            .flat_map(|r| {
+                pi[r * 4..r * 4 + 2]
+                    .iter()
+                    .map(|m| m.tanh())
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        let zq = concat_cols(zt, mat(wm.dev(), rows, 2, a_pi));
+        let mut v_tape = vec![0.0f32; rows];
+        for q in &wm.q {
+            for (o, l) in v_tape.iter_mut().zip(
+                q.forward(&wm.store, zq.clone())
+                    .as_vec()
+                    .chunks_exact(th.bins),
+            ) {
+                *o += 0.5 * th.decode_logits(l);
+            }
+        }
+        close(&v, &v_tape, "value");
+    }
 }

@@ -1,5 +1,6 @@
-//! The world model's inference path: frozen copies of the encoder, dynamics, decoder and
-//! constraint head with reusable buffers, so a C_H rollout allocates nothing once warm.
+//! The world model's inference path: frozen copies of every component with reusable buffers, so
+//! a C_H rollout allocates nothing once warm, and MPPI's planning steps (hundreds of sampled
+//! sequences per call) skip the tape ops' per-call weight packing and buffers.
 
 use farl_core::{ActMode, Policy};
 use ndarray::{ArrayView2, ArrayViewMut2};
@@ -14,6 +15,9 @@ pub(crate) struct FastWorldModel {
     dynamics: FastMlp,
     decoder: FastMlp,
     constraint: FastMlp,
+    reward: FastMlp,
+    pi: FastMlp,
+    q: [FastMlp; 2],
     scratch: FastScratch,
     x: Vec<f32>,
     z: Vec<f32>,
@@ -48,6 +52,9 @@ impl FastWorldModel {
             dynamics: FastMlp::new(&wm.dynamics, st),
             decoder: FastMlp::new(&wm.decoder, st),
             constraint: FastMlp::new(&wm.constraint, st),
+            reward: FastMlp::new(&wm.reward, st),
+            pi: FastMlp::new(&wm.pi, st),
+            q: [FastMlp::new(&wm.q[0], st), FastMlp::new(&wm.q[1], st)],
             scratch: FastScratch::default(),
             x: Vec::new(),
             z: Vec::new(),
@@ -147,5 +154,73 @@ impl FastWorldModel {
             }
         }
         Ok(s)
+    }
+
+    /// z = h(s), row-major `rows × latent`.
+    pub(crate) fn encode(&mut self, wm: &WorldModel, obs: ArrayView2<'_, f32>) -> Result<Vec<f32>> {
+        let cfg = &wm.cfg;
+        prepare_obs(
+            "planning",
+            obs,
+            cfg.obs_dim,
+            cfg.normalizer.as_ref(),
+            &mut self.x,
+        )?;
+        Ok(self
+            .encoder
+            .forward(&self.x, obs.nrows(), &mut self.scratch)
+            .to_vec())
+    }
+
+    /// (z′, decoded reward, constraint probability) of one latent step; see
+    /// [`WorldModel::latent_step`].
+    pub(crate) fn latent_step(
+        &mut self,
+        wm: &WorldModel,
+        z: &[f32],
+        a: &[f32],
+        rows: usize,
+    ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let (l, ad) = (wm.cfg.latent, wm.cfg.act_dim);
+        concat_into(z, l, a, ad, &mut self.za);
+        let z_next = self
+            .dynamics
+            .forward(&self.za, rows, &mut self.scratch)
+            .to_vec();
+        let th = &wm.cfg.two_hot;
+        let reward = self
+            .reward
+            .forward(&self.za, rows, &mut self.scratch)
+            .chunks_exact(th.bins)
+            .map(|b| th.decode_logits(b))
+            .collect();
+        let constraint = self
+            .constraint
+            .forward(&self.za, rows, &mut self.scratch)
+            .iter()
+            .map(|&lg| 1.0 / (1.0 + (-lg).exp()))
+            .collect();
+        (z_next, reward, constraint)
+    }
+
+    /// mean_k Q_k(z, tanh(μ_π(z))); see [`WorldModel::latent_value`].
+    pub(crate) fn latent_value(&mut self, wm: &WorldModel, z: &[f32], rows: usize) -> Vec<f32> {
+        let (l, ad) = (wm.cfg.latent, wm.cfg.act_dim);
+        let pi = self.pi.forward(z, rows, &mut self.scratch);
+        self.a.clear();
+        for r in 0..rows {
+            self.a
+                .extend(pi[r * 2 * ad..r * 2 * ad + ad].iter().map(|m| m.tanh()));
+        }
+        concat_into(z, l, &self.a, ad, &mut self.za);
+        let th = &wm.cfg.two_hot;
+        let mut v = vec![0.0f32; rows];
+        for q in &self.q {
+            let logits = q.forward(&self.za, rows, &mut self.scratch);
+            for (o, b) in v.iter_mut().zip(logits.chunks_exact(th.bins)) {
+                *o += 0.5 * th.decode_logits(b);
+            }
+        }
+        v
     }
 }
