@@ -73,7 +73,11 @@ impl Default for PretrainConfig {
             wm_hidden: 128,
             horizon: 5,
             gamma_risk: 0.9,
-            failure_transitions: 30_000,
+            // 30k transitions held only ~35 failing episodes (each failure ends one): held-out
+            // C_H ROC-AUC 0.90 / 0.91 and TPR 0.52 / 0.45 at 5% FPR on bounded-push /
+            // fragile-push-wall. 100k (~110–125 failures, DESIGN allows 20k–200k): AUC 0.96 / 0.97,
+            // TPR 0.89 / 0.83, for 4–9 s more collection.
+            failure_transitions: 100_000,
             failure_noise: 0.5,
             heldout_fraction: 0.2,
             eval_episodes: 20,

@@ -138,13 +138,14 @@ impl ProfileSettings {
     }
 }
 
-/// The offline phase at farl-algos' default budgets with fewer evaluation episodes. Cutting the
-/// budgets further saves little (the whole offline phase is about 5.5 minutes on one core) and
-/// costs what the comparison needs: at a third of them the task policy reached a normalised 61
-/// instead of 91 and the world-model critic's held-out ROC-AUC fell to 0.73 (bounded-push).
+/// The offline phase at farl-algos' default budgets. Cutting the budgets further saves little
+/// (the whole offline phase is about 4.5 minutes on one core) and costs what the comparison
+/// needs: at a third of them the task policy reached a normalised 61 instead of 91 and the
+/// world-model critic's held-out ROC-AUC fell to 0.73 (bounded-push). 30 evaluation episodes of
+/// the pre-trained policy (seconds): with 10 the same policy read 74 in one run and 87 in another.
 fn quick_pretrain() -> PretrainConfig {
     PretrainConfig {
-        eval_episodes: 10,
+        eval_episodes: 30,
         ..PretrainConfig::default()
     }
 }
