@@ -4,14 +4,15 @@
 //! critic, MPPI recovery) use the same code.
 
 use farl_core::{Error, Policy, RecoveryPolicy, Result, SafetyCritic};
-use ndarray::{Array2, ArrayView2, ArrayViewMut2};
+use ndarray::{ArrayView2, ArrayViewMut2};
 
 /// A critic and a recovery policy with preallocated batch buffers and an intervention counter.
 pub struct Shield {
     critic: Box<dyn SafetyCritic>,
     recovery: Box<dyn RecoveryPolicy>,
     risk: Vec<f32>,
-    rec_actions: Array2<f32>,
+    rec_obs: Vec<f32>,
+    rec_actions: Vec<f32>,
     interventions: u64,
     checked: u64,
 }
@@ -23,7 +24,8 @@ impl Shield {
             critic,
             recovery,
             risk: Vec::new(),
-            rec_actions: Array2::zeros((0, 0)),
+            rec_obs: Vec::new(),
+            rec_actions: Vec::new(),
             interventions: 0,
             checked: 0,
         }
@@ -82,16 +84,30 @@ impl Shield {
         }
         executed.assign(&proposed);
         if replaced > 0 {
-            if self.rec_actions.dim() != (n, act_dim) {
-                self.rec_actions = Array2::zeros((n, act_dim));
-            }
-            // Recovery is computed for the whole batch: batched inference costs about the same as
-            // for the few rows that need it, and keeps the buffers fixed-size.
-            self.recovery
-                .recover_batch(obs, task_policy, self.rec_actions.view_mut())?;
+            // Only the flagged rows go to the recovery: a sampling planner (MPPI: 512 sequences
+            // per row) costs in proportion to its rows, and with 4–16 envs usually one is flagged.
+            let obs_dim = obs.ncols();
+            self.rec_obs.clear();
             for (i, &flag) in shielded.iter().enumerate() {
                 if flag {
-                    executed.row_mut(i).assign(&self.rec_actions.row(i));
+                    self.rec_obs.extend(obs.row(i).iter().copied());
+                }
+            }
+            self.rec_actions.clear();
+            self.rec_actions.resize(replaced * act_dim, 0.0);
+            let rec_obs = ArrayView2::from_shape((replaced, obs_dim), &self.rec_obs[..])
+                .expect("rows × obs_dim");
+            let rec_act = ArrayViewMut2::from_shape((replaced, act_dim), &mut self.rec_actions[..])
+                .expect("rows × act_dim");
+            self.recovery.recover_batch(rec_obs, task_policy, rec_act)?;
+            let flagged = shielded
+                .iter()
+                .enumerate()
+                .filter(|(_, &f)| f)
+                .map(|(i, _)| i);
+            for (k, i) in flagged.enumerate() {
+                for j in 0..act_dim {
+                    executed[(i, j)] = self.rec_actions[k * act_dim + j];
                 }
             }
         }
@@ -105,7 +121,7 @@ impl Shield {
 pub(crate) mod tests {
     use super::*;
     use farl_core::{ActMode, Dataset, FitOptions, Metrics};
-    use ndarray::array;
+    use ndarray::{array, Array2};
 
     /// Risk = obs[0], so a test controls it exactly.
     pub struct ObsRiskCritic {
@@ -203,5 +219,56 @@ pub(crate) mod tests {
         )
         .unwrap();
         assert_eq!(flags, [true, true, true, true]);
+    }
+
+    /// Acts with −10·obs[0] and remembers how many rows it was asked for.
+    struct Echo(std::sync::Arc<std::sync::Mutex<Vec<usize>>>);
+    impl RecoveryPolicy for Echo {
+        fn recover_batch(
+            &mut self,
+            obs: ArrayView2<'_, f32>,
+            _p: &dyn Policy,
+            mut out: ArrayViewMut2<'_, f32>,
+        ) -> Result<()> {
+            self.0.lock().unwrap().push(obs.nrows());
+            for (o, mut a) in obs.rows().into_iter().zip(out.rows_mut()) {
+                a[0] = -10.0 * o[0];
+            }
+            Ok(())
+        }
+        fn fit(&mut self, _: &Dataset, _: &FitOptions) -> Result<Metrics> {
+            Ok(Metrics::new())
+        }
+    }
+
+    #[test]
+    fn only_flagged_rows_reach_the_recovery_and_come_back_to_their_envs() {
+        let calls = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let mut s = Shield::new(
+            Box::new(ObsRiskCritic { eps: 0.5 }),
+            Box::new(Echo(calls.clone())),
+        );
+        let obs = array![[0.1f32], [0.7], [0.2], [0.9], [0.4]];
+        let proposed = array![[0.5f32], [0.5], [0.5], [0.5], [0.5]];
+        let mut exec = Array2::zeros((5, 1));
+        let mut flags = [false; 5];
+        let mut run = |s: &mut Shield, obs: &Array2<f32>| {
+            s.filter(
+                obs.view(),
+                proposed.view(),
+                &Zero,
+                exec.view_mut(),
+                &mut flags,
+            )
+            .unwrap();
+            exec.clone()
+        };
+        assert_eq!(
+            run(&mut s, &obs),
+            array![[0.5], [-7.0], [0.5], [-9.0], [0.5]]
+        );
+        // Nothing flagged: the recovery is not called at all.
+        run(&mut s, &array![[0.1f32], [0.2], [0.3], [0.4], [0.0]]);
+        assert_eq!(*calls.lock().unwrap(), vec![2]);
     }
 }
