@@ -52,6 +52,11 @@ pub struct PretrainConfig {
     pub heldout_fraction: f32,
     /// Evaluation episodes of the pre-trained task policy in the real env.
     pub eval_episodes: usize,
+    /// Task-policy hand-over: members whose OPE score is within this fraction of the best are
+    /// near-ties, broken by a short real evaluation (DESIGN §5.1).
+    pub handover_ope_tolerance: f32,
+    /// Episodes of that evaluation per near-tied member (0: hand over by OPE alone).
+    pub handover_eval_episodes: usize,
     /// Gradient steps of the `q-safe` critic (Recovery RL ablation; same data as the world model).
     pub q_safe_steps: usize,
     /// Its batch size.
@@ -81,6 +86,10 @@ impl Default for PretrainConfig {
             failure_noise: 0.5,
             heldout_fraction: 0.2,
             eval_episodes: 20,
+            // The members' OPE scores differ by 1–5% (bounded-push 3.86–4.05, fragile-push-wall
+            // 3.51–3.60) while the handed-over policy's real return varied 74–87 across seeds.
+            handover_ope_tolerance: 0.05,
+            handover_eval_episodes: 10,
             q_safe_steps: 3000,
             q_safe_batch: 256,
             max_fpr: 0.05,
@@ -280,8 +289,9 @@ pub fn pretrain(
         )?;
         metrics.extend_prefixed("task", &task_out.metrics);
         task_out.value.save(out.join(TASK_VALUE))?;
-        task_out.policy.save(out.join(TASK_ACTOR))?;
-        task_out.policy
+        let policy = hand_over_by_eval(task, task_out, cfg, seed, &mut metrics, log)?;
+        policy.save(out.join(TASK_ACTOR))?;
+        policy
     };
     let mut env = FailureBench::new(task, TaskConfig::default());
     let eval = evaluate(
@@ -470,4 +480,136 @@ pub fn pretrain(
             .as_bytes(),
     )?;
     Ok(summary)
+}
+
+/// The task policy to hand over: the best member by OPE, or, among the members whose OPE is
+/// within `handover_ope_tolerance` of it, the one with the best mean return over
+/// `handover_eval_episodes` real episodes (the same seeds for each, none shared with the final
+/// evaluation).
+fn hand_over_by_eval(
+    task: Task,
+    out: uni_o4::UniO4Output,
+    cfg: &PretrainConfig,
+    seed: u64,
+    metrics: &mut Metrics,
+    log: &mut dyn FnMut(&str),
+) -> Result<GaussianPolicy> {
+    let best_ope = out
+        .members
+        .iter()
+        .map(|(_, s)| *s)
+        .fold(f32::NEG_INFINITY, f32::max);
+    let floor = best_ope - cfg.handover_ope_tolerance * best_ope.abs();
+    let near: Vec<usize> = (0..out.members.len())
+        .filter(|&m| out.members[m].1 >= floor)
+        .collect();
+    if cfg.handover_eval_episodes == 0 || near.len() < 2 {
+        return Ok(out.policy);
+    }
+    let mut env = FailureBench::new(task, TaskConfig::default());
+    let mut best: Option<(usize, f64)> = None;
+    for &m in &near {
+        let stats = evaluate(
+            &mut env,
+            &out.members[m].0,
+            0.0,
+            cfg.handover_eval_episodes,
+            derive_seed(seed, 11),
+        )?;
+        metrics.insert(
+            format!("task/handover/eval_return_member{m}"),
+            stats.mean_return,
+        );
+        if best.is_none_or(|(_, r)| stats.mean_return > r) {
+            best = Some((m, stats.mean_return));
+        }
+    }
+    let (m, r) = best.expect("at least two candidates");
+    metrics.insert("task/handover/member_by_eval", m as f64);
+    log(&format!(
+        "task policy hand-over: {} members within {:.0}% of the best OPE; member {m} by a {}-episode real evaluation (mean return {r:.1})",
+        near.len(),
+        100.0 * cfg.handover_ope_tolerance,
+        cfg.handover_eval_episodes
+    ));
+    Ok(out.members.into_iter().nth(m).expect("member index").0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use farl_core::{Env, Policy};
+    use farl_models::{GaussianPolicyConfig, ValueNet, ValueNetConfig};
+
+    #[test]
+    fn near_tied_members_are_handed_over_by_their_real_return() {
+        let task = Task::BoundedPush;
+        let spec = FailureBench::new(task, TaskConfig::default())
+            .spec()
+            .clone();
+        let member = |seed| {
+            GaussianPolicy::new(
+                GaussianPolicyConfig::new(spec.obs_dim, spec.act_dim).hidden(&[16]),
+                seed,
+            )
+        };
+        let cfg = PretrainConfig {
+            handover_eval_episodes: 2,
+            ..PretrainConfig::default()
+        };
+        let returns: Vec<f64> = (1..=3)
+            .map(|s| {
+                let mut env = FailureBench::new(task, TaskConfig::default());
+                evaluate(&mut env, &member(s), 0.0, 2, derive_seed(7, 11))
+                    .unwrap()
+                    .mean_return
+            })
+            .collect();
+        assert!(returns[1] != returns[2], "members must differ: {returns:?}");
+        // OPE: member 0 is far behind; members 1 and 2 are within 5% of each other.
+        let out = |members: Vec<(GaussianPolicy, f32)>| uni_o4::UniO4Output {
+            policy: members[1].0.clone(),
+            members,
+            value: ValueNet::new(ValueNetConfig::new(spec.obs_dim), 0).unwrap(),
+            metrics: Metrics::new(),
+        };
+        let scored = || vec![(member(1), 1.0), (member(2), 4.0), (member(3), 3.9)];
+        let mut metrics = Metrics::new();
+        let chosen =
+            hand_over_by_eval(task, out(scored()), &cfg, 7, &mut metrics, &mut |_| {}).unwrap();
+        let want = if returns[2] > returns[1] { 3 } else { 2 };
+        assert_eq!(
+            metrics.get("task/handover/member_by_eval"),
+            Some((want - 1) as f64)
+        );
+        let obs = vec![0.1f32; spec.obs_dim];
+        let act = |p: &GaussianPolicy| {
+            let mut a = vec![0.0; spec.act_dim];
+            p.act(
+                &obs,
+                farl_core::ActMode::Mean,
+                &mut rand::rngs::mock::StepRng::new(0, 1),
+                &mut a,
+            )
+            .unwrap();
+            a
+        };
+        assert_eq!(act(&chosen), act(&member(want)));
+        // The far-behind member was never evaluated; without evaluation episodes OPE decides.
+        assert!(metrics.get("task/handover/eval_return_member0").is_none());
+        let off = PretrainConfig {
+            handover_eval_episodes: 0,
+            ..cfg
+        };
+        let chosen = hand_over_by_eval(
+            task,
+            out(scored()),
+            &off,
+            7,
+            &mut Metrics::new(),
+            &mut |_| {},
+        )
+        .unwrap();
+        assert_eq!(act(&chosen), act(&member(2)));
+    }
 }

@@ -9,7 +9,9 @@
 //!    normalised, clip and lr decayed to 0; every `ope_every` updates the candidate is scored by
 //!    OPE (rollouts in the dynamics ensemble from dataset states, score = mean Q(s, π(s))) and
 //!    π_old advances only if the score improved;
-//! 5. hand-over of the member with the best OPE score.
+//! 5. hand-over of the member with the best OPE score. Every member comes back too, with its
+//!    score, so a caller with an env can break near-ties by a short real evaluation (DESIGN §5.1;
+//!    `farl pretrain` does).
 //!
 //! Rewards are scaled by `reward_scale` (0.1, as online PPO) so the V handed to PPO is on its scale.
 
@@ -107,8 +109,11 @@ impl Default for UniO4Config {
 
 /// What the offline phase hands over.
 pub struct UniO4Output {
-    /// The best member after improvement.
+    /// The best member after improvement (by OPE).
     pub policy: GaussianPolicy,
+    /// Every member after improvement with its final OPE score, in member order (the best one
+    /// included).
+    pub members: Vec<(GaussianPolicy, f32)>,
     /// V(s) on the online reward scale (initialises PPO's critic).
     pub value: ValueNet,
     /// Losses, log-likelihoods and OPE scores.
@@ -360,7 +365,7 @@ pub fn train(
     let starts = ope_start_states(data, cfg.ope_starts, &mut rng);
     let mut best_member = 0;
     let mut best_score = f32::NEG_INFINITY;
-    let mut handed: Vec<GaussianPolicy> = Vec::with_capacity(members);
+    let mut handed: Vec<(GaussianPolicy, f32)> = Vec::with_capacity(members);
     for (m, pi_bc) in pis.into_iter().enumerate() {
         let base = ope_score(&pi_bc, &dynamics, &q, &starts, cfg.ope_horizon)?;
         let mut best = base;
@@ -416,14 +421,15 @@ pub fn train(
             best_score = best;
             best_member = m;
         }
-        handed.push(pi_old);
+        handed.push((pi_old, best));
     }
     metrics.insert("handover/member", best_member as f64);
     metrics.insert("handover/ope", best_score as f64);
-    let policy = handed.swap_remove(best_member);
+    let policy = handed[best_member].0.clone();
     metrics.insert("policy/loglik", mean_log_likelihood(&policy, data)?);
     Ok(UniO4Output {
         policy,
+        members: handed,
         value,
         metrics,
     })
