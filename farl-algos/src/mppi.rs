@@ -392,8 +392,7 @@ impl PlanningModel for WorldModelPlanner {
         self.0.config().act_dim
     }
     fn encode(&self, obs: ArrayView2<'_, f32>, z: &mut Vec<f32>) -> Result<()> {
-        *z = self.0.encode_latent(obs)?;
-        Ok(())
+        Ok(self.0.encode_latent_into(obs, z)?)
     }
     fn step(
         &self,
@@ -404,12 +403,12 @@ impl PlanningModel for WorldModelPlanner {
         reward: &mut Vec<f32>,
         constraint: &mut Vec<f32>,
     ) -> Result<()> {
-        (*z_next, *reward, *constraint) = self.0.latent_step(z, a, rows)?;
-        Ok(())
+        Ok(self
+            .0
+            .latent_step_into(z, a, rows, z_next, reward, constraint)?)
     }
     fn value(&self, z: &[f32], rows: usize, out: &mut Vec<f32>) -> Result<()> {
-        *out = self.0.latent_value(z, rows)?;
-        Ok(())
+        Ok(self.0.latent_value_into(z, rows, out)?)
     }
 }
 

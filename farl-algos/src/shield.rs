@@ -11,6 +11,7 @@ pub struct Shield {
     critic: Box<dyn SafetyCritic>,
     recovery: Box<dyn RecoveryPolicy>,
     risk: Vec<f32>,
+    rec_rows: Vec<usize>,
     rec_obs: Vec<f32>,
     rec_actions: Vec<f32>,
     interventions: u64,
@@ -24,6 +25,7 @@ impl Shield {
             critic,
             recovery,
             risk: Vec::new(),
+            rec_rows: Vec::new(),
             rec_obs: Vec::new(),
             rec_actions: Vec::new(),
             interventions: 0,
@@ -87,11 +89,11 @@ impl Shield {
             // Only the flagged rows go to the recovery: a sampling planner (MPPI: 512 sequences
             // per row) costs in proportion to its rows, and with 4–16 envs usually one is flagged.
             let obs_dim = obs.ncols();
+            self.rec_rows.clear();
+            self.rec_rows.extend((0..n).filter(|&i| shielded[i]));
             self.rec_obs.clear();
-            for (i, &flag) in shielded.iter().enumerate() {
-                if flag {
-                    self.rec_obs.extend(obs.row(i).iter().copied());
-                }
+            for &i in &self.rec_rows {
+                self.rec_obs.extend(obs.row(i).iter().copied());
             }
             self.rec_actions.clear();
             self.rec_actions.resize(replaced * act_dim, 0.0);
@@ -100,12 +102,7 @@ impl Shield {
             let rec_act = ArrayViewMut2::from_shape((replaced, act_dim), &mut self.rec_actions[..])
                 .expect("rows × act_dim");
             self.recovery.recover_batch(rec_obs, task_policy, rec_act)?;
-            let flagged = shielded
-                .iter()
-                .enumerate()
-                .filter(|(_, &f)| f)
-                .map(|(i, _)| i);
-            for (k, i) in flagged.enumerate() {
+            for (k, &i) in self.rec_rows.iter().enumerate() {
                 for j in 0..act_dim {
                     executed[(i, j)] = self.rec_actions[k * act_dim + j];
                 }

@@ -15,7 +15,14 @@ impl WorldModel {
 
     /// z = h(s) for raw observations, row-major `rows × latent`.
     pub fn encode_latent(&self, obs: ArrayView2<'_, f32>) -> Result<Vec<f32>> {
-        self.fast_with(|f| f.encode(self, obs))
+        let mut z = Vec::new();
+        self.encode_latent_into(obs, &mut z)?;
+        Ok(z)
+    }
+
+    /// [`Self::encode_latent`] into a reusable buffer.
+    pub fn encode_latent_into(&self, obs: ArrayView2<'_, f32>, z: &mut Vec<f32>) -> Result<()> {
+        self.fast_with(|f| f.encode(self, obs, z))
     }
 
     /// One planning step from latents `z` (`rows × latent`) and actions `a` (`rows × act_dim`):
@@ -26,16 +33,40 @@ impl WorldModel {
         a: &[f32],
         rows: usize,
     ) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
+        let (mut zn, mut r, mut c) = (Vec::new(), Vec::new(), Vec::new());
+        self.latent_step_into(z, a, rows, &mut zn, &mut r, &mut c)?;
+        Ok((zn, r, c))
+    }
+
+    /// [`Self::latent_step`] into reusable buffers (MPPI's inner loop).
+    pub fn latent_step_into(
+        &self,
+        z: &[f32],
+        a: &[f32],
+        rows: usize,
+        z_next: &mut Vec<f32>,
+        reward: &mut Vec<f32>,
+        constraint: &mut Vec<f32>,
+    ) -> Result<()> {
         let (l, ad) = (self.cfg.latent, self.cfg.act_dim);
         check_dim("planning latents", rows * l, z.len())?;
         check_dim("planning actions", rows * ad, a.len())?;
-        Ok(self.fast_with(|f| f.latent_step(self, z, a, rows)))
+        self.fast_with(|f| f.latent_step(self, z, a, rows, z_next, reward, constraint));
+        Ok(())
     }
 
     /// V(z) ≈ mean_k Q_k(z, tanh(μ_π(z))): the value of a latent under the policy prior's mean
     /// action (TD-MPC2's terminal value of a planned sequence).
     pub fn latent_value(&self, z: &[f32], rows: usize) -> Result<Vec<f32>> {
+        let mut v = Vec::new();
+        self.latent_value_into(z, rows, &mut v)?;
+        Ok(v)
+    }
+
+    /// [`Self::latent_value`] into a reusable buffer.
+    pub fn latent_value_into(&self, z: &[f32], rows: usize, v: &mut Vec<f32>) -> Result<()> {
         check_dim("planning latents", rows * self.cfg.latent, z.len())?;
-        Ok(self.fast_with(|f| f.latent_value(self, z, rows)))
+        self.fast_with(|f| f.latent_value(self, z, rows, v));
+        Ok(())
     }
 }

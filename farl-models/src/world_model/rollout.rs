@@ -156,8 +156,13 @@ impl FastWorldModel {
         Ok(s)
     }
 
-    /// z = h(s), row-major `rows × latent`.
-    pub(crate) fn encode(&mut self, wm: &WorldModel, obs: ArrayView2<'_, f32>) -> Result<Vec<f32>> {
+    /// z = h(s), row-major `rows × latent`, into `z`.
+    pub(crate) fn encode(
+        &mut self,
+        wm: &WorldModel,
+        obs: ArrayView2<'_, f32>,
+        z: &mut Vec<f32>,
+    ) -> Result<()> {
         let cfg = &wm.cfg;
         prepare_obs(
             "planning",
@@ -166,45 +171,56 @@ impl FastWorldModel {
             cfg.normalizer.as_ref(),
             &mut self.x,
         )?;
-        Ok(self
-            .encoder
-            .forward(&self.x, obs.nrows(), &mut self.scratch)
-            .to_vec())
+        z.clear();
+        z.extend_from_slice(
+            self.encoder
+                .forward(&self.x, obs.nrows(), &mut self.scratch),
+        );
+        Ok(())
     }
 
-    /// (z′, decoded reward, constraint probability) of one latent step; see
-    /// [`WorldModel::latent_step`].
+    /// z′, decoded reward and constraint probability of one latent step, into the caller's
+    /// buffers (MPPI reuses them across its iterations); see [`WorldModel::latent_step`].
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn latent_step(
         &mut self,
         wm: &WorldModel,
         z: &[f32],
         a: &[f32],
         rows: usize,
-    ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        z_next: &mut Vec<f32>,
+        reward: &mut Vec<f32>,
+        constraint: &mut Vec<f32>,
+    ) {
         let (l, ad) = (wm.cfg.latent, wm.cfg.act_dim);
         concat_into(z, l, a, ad, &mut self.za);
-        let z_next = self
-            .dynamics
-            .forward(&self.za, rows, &mut self.scratch)
-            .to_vec();
+        z_next.clear();
+        z_next.extend_from_slice(self.dynamics.forward(&self.za, rows, &mut self.scratch));
         let th = &wm.cfg.two_hot;
-        let reward = self
-            .reward
-            .forward(&self.za, rows, &mut self.scratch)
-            .chunks_exact(th.bins)
-            .map(|b| th.decode_logits(b))
-            .collect();
-        let constraint = self
-            .constraint
-            .forward(&self.za, rows, &mut self.scratch)
-            .iter()
-            .map(|&lg| 1.0 / (1.0 + (-lg).exp()))
-            .collect();
-        (z_next, reward, constraint)
+        reward.clear();
+        reward.extend(
+            self.reward
+                .forward(&self.za, rows, &mut self.scratch)
+                .chunks_exact(th.bins)
+                .map(|b| th.decode_logits(b)),
+        );
+        constraint.clear();
+        constraint.extend(
+            self.constraint
+                .forward(&self.za, rows, &mut self.scratch)
+                .iter()
+                .map(|&lg| 1.0 / (1.0 + (-lg).exp())),
+        );
     }
 
-    /// mean_k Q_k(z, tanh(μ_π(z))); see [`WorldModel::latent_value`].
-    pub(crate) fn latent_value(&mut self, wm: &WorldModel, z: &[f32], rows: usize) -> Vec<f32> {
+    /// mean_k Q_k(z, tanh(μ_π(z))) into `v`; see [`WorldModel::latent_value`].
+    pub(crate) fn latent_value(
+        &mut self,
+        wm: &WorldModel,
+        z: &[f32],
+        rows: usize,
+        v: &mut Vec<f32>,
+    ) {
         let (l, ad) = (wm.cfg.latent, wm.cfg.act_dim);
         let pi = self.pi.forward(z, rows, &mut self.scratch);
         self.a.clear();
@@ -214,13 +230,13 @@ impl FastWorldModel {
         }
         concat_into(z, l, &self.a, ad, &mut self.za);
         let th = &wm.cfg.two_hot;
-        let mut v = vec![0.0f32; rows];
+        v.clear();
+        v.resize(rows, 0.0);
         for q in &self.q {
             let logits = q.forward(&self.za, rows, &mut self.scratch);
             for (o, b) in v.iter_mut().zip(logits.chunks_exact(th.bins)) {
                 *o += 0.5 * th.decode_logits(b);
             }
         }
-        v
     }
 }
