@@ -1,4 +1,6 @@
 //! Prints hand and object positions along one expert episode (development aid).
+//!
+//! `cargo run --release -p farl-envs --example trace [task] [seed] [every] [noise]`
 use farl_core::{ActMode, Env};
 use farl_envs::{scripted, FailureBench, Task, TaskConfig};
 
@@ -7,6 +9,7 @@ fn main() {
     let task = Task::from_name(args.get(1).map(String::as_str).unwrap_or("bounded-push")).unwrap();
     let seed: u64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(1);
     let every: usize = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(20);
+    let noise: f32 = args.get(4).and_then(|s| s.parse().ok()).unwrap_or(0.0);
     let mut env = FailureBench::new(task, TaskConfig::default());
     let p = scripted::expert(task);
     let mut obs = vec![0.0; env.spec().obs_dim];
@@ -21,6 +24,7 @@ fn main() {
     let mut rng = farl_core::rng::rng_from_seed(0);
     for t in 0..env.spec().max_episode_steps {
         p.act(&obs, ActMode::Mean, &mut rng, &mut a).unwrap();
+        scripted::add_noise(&mut a, noise, &mut rng);
         let r = env.step(&a, &mut next).unwrap();
         if t % every == 0 || r.done() {
             let h = env.hand_position();

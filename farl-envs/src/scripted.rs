@@ -75,6 +75,9 @@ struct Gains {
     /// How far above pushing height and off the push line the hand may be and still push: the
     /// 5 Hz twins move centimetres per step, so they must tolerate more.
     push_tolerance: (f32, f32),
+    /// How close to the approach point behind the object the hand must come before it descends:
+    /// under action noise the 5 Hz twins are never within the 80 Hz tasks' 1.2 cm.
+    approach_tolerance: f32,
 }
 
 const SIM_GAINS: Gains = Gains {
@@ -82,12 +85,14 @@ const SIM_GAINS: Gains = Gains {
     push_step: 0.003,
     action_per_metre: 1.0 / SIM_ACTION_SCALE,
     push_tolerance: (0.01, 0.012),
+    approach_tolerance: 0.012,
 };
 const FRANKA_GAINS: Gains = Gains {
     max_step: franka::MAX_SPEED / franka::CONTROL_HZ,
     push_step: 0.012,
     action_per_metre: franka::CONTROL_HZ / franka::MAX_SPEED,
     push_tolerance: (0.03, 0.02),
+    approach_tolerance: 0.03,
 };
 
 /// Hand height while pushing (fingertips 5 mm above the table).
@@ -142,15 +147,30 @@ fn push_towards(task: Task, v: &View, sub_goal: Vec2, g: Gains) -> Vector {
         let target = hand + (on_line - hand).clamp_length_max(push * 1.5);
         return Vector::new(target.x, target.y, LOW_Z);
     }
+    // Knocked off the push line (action noise, a bump) but still low and behind the object: slide
+    // back onto the line at pushing height. Lifting and flying round to the approach point would
+    // throw away the progress, and under noise the expert would spend its episode re-approaching.
+    let knocked_off = dist > 0.05
+        && v.hand.z < LOW_Z + 2.0 * z_tol
+        && along < -(c - 0.012)
+        && along > -(BEHIND + z_tol)
+        && lat.abs() < c + lat_tol;
+    if knocked_off {
+        // Never closer along the line than now: sliding sideways must not push the object.
+        let back = obj + dir * along.min(-(c + 0.006));
+        let target = hand + (back - hand).clamp_length_max(g.push_step * 1.5);
+        return Vector::new(target.x, target.y, LOW_Z);
+    }
     let pre = obj - dir * BEHIND;
     let off = (hand - pre).length();
     let transit = transit_z(task);
-    if off > 0.012 {
+    let tol = g.approach_tolerance;
+    if off > tol {
         // Lift first when low and near the object, then fly to the point behind it.
         if v.hand.z < transit - 0.02 && (hand - obj).length() < BEHIND + 0.03 {
             return Vector::new(hand.x, hand.y, transit);
         }
-        let z = if off < 0.03 { v.hand.z } else { transit };
+        let z = if off < 2.5 * tol { v.hand.z } else { transit };
         return Vector::new(pre.x, pre.y, z);
     }
     Vector::new(pre.x, pre.y, LOW_Z)
@@ -162,18 +182,23 @@ fn expert_sub_goal(task: Task, v: &View) -> Vec2 {
     let goal = v.goal.truncate();
     match task {
         Task::FragilePushWall | Task::FrankaFragilePushWall => {
+            // A short route that keeps `clear` between puck and wall: diagonally up to the wall's
+            // face, the last few centimetres along it, up past its left end, then to the goal.
             let wall_left = WALL_CENTER[0] - WALL_HALF[0];
             let wall_top = WALL_CENTER[1] + WALL_HALF[1];
             let wall_bottom = WALL_CENTER[1] - WALL_HALF[1];
-            let lane = wall_left - 0.065;
-            let up_the_lane = Vec2::new(lane, wall_top + 0.05);
-            if obj.y >= wall_top + 0.03 {
+            let r = task.object().radius();
+            let clear = WALL_CLEARANCE;
+            let lane = wall_left - r - clear;
+            let below = wall_bottom - r - clear;
+            if obj.y >= wall_top + r + 0.01 {
                 goal
-            } else if obj.y >= wall_bottom - 0.04 || obj.x <= lane + 0.012 {
-                // Level with the wall (or already in the lane): straight up past its end.
-                up_the_lane
+            } else if obj.x <= lane + 0.006 {
+                Vec2::new(lane, wall_top + r + 0.03)
+            } else if obj.y < below - 0.006 && obj.x > lane + WALL_FACE_RUN {
+                Vec2::new(lane + WALL_FACE_RUN, below)
             } else {
-                Vec2::new(lane - 0.01, obj.y.min(0.7))
+                Vec2::new(lane - 0.01, below)
             }
         }
         Task::ObstructedPush => {
@@ -208,6 +233,14 @@ fn expert_sub_goal(task: Task, v: &View) -> Vec2 {
         _ => goal,
     }
 }
+
+/// Clearance the expert keeps between puck and wall (m): tight, as a person pushing a puck past a
+/// wall would, so that noisy pushing can touch it (DESIGN §4's failure band; the old 4.5 cm lane
+/// gave 0-1% failures at σ = 0.5).
+const WALL_CLEARANCE: f32 = 0.02;
+
+/// How far along the wall's face, before its end, the expert's route meets the face (m).
+const WALL_FACE_RUN: f32 = 0.05;
 
 /// Radius of the circle around the vase along which the expert steers the puck (m).
 const VASE_PATH_RADIUS: f32 = VASE_RADIUS + 0.08;

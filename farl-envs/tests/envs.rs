@@ -332,3 +332,46 @@ fn rollout_observer_sees_every_step() {
     assert_eq!(n, o.length);
     assert!((ret - o.ret).abs() < 1e-3);
 }
+
+/// A finger that slides off the side of the puck stops pushing it. (rapier 0.36 reuses a touching
+/// pair's contact points until the pair drifts by `contact_recycle_distance`; at its default of
+/// 5 cm a finger kept dragging the puck from over a centimetre away.)
+#[test]
+fn a_hand_that_slides_off_the_puck_stops_pushing_it() {
+    let mut e = env(Task::BoundedPush);
+    let mut obs = vec![0.0; e.spec().obs_dim];
+    e.reset(0, &mut obs).unwrap();
+    let puck = Vector::new(0.0, 0.65, 0.02);
+    e.place(Vector::new(0.0, 0.65 - 0.034, 0.05), puck, &mut obs)
+        .unwrap();
+    let mut step = |a: [f32; 4], obs: &mut Vec<f32>| {
+        e.step(&a, obs).unwrap();
+    };
+    // Push straight ahead, so the pair is in contact.
+    for _ in 0..10 {
+        step([0.0, 0.3, 0.0, 1.0], &mut obs);
+    }
+    let pushed = obs[5] - puck.y;
+    assert!(pushed > 0.01, "the hand pushes the puck: moved {pushed}");
+    // Keep moving ahead while sliding sideways until the hand is well clear of the puck.
+    // Within 5 cm of where the contact was last computed, but geometrically clear (finger half
+    // width 1.4 cm + puck radius 2 cm).
+    for _ in 0..13 {
+        step([0.35, 0.3, 0.0, 1.0], &mut obs);
+    }
+    let (hand_x, puck_x) = (obs[0], obs[4]);
+    assert!(
+        hand_x - puck_x > 0.04,
+        "hand beside the puck: {hand_x} vs {puck_x}"
+    );
+    let y_before = obs[5];
+    for _ in 0..10 {
+        step([0.0, 0.3, 0.0, 1.0], &mut obs);
+    }
+    let dragged = obs[5] - y_before;
+    assert!(
+        dragged.abs() < 1e-3,
+        "a hand {:.3} m to the side still moved the puck by {dragged}",
+        hand_x - puck_x
+    );
+}

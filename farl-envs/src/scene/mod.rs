@@ -23,6 +23,8 @@ const GROUP_OBSTACLE: Group = Group::GROUP_4;
 /// A contact closer than this (metres) counts as touching. Rapier also reports speculative
 /// contacts up to its prediction distance (2 cm); those are not touches.
 pub const TOUCH_TOLERANCE: f32 = 1e-3;
+/// Relative drift (m) below which rapier may reuse a pair's contacts instead of recomputing them.
+pub const CONTACT_RECYCLE_DISTANCE: f32 = 5e-4;
 
 /// The task object.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -278,6 +280,12 @@ impl Scene {
             // iteration per step keeps the puck scene above 27k control steps/s (README).
             num_solver_iterations: 1,
             normalized_prediction_distance: 0.002,
+            // rapier 0.36 "recycles" a touching pair's contacts (frozen points and normal) until
+            // the relative pose drifts by 0.05 length units: 5 cm here, more than the puck's
+            // radius. A finger sliding off the puck kept pushing it from 1-2 cm away (the solver
+            // acts on the frozen contact) and wall/vase contacts went stale. 0.5 mm keeps the
+            // speed-up for what rests (object on the table) without gluing what slides.
+            normalized_contact_recycle_distance: CONTACT_RECYCLE_DISTANCE,
             ..IntegrationParameters::default()
         };
 
