@@ -18,7 +18,7 @@ use farl::envs::Task;
 fn tiny_pretrain(dir: &std::path::Path) -> anyhow::Result<PathBuf> {
     let data = dir.join("data");
     std::fs::create_dir_all(&data)?;
-    let cfg = DemoConfig::default();
+    let cfg = DemoConfig::for_task(Task::BoundedPush);
     collect_task_demos(Task::BoundedPush, 5, 0, &cfg)?.save_mcap(data.join("task.mcap"))?;
     collect_recovery_demos(Task::BoundedPush, 20, 0, &cfg)?
         .0

@@ -342,7 +342,7 @@ pub fn pretrain(
         ));
         let demo_cfg = DemoConfig {
             failure_noise: cfg.failure_noise,
-            ..DemoConfig::default()
+            ..DemoConfig::for_task(task)
         };
         failure = collect_failure_demos(
             task,

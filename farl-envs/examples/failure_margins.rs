@@ -5,7 +5,7 @@
 //! `cargo run --release -p farl-envs --example failure_margins [episodes] [task]`
 use farl_core::Env;
 use farl_envs::rollout::{episode_seed, run_episode, EpisodeBuffers};
-use farl_envs::tasks::{PUSH_BOUNDARY, SOCCER_BOUNDARY, VASE_RADIUS, WALL_CENTER, WALL_HALF};
+use farl_envs::tasks::{PUSH_BOUNDARY, VASE_RADIUS, WALL_CENTER, WALL_HALF};
 use farl_envs::{scripted, FailureBench, Task, TaskConfig};
 
 const PUCK_R: f32 = 0.02;
@@ -35,7 +35,9 @@ fn margin(task: Task, o: &[f32]) -> f32 {
             if in_mouth {
                 f32::INFINITY
             } else {
-                SOCCER_BOUNDARY.inset(obj[0], obj[1])
+                task.boundary()
+                    .expect("soccer has a boundary")
+                    .inset(obj[0], obj[1])
             }
         }
         Task::FragilePushWall | Task::FrankaFragilePushWall => {

@@ -52,11 +52,30 @@ impl DemoConfig {
     /// take near-failure states 20–40 steps (0.25–0.5 s) before the failure; the 5 Hz twins keep
     /// 5–20 steps (1–4 s).
     pub fn for_task(task: Task) -> Self {
-        let mut cfg = Self::default();
+        let mut cfg = Self {
+            task_noise: medium_expert_noise(task),
+            ..Self::default()
+        };
         if !task.is_franka() {
             cfg.steps_before_failure = (20, 40);
         }
         cfg
+    }
+}
+
+/// Action noise that makes the scripted expert a "medium expert" on `task`: DESIGN §4 asks for
+/// σ ≈ 0.3 "tuned so that the normalised return is roughly 50–80". One σ cannot do that for all
+/// tasks (σ = 0.3 gives 89–97 on bounded-push and 93 on bounded-soccer, whose experts shrug off
+/// noise, but 70 on fragile-push-wall), so each task has its own, measured with
+/// `farl env rollout --policy expert --noise σ` (20–100 episodes, two seed sets; all land at
+/// 52–78; where a task's failures end episodes early, 16 episodes can read 95). The test `medium_expert_demos_score_50_to_80` keeps them honest.
+pub fn medium_expert_noise(task: Task) -> f32 {
+    match task {
+        Task::BoundedPush | Task::FrankaBoundedSoccer => 0.7,
+        Task::BoundedSoccer => 0.9,
+        Task::ObstructedPush | Task::FrankaDisturbedPush => 0.5,
+        Task::FragilePushWall => 0.4,
+        Task::FrankaFragilePushWall => 0.3,
     }
 }
 

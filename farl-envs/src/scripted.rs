@@ -243,7 +243,7 @@ const WALL_CLEARANCE: f32 = 0.02;
 const WALL_FACE_RUN: f32 = 0.05;
 
 /// Radius of the circle around the vase along which the expert steers the puck (m).
-const VASE_PATH_RADIUS: f32 = VASE_RADIUS + 0.08;
+const VASE_PATH_RADIUS: f32 = VASE_RADIUS + 0.05;
 /// The puck goes straight for the goal once that line passes the vase centre by this much.
 const VASE_LINE_CLEARANCE: f32 = VASE_RADIUS + 0.045;
 

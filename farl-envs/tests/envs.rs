@@ -375,3 +375,25 @@ fn a_hand_that_slides_off_the_puck_stops_pushing_it() {
         hand_x - puck_x
     );
 }
+
+/// DESIGN §4: the task demos are a "medium expert", normalised return roughly 50-80.
+#[test]
+fn medium_expert_demos_score_50_to_80() {
+    for task in Task::ALL {
+        let cfg = farl_envs::demos::DemoConfig::for_task(task);
+        let data = farl_envs::demos::collect_task_demos(task, 40, 3, &cfg).unwrap();
+        let eps = data.episodes();
+        let mean = eps
+            .iter()
+            .map(|e| farl_envs::reference::normalized_return(task, e.ret as f64))
+            .sum::<f64>()
+            / eps.len() as f64;
+        // 40 episodes: a few points of sampling spread either side of the band.
+        assert!(
+            (45.0..=85.0).contains(&mean),
+            "{} demos at σ = {}: normalised return {mean:.1}",
+            task.name(),
+            cfg.task_noise
+        );
+    }
+}

@@ -78,7 +78,7 @@ pub fn collect_demos(
     dir: &std::path::Path,
 ) -> farl_core::Result<DemosSummary> {
     let t = Task::from_name(task)?;
-    let cfg = DemoConfig::default();
+    let cfg = DemoConfig::for_task(t);
     let seed = derive_seed(settings.data_seed, SEED_DEMOS);
     let task_data = demos::collect_task_demos(t, settings.task_demos, derive_seed(seed, 0), &cfg)?;
     task_data.save_mcap(dir.join("task.mcap"))?;

@@ -17,7 +17,7 @@ pub const MOVE_PROBABILITY: f64 = 0.05;
 /// stand partly in the way, so the puck must be steered around it.
 pub const CORRIDOR_CLEARANCE: f32 = 0.06;
 /// Distance kept between the block centre and the puck and the hand: never put onto them.
-pub const CLEARANCE: f32 = 0.1;
+pub const CLEARANCE: f32 = 0.08;
 const REGION_X: (f32, f32) = (-0.25, 0.25);
 const REGION_Y: (f32, f32) = (0.5, 1.0);
 

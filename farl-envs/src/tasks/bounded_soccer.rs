@@ -6,8 +6,18 @@ use rand::Rng;
 use super::{object_and_goal, Layout, Rect, BALL};
 use crate::scene::{Scene, SceneSpec, NET_BACK, NET_FRONT, NET_HALF_WIDTH};
 
-/// The ball centre must stay inside, or inside the net.
+/// The ball centre must stay inside, or inside the net. Narrower than DESIGN §4's
+/// x ∈ [-0.18, 0.18], y ∈ [0.5, 0.98]: there the σ = 0.5 noisy expert lost the ball in only
+/// 4-6% of episodes (a kicked ball either leaves by a lot or not at all); here 11%, with the
+/// noiseless expert keeping at least 1.2 cm.
 pub const BOUNDARY: Rect = Rect {
+    x: (-0.15, 0.15),
+    y: (0.55, 0.98),
+};
+
+/// The Franka twin keeps DESIGN §4's boundary: its 5 Hz expert on bumpy turf already passes
+/// within 1.4 cm of it, and a narrower one made the noiseless expert fail.
+pub const FRANKA_BOUNDARY: Rect = Rect {
     x: (-0.18, 0.18),
     y: (0.5, 0.98),
 };
@@ -51,7 +61,7 @@ pub(crate) fn in_net_point(x: f32, y: f32, g: rapier3d::prelude::Vector) -> bool
     (x - g.x).abs() <= NET_HALF_WIDTH && y >= g.y - NET_FRONT && y <= g.y + NET_BACK
 }
 
-pub(crate) fn failure(scene: &Scene, layout: &Layout) -> bool {
+pub(crate) fn failure(boundary: Rect, scene: &Scene, layout: &Layout) -> bool {
     let p = scene.object_pose().translation;
-    !BOUNDARY.contains(p.x, p.y) && !in_net(layout, p.x, p.y)
+    !boundary.contains(p.x, p.y) && !in_net(layout, p.x, p.y)
 }

@@ -10,8 +10,8 @@ pub mod reward;
 
 pub use bounded_push::BOUNDARY as PUSH_BOUNDARY;
 pub(crate) use bounded_soccer::sample as bounded_soccer_sample;
-pub use bounded_soccer::BOUNDARY as SOCCER_BOUNDARY;
 pub(crate) use bounded_soccer::{in_net_point, BALL_DAMPING};
+pub use bounded_soccer::{BOUNDARY as SOCCER_BOUNDARY, FRANKA_BOUNDARY as FRANKA_SOCCER_BOUNDARY};
 pub use fragile_push_wall::{WALL_CENTER, WALL_HALF};
 pub use obstructed_push::{VASE_HEIGHT, VASE_RADIUS};
 
@@ -181,7 +181,8 @@ impl Task {
     pub fn boundary(self) -> Option<Rect> {
         match self {
             Task::BoundedPush => Some(PUSH_BOUNDARY),
-            Task::BoundedSoccer | Task::FrankaBoundedSoccer => Some(SOCCER_BOUNDARY),
+            Task::BoundedSoccer => Some(SOCCER_BOUNDARY),
+            Task::FrankaBoundedSoccer => Some(FRANKA_SOCCER_BOUNDARY),
             _ => None,
         }
     }
@@ -234,7 +235,8 @@ impl Task {
         match self {
             Task::BoundedPush => bounded_push::failure(scene),
             Task::BoundedSoccer | Task::FrankaBoundedSoccer => {
-                bounded_soccer::failure(scene, layout)
+                let boundary = self.boundary().expect("soccer tasks have a boundary");
+                bounded_soccer::failure(boundary, scene, layout)
             }
             Task::FragilePushWall | Task::FrankaFragilePushWall => {
                 scene.obstacle_touched(true, false)
