@@ -157,11 +157,11 @@ pub struct NearFailure {
     pub steps_before_failure: usize,
 }
 
-/// The policy whose noisy failures give `task`'s near-failure states: the expert, except in
-/// fragile-push-wall, where the expert's lane around the wall end is so robust that with σ = 0.5
-/// noise it touched the wall in 0-3% of episodes (even with the lane narrowed from 4.5 to 1 cm
-/// clearance, or the noise held for 5-20 steps); there the careless pusher, which heads straight
-/// for the goal through the wall, supplies them.
+/// The policy whose noisy failures give `task`'s near-failure states: the expert, except in the
+/// fragile-push-wall tasks, where the careless pusher, which heads straight for the goal through
+/// the wall, supplies them. (It was chosen when the expert's old 4.5 cm lane touched the wall in
+/// 0-3% of noisy episodes; the 2 cm route touches it in 11-24%, so the expert would do now, but
+/// the careless pusher's states approach the wall from more directions.)
 pub fn near_failure_explorer(task: Task) -> Box<dyn Policy> {
     match task {
         Task::FragilePushWall | Task::FrankaFragilePushWall => scripted::careless(task),
