@@ -308,12 +308,25 @@ fn expert_succeeds_without_failures_on_a_few_seeds() {
     }
 }
 
+/// DESIGN §4's band, coarsely: σ = 0.5 noise makes the expert fail sometimes, not always (the
+/// 100-episode rates are in farl-envs/README.md).
 #[test]
-fn noise_makes_failures_happen_in_boundary_push() {
-    let mut e = env(Task::BoundedPush);
-    let expert = scripted::expert(Task::BoundedPush);
-    let s = evaluate(&mut e, expert.as_ref(), 0.5, 12, 3).unwrap();
-    assert!(s.failure_episodes > 0 && s.failure_episodes < 12, "{s:?}");
+fn noise_makes_failures_happen_in_every_sim_task() {
+    for task in [
+        Task::BoundedPush,
+        Task::BoundedSoccer,
+        Task::FragilePushWall,
+        Task::ObstructedPush,
+    ] {
+        let mut e = env(task);
+        let expert = scripted::expert(task);
+        let s = evaluate(&mut e, expert.as_ref(), 0.5, 30, 3).unwrap();
+        assert!(
+            s.failure_episodes > 0 && s.failure_episodes < 27,
+            "{}: {s:?}",
+            task.name()
+        );
+    }
 }
 
 #[test]
