@@ -44,3 +44,13 @@ pub fn expert_reference_return(task: Task) -> f64 {
 pub fn normalized_return(task: Task, raw_return: f64) -> f64 {
     100.0 * raw_return / expert_reference_return(task)
 }
+
+/// Mean normalised return of the episodes of `data` (0 for an empty dataset): how good a set of
+/// demonstrations is.
+pub fn mean_normalized_return(task: Task, data: &farl_core::Dataset) -> f64 {
+    let eps = data.episodes();
+    eps.iter()
+        .map(|e| normalized_return(task, e.ret as f64))
+        .sum::<f64>()
+        / eps.len().max(1) as f64
+}

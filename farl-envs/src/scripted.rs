@@ -182,15 +182,14 @@ fn expert_sub_goal(task: Task, v: &View) -> Vec2 {
     let goal = v.goal.truncate();
     match task {
         Task::FragilePushWall | Task::FrankaFragilePushWall => {
-            // A short route that keeps `clear` between puck and wall: diagonally up to the wall's
+            // A short route that keeps WALL_CLEARANCE between puck and wall: diagonally up to the wall's
             // face, the last few centimetres along it, up past its left end, then to the goal.
             let wall_left = WALL_CENTER[0] - WALL_HALF[0];
             let wall_top = WALL_CENTER[1] + WALL_HALF[1];
             let wall_bottom = WALL_CENTER[1] - WALL_HALF[1];
             let r = task.object().radius();
-            let clear = WALL_CLEARANCE;
-            let lane = wall_left - r - clear;
-            let below = wall_bottom - r - clear;
+            let lane = wall_left - r - WALL_CLEARANCE;
+            let below = wall_bottom - r - WALL_CLEARANCE;
             if obj.y >= wall_top + r + 0.01 {
                 goal
             } else if obj.x <= lane + 0.006 {

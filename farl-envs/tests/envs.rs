@@ -312,12 +312,7 @@ fn expert_succeeds_without_failures_on_a_few_seeds() {
 /// 100-episode rates are in farl-envs/README.md).
 #[test]
 fn noise_makes_failures_happen_in_every_sim_task() {
-    for task in [
-        Task::BoundedPush,
-        Task::BoundedSoccer,
-        Task::FragilePushWall,
-        Task::ObstructedPush,
-    ] {
+    for task in Task::ALL.into_iter().filter(|t| !t.is_franka()) {
         let mut e = env(task);
         let expert = scripted::expert(task);
         let s = evaluate(&mut e, expert.as_ref(), 0.5, 30, 3).unwrap();
@@ -395,12 +390,7 @@ fn medium_expert_demos_score_50_to_80() {
     for task in Task::ALL {
         let cfg = farl_envs::demos::DemoConfig::for_task(task);
         let data = farl_envs::demos::collect_task_demos(task, 40, 3, &cfg).unwrap();
-        let eps = data.episodes();
-        let mean = eps
-            .iter()
-            .map(|e| farl_envs::reference::normalized_return(task, e.ret as f64))
-            .sum::<f64>()
-            / eps.len() as f64;
+        let mean = farl_envs::reference::mean_normalized_return(task, &data);
         // 40 episodes: a few points of sampling spread either side of the band.
         assert!(
             (45.0..=85.0).contains(&mean),

@@ -90,11 +90,7 @@ pub fn collect_demos(
         task: task.to_string(),
         task_episodes: eps.len(),
         task_transitions: task_data.len(),
-        task_normalized_return: eps
-            .iter()
-            .map(|e| reference::normalized_return(t, e.ret as f64))
-            .sum::<f64>()
-            / eps.len().max(1) as f64,
+        task_normalized_return: reference::mean_normalized_return(t, &task_data),
         recovery_transitions: rec_data.len(),
         recoveries_avoided: rec.avoided,
         recovery_starts: rec.starts,
