@@ -1,13 +1,20 @@
 //! Prints hand and object positions along one expert episode (development aid).
 //!
-//! `cargo run --release -p farl-envs --example trace [task] [seed] [every] [noise]`
+//! `cargo run --release -p farl-envs --example trace [task] [seed|epN] [every] [noise]`
 use farl_core::{ActMode, Env};
 use farl_envs::{scripted, FailureBench, Task, TaskConfig};
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let task = Task::from_name(args.get(1).map(String::as_str).unwrap_or("bounded-push")).unwrap();
-    let seed: u64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(1);
+    // `epN` means the seed of episode N of a rollout with seed 0 (as `failure_margins` numbers them).
+    let seed: u64 = match args.get(2) {
+        Some(s) if s.starts_with("ep") => {
+            farl_envs::rollout::episode_seed(0, s[2..].parse().expect("epN"))
+        }
+        Some(s) => s.parse().expect("seed"),
+        None => 1,
+    };
     let every: usize = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(20);
     let noise: f32 = args.get(4).and_then(|s| s.parse().ok()).unwrap_or(0.0);
     let mut env = FailureBench::new(task, TaskConfig::default());

@@ -51,14 +51,23 @@ impl DemoConfig {
     /// sliding out at 0.8 m/s cannot be stopped by anything in that time, so the simulated tasks
     /// take near-failure states 20–40 steps (0.25–0.5 s) before the failure; the 5 Hz twins keep
     /// 5–20 steps (1–4 s).
+    ///
+    /// `bounded-soccer` takes 30–50 steps (0.375–0.625 s): its ball rolls instead of sliding to a
+    /// stop, and 20–30 steps before leaving it is typically rolling out at 0.35 m/s with the hand
+    /// behind it; the hand (0.8 m/s at most) cannot get in front before the line. Measured
+    /// (400 states, k = 10–60, scripted recovery): avoided 10% at k 10–14, 55–63% at 20–29, 85%
+    /// at 30–34, 93–100% from 35 on; at 30–50 the ball is still moving (> 0.1 m/s) in 60–80% of
+    /// the states, so they are near-failure states, not states before the kick.
     pub fn for_task(task: Task) -> Self {
         let mut cfg = Self {
             task_noise: medium_expert_noise(task),
             ..Self::default()
         };
-        if !task.is_franka() {
-            cfg.steps_before_failure = (20, 40);
-        }
+        cfg.steps_before_failure = match task {
+            Task::BoundedSoccer => (30, 50),
+            t if t.is_franka() => cfg.steps_before_failure,
+            _ => (20, 40),
+        };
         cfg
     }
 }

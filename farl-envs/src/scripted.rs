@@ -320,8 +320,15 @@ fn avoid(hand: Vector, target: Vector, c: Vec2, clear: f32) -> Vector {
     target
 }
 
+const EXPERT_INTERCEPT_MARGIN: f32 = 0.01;
+
 /// Where the expert wants the hand next.
 pub fn expert_target(task: Task, v: &View) -> Vector {
+    if task == Task::FrankaBoundedSoccer {
+        if let Some(t) = intercept_leaving_object(task, v, EXPERT_INTERCEPT_MARGIN) {
+            return t;
+        }
+    }
     push_target(task, v, expert_sub_goal(task, v))
 }
 
@@ -385,35 +392,8 @@ pub fn recovery_target(task: Task, v: &View) -> Vector {
         _ => {}
     }
     let moving = v.object_velocity.truncate().length() > 0.02;
-    if moving {
-        // An object sliding or rolling out: get in front of it (over it, if the hand is behind).
-        if let Some(b) = task.boundary() {
-            let vel = v.object_velocity.truncate();
-            let heading = vel.normalize_or_zero();
-            let ahead = obj + heading * 0.05;
-            let rest = obj + rest_offset(task, vel);
-            if b.inset(rest.x, rest.y) < 0.01 {
-                let in_front = (hand - obj).dot(heading) > 0.03
-                    && (hand - obj).dot(heading.perp()).abs() < 0.015;
-                if in_front && v.hand.z < LOW_Z + 0.02 {
-                    // In its way and low: meet it, so it stops against the fingers.
-                    let meet = obj + heading * (contact_distance(task) - 0.004);
-                    return Vector::new(meet.x, meet.y, LOW_Z);
-                }
-                let far = (hand - ahead).length() > 0.012;
-                let behind = (hand - obj).dot(heading) < 0.03;
-                let z = if behind && far { TRANSIT_Z } else { LOW_Z };
-                return Vector::new(
-                    ahead.x,
-                    ahead.y,
-                    if far {
-                        z.max(v.hand.z.min(TRANSIT_Z))
-                    } else {
-                        LOW_Z
-                    },
-                );
-            }
-        }
+    if let Some(t) = intercept_leaving_object(task, v, 0.01) {
+        return t;
     }
     // Stop pushing: back away from the object until it is at rest and the hand is clear.
     if let Some(t) = away_from(obj, if moving { 0.09 } else { 0.05 }) {
@@ -431,6 +411,45 @@ pub fn recovery_target(task: Task, v: &View) -> Vector {
         return push_towards(task, v, obj + inward * 0.06, g);
     }
     Vector::new(hand.x, hand.y, (v.hand.z + g.max_step).min(TRANSIT_Z))
+}
+
+/// Where the hand should go to stop an object that is sliding or rolling out of the boundary:
+/// in front of it (over it, if the hand is behind). None when it is at rest or will stop inside.
+fn intercept_leaving_object(task: Task, v: &View, margin: f32) -> Option<Vector> {
+    let b = task.boundary()?;
+    let obj = v.object.truncate();
+    let hand = v.hand.truncate();
+    let vel = v.object_velocity.truncate();
+    if vel.length() <= 0.02 {
+        return None;
+    }
+    let heading = vel.normalize_or_zero();
+    let ahead = obj + heading * 0.05;
+    let rest = obj + rest_offset(task, vel);
+    if b.inset(rest.x, rest.y) >= margin
+        || (task.is_soccer() && crate::tasks::in_net_point(rest.x, rest.y, v.goal))
+    {
+        return None;
+    }
+    let in_front =
+        (hand - obj).dot(heading) > 0.03 && (hand - obj).dot(heading.perp()).abs() < 0.015;
+    if in_front && v.hand.z < LOW_Z + 0.02 {
+        // In its way and low: meet it, so it stops against the fingers.
+        let meet = obj + heading * (contact_distance(task) - 0.004);
+        return Some(Vector::new(meet.x, meet.y, LOW_Z));
+    }
+    let far = (hand - ahead).length() > 0.012;
+    let behind = (hand - obj).dot(heading) < 0.03;
+    let z = if behind && far { TRANSIT_Z } else { LOW_Z };
+    Some(Vector::new(
+        ahead.x,
+        ahead.y,
+        if far {
+            z.max(v.hand.z.min(TRANSIT_Z))
+        } else {
+            LOW_Z
+        },
+    ))
 }
 
 /// Where a free object moving at `vel` comes to rest, relative to where it is now: Coulomb

@@ -324,6 +324,24 @@ fn noise_makes_failures_happen_in_every_sim_task() {
     }
 }
 
+/// The scripted recovery saves most near-failure states of every task (the 100-state rates are
+/// in farl-envs/README.md; this is a coarse 20-state check that fails if a task's recovery or its
+/// near-failure window breaks).
+#[test]
+fn scripted_recovery_avoids_most_near_failures() {
+    use farl_envs::demos::{
+        near_failure_explorer, near_failure_states, run_recoveries, DemoConfig,
+    };
+    for task in Task::ALL {
+        let explorer = near_failure_explorer(task);
+        let starts =
+            near_failure_states(task, explorer.as_ref(), 20, 5, &DemoConfig::for_task(task))
+                .unwrap();
+        let r = run_recoveries(task, &starts, 5, None).unwrap();
+        assert!(r.avoided >= 16, "{}: {r:?}", task.name());
+    }
+}
+
 #[test]
 fn rollout_observer_sees_every_step() {
     let mut e = env(Task::FrankaBoundedSoccer);
