@@ -127,6 +127,8 @@ fn emitted_slurm_scripts_have_the_sweep_shape_and_the_aggregate_job_runs() {
         "3",
         "--profile",
         "paper",
+        "--eval-episodes",
+        "20",
         "--out",
         results.to_str().unwrap(),
         "--emit",
@@ -140,6 +142,8 @@ fn emitted_slurm_scripts_have_the_sweep_shape_and_the_aggregate_job_runs() {
     );
     let cells = std::fs::read_to_string(scripts.join("cells.sbatch")).unwrap();
     assert!(cells.contains("#SBATCH --array=0-11\n"), "{cells}");
+    // The cells run with the sweep's flags, evaluation episodes included.
+    assert!(cells.contains("--eval-episodes 20"), "{cells}");
     assert_eq!(
         std::fs::read_to_string(scripts.join("cells.txt"))
             .unwrap()
@@ -204,4 +208,10 @@ fn unknown_names_are_refused_with_the_known_ones() {
     let out = farl(&["bench", "--profile", "fast", "--out", "/tmp/never"]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("unknown profile `fast`"), "{err}");
+    let out = farl(&["bench", "--eval-episodes", "0", "--out", "/tmp/never"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("--eval-episodes"),
+        "{err}"
+    );
 }

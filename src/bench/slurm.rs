@@ -29,6 +29,8 @@ pub struct SlurmSweep {
     pub profile: String,
     /// Fine-tuning steps per run.
     pub steps: u64,
+    /// Evaluation episodes before and after each run.
+    pub eval_episodes: usize,
     /// Results folder (absolute).
     pub out: PathBuf,
     /// The `farl` binary the jobs run (absolute; `$FARL` overrides it at submit time).
@@ -94,8 +96,8 @@ pub fn emit(sweep: &SlurmSweep, scripts_dir: &Path) -> Result<Vec<PathBuf>, Benc
     let log_dir = scripts_dir.join("logs");
     std::fs::create_dir_all(&log_dir).map_err(|e| farl_core::Error::io(&log_dir, e))?;
     let common = format!(
-        "--out \"$OUT\" --profile {} --steps {} --jobs 1",
-        sweep.profile, sweep.steps
+        "--out \"$OUT\" --profile {} --steps {} --eval-episodes {} --jobs 1",
+        sweep.profile, sweep.steps, sweep.eval_episodes
     );
 
     let tasks_txt: String = sweep.tasks.iter().map(|t| format!("{t}\n")).collect();
@@ -199,6 +201,7 @@ mod tests {
             seeds: vec![0, 1, 2],
             profile: "paper".into(),
             steps: 1_000_000,
+            eval_episodes: 50,
             out: "/scratch/me/bench".into(),
             farl: "/opt/farl/bin/farl".into(),
             cell_time: "24:00:00".into(),
@@ -217,7 +220,7 @@ mod tests {
         assert!(cells.contains(
             "--only cells --tasks \"$TASK\" --methods \"$METHOD\" --seed-index \"$SEED\""
         ));
-        assert!(cells.contains("--profile paper --steps 1000000"));
+        assert!(cells.contains("--profile paper --steps 1000000 --eval-episodes 50"));
         let lines: Vec<String> = read("cells.txt").lines().map(String::from).collect();
         assert_eq!(lines.len(), 18);
         assert_eq!(lines[0], "bounded-push farl 0");

@@ -28,6 +28,10 @@ pub struct BenchArgs {
     /// Online fine-tuning env steps per run (default: the profile's).
     #[arg(long)]
     steps: Option<u64>,
+    /// Evaluation episodes of the policy before and after each fine-tuning run (default: the
+    /// profile's, 10 quick / 50 paper; 10 read ±5 normalised points apart on the same policy).
+    #[arg(long)]
+    eval_episodes: Option<usize>,
     /// Budget preset: `quick` (minutes) or `paper` (10^6 steps, three seeds).
     #[arg(long, default_value = "quick")]
     profile: String,
@@ -80,6 +84,10 @@ fn sweep(args: &BenchArgs) -> anyhow::Result<Sweep> {
     let mut settings = ProfileSettings::preset(profile);
     if let Some(steps) = args.steps {
         settings.steps = steps;
+    }
+    if let Some(n) = args.eval_episodes {
+        anyhow::ensure!(n > 0, "--eval-episodes must be at least 1");
+        settings.eval_episodes = n;
     }
     let or_all = |given: &[String], all: &[(&str, &str)]| -> Vec<String> {
         if given.is_empty() {
@@ -147,6 +155,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
             seeds: sw.seeds,
             profile: args.profile.clone(),
             steps: sw.settings.steps,
+            eval_episodes: sw.settings.eval_episodes,
             out,
             farl: std::env::current_exe().context("locating the farl binary")?,
             cell_time: match sw.profile {

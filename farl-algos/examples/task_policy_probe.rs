@@ -1,0 +1,183 @@
+//! Development aid: trains the Uni-O4 task policy on a demo folder and evaluates every member
+//! for real, to see how BC, the improvement and the hand-over relate to the demos' return.
+//!
+//! `cargo run --release -p farl-algos --example task_policy_probe -- DEMOS_DIR TASK SEED [key=value ...]`
+//! (keys of `UniO4Config`, TOML values, e.g. `bc_steps=3000 improve_steps=0`).
+use farl_algos::pretrain::load_data_dir;
+use farl_algos::uni_o4::{self, UniO4Config};
+use farl_core::rng::derive_seed;
+use farl_core::DemoKind;
+use farl_envs::reference::{expert_reference_return, mean_normalized_return};
+use farl_envs::rollout::evaluate;
+use farl_envs::{FailureBench, Task, TaskConfig};
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let dir = std::path::PathBuf::from(&args[0]);
+    let task = Task::from_name(&args[1])?;
+    let seed: u64 = args[2].parse()?;
+    let cfg: UniO4Config = toml::from_str(&args[3..].join("\n"))?;
+    let episodes: usize = std::env::var("EPISODES")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(30);
+    let all = load_data_dir(&dir)?;
+    let task_data = all.filter_kind(DemoKind::Task);
+    let mut norm_data = task_data.clone();
+    norm_data.extend_from(&all.filter_kind(DemoKind::Recovery))?;
+    let norm = norm_data.obs_normalizer();
+    println!(
+        "demos: {} episodes, normalised {:.1}",
+        task_data.episodes().len(),
+        mean_normalized_return(task, &task_data)
+    );
+    let t = std::time::Instant::now();
+    let out = uni_o4::train(&task_data, &norm, &cfg, derive_seed(seed, 1), &mut |_| {})?;
+    println!("trained in {:.0}s", t.elapsed().as_secs_f32());
+    let expert = expert_reference_return(task);
+    // How far each clone's mean action is from the scripted expert's on the demo states.
+    let scripted = farl_envs::scripted::expert(task);
+    let sigma = farl_envs::demos::medium_expert_noise(task) as f64;
+    let obs = task_data.obs();
+    let mut rng = farl_core::rng::rng_from_seed(0);
+    let (mut a, mut b) = (
+        vec![0.0f32; task_data.act_dim()],
+        vec![0.0f32; task_data.act_dim()],
+    );
+    for (m, (p, _)) in out.members.iter().enumerate() {
+        let mut err = vec![0.0f64; a.len()];
+        for row in obs.rows() {
+            let o = row.to_vec();
+            farl_core::Policy::act(p, &o, farl_core::ActMode::Mean, &mut rng, &mut a)?;
+            scripted.act(&o, farl_core::ActMode::Mean, &mut rng, &mut b)?;
+            // The demos' labels are clip(expert + N(0, σ²)): compare with their expectation.
+            for x in b.iter_mut() {
+                *x = clipped_mean(*x as f64, sigma) as f32;
+            }
+            for d in 0..a.len() {
+                err[d] += (a[d] - b[d]).abs() as f64 / obs.nrows() as f64;
+            }
+        }
+        println!("member {m}: mean |clone - E[clip(expert + noise)]| per action dim {err:.3?}");
+    }
+    let mut env = FailureBench::new(task, TaskConfig::default());
+    for (m, (p, ope)) in out.members.iter().enumerate() {
+        // SAMPLE=1: the stochastic policy (a negligible added noise switches `evaluate` to sampling).
+        let noise = if std::env::var("SAMPLE").is_ok() {
+            1e-9
+        } else {
+            0.0
+        };
+        let s = evaluate(&mut env, p, noise, episodes, derive_seed(seed, 7))?;
+        println!(
+            "member {m}: OPE {ope:.3}  real {:.1}  success {:.2}  failures {}",
+            100.0 * s.mean_return / expert,
+            s.success_rate,
+            s.failure_episodes
+        );
+    }
+    // The ensemble's average mean action: are the members' errors independent?
+    let avg = EnsembleMean(out.members.iter().map(|(p, _)| p.clone()).collect());
+    let s = evaluate(&mut env, &avg, 0.0, episodes, derive_seed(seed, 7))?;
+    println!(
+        "ensemble mean: real {:.1}  success {:.2}  failures {}",
+        100.0 * s.mean_return / expert,
+        s.success_rate,
+        s.failure_episodes
+    );
+    if let Ok(ep) = std::env::var("TRACE") {
+        // One episode of member 0, every 10th step: where does the clone go wrong?
+        let mut bufs = farl_envs::rollout::EpisodeBuffers::new(&env);
+        let ep: usize = match ep.parse() {
+            Ok(e) => e,
+            // TRACE=worst: the member-0 episode with the lowest return.
+            Err(_) => {
+                (0..episodes)
+                    .map(|i| {
+                        let seed_i = farl_envs::rollout::episode_seed(derive_seed(seed, 7), i);
+                        let o = farl_envs::rollout::run_episode(
+                            &mut env,
+                            &out.members[0].0,
+                            0.0,
+                            seed_i,
+                            &mut bufs,
+                            |_| {},
+                        )
+                        .expect("episode");
+                        println!("episode {i}: {o:?}");
+                        (i, o.ret)
+                    })
+                    .min_by(|a, b| a.1.total_cmp(&b.1))
+                    .expect("episodes")
+                    .0
+            }
+        };
+        let mut t = 0;
+        let o = farl_envs::rollout::run_episode(
+            &mut env,
+            &out.members[0].0,
+            0.0,
+            farl_envs::rollout::episode_seed(derive_seed(seed, 7), ep),
+            &mut bufs,
+            |v| {
+                if t % 10 == 0 {
+                    println!(
+                        "t {t:3} a [{:5.2} {:5.2} {:5.2} {:5.2}] hand ({:6.3} {:6.3} {:6.3}) obj ({:6.3} {:6.3}) r {:.2}",
+                        v.action[0], v.action[1], v.action[2], v.action[3],
+                        v.obs[0], v.obs[1], v.obs[2], v.obs[4], v.obs[5], v.result.reward
+                    );
+                }
+                t += 1;
+            },
+        )?;
+        println!("{o:?}");
+    }
+    Ok(())
+}
+
+/// E[clip(a + N(0, σ²), -1, 1)].
+fn clipped_mean(a: f64, sigma: f64) -> f64 {
+    let phi = |x: f64| (-0.5 * x * x).exp() / (2.0 * std::f64::consts::PI).sqrt();
+    // Abramowitz–Stegun 7.1.26 erf, good to 1e-7: enough for a diagnostic.
+    let cdf = |x: f64| {
+        let z = x / std::f64::consts::SQRT_2;
+        let t = 1.0 / (1.0 + 0.3275911 * z.abs());
+        let y = 1.0
+            - (((((1.061405429 * t - 1.453152027) * t) + 1.421413741) * t - 0.284496736) * t
+                + 0.254829592)
+                * t
+                * (-z * z).exp();
+        0.5 * (1.0 + if z >= 0.0 { y } else { -y })
+    };
+    let (lo, hi) = ((-1.0 - a) / sigma, (1.0 - a) / sigma);
+    -cdf(lo) + (1.0 - cdf(hi)) + a * (cdf(hi) - cdf(lo)) + sigma * (phi(lo) - phi(hi))
+}
+
+/// Acts with the average of its members' mean actions.
+struct EnsembleMean(Vec<farl_models::GaussianPolicy>);
+
+impl farl_core::Policy for EnsembleMean {
+    fn obs_dim(&self) -> usize {
+        self.0[0].obs_dim()
+    }
+    fn act_dim(&self) -> usize {
+        self.0[0].act_dim()
+    }
+    fn act(
+        &self,
+        obs: &[f32],
+        _mode: farl_core::ActMode,
+        rng: &mut dyn rand::RngCore,
+        act_out: &mut [f32],
+    ) -> farl_core::Result<()> {
+        let mut a = vec![0.0; act_out.len()];
+        act_out.fill(0.0);
+        for p in &self.0 {
+            p.act(obs, farl_core::ActMode::Mean, rng, &mut a)?;
+            for (o, x) in act_out.iter_mut().zip(&a) {
+                *o += x / self.0.len() as f32;
+            }
+        }
+        Ok(())
+    }
+}
