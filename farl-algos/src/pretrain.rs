@@ -12,7 +12,7 @@ use farl_core::io::write_atomic;
 use farl_core::rng::derive_seed;
 use farl_core::{Dataset, DemoKind, Error, FitOptions, Metrics, Result, SafetyCritic};
 use farl_envs::demos::{collect_failure_demos, DemoConfig};
-use farl_envs::reference::expert_reference_return;
+use farl_envs::reference::{expert_reference_return, mean_normalized_return, normalized_return};
 use farl_envs::rollout::evaluate;
 use farl_envs::{FailureBench, Task, TaskConfig};
 use farl_models::{GaussianPolicy, WorldModel, WorldModelConfig};
@@ -259,11 +259,7 @@ pub fn pretrain(
     let normalizer = norm_data.obs_normalizer();
     let expert = expert_reference_return(task) as f32;
     let demo_eps = task_data.episodes();
-    let demo_norm = demo_eps
-        .iter()
-        .map(|e| 100.0 * e.ret as f64 / expert as f64)
-        .sum::<f64>()
-        / demo_eps.len().max(1) as f64;
+    let demo_norm = mean_normalized_return(task, &task_data);
     log(&format!(
         "data: {} task transitions, {} recovery transitions ({} of {} recovery episodes avoided the failure and are cloned); task demos normalised return {demo_norm:.1}",
         task_data.len(),
@@ -301,7 +297,7 @@ pub fn pretrain(
         cfg.eval_episodes,
         derive_seed(seed, 7),
     )?;
-    let policy_norm = 100.0 * eval.mean_return / expert as f64;
+    let policy_norm = normalized_return(task, eval.mean_return);
     log(&format!(
         "  pre-trained task policy: normalised return {policy_norm:.1} (demos {demo_norm:.1}), success {:.2}, failure episodes {}/{}",
         eval.success_rate, eval.failure_episodes, cfg.eval_episodes
