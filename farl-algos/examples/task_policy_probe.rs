@@ -2,7 +2,9 @@
 //! for real, to see how BC, the improvement and the hand-over relate to the demos' return.
 //!
 //! `cargo run --release -p farl-algos --example task_policy_probe -- DEMOS_DIR TASK SEED [key=value ...]`
-//! (keys of `UniO4Config`, TOML values, e.g. `bc_steps=3000 improve_steps=0`).
+//! (keys of `UniO4Config`, TOML values, e.g. `bc_steps=3000 improve_steps=0`). Env: `EPISODES=N`
+//! evaluation episodes (30), `SAMPLE=1` stochastic members, `DISTIL=1` a student distilled from
+//! the ensemble mean, `TRACE=K|worst` one episode of member 0.
 use farl_algos::pretrain::load_data_dir;
 use farl_algos::uni_o4::{self, UniO4Config};
 use farl_core::rng::derive_seed;
@@ -85,6 +87,44 @@ fn main() -> anyhow::Result<()> {
         s.success_rate,
         s.failure_episodes
     );
+    if std::env::var("DISTIL").is_ok() {
+        // DISTIL=1: does one network trained on the ensemble's average action keep its gain?
+        let mut relabelled =
+            farl_core::Dataset::new(task.name(), task_data.obs_dim(), task_data.act_dim());
+        let mut a = vec![0.0f32; task_data.act_dim()];
+        let mut rng = farl_core::rng::rng_from_seed(1);
+        for i in 0..task_data.len() {
+            let t = task_data.get(i);
+            farl_core::Policy::act(&avg, t.obs, farl_core::ActMode::Mean, &mut rng, &mut a)?;
+            relabelled.push(farl_core::TransitionRef { action: &a, ..t })?;
+        }
+        let student_cfg = UniO4Config {
+            members: 1,
+            alpha: 0.0,
+            improve_steps: 0,
+            ..cfg.clone()
+        };
+        let student = uni_o4::train(
+            &relabelled,
+            &norm,
+            &student_cfg,
+            derive_seed(seed, 3),
+            &mut |_| {},
+        )?;
+        let s = evaluate(
+            &mut env,
+            &student.policy,
+            0.0,
+            episodes,
+            derive_seed(seed, 7),
+        )?;
+        println!(
+            "distilled student: real {:.1}  success {:.2}  failures {}",
+            100.0 * s.mean_return / expert,
+            s.success_rate,
+            s.failure_episodes
+        );
+    }
     if let Ok(ep) = std::env::var("TRACE") {
         // One episode of member 0, every 10th step: where does the clone go wrong?
         let mut bufs = farl_envs::rollout::EpisodeBuffers::new(&env);
