@@ -12,7 +12,7 @@ use crate::scene::{Scene, SceneSpec, NET_BACK, NET_FRONT, NET_HALF_WIDTH};
 /// noiseless expert keeping at least 1.2 cm.
 pub const BOUNDARY: Rect = Rect {
     x: (-0.15, 0.15),
-    y: (0.5, 0.98),
+    y: (0.55, 0.98),
 };
 
 /// The Franka twin keeps DESIGN §4's boundary: its 5 Hz expert on bumpy turf already passes
