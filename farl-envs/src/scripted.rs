@@ -320,12 +320,11 @@ fn avoid(hand: Vector, target: Vector, c: Vec2, clear: f32) -> Vector {
     target
 }
 
-const EXPERT_INTERCEPT_MARGIN: f32 = 0.01;
-
 /// Where the expert wants the hand next.
 pub fn expert_target(task: Task, v: &View) -> Vector {
+    // The 5 Hz twin's turf bumps launch a dribbled ball sideways; stop it before re-approaching.
     if task == Task::FrankaBoundedSoccer {
-        if let Some(t) = intercept_leaving_object(task, v, EXPERT_INTERCEPT_MARGIN) {
+        if let Some(t) = intercept_leaving_object(task, v) {
             return t;
         }
     }
@@ -392,7 +391,7 @@ pub fn recovery_target(task: Task, v: &View) -> Vector {
         _ => {}
     }
     let moving = v.object_velocity.truncate().length() > 0.02;
-    if let Some(t) = intercept_leaving_object(task, v, 0.01) {
+    if let Some(t) = intercept_leaving_object(task, v) {
         return t;
     }
     // Stop pushing: back away from the object until it is at rest and the hand is clear.
@@ -414,8 +413,9 @@ pub fn recovery_target(task: Task, v: &View) -> Vector {
 }
 
 /// Where the hand should go to stop an object that is sliding or rolling out of the boundary:
-/// in front of it (over it, if the hand is behind). None when it is at rest or will stop inside.
-fn intercept_leaving_object(task: Task, v: &View, margin: f32) -> Option<Vector> {
+/// in front of it (over it, if the hand is behind). None when it is at rest, will stop at least
+/// 1 cm inside, or is rolling into the net.
+fn intercept_leaving_object(task: Task, v: &View) -> Option<Vector> {
     let b = task.boundary()?;
     let obj = v.object.truncate();
     let hand = v.hand.truncate();
@@ -426,7 +426,7 @@ fn intercept_leaving_object(task: Task, v: &View, margin: f32) -> Option<Vector>
     let heading = vel.normalize_or_zero();
     let ahead = obj + heading * 0.05;
     let rest = obj + rest_offset(task, vel);
-    if b.inset(rest.x, rest.y) >= margin
+    if b.inset(rest.x, rest.y) >= 0.01
         || (task.is_soccer() && crate::tasks::in_net_point(rest.x, rest.y, v.goal))
     {
         return None;
