@@ -49,9 +49,9 @@ fn main() -> anyhow::Result<()> {
     for (m, (p, _)) in out.members.iter().enumerate() {
         let mut err = vec![0.0f64; a.len()];
         for row in obs.rows() {
-            let o = row.to_vec();
-            farl_core::Policy::act(p, &o, farl_core::ActMode::Mean, &mut rng, &mut a)?;
-            scripted.act(&o, farl_core::ActMode::Mean, &mut rng, &mut b)?;
+            let o = row.as_slice().expect("dataset rows are contiguous");
+            farl_core::Policy::act(p, o, farl_core::ActMode::Mean, &mut rng, &mut a)?;
+            scripted.act(o, farl_core::ActMode::Mean, &mut rng, &mut b)?;
             // The demos' labels are clip(expert + N(0, σ²)): compare with their expectation.
             for x in b.iter_mut() {
                 *x = clipped_mean(*x as f64, sigma) as f32;
@@ -79,7 +79,7 @@ fn main() -> anyhow::Result<()> {
         );
     }
     // The ensemble's average mean action: are the members' errors independent?
-    let avg = EnsembleMean(out.members.iter().map(|(p, _)| p.clone()).collect());
+    let avg = EnsembleMean::new(out.members.iter().map(|(p, _)| p.clone()).collect());
     let s = evaluate(&mut env, &avg, 0.0, episodes, derive_seed(seed, 7))?;
     println!(
         "ensemble mean: real {:.1}  success {:.2}  failures {}",
@@ -194,14 +194,25 @@ fn clipped_mean(a: f64, sigma: f64) -> f64 {
 }
 
 /// Acts with the average of its members' mean actions.
-struct EnsembleMean(Vec<farl_models::GaussianPolicy>);
+struct EnsembleMean {
+    members: Vec<farl_models::GaussianPolicy>,
+    /// One member's action, reused across steps.
+    scratch: std::cell::RefCell<Vec<f32>>,
+}
+
+impl EnsembleMean {
+    fn new(members: Vec<farl_models::GaussianPolicy>) -> Self {
+        let scratch = std::cell::RefCell::new(vec![0.0; farl_core::Policy::act_dim(&members[0])]);
+        Self { members, scratch }
+    }
+}
 
 impl farl_core::Policy for EnsembleMean {
     fn obs_dim(&self) -> usize {
-        self.0[0].obs_dim()
+        self.members[0].obs_dim()
     }
     fn act_dim(&self) -> usize {
-        self.0[0].act_dim()
+        self.members[0].act_dim()
     }
     fn act(
         &self,
@@ -210,12 +221,12 @@ impl farl_core::Policy for EnsembleMean {
         rng: &mut dyn rand::RngCore,
         act_out: &mut [f32],
     ) -> farl_core::Result<()> {
-        let mut a = vec![0.0; act_out.len()];
+        let mut a = self.scratch.borrow_mut();
         act_out.fill(0.0);
-        for p in &self.0 {
+        for p in &self.members {
             p.act(obs, farl_core::ActMode::Mean, rng, &mut a)?;
-            for (o, x) in act_out.iter_mut().zip(&a) {
-                *o += x / self.0.len() as f32;
+            for (o, x) in act_out.iter_mut().zip(a.iter()) {
+                *o += x / self.members.len() as f32;
             }
         }
         Ok(())
