@@ -4,7 +4,9 @@
 //! `cargo run --release -p farl-algos --example task_policy_probe -- DEMOS_DIR TASK SEED [key=value ...]`
 //! (keys of `UniO4Config`, TOML values, e.g. `bc_steps=3000 improve_steps=0`). Env: `EPISODES=N`
 //! evaluation episodes (30), `SAMPLE=1` stochastic members, `DISTIL=1` a student distilled from
-//! the ensemble mean, `TRACE=K|worst` one episode of member 0.
+//! the ensemble mean, `TRACE=K|worst` one episode of member 0, `COLLECT=N` N fresh task demos
+//! (seed SEED) instead of the folder's, `ECHO=1` the policy reads the previous action's echo
+//! (`farl pretrain` hides it).
 use farl_algos::pretrain::load_data_dir;
 use farl_algos::uni_o4::{self, UniO4Config};
 use farl_core::rng::derive_seed;
@@ -24,10 +26,25 @@ fn main() -> anyhow::Result<()> {
         .and_then(|s| s.parse().ok())
         .unwrap_or(30);
     let all = load_data_dir(&dir)?;
-    let task_data = all.filter_kind(DemoKind::Task);
+    // COLLECT=N: N fresh task demos of the current expert (seeded by SEED) instead of the folder's.
+    let task_data = match std::env::var("COLLECT").ok().and_then(|s| s.parse().ok()) {
+        Some(n) => farl_envs::demos::collect_task_demos(
+            task,
+            n,
+            seed,
+            &farl_envs::demos::DemoConfig::for_task(task),
+        )?,
+        None => all.filter_kind(DemoKind::Task),
+    };
     let mut norm_data = task_data.clone();
     norm_data.extend_from(&all.filter_kind(DemoKind::Recovery))?;
     let norm = norm_data.obs_normalizer();
+    let mut cfg = cfg;
+    // As `farl pretrain` does, unless ECHO=1: the policy does not read the previous action's echo.
+    if std::env::var("ECHO").is_err() {
+        cfg.policy_ignored_obs
+            .extend(farl_envs::action_echo_dims(task));
+    }
     println!(
         "demos: {} episodes, normalised {:.1}",
         task_data.episodes().len(),

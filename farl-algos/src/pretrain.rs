@@ -64,12 +64,24 @@ pub struct PretrainConfig {
     /// ε_safe calibration: the lowest threshold whose false-positive rate on held-out safe steps
     /// is at most this (a shield that fires on many safe steps costs return).
     pub max_fpr: f64,
+    /// The task policy does not read the observation's echo of the previous action
+    /// (`farl_envs::action_echo_dims`): clones of the noisy demos that read it copy their last
+    /// move. Measured with `task_policy_probe` on 20-demo sets: bounded-push members 60–75 → 72–86
+    /// (demos 72); fragile-push-wall, 100 demos, members 21–65 → 78–86 (demos 77).
+    pub ignore_action_echo: bool,
 }
 
 impl Default for PretrainConfig {
     fn default() -> Self {
         Self {
-            task_policy: UniO4Config::default(),
+            // 100 noisy demos (`farl_envs::demos::TASK_DEMO_EPISODES`) need more BC than the
+            // default 1500 steps (~10 epochs): on fragile-push-wall the members read 32–39 with
+            // 14–21 wall hits in 30 episodes at 1500 steps, 55–69 with none at 4000 (demos 64);
+            // bounded-push 87–97 either way (demos 71). 8000 steps spread them wider (55–73).
+            task_policy: UniO4Config {
+                bc_steps: 4000,
+                ..UniO4Config::default()
+            },
             recovery_policy: UniO4Config::default(),
             // 1200 steps gave a held-out C_H ROC-AUC of 0.89 on bounded-push, 3000 gave 0.92.
             wm_steps: 3000,
@@ -93,6 +105,7 @@ impl Default for PretrainConfig {
             q_safe_steps: 3000,
             q_safe_batch: 256,
             max_fpr: 0.05,
+            ignore_action_echo: true,
         }
     }
 }
@@ -276,10 +289,16 @@ pub fn pretrain(
         GaussianPolicy::load(out.join(TASK_ACTOR))?
     } else {
         log("task policy: Uni-O4 on task demos");
+        let mut task_cfg = cfg.task_policy.clone();
+        if cfg.ignore_action_echo {
+            task_cfg
+                .policy_ignored_obs
+                .extend(farl_envs::action_echo_dims(task));
+        }
         let task_out = uni_o4::train(
             &task_data,
             &normalizer,
-            &cfg.task_policy,
+            &task_cfg,
             derive_seed(seed, 1),
             &mut |m| log(&format!("  task: {m}")),
         )?;

@@ -76,6 +76,9 @@ pub struct UniO4Config {
     pub ope_starts: usize,
     /// OPE rollout length.
     pub ope_horizon: usize,
+    /// Observation dimensions the policy does not read (held at 0 by its normaliser), e.g.
+    /// `farl_envs::action_echo_dims`; V, Q and the dynamics still see the whole observation.
+    pub policy_ignored_obs: Vec<usize>,
 }
 
 impl Default for UniO4Config {
@@ -103,6 +106,7 @@ impl Default for UniO4Config {
             ope_every: 100,
             ope_starts: 32,
             ope_horizon: 20,
+            policy_ignored_obs: Vec::new(),
         }
     }
 }
@@ -275,12 +279,13 @@ pub fn train(
 
     // 2. Ensemble BC with the diversity term.
     let members = cfg.members.max(1);
+    let policy_norm = norm.clone().ignoring(&cfg.policy_ignored_obs);
     let mut pis: Vec<GaussianPolicy> = (0..members)
         .map(|m| {
             GaussianPolicy::try_new(
                 GaussianPolicyConfig::new(od, ad)
                     .hidden(&cfg.policy_hidden)
-                    .normalizer(norm.clone()),
+                    .normalizer(policy_norm.clone()),
                 derive_seed(seed, 10 + m as u64),
             )
         })
@@ -570,5 +575,34 @@ mod tests {
         // The handed-over V predicts the scaled returns' sign and size roughly (rewards ≤ 1).
         let v = out.value.predict(data.obs()).unwrap();
         assert!(v.iter().all(|x| x.is_finite() && x.abs() < 5.0));
+    }
+
+    #[test]
+    fn ignored_observation_dims_do_not_move_the_policy() {
+        let data = reach_demos(10, 2);
+        let cfg = UniO4Config {
+            policy_hidden: vec![16],
+            value_hidden: vec![16],
+            members: 1,
+            value_steps: 5,
+            q_steps: 5,
+            bc_steps: 100,
+            dyn_steps: 5,
+            improve_steps: 0,
+            batch: 32,
+            policy_ignored_obs: vec![1],
+            ..UniO4Config::default()
+        };
+        let out = train(&data, &data.obs_normalizer(), &cfg, 4, &mut |_| {}).unwrap();
+        let act = |o: [f32; 2]| {
+            let mut a = [0.0f32];
+            let mut rng = rng_from_seed(0);
+            Policy::act(&out.policy, &o, ActMode::Mean, &mut rng, &mut a).unwrap();
+            a[0]
+        };
+        // The policy still reads dimension 0 (the demos' action depends on o[1] - o[0])...
+        assert!((act([0.5, 0.0]) - act([-0.5, 0.0])).abs() > 1e-3);
+        // ...and not dimension 1.
+        assert!((act([0.2, -0.7]) - act([0.2, 0.9])).abs() < 1e-6);
     }
 }

@@ -20,17 +20,30 @@ fn main() {
             let mut bufs = farl_envs::rollout::EpisodeBuffers::new(&env);
             for i in 0..episodes {
                 let seed = farl_envs::rollout::episode_seed(1, i);
+                // Where the object was at the last step (the failure's place).
+                let mut last = [0.0f32; 3];
+                let start = std::cell::Cell::new(None);
                 let o = farl_envs::rollout::run_episode(
                     &mut env,
                     p.as_ref(),
                     noise,
                     seed,
                     &mut bufs,
-                    |_| {},
+                    |s| {
+                        let view = scripted::View::decode(task, s.next_obs);
+                        if start.get().is_none() {
+                            start.set(Some(scripted::View::decode(task, s.obs).object));
+                        }
+                        last = view.object.to_array();
+                    },
                 )
                 .unwrap();
                 if !o.success || o.failure {
-                    println!("  bad episode {i} seed {seed}: {o:?}");
+                    let s0 = start.get().unwrap_or_default();
+                    println!(
+                        "  bad episode {i} seed {seed}: object ({:.3}, {:.3}) -> ({:.3}, {:.3}) at step {}: {o:?}",
+                        s0.x, s0.y, last[0], last[1], o.length
+                    );
                 }
             }
         }

@@ -19,6 +19,15 @@ use crate::rollout::{continue_episode_from, episode_seed, run_episode, EpisodeBu
 use crate::scripted;
 use crate::tasks::Task;
 
+/// Task-demo episodes collected by default: 100, not the paper's 20. The paper's 20 come from a
+/// partly trained BAC agent, whose actions are a smooth function of the state; ours come from
+/// the scripted expert under σ = 0.4–0.9 white action noise, against pushing actions of ~0.3,
+/// and a clone needs more of them to see the expert through the noise. Measured with
+/// `task_policy_probe` (30 evaluation episodes per member, 2 demo sets): bounded-push members
+/// 87–97 from 100 demos against demos of 71–72; 20 demos gave 72–86 against 72 (one set), and
+/// `farl pretrain`'s hand-over 68 against 72.
+pub const TASK_DEMO_EPISODES: usize = 100;
+
 /// Options of demonstration collection (defaults from DESIGN §4).
 #[derive(Clone, Debug, PartialEq)]
 pub struct DemoConfig {

@@ -26,6 +26,20 @@ pub const SIM_HAND_LOW: Vector = Vector::new(-0.5, 0.40, 0.05);
 pub const SIM_HAND_HIGH: Vector = Vector::new(0.5, 1.0, 0.5);
 /// Episode length of the simulated tasks.
 pub const SIM_MAX_EPISODE_STEPS: usize = 500;
+/// Observation dimensions that echo the previous action: the simulated tasks' previous hand
+/// position and gripper (the mocap hand moves exactly by the last action, noise included). A
+/// policy cloned from noisy demos that reads them learns to repeat its last move, and keeps a
+/// wrong heading instead of correcting it (causal confusion, de Haan et al. 2019): on
+/// fragile-push-wall the clones pushed the puck nearly straight at the wall. The Franka twins'
+/// observation carries no previous hand position, so nothing there.
+pub fn action_echo_dims(task: Task) -> std::ops::Range<usize> {
+    if task.is_franka() {
+        0..0
+    } else {
+        FRAME..FRAME + 4
+    }
+}
+
 /// Per-step values of the 39-D observation (current and previous step each take 18).
 const FRAME: usize = 18;
 const HAND_MAX_SPEED: f32 = 1.5;

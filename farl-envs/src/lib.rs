@@ -25,7 +25,7 @@ pub mod scene;
 pub mod scripted;
 pub mod tasks;
 
-pub use env::{FailureBench, TaskConfig};
+pub use env::{action_echo_dims, FailureBench, TaskConfig};
 pub use error::EnvError;
 pub use tasks::Task;
 

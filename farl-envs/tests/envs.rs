@@ -33,6 +33,29 @@ fn trajectory(e: &mut FailureBench, seed: u64, steps: usize) -> Vec<f32> {
     all
 }
 
+/// The dimensions a task policy ignores are exactly the previous step's hand and gripper, so
+/// ignoring them hides the last action and nothing else.
+#[test]
+fn action_echo_dims_hold_the_previous_hand() {
+    for task in [Task::BoundedPush, Task::FrankaBoundedSoccer] {
+        let mut e = env(task);
+        let echo = farl_envs::action_echo_dims(task);
+        if task.is_franka() {
+            assert!(echo.is_empty());
+            continue;
+        }
+        assert_eq!(echo.len(), 4);
+        let mut obs = vec![0.0; e.spec().obs_dim];
+        e.reset(5, &mut obs).unwrap();
+        for a in [[0.5f32, -0.3, 0.2, 1.0], [-1.0, 1.0, -0.4, -1.0]] {
+            let before = obs.clone();
+            e.step(&a, &mut obs).unwrap();
+            assert_eq!(&obs[echo.clone()], &before[..4], "{}", task.name());
+            assert_ne!(&obs[..3], &before[..3], "the hand moved");
+        }
+    }
+}
+
 #[test]
 fn same_seed_same_trajectory_bit_for_bit() {
     for task in Task::ALL {

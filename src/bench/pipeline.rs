@@ -86,7 +86,7 @@ impl ProfileSettings {
         match profile {
             Profile::Quick => Self {
                 steps: 20_000,
-                task_demos: 20,
+                task_demos: farl_envs::demos::TASK_DEMO_EPISODES,
                 recovery_demos: 120,
                 pretrain: quick_pretrain(),
                 eval_episodes: 10,
@@ -96,7 +96,7 @@ impl ProfileSettings {
             // DESIGN §4–§5 and the paper's Experimental Setup.
             Profile::Paper => Self {
                 steps: 1_000_000,
-                task_demos: 20,
+                task_demos: farl_envs::demos::TASK_DEMO_EPISODES,
                 recovery_demos: 120,
                 pretrain: PretrainConfig::default(),
                 eval_episodes: 50,

@@ -19,7 +19,8 @@ pub struct CollectArgs {
     /// Output MCAP file.
     #[arg(long)]
     out: PathBuf,
-    /// Episodes (task, recovery; defaults 20 and 120 as in the paper's setup).
+    /// Episodes (task: `farl_envs::demos::TASK_DEMO_EPISODES` = 100, five times the paper's 20, see
+    /// there; recovery: 120 as in the paper).
     #[arg(long)]
     episodes: Option<usize>,
     /// Transitions to keep (failure; default 20000).
@@ -51,9 +52,12 @@ pub fn run(args: CollectArgs) -> anyhow::Result<()> {
         cfg.failure_noise = n;
     }
     let data = match kind {
-        DemoKind::Task => {
-            demos::collect_task_demos(task, args.episodes.unwrap_or(20), args.seed, &cfg)?
-        }
+        DemoKind::Task => demos::collect_task_demos(
+            task,
+            args.episodes.unwrap_or(demos::TASK_DEMO_EPISODES),
+            args.seed,
+            &cfg,
+        )?,
         DemoKind::Recovery => {
             let (d, report) =
                 demos::collect_recovery_demos(task, args.episodes.unwrap_or(120), args.seed, &cfg)?;

@@ -202,6 +202,22 @@ impl ObsNormalizer {
         }
     }
 
+    /// Std of an ignored dimension: large enough that any observation value normalises to ~0
+    /// (|x| ≤ 1e3 gives ≤ 1e-6), finite so that checkpoints stay plain JSON.
+    pub const IGNORED_STD: f32 = 1e9;
+
+    /// This normaliser with `dims` held at ~0, for a network that must not read them (e.g. a
+    /// cloned policy and the echo of the previous action, see `farl_envs::action_echo_dims`).
+    pub fn ignoring(mut self, dims: &[usize]) -> Self {
+        for &d in dims {
+            if d < self.mean.len() {
+                self.mean[d] = 0.0;
+                self.std[d] = Self::IGNORED_STD;
+            }
+        }
+        self
+    }
+
     /// Normalises `obs` in place.
     pub fn apply(&self, obs: &mut [f32]) {
         for ((o, m), s) in obs.iter_mut().zip(&self.mean).zip(&self.std) {
@@ -456,6 +472,23 @@ impl Dataset {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+
+    #[test]
+    fn ignored_dimensions_normalise_to_zero_and_the_others_are_kept() {
+        let n = ObsNormalizer {
+            mean: vec![1.0, 2.0, 3.0],
+            std: vec![0.5, 1.0, 2.0],
+        }
+        .ignoring(&[1, 7]);
+        for x in [-100.0f32, 0.0, 2.0, 350.0] {
+            let mut o = [2.0, x, 5.0];
+            n.apply(&mut o);
+            assert_eq!((o[0], o[2]), (2.0, 1.0));
+            assert!(o[1].abs() < 1e-6, "ignored dimension read {x} as {}", o[1]);
+        }
+        // Checkpoints are JSON: the ignored std must stay a finite number.
+        assert!(n.std.iter().all(|s| s.is_finite()));
+    }
 
     /// A small dataset: `episodes` episodes of 5 steps, alternating kinds, the last step of odd
     /// episodes a failure.
