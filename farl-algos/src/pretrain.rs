@@ -104,7 +104,13 @@ impl Default for PretrainConfig {
             handover_eval_episodes: 10,
             q_safe_steps: 3000,
             q_safe_batch: 256,
-            max_fpr: 0.05,
+            // 200k-step `farl finetune` on one pre-training per task, 3 seeds (failure episodes,
+            // mean return of the last 20 training episodes): bounded-push 5% FPR (ε 0.0014) 199,
+            // 81.4; 10% (ε 0.0004) 138, 84.1; ~25% (ε 0.0001) 59, 59.9 (the shield drove 70% of
+            // the steps). fragile-push-wall 5% 138, 84.8; 10% 108, 90.4; ~25% 91, 77.6. At 5%
+            // the shield let through the exploration-noise failures of a policy as good as its
+            // demos; past 10% it replaces the task policy instead of guarding it.
+            max_fpr: 0.1,
             ignore_action_echo: true,
         }
     }
