@@ -52,6 +52,43 @@ fn tiny_bench_end_to_end() {
         .join("runs/bounded-push/farl/seed-0/metrics.mcap")
         .is_file());
 
+    // The handed-over task policy does not read the previous action's echo in the observation.
+    let actor = farl::algos::artifacts::load_task_policy(
+        &dir.path().join("work/bounded-push/pretrain"),
+        "bounded-push",
+    )
+    .unwrap();
+    let act = |obs: &[f32]| {
+        let mut a = vec![0.0f32; 4];
+        let mut rng = farl::core::rng::rng_from_seed(0);
+        farl::core::Policy::act(&actor, obs, farl::core::ActMode::Mean, &mut rng, &mut a).unwrap();
+        a
+    };
+    let task = farl::envs::Task::BoundedPush;
+    let mut env = farl::envs::FailureBench::new(task, farl::envs::TaskConfig::default());
+    let mut obs = vec![0.0f32; 39];
+    farl::core::Env::reset(&mut env, 3, &mut obs).unwrap();
+    let base = act(&obs);
+    let mut echo_moved = obs.clone();
+    for d in farl::envs::action_echo_dims(task) {
+        echo_moved[d] += 0.05;
+    }
+    let diff = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max)
+    };
+    assert!(diff(&act(&echo_moved), &base) < 1e-5);
+    let mut hand_moved = obs.clone();
+    for v in &mut hand_moved[..3] {
+        *v += 0.05;
+    }
+    assert!(
+        diff(&act(&hand_moved), &base) > 1e-4,
+        "the policy reads the hand itself"
+    );
+
     // Resuming a finished folder does nothing.
     let again = run(dir.path(), &plan, &FailureBenchStages, false).unwrap();
     assert!(
