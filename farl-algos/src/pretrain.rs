@@ -66,8 +66,9 @@ pub struct PretrainConfig {
     pub max_fpr: f64,
     /// The task policy does not read the observation's echo of the previous action
     /// (`farl_envs::action_echo_dims`): clones of the noisy demos that read it copy their last
-    /// move. Measured with `task_policy_probe` on 20-demo sets: bounded-push members 60–75 → 72–86
-    /// (demos 72); fragile-push-wall, 100 demos, members 21–65 → 78–86 (demos 77).
+    /// move. Measured with `task_policy_probe` (4 members, 30 episodes each): bounded-push, 20
+    /// demos (72): hand-over 60 → members 72–86; fragile-push-wall, 100 demos (64), 1500 BC
+    /// steps: members 10.5–10.8 with 28 wall hits in 30 episodes → 38–41 with 13–18.
     pub ignore_action_echo: bool,
 }
 
