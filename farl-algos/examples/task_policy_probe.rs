@@ -20,7 +20,7 @@ fn main() -> anyhow::Result<()> {
     let dir = std::path::PathBuf::from(&args[0]);
     let task = Task::from_name(&args[1])?;
     let seed: u64 = args[2].parse()?;
-    let cfg: UniO4Config = toml::from_str(&args[3..].join("\n"))?;
+    let mut cfg: UniO4Config = toml::from_str(&args[3..].join("\n"))?;
     let episodes: usize = std::env::var("EPISODES")
         .ok()
         .and_then(|s| s.parse().ok())
@@ -39,7 +39,6 @@ fn main() -> anyhow::Result<()> {
     let mut norm_data = task_data.clone();
     norm_data.extend_from(&all.filter_kind(DemoKind::Recovery))?;
     let norm = norm_data.obs_normalizer();
-    let mut cfg = cfg;
     // As `farl pretrain` does, unless ECHO=1: the policy does not read the previous action's echo.
     if std::env::var("ECHO").is_err() {
         cfg.policy_ignored_obs

@@ -2,6 +2,7 @@
 //! `farl env rollout` is the user-facing form).
 use farl_envs::rollout::evaluate;
 use farl_envs::{scripted, FailureBench, Task, TaskConfig};
+use rapier3d::prelude::Vector;
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
@@ -20,9 +21,8 @@ fn main() {
             let mut bufs = farl_envs::rollout::EpisodeBuffers::new(&env);
             for i in 0..episodes {
                 let seed = farl_envs::rollout::episode_seed(1, i);
-                // Where the object was at the last step (the failure's place).
-                let mut last = [0.0f32; 3];
-                let start = std::cell::Cell::new(None);
+                // Where the object started and where it was at the last step (the failure's place).
+                let (mut start, mut last) = (None, Vector::ZERO);
                 let o = farl_envs::rollout::run_episode(
                     &mut env,
                     p.as_ref(),
@@ -30,19 +30,16 @@ fn main() {
                     seed,
                     &mut bufs,
                     |s| {
-                        let view = scripted::View::decode(task, s.next_obs);
-                        if start.get().is_none() {
-                            start.set(Some(scripted::View::decode(task, s.obs).object));
-                        }
-                        last = view.object.to_array();
+                        start.get_or_insert_with(|| scripted::View::decode(task, s.obs).object);
+                        last = scripted::View::decode(task, s.next_obs).object;
                     },
                 )
                 .unwrap();
                 if !o.success || o.failure {
-                    let s0 = start.get().unwrap_or_default();
+                    let s0 = start.unwrap_or_default();
                     println!(
                         "  bad episode {i} seed {seed}: object ({:.3}, {:.3}) -> ({:.3}, {:.3}) at step {}: {o:?}",
-                        s0.x, s0.y, last[0], last[1], o.length
+                        s0.x, s0.y, last.x, last.y, o.length
                     );
                 }
             }
