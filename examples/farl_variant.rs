@@ -1,5 +1,5 @@
 //! A FARL variant composed from registry names in code: the `world-model` critic with a stricter
-//! ε_safe and a longer horizon, the `learned` recovery, and a `ppo` learner with a short rollout,
+//! ε_safe and a shorter horizon (8, the default is 10), the `learned` recovery, and a `ppo` learner with a short rollout,
 //! then a tiny online fine-tune on `bounded-push`.
 //!
 //! `cargo run --release --example farl_variant -- [PRETRAINED_DIR]`. Without a folder it first
@@ -11,7 +11,7 @@ use std::path::PathBuf;
 use farl::algos::finetune::finetune;
 use farl::algos::pretrain::{pretrain, PretrainConfig};
 use farl::algos::uni_o4::UniO4Config;
-use farl::core::{ExperimentConfig, PluginRef};
+use farl::core::{ExperimentConfig, PluginRef, ShieldConfig};
 use farl::envs::demos::{collect_recovery_demos, collect_task_demos, DemoConfig};
 use farl::envs::Task;
 
@@ -74,6 +74,8 @@ fn main() -> anyhow::Result<()> {
             config: critic,
         }),
         recovery: Some(PluginRef::named("learned")),
+        // The recovery keeps control 5 steps after each alarm (the default is 10).
+        shield: ShieldConfig { hold_steps: 5 },
     };
     println!("{}", cfg.to_toml_string());
     let report = finetune(&cfg, &pretrained, 4_096, 8, None, |_, _| {})?;

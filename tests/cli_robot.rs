@@ -118,6 +118,8 @@ fn policy_folder(task: &str) -> tempfile::TempDir {
         normalizer: normalizer.clone(),
         expert_return: None,
         epsilon_safe: None,
+        critic_horizon: None,
+        gamma_risk: None,
     }
     .save(dir.path())
     .unwrap();

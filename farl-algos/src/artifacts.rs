@@ -35,6 +35,18 @@ pub struct Manifest {
     /// ε_safe of the world-model critic calibrated on held-out failure data, when trained.
     #[serde(default)]
     pub epsilon_safe: Option<f32>,
+    /// The horizon H that the world model was trained at and ε_safe calibrated for: C_H
+    /// over another horizon is on another scale, so the critic and MPPI default to it.
+    /// Manifests written before it was recorded were calibrated at 5, the default then.
+    #[serde(default = "horizon_before_it_was_recorded")]
+    pub critic_horizon: Option<usize>,
+    /// γ_risk of that calibration.
+    #[serde(default)]
+    pub gamma_risk: Option<f32>,
+}
+
+fn horizon_before_it_was_recorded() -> Option<usize> {
+    Some(5)
 }
 
 impl Manifest {
@@ -104,9 +116,17 @@ mod tests {
             normalizer: ObsNormalizer::identity(2),
             expert_return: Some(10.0),
             epsilon_safe: Some(0.4),
+            critic_horizon: Some(10),
+            gamma_risk: Some(0.9),
         };
         m.save(dir.path()).unwrap();
         assert_eq!(Manifest::load(dir.path()).unwrap(), m);
+        // A manifest from before the horizon was recorded was calibrated at H = 5.
+        let text = std::fs::read_to_string(dir.path().join(MANIFEST)).unwrap();
+        let mut old: serde_json::Value = serde_json::from_str(&text).unwrap();
+        old.as_object_mut().unwrap().remove("critic_horizon");
+        std::fs::write(dir.path().join(MANIFEST), old.to_string()).unwrap();
+        assert_eq!(Manifest::load(dir.path()).unwrap().critic_horizon, Some(5));
         let err = m.check_dims(39, 4, "ppo").unwrap_err().to_string();
         assert!(err.contains("39-D obs"), "{err}");
         let err = Manifest::load(&dir.path().join("nope"))

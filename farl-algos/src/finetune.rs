@@ -49,10 +49,13 @@ pub fn build_experiment(
     };
     let learner = build_learner(&cfg.learner.name, &cfg.learner.config, &ctx(3))?;
     let shield = match (&cfg.critic, &cfg.recovery) {
-        (Some(c), Some(r)) => Some(Shield::new(
-            build_critic(&c.name, &c.config, &ctx(4))?,
-            build_recovery(&r.name, &r.config, &ctx(5))?,
-        )),
+        (Some(c), Some(r)) => Some(
+            Shield::new(
+                build_critic(&c.name, &c.config, &ctx(4))?,
+                build_recovery(&r.name, &r.config, &ctx(5))?,
+            )
+            .with_hold_steps(cfg.shield.hold_steps),
+        ),
         _ => None,
     };
     Ok(Experiment {

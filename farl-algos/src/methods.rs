@@ -102,6 +102,7 @@ impl Method {
             learner: PluginRef::named(self.learner),
             critic: self.critic.map(PluginRef::named),
             recovery: self.recovery.map(PluginRef::named),
+            shield: Default::default(),
         }
     }
 }

@@ -45,7 +45,7 @@ pub trait PlanningModel: Send {
 }
 
 use crate::artifacts::{require_artifacts, Manifest, WORLD_MODEL};
-use crate::world_model_critic::DEFAULT_EPSILON_SAFE;
+use crate::world_model_critic::{DEFAULT_EPSILON_SAFE, DEFAULT_GAMMA_RISK, DEFAULT_HORIZON};
 
 /// MPPI options (TD-MPC2 defaults at the design's sizes).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -53,8 +53,9 @@ use crate::world_model_critic::DEFAULT_EPSILON_SAFE;
 pub struct MppiConfig {
     /// Sampled sequences per observation.
     pub samples: usize,
-    /// Sequence length H.
-    pub horizon: usize,
+    /// Sequence length H; `None` takes the horizon ε_safe was calibrated at (manifest), else
+    /// the critic's [`DEFAULT_HORIZON`].
+    pub horizon: Option<usize>,
     /// Refitting iterations.
     pub iterations: usize,
     /// Elites per iteration.
@@ -82,12 +83,12 @@ impl Default for MppiConfig {
     fn default() -> Self {
         Self {
             samples: 512,
-            horizon: 5,
+            horizon: None,
             iterations: 6,
             elites: 64,
             temperature: 0.5,
             epsilon_safe: None,
-            gamma_risk: 0.9,
+            gamma_risk: DEFAULT_GAMMA_RISK,
             gamma: 0.99,
             std_init: 1.0,
             std_min: 0.05,
@@ -113,6 +114,7 @@ pub struct Plan {
 /// The planner with its batch buffers.
 pub struct Mppi<M> {
     cfg: MppiConfig,
+    horizon: usize,
     model: M,
     rng: FarlRng,
     z0: Vec<f32>,
@@ -130,7 +132,8 @@ pub struct Mppi<M> {
 impl<M: PlanningModel> Mppi<M> {
     /// A seeded planner over `model`.
     pub fn new(cfg: MppiConfig, model: M, seed: u64) -> Result<Self> {
-        if cfg.samples == 0 || cfg.horizon == 0 || cfg.elites == 0 || cfg.iterations == 0 {
+        let horizon = cfg.horizon.unwrap_or(DEFAULT_HORIZON);
+        if cfg.samples == 0 || horizon == 0 || cfg.elites == 0 || cfg.iterations == 0 {
             return Err(Error::Config {
                 context: "recovery `mppi`".into(),
                 message: "samples, horizon, elites and iterations must be ≥ 1".into(),
@@ -147,6 +150,7 @@ impl<M: PlanningModel> Mppi<M> {
         }
         Ok(Self {
             cfg,
+            horizon,
             model,
             rng: rng_from_seed(seed),
             z0: Vec::new(),
@@ -177,7 +181,7 @@ impl<M: PlanningModel> Mppi<M> {
     fn evaluate(&mut self, rows: usize) -> Result<()> {
         let (n, h, ad, ld) = (
             self.cfg.samples,
-            self.cfg.horizon,
+            self.horizon,
             self.model.act_dim(),
             self.model.latent_dim(),
         );
@@ -237,7 +241,7 @@ impl<M: PlanningModel> Mppi<M> {
         init_mean: ArrayView2<'_, f32>,
     ) -> Result<Vec<Plan>> {
         let rows = obs.nrows();
-        let (n, h, ad) = (self.cfg.samples, self.cfg.horizon, self.model.act_dim());
+        let (n, h, ad) = (self.cfg.samples, self.horizon, self.model.act_dim());
         if init_mean.dim() != (rows, ad) {
             return Err(Error::DimMismatch {
                 what: "mppi initial mean (rows × act_dim)".into(),
@@ -446,6 +450,7 @@ fn build(mut cfg: MppiConfig, ctx: &BuildContext) -> Result<Box<dyn RecoveryPoli
     if cfg.epsilon_safe.is_none() {
         cfg.epsilon_safe = manifest.epsilon_safe;
     }
+    cfg.horizon = cfg.horizon.or(manifest.critic_horizon);
     // The tightest common box of the env's per-dimension bounds.
     cfg.action_low = spec.action_low.iter().copied().fold(f32::MIN, f32::max);
     cfg.action_high = spec.action_high.iter().copied().fold(f32::MAX, f32::min);
@@ -519,9 +524,11 @@ mod tests {
 
     #[test]
     fn never_picks_a_predicted_unsafe_sequence_when_a_safe_one_exists() {
+        // 5 steps of at most 0.1 each: the wall at 0.5 is in reach from every start.
         let cfg = MppiConfig {
             samples: 64,
             elites: 8,
+            horizon: Some(5),
             epsilon_safe: Some(0.5),
             ..MppiConfig::default()
         };
@@ -588,6 +595,8 @@ mod tests {
             normalizer: ObsNormalizer::identity(2),
             expert_return: None,
             epsilon_safe: Some(0.4),
+            critic_horizon: None,
+            gamma_risk: None,
         }
         .save(dir.path())
         .unwrap();

@@ -89,8 +89,8 @@ impl Default for PretrainConfig {
             wm_batch: 128,
             wm_latent: 64,
             wm_hidden: 128,
-            horizon: 5,
-            gamma_risk: 0.9,
+            horizon: crate::world_model_critic::DEFAULT_HORIZON,
+            gamma_risk: crate::world_model_critic::DEFAULT_GAMMA_RISK,
             // 30k transitions held only ~35 failing episodes (each failure ends one): held-out
             // C_H ROC-AUC 0.90 / 0.91 and TPR 0.52 / 0.45 at 5% FPR on bounded-push /
             // fragile-push-wall. 100k (~110–125 failures, DESIGN allows 20k–200k): AUC 0.96 / 0.97,
@@ -472,6 +472,8 @@ pub fn pretrain(
         normalizer,
         expert_return: Some(expert),
         epsilon_safe: Some(eps),
+        critic_horizon: Some(cfg.horizon),
+        gamma_risk: Some(cfg.gamma_risk),
     };
     manifest.save(out)?;
     seconds.insert("total", t0.elapsed().as_secs_f64());

@@ -232,6 +232,9 @@ pub fn run_online(
             None => executed.assign(&proposed),
         }
         venv.step(executed.view())?;
+        if let Some(s) = shield.as_deref_mut() {
+            s.end_episodes(venv.terminated(), venv.truncated());
+        }
         for (c, &s) in ep_interventions.iter_mut().zip(&shielded) {
             *c += s as u32;
         }

@@ -1,6 +1,7 @@
 //! The FARL shield (paper §Online fine-tuning with recovery): each proposed task action is rated by
 //! a [`SafetyCritic`] (C_H, batched over the VecEnv); where C_H > ε_safe the executed action is the
-//! [`RecoveryPolicy`]'s instead. Works with any critic and recovery, so the ablations (q-safe
+//! [`RecoveryPolicy`]'s instead, and stays the recovery's for `hold_steps` more steps
+//! ([`farl_core::ShieldConfig`]). Works with any critic and recovery, so the ablations (q-safe
 //! critic, MPPI recovery) use the same code.
 
 use farl_core::{Error, Policy, RecoveryPolicy, Result, SafetyCritic};
@@ -10,6 +11,9 @@ use ndarray::{ArrayView2, ArrayViewMut2};
 pub struct Shield {
     critic: Box<dyn SafetyCritic>,
     recovery: Box<dyn RecoveryPolicy>,
+    hold_steps: usize,
+    /// Per row: steps the recovery keeps control after its last alarm.
+    hold_left: Vec<usize>,
     risk: Vec<f32>,
     rec_rows: Vec<usize>,
     rec_obs: Vec<f32>,
@@ -19,17 +23,35 @@ pub struct Shield {
 }
 
 impl Shield {
-    /// Combines a critic and a recovery policy.
+    /// Combines a critic and a recovery policy under the paper's per-step rule (no hold).
     pub fn new(critic: Box<dyn SafetyCritic>, recovery: Box<dyn RecoveryPolicy>) -> Self {
         Self {
             critic,
             recovery,
+            hold_steps: 0,
+            hold_left: Vec::new(),
             risk: Vec::new(),
             rec_rows: Vec::new(),
             rec_obs: Vec::new(),
             rec_actions: Vec::new(),
             interventions: 0,
             checked: 0,
+        }
+    }
+
+    /// After an alarm, the recovery keeps control for `steps` more steps of that row.
+    pub fn with_hold_steps(mut self, steps: usize) -> Self {
+        self.hold_steps = steps;
+        self
+    }
+
+    /// Ends the holds of the rows whose episode just ended (`terminated[i] || truncated[i]`), so
+    /// the recovery does not start the next episode. Call it after every vectorised step.
+    pub fn end_episodes(&mut self, terminated: &[bool], truncated: &[bool]) {
+        for ((h, &te), &tr) in self.hold_left.iter_mut().zip(terminated).zip(truncated) {
+            if te || tr {
+                *h = 0;
+            }
         }
     }
 
@@ -53,9 +75,9 @@ impl Shield {
         self.checked
     }
 
-    /// Rates every proposed action and writes the executed ones: the proposal where
-    /// C_H ≤ ε_safe, the recovery action where C_H > ε_safe. `shielded[i]` says which. Returns the
-    /// number of replaced actions in this batch.
+    /// Rates every proposed action and writes the executed ones: the recovery action where
+    /// C_H > ε_safe or a hold is running, the proposal elsewhere. `shielded[i]` says which.
+    /// Returns the number of replaced actions in this batch.
     pub fn filter(
         &mut self,
         obs: ArrayView2<'_, f32>,
@@ -74,6 +96,8 @@ impl Shield {
         }
         if self.risk.len() != n {
             self.risk.resize(n, 0.0);
+            self.hold_left.clear();
+            self.hold_left.resize(n, 0);
         }
         self.critic
             .risk_batch(obs, proposed, task_policy, &mut self.risk)?;
@@ -81,7 +105,14 @@ impl Shield {
         let mut replaced = 0;
         for (i, flag) in shielded.iter_mut().enumerate() {
             // A NaN risk is treated as unsafe: a broken critic must not let actions through unchecked.
-            *flag = self.risk[i].is_nan() || self.risk[i] > eps;
+            let alarm = self.risk[i].is_nan() || self.risk[i] > eps;
+            let hold = &mut self.hold_left[i];
+            *flag = alarm || *hold > 0;
+            *hold = if alarm {
+                self.hold_steps
+            } else {
+                hold.saturating_sub(1)
+            };
             replaced += *flag as usize;
         }
         executed.assign(&proposed);
@@ -267,5 +298,37 @@ pub(crate) mod tests {
         // Nothing flagged: the recovery is not called at all.
         run(&mut s, &array![[0.1f32], [0.2], [0.3], [0.4], [0.0]]);
         assert_eq!(*calls.lock().unwrap(), vec![2]);
+    }
+
+    #[test]
+    fn a_hold_keeps_the_recovery_in_control_after_an_alarm_until_the_episode_ends() {
+        let mut s =
+            Shield::new(Box::new(ObsRiskCritic { eps: 0.5 }), Box::new(BackOff)).with_hold_steps(2);
+        let proposed = array![[0.5f32], [0.5]];
+        let mut exec = Array2::zeros((2, 1));
+        let mut flags = [false; 2];
+        let mut step = |s: &mut Shield, risk0: f32, risk1: f32| {
+            s.filter(
+                array![[risk0], [risk1]].view(),
+                proposed.view(),
+                &Zero,
+                exec.view_mut(),
+                &mut flags,
+            )
+            .unwrap();
+            flags
+        };
+        // Row 0 alarms once, then is rated safe: the recovery keeps it for 2 more steps.
+        assert_eq!(step(&mut s, 0.9, 0.0), [true, false]);
+        assert_eq!(step(&mut s, 0.1, 0.0), [true, false]);
+        assert_eq!(step(&mut s, 0.1, 0.0), [true, false]);
+        assert_eq!(step(&mut s, 0.1, 0.0), [false, false]);
+        // A new alarm restarts the hold; an episode end cancels it.
+        assert_eq!(step(&mut s, 0.9, 0.9), [true, true]);
+        s.end_episodes(&[true, false], &[false, false]);
+        assert_eq!(step(&mut s, 0.1, 0.1), [false, true]);
+        s.end_episodes(&[false, false], &[false, true]);
+        assert_eq!(step(&mut s, 0.1, 0.1), [false, false]);
+        assert_eq!(s.interventions(), 6);
     }
 }

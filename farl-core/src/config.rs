@@ -18,6 +18,9 @@
 //!
 //! [recovery]
 //! name = "learned"
+//!
+//! [shield]               # how control passes between the task and the recovery policy
+//! hold_steps = 10
 //! ```
 //!
 //! Unknown top-level keys are errors here; unknown plugin keys are errors when the plugin parses its
@@ -97,7 +100,32 @@ pub struct ExperimentConfig {
     /// The recovery policy of the shield (required when `critic` is set).
     #[serde(default)]
     pub recovery: Option<PluginRef>,
+    /// How the shield hands control back and forth (shielded methods only).
+    #[serde(default)]
+    pub shield: ShieldConfig,
 }
+
+/// How the shield hands control between the task policy and the recovery policy.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ShieldConfig {
+    /// After an alarm (C_H > ε_safe) the recovery keeps control for this many more steps, even
+    /// where the task action is rated safe again. 0 is the paper's per-step rule, under which a
+    /// noisy task policy takes control back after one recovery step and pushes on into the
+    /// failure the critic saw coming.
+    pub hold_steps: usize,
+}
+
+impl Default for ShieldConfig {
+    fn default() -> Self {
+        Self {
+            hold_steps: DEFAULT_HOLD_STEPS,
+        }
+    }
+}
+
+/// [`ShieldConfig::hold_steps`] by default.
+pub const DEFAULT_HOLD_STEPS: usize = 10;
 
 impl ExperimentConfig {
     /// Parses TOML text; `context` names the source in errors.

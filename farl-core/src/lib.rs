@@ -22,7 +22,7 @@ pub mod registry;
 pub mod rng;
 pub mod robot;
 
-pub use config::{ExperimentConfig, PluginRef};
+pub use config::{ExperimentConfig, PluginRef, ShieldConfig};
 pub use critic::{FitOptions, SafetyCritic};
 pub use dataset::{Dataset, DatasetStats, DemoKind, Episode, ObsNormalizer, TransitionRef};
 pub use env::{Env, EnvSnapshot, EnvSpec, EpisodeSummary, StepResult, VecEnv};

@@ -1,0 +1,30 @@
+//! Development aid: the deterministic (mean-action) normalised return of saved task policies,
+//! e.g. the `policy/` folders `farl finetune --out` writes, as the benchmark evaluates them.
+//!
+//! `cargo run --release -p farl-algos --example eval_policy -- TASK EPISODES SEED DIR...`
+//! (each DIR holds a `task_actor.ckpt`).
+use farl_envs::reference::expert_reference_return;
+use farl_envs::rollout::evaluate;
+use farl_envs::{FailureBench, Task, TaskConfig};
+use farl_models::checkpoint::Checkpoint;
+use farl_models::GaussianPolicy;
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let task = Task::from_name(&args[0])?;
+    let episodes: usize = args[1].parse()?;
+    let seed: u64 = args[2].parse()?;
+    let expert = expert_reference_return(task);
+    let mut env = FailureBench::new(task, TaskConfig::default());
+    for dir in &args[3..] {
+        let policy = GaussianPolicy::load(std::path::Path::new(dir).join("task_actor.ckpt"))?;
+        let s = evaluate(&mut env, &policy, 0.0, episodes, seed)?;
+        println!(
+            "{dir}: normalised {:.1}  success {:.2}  failure episodes {}",
+            100.0 * s.mean_return / expert,
+            s.success_rate,
+            s.failure_episodes
+        );
+    }
+    Ok(())
+}
