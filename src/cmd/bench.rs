@@ -98,22 +98,7 @@ fn sweep(args: &BenchArgs) -> anyhow::Result<Sweep> {
     };
     let tasks = or_all(&args.tasks, bench::TASKS);
     check_names("task", &tasks, bench::TASKS)?;
-    let available = available_methods();
-    let methods = if args.methods.is_empty() {
-        available
-    } else {
-        for m in &args.methods {
-            if !available.contains(m) {
-                return Err(bench::BenchError::Unknown {
-                    what: "method",
-                    name: m.clone(),
-                    known: available,
-                }
-                .into());
-            }
-        }
-        args.methods.clone()
-    };
+    let methods = select_methods(&args.methods, available_methods())?;
     let seeds = match (args.seed_index, args.seeds) {
         (Some(k), _) => vec![k],
         (None, Some(0)) => bail!("--seeds must be at least 1"),
@@ -231,6 +216,26 @@ pub fn run_pipeline(out: &Path, plan: &pipeline::Plan, json: bool) -> anyhow::Re
         );
     }
     Ok(())
+}
+
+/// `given` checked against the methods this build can fine-tune, or `default` when empty.
+pub fn select_methods(given: &[String], default: Vec<String>) -> anyhow::Result<Vec<String>> {
+    let available = available_methods();
+    for m in given {
+        if !available.contains(m) {
+            return Err(bench::BenchError::Unknown {
+                what: "method",
+                name: m.clone(),
+                known: available,
+            }
+            .into());
+        }
+    }
+    Ok(if given.is_empty() {
+        default
+    } else {
+        given.to_vec()
+    })
 }
 
 /// The methods the stage table can fine-tune (farl-algos' method table), in the paper's order.

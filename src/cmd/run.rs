@@ -1,12 +1,18 @@
 //! `farl run`: the README's main job. `farl bench --profile quick` on one task with every method
-//! this build can fine-tune, printing the comparison table at the end (DESIGN §6).
+//! this build can fine-tune but `mppi` (unless `--methods` names it), printing the comparison
+//! table at the end (DESIGN §6).
 
 use std::path::PathBuf;
 
 use clap::Args;
 use farl::bench::{pipeline, Profile, ProfileSettings};
 
-use super::bench::{available_methods, default_jobs, run_pipeline};
+use super::bench::{available_methods, default_jobs, run_pipeline, select_methods};
+
+/// Left out of the main job by default: MPPI plans 512 world-model sequences of 10 steps, 6 times,
+/// at every shielded step (~45% of them under the 10-step hold), 15 env steps/s on bounded-push,
+/// so its two quick cells alone would take ~20 minutes.
+const SLOW_BY_DEFAULT: &[&str] = &["mppi"];
 
 #[derive(Args, Debug)]
 pub struct RunArgs {
@@ -16,6 +22,9 @@ pub struct RunArgs {
     /// Results folder (resumable: run again to continue a killed run).
     #[arg(long, default_value = "farl-results/run")]
     out: PathBuf,
+    /// Methods, comma-separated (default: every method but `mppi`, the slowest by far).
+    #[arg(long, value_delimiter = ',')]
+    methods: Vec<String>,
     /// Jobs at once (default: the number of CPUs, at most 2).
     #[arg(long)]
     jobs: Option<usize>,
@@ -38,7 +47,13 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     }
     let plan = pipeline::Plan {
         tasks: vec![args.task],
-        methods: available_methods(),
+        methods: select_methods(
+            &args.methods,
+            available_methods()
+                .into_iter()
+                .filter(|m| !SLOW_BY_DEFAULT.contains(&m.as_str()))
+                .collect(),
+        )?,
         seeds: (0..ProfileSettings::default_seeds(Profile::Quick)).collect(),
         settings: ProfileSettings::preset(Profile::Quick),
         jobs: args.jobs.unwrap_or_else(default_jobs),
