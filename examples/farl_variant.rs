@@ -40,6 +40,7 @@ fn tiny_pretrain(dir: &std::path::Path) -> anyhow::Result<PathBuf> {
         wm_steps: 100,
         failure_transitions: 2_000,
         eval_episodes: 2,
+        handover_eval_episodes: 2,
         ..PretrainConfig::default()
     };
     let out = dir.join("pretrained");

@@ -102,7 +102,10 @@ impl Default for PretrainConfig {
             // The members' OPE scores differ by 1–5% (bounded-push 3.86–4.05, fragile-push-wall
             // 3.51–3.60) while the handed-over policy's real return varied 74–87 across seeds.
             handover_ope_tolerance: 0.05,
-            handover_eval_episodes: 10,
+            // 10 episodes picked a member 10–15 points below the best one's real return on some
+            // data sets; with 30 (~10 s more): bounded-push 91.4 / 97.2 / 94.9 on three data sets
+            // (was 91.4 / 93.5 / 93.3), fragile-push-wall 71.0 / 57.3 / 58.1 (was 71.0 / 53.4 / 60.3).
+            handover_eval_episodes: 30,
             q_safe_steps: 3000,
             q_safe_batch: 256,
             // 200k-step `farl finetune` on one pre-training per task, 3 seeds (failure episodes,
