@@ -65,8 +65,9 @@ pub struct MppiConfig {
     /// ε_safe: sequences with predicted C_H above it are discarded (`None`: the value `farl
     /// pretrain` calibrated for the world-model critic, from the manifest).
     pub epsilon_safe: Option<f32>,
-    /// γ_risk of C_H.
-    pub gamma_risk: f32,
+    /// γ_risk of C_H; `None` takes the one ε_safe was calibrated with (manifest), else the
+    /// critic's [`DEFAULT_GAMMA_RISK`].
+    pub gamma_risk: Option<f32>,
     /// Discount of the predicted return.
     pub gamma: f32,
     /// Initial sampling std (actions are clamped to [action_low, action_high]).
@@ -88,7 +89,7 @@ impl Default for MppiConfig {
             elites: 64,
             temperature: 0.5,
             epsilon_safe: None,
-            gamma_risk: DEFAULT_GAMMA_RISK,
+            gamma_risk: None,
             gamma: 0.99,
             std_init: 1.0,
             std_min: 0.05,
@@ -115,6 +116,7 @@ pub struct Plan {
 pub struct Mppi<M> {
     cfg: MppiConfig,
     horizon: usize,
+    gamma_risk: f32,
     model: M,
     rng: FarlRng,
     z0: Vec<f32>,
@@ -149,6 +151,7 @@ impl<M: PlanningModel> Mppi<M> {
             });
         }
         Ok(Self {
+            gamma_risk: cfg.gamma_risk.unwrap_or(DEFAULT_GAMMA_RISK),
             cfg,
             horizon,
             model,
@@ -217,7 +220,7 @@ impl<M: PlanningModel> Mppi<M> {
             }
             std::mem::swap(&mut self.z, &mut self.z_next);
             disc *= self.cfg.gamma;
-            disc_risk *= self.cfg.gamma_risk;
+            disc_risk *= self.gamma_risk;
         }
         self.model.value(&self.z, b, &mut self.value)?;
         for k in 0..b {
@@ -451,6 +454,7 @@ fn build(mut cfg: MppiConfig, ctx: &BuildContext) -> Result<Box<dyn RecoveryPoli
         cfg.epsilon_safe = manifest.epsilon_safe;
     }
     cfg.horizon = cfg.horizon.or(manifest.critic_horizon);
+    cfg.gamma_risk = cfg.gamma_risk.or(manifest.gamma_risk);
     // The tightest common box of the env's per-dimension bounds.
     cfg.action_low = spec.action_low.iter().copied().fold(f32::MIN, f32::max);
     cfg.action_high = spec.action_high.iter().copied().fold(f32::MAX, f32::min);
@@ -542,7 +546,7 @@ mod tests {
             let init = Array2::from_elem((16, 1), 1.0f32);
             let plans = m.plan(obs.view(), init.view()).unwrap();
             for (p, &z0) in plans.iter().zip(&starts) {
-                let r = risk_of(z0, &p.actions, cfg.gamma_risk);
+                let r = risk_of(z0, &p.actions, DEFAULT_GAMMA_RISK);
                 assert!(p.safe && r <= eps, "seed {seed}, z0 {z0}: risk {r}");
                 assert!((p.risk - r).abs() < 1e-5);
                 // And it still goes for the return: it ends close to the wall.
