@@ -79,8 +79,21 @@ impl Default for PretrainConfig {
             // default 1500 steps (~10 epochs): on fragile-push-wall the members read 32–39 with
             // 14–21 wall hits in 30 episodes at 1500 steps, 55–69 with none at 4000 (demos 64);
             // bounded-push 87–97 either way (demos 71). 8000 steps spread them wider (55–73).
+            //
+            // The clones of fragile-push-wall's scripted expert stall where its route turns up
+            // past the wall's end: on one side of that switch the expert pushes left, on the other
+            // it lifts, and the clone's average of the two is a hover that never moves the puck
+            // (45 of 100 episodes end there, `outcome_probe`). Uni-O4's improvement step is what
+            // moves a policy off such a point, given the budget: `task_policy_probe`, 4 members,
+            // 100 episodes each, same BC members (demos 70.7 / 63.2): 300 steps at 1e-4 (the
+            // recovery policy's default) 44.4 / 58.0 / 45.2 / 44.9 and 42.2 / 53.7 / 56.4 / 71.9;
+            // 2000 at 3e-4 59.6 / 60.5 / 47.5 / 53.1 and 55.6 / 58.9 / 58.5 / 86.9; 5000 at 3e-4
+            // 58.8 / 80.8 / 58.8 / 47.4 on the first set.
             task_policy: UniO4Config {
                 bc_steps: 4000,
+                improve_steps: 5000,
+                improve_lr: 3e-4,
+                ope_every: 250,
                 ..UniO4Config::default()
             },
             recovery_policy: UniO4Config::default(),
@@ -98,7 +111,10 @@ impl Default for PretrainConfig {
             failure_transitions: 100_000,
             failure_noise: 0.5,
             heldout_fraction: 0.2,
-            eval_episodes: 20,
+            // An episode's return swings with whether the puck reaches the goal at all: the same
+            // fragile-push-wall policies read 71.0 / 57.3 / 58.1 in 30 episodes and 67.9 / 57.0 /
+            // 58.4 in 200, another 69.9 in 30 and 58.4 in 200. 100 (~5 s) is as many as the demos'.
+            eval_episodes: 100,
             // The members' OPE scores differ by 1–5% (bounded-push 3.86–4.05, fragile-push-wall
             // 3.51–3.60) while the handed-over policy's real return varied 74–87 across seeds.
             handover_ope_tolerance: 0.05,

@@ -56,6 +56,9 @@ pub struct UniO4Config {
     pub bc_steps: usize,
     /// BC learning rate.
     pub bc_lr: f32,
+    /// BC's learning rate at the last step, as a fraction of `bc_lr` (decayed linearly; 1 =
+    /// constant). A constant rate leaves each member at a noisy last iterate of noisy demos.
+    pub bc_lr_end_fraction: f32,
     /// Diversity weight α.
     pub alpha: f32,
     /// Dynamics-ensemble gradient steps.
@@ -96,6 +99,7 @@ impl Default for UniO4Config {
             members: 4,
             bc_steps: 1500,
             bc_lr: 1e-3,
+            bc_lr_end_fraction: 1.0,
             alpha: 0.1,
             dyn_steps: 800,
             improve_steps: 300,
@@ -109,6 +113,12 @@ impl Default for UniO4Config {
             policy_ignored_obs: Vec::new(),
         }
     }
+}
+
+/// `start` at step 0, decayed linearly towards `start · end_fraction` at step `steps`.
+fn linear_decay(start: f32, end_fraction: f32, step: usize, steps: usize) -> f32 {
+    let progress = step as f32 / steps.max(1) as f32;
+    start * (1.0 - progress * (1.0 - end_fraction))
 }
 
 /// What the offline phase hands over.
@@ -295,7 +305,11 @@ pub fn train(
         .map(|_| Adam::new(AdamConfig::default().lr(cfg.bc_lr)))
         .collect();
     let mut bc_loss = 0.0;
-    for _ in 0..cfg.bc_steps {
+    for step in 0..cfg.bc_steps {
+        let lr = linear_decay(cfg.bc_lr, cfg.bc_lr_end_fraction, step, cfg.bc_steps);
+        for adam in &mut adams {
+            adam.cfg.lr = lr;
+        }
         let idx = sample_idx(&mut rng, n, cfg.batch);
         let (o, a) = b.gather(&idx, false);
         let x = pis[0].obs_tensor(o.view())?;
@@ -383,9 +397,8 @@ pub fn train(
         );
         let mut accepted = 0;
         for k in 0..cfg.improve_steps {
-            let frac = 1.0 - k as f32 / cfg.improve_steps as f32;
-            adam.cfg.lr = cfg.improve_lr * frac;
-            let clip = cfg.clip * frac;
+            adam.cfg.lr = linear_decay(cfg.improve_lr, 0.0, k, cfg.improve_steps);
+            let clip = linear_decay(cfg.clip, 0.0, k, cfg.improve_steps);
             let idx = sample_idx(&mut rng, n, cfg.improve_batch);
             let (o, _) = b.gather(&idx, false);
             let rows = idx.len();
@@ -575,6 +588,16 @@ mod tests {
         // The handed-over V predicts the scaled returns' sign and size roughly (rewards ≤ 1).
         let v = out.value.predict(data.obs()).unwrap();
         assert!(v.iter().all(|x| x.is_finite() && x.abs() < 5.0));
+    }
+
+    #[test]
+    fn linear_decay_runs_from_the_start_value_to_its_end_fraction() {
+        assert_eq!(linear_decay(1e-3, 0.0, 0, 100), 1e-3);
+        assert!((linear_decay(1e-3, 0.0, 50, 100) - 5e-4).abs() < 1e-9);
+        assert!((linear_decay(1e-3, 0.2, 100, 100) - 2e-4).abs() < 1e-9);
+        // An end fraction of 1 is a constant rate; zero steps do not divide by zero.
+        assert_eq!(linear_decay(0.3, 1.0, 70, 100), 0.3);
+        assert_eq!(linear_decay(0.3, 0.0, 0, 0), 0.3);
     }
 
     #[test]

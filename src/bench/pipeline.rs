@@ -88,7 +88,11 @@ impl ProfileSettings {
                 steps: 20_000,
                 task_demos: farl_envs::demos::TASK_DEMO_EPISODES,
                 recovery_demos: 120,
-                pretrain: quick_pretrain(),
+                // farl-algos' default budgets. Cutting them further saves little (the whole offline
+                // phase is about 4.5 minutes on one core) and costs what the comparison needs: at a
+                // third of them the task policy reached a normalised 61 instead of 91 and the
+                // world-model critic's held-out ROC-AUC fell to 0.73 (bounded-push).
+                pretrain: PretrainConfig::default(),
                 eval_episodes: 10,
                 num_envs: 4,
                 data_seed: 0,
@@ -136,18 +140,6 @@ impl ProfileSettings {
             Profile::Quick => 2,
             Profile::Paper => 3,
         }
-    }
-}
-
-/// The offline phase at farl-algos' default budgets. Cutting the budgets further saves little
-/// (the whole offline phase is about 4.5 minutes on one core) and costs what the comparison
-/// needs: at a third of them the task policy reached a normalised 61 instead of 91 and the
-/// world-model critic's held-out ROC-AUC fell to 0.73 (bounded-push). 30 evaluation episodes of
-/// the pre-trained policy (seconds): with 10 the same policy read 74 in one run and 87 in another.
-fn quick_pretrain() -> PretrainConfig {
-    PretrainConfig {
-        eval_episodes: 30,
-        ..PretrainConfig::default()
     }
 }
 

@@ -1,0 +1,105 @@
+//! Development aid: how the episodes of saved task policies (or the scripted expert) end —
+//! successes, failures by where the object touched, time-outs by where the object was left — to
+//! see *where* a clone goes wrong, not only how much return it loses.
+//!
+//! `cargo run --release -p farl-algos --example outcome_probe -- TASK EPISODES WHO...` where each
+//! WHO is a folder holding a `task_actor.ckpt` (mean actions), `sample:DIR` (sampled actions),
+//! `expert` (the scripted expert with its demo noise) or `expert0` (without noise). Env `TRACE=1`
+//! prints every 10th step of each policy's first time-out (hand, object, action).
+use farl_core::Policy;
+use farl_envs::rollout::{episode_seed, run_episode, EpisodeBuffers};
+use farl_envs::scripted::View;
+use farl_envs::{FailureBench, Task, TaskConfig};
+use farl_models::checkpoint::Checkpoint;
+use farl_models::GaussianPolicy;
+use std::collections::BTreeMap;
+
+/// Position rounded to a 5 cm grid cell, as a label.
+fn cell(what: &str, x: f32, y: f32) -> String {
+    let r = |v: f32| (v * 20.0).round() / 20.0;
+    format!("{what} at y {:+.2} x {:+.2}", r(y), r(x))
+}
+
+fn load(who: &str, task: Task) -> anyhow::Result<(Box<dyn Policy>, f32)> {
+    let actor = |dir: &str| GaussianPolicy::load(std::path::Path::new(dir).join("task_actor.ckpt"));
+    Ok(match who {
+        "expert" => (
+            farl_envs::scripted::expert(task),
+            farl_envs::demos::medium_expert_noise(task),
+        ),
+        "expert0" => (farl_envs::scripted::expert(task), 0.0),
+        // A negligible added noise switches `run_episode` to sampling the policy.
+        _ => match who.strip_prefix("sample:") {
+            Some(dir) => (Box::new(actor(dir)?), 1e-9),
+            None => (Box::new(actor(who)?), 0.0),
+        },
+    })
+}
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    anyhow::ensure!(args.len() >= 3, "usage: TASK EPISODES WHO...");
+    let task = Task::from_name(&args[0])?;
+    let episodes: usize = args[1].parse()?;
+    let trace_on = std::env::var("TRACE").is_ok();
+    let mut env = FailureBench::new(task, TaskConfig::default());
+    let mut bufs = EpisodeBuffers::new(&env);
+    for who in &args[2..] {
+        let (policy, noise) = load(who, task)?;
+        let (mut successes, mut failures, mut timeouts) = (0, 0, 0);
+        let mut ends = BTreeMap::<String, usize>::new();
+        let mut trace: Vec<String> = Vec::new();
+        let mut traced = false;
+        for i in 0..episodes {
+            let mut last = Vec::new();
+            let mut failed_at = None;
+            trace.clear();
+            let o = run_episode(
+                &mut env,
+                policy.as_ref(),
+                noise,
+                episode_seed(7, i),
+                &mut bufs,
+                |s| {
+                    let v = View::decode(task, s.obs);
+                    if trace_on {
+                        trace.push(format!(
+                            "hand ({:+.3}, {:+.3}, {:.3}) object ({:+.3}, {:+.3}) action ({:+.2}, {:+.2}, {:+.2})",
+                            v.hand.x, v.hand.y, v.hand.z, v.object.x, v.object.y,
+                            s.action[0], s.action[1], s.action[2]
+                        ));
+                    }
+                    if s.result.cost > 0.0 && failed_at.is_none() {
+                        failed_at = Some(View::decode(task, s.next_obs).object);
+                    }
+                    last.clear();
+                    last.extend_from_slice(s.next_obs);
+                },
+            )?;
+            if o.success {
+                successes += 1;
+            } else if let Some(p) = failed_at {
+                failures += 1;
+                *ends.entry(cell("failure", p.x, p.y)).or_default() += 1;
+            } else {
+                timeouts += 1;
+                let v = View::decode(task, &last);
+                *ends
+                    .entry(cell("time-out, object", v.object.x, v.object.y))
+                    .or_default() += 1;
+                if trace_on && !traced {
+                    traced = true;
+                    println!("{who}: episode {i}, a time-out, every 10th step:");
+                    for (t, line) in trace.iter().enumerate().step_by(10) {
+                        println!("  t{t}: {line}");
+                    }
+                }
+            }
+        }
+        println!("{who}: success {successes}  failure {failures}  time-out {timeouts}");
+        for (k, n) in ends {
+            println!("   {k}: {n}");
+        }
+    }
+    Ok(())
+}
