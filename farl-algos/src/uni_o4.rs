@@ -57,7 +57,8 @@ pub struct UniO4Config {
     /// BC learning rate.
     pub bc_lr: f32,
     /// BC's learning rate at the last step, as a fraction of `bc_lr` (decayed linearly; 1 =
-    /// constant). A constant rate leaves each member at a noisy last iterate of noisy demos.
+    /// constant). Decaying to 0 did not make fragile-push-wall's members better or less spread
+    /// (4 × 4000 steps, 30 episodes each: 44 / 65 / 43 / 45 decayed, 52 / 57 / 45 / 40 constant).
     pub bc_lr_end_fraction: f32,
     /// Diversity weight α.
     pub alpha: f32,
