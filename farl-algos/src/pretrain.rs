@@ -130,7 +130,16 @@ impl Default for PretrainConfig {
             // the steps). fragile-push-wall 5% 138, 84.8; 10% 108, 90.4; ~25% 91, 77.6. At 5%
             // the shield let through the exploration-noise failures of a policy as good as its
             // demos; past 10% it replaces the task policy instead of guarding it.
-            max_fpr: 0.1,
+            // That sweep was before the shield's 10-step hold, which makes every alarm cost ten
+            // steps of the task policy's control. With the hold and a task policy improved
+            // offline (`task_policy` above), 10% had the shield drive ~31% of fragile-push-wall's
+            // steps and fine-tuning *lowered* the return it started from (80.8 → 74.3 in a
+            // 50-episode evaluation, seeds 0–2): false alarms near the wall taught the actor to
+            // stay away from the route past it. Same pre-training and seeds: 5% (ε 0.122) 82.7,
+            // 55 failure episodes, shield on 17% of the steps; 3% (ε 0.332) 85.3, 68; 10% 74.3,
+            // 35 (uni-o4 84.3, 221, on the bench's seeds). Bounded-push at 5%: 96.0, 199
+            // failure episodes (10%: 91.5, 93; uni-o4 83.2, 343).
+            max_fpr: 0.05,
             ignore_action_echo: true,
         }
     }
