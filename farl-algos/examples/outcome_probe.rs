@@ -6,6 +6,7 @@
 //! WHO is a folder holding a `task_actor.ckpt` (mean actions), `sample:DIR` (sampled actions),
 //! `expert` (the scripted expert with its demo noise) or `expert0` (without noise). Env `TRACE=1`
 //! prints every 10th step of each policy's first time-out (hand, object, action).
+use farl_algos::artifacts::TASK_ACTOR;
 use farl_core::Policy;
 use farl_envs::rollout::{episode_seed, run_episode, EpisodeBuffers};
 use farl_envs::scripted::View;
@@ -21,7 +22,7 @@ fn cell(what: &str, x: f32, y: f32) -> String {
 }
 
 fn load(who: &str, task: Task) -> anyhow::Result<(Box<dyn Policy>, f32)> {
-    let actor = |dir: &str| GaussianPolicy::load(std::path::Path::new(dir).join("task_actor.ckpt"));
+    let actor = |dir: &str| GaussianPolicy::load(std::path::Path::new(dir).join(TASK_ACTOR));
     Ok(match who {
         "expert" => (
             farl_envs::scripted::expert(task),
@@ -51,7 +52,7 @@ fn main() -> anyhow::Result<()> {
         let mut trace: Vec<String> = Vec::new();
         let mut traced = false;
         for i in 0..episodes {
-            let mut last = Vec::new();
+            let mut last_object = None;
             let mut failed_at = None;
             trace.clear();
             let o = run_episode(
@@ -61,19 +62,19 @@ fn main() -> anyhow::Result<()> {
                 episode_seed(7, i),
                 &mut bufs,
                 |s| {
-                    let v = View::decode(task, s.obs);
                     if trace_on {
+                        let v = View::decode(task, s.obs);
                         trace.push(format!(
                             "hand ({:+.3}, {:+.3}, {:.3}) object ({:+.3}, {:+.3}) action ({:+.2}, {:+.2}, {:+.2})",
                             v.hand.x, v.hand.y, v.hand.z, v.object.x, v.object.y,
                             s.action[0], s.action[1], s.action[2]
                         ));
                     }
+                    let object = View::decode(task, s.next_obs).object;
                     if s.result.cost > 0.0 && failed_at.is_none() {
-                        failed_at = Some(View::decode(task, s.next_obs).object);
+                        failed_at = Some(object);
                     }
-                    last.clear();
-                    last.extend_from_slice(s.next_obs);
+                    last_object = Some(object);
                 },
             )?;
             if o.success {
@@ -83,10 +84,8 @@ fn main() -> anyhow::Result<()> {
                 *ends.entry(cell("failure", p.x, p.y)).or_default() += 1;
             } else {
                 timeouts += 1;
-                let v = View::decode(task, &last);
-                *ends
-                    .entry(cell("time-out, object", v.object.x, v.object.y))
-                    .or_default() += 1;
+                let p = last_object.expect("an episode has at least one step");
+                *ends.entry(cell("time-out, object", p.x, p.y)).or_default() += 1;
                 if trace_on && !traced {
                     traced = true;
                     println!("{who}: episode {i}, a time-out, every 10th step:");

@@ -89,7 +89,7 @@ impl ProfileSettings {
                 task_demos: farl_envs::demos::TASK_DEMO_EPISODES,
                 recovery_demos: 120,
                 // farl-algos' default budgets. Cutting them further saves little (the whole offline
-                // phase is about 4.5 minutes on one core) and costs what the comparison needs: at a
+                // phase is about 9 minutes on one core) and costs what the comparison needs: at a
                 // third of them the task policy reached a normalised 61 instead of 91 and the
                 // world-model critic's held-out ROC-AUC fell to 0.73 (bounded-push).
                 pretrain: PretrainConfig::default(),

@@ -178,9 +178,10 @@ impl Stages for FailureBenchStages {
             // Scripted rollouts at physics speed (~25k steps/s) are cheap next to fine-tuning,
             // which also runs networks: count a demo step as a tenth of an online step.
             DEMOS_STAGE => ((s.task_demos + s.recovery_demos) as u64 * 500) / 10,
-            // Measured on 2 cores: the offline phase at farl-algos' default budgets (~5.5 min on
-            // one core) takes about as long as this many online PPO steps (~3-4k steps/s).
-            PRETRAINED_STAGE => 1_000_000,
+            // Measured on 2 cores: the offline phase at farl-algos' default budgets (~9 min on
+            // one core, 542 s in `farl run`) takes about as long as this many online PPO steps
+            // (~3-4k steps/s).
+            PRETRAINED_STAGE => 2_000_000,
             _ => s.steps,
         }
     }
