@@ -162,6 +162,11 @@ pub struct PretrainSummary {
     pub policy_failure_episodes: usize,
     /// Evaluation episodes.
     pub eval_episodes: usize,
+    /// Real-env interaction the hand-over's tie-break spent choosing the task policy (not part
+    /// of any fine-tuning budget, and on a robot these failures are real ones). Zero when the task
+    /// policy was reused from the output folder.
+    #[serde(default)]
+    pub handover_interaction: RealInteraction,
     /// Recovery demos used.
     pub recovery_transitions: usize,
     /// Failure transitions (train + held out).
@@ -184,6 +189,25 @@ pub struct PretrainSummary {
     pub seconds: Metrics,
     /// Training metrics of every stage.
     pub metrics: Metrics,
+}
+
+/// Real-env episodes spent outside fine-tuning, with their steps and failure episodes.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct RealInteraction {
+    /// Episodes run.
+    pub episodes: usize,
+    /// Env steps taken.
+    pub steps: usize,
+    /// Episodes with a failure.
+    pub failure_episodes: usize,
+}
+
+impl RealInteraction {
+    fn add(&mut self, stats: &farl_envs::rollout::RolloutStats) {
+        self.episodes += stats.episodes;
+        self.steps += (stats.mean_length * stats.episodes as f64).round() as usize;
+        self.failure_episodes += stats.failure_episodes;
+    }
 }
 
 /// Loads every `*.mcap` dataset in `dir` (sorted by name) into one dataset.
@@ -319,6 +343,7 @@ pub fn pretrain(
     // Task policy.
     // Stages whose checkpoint is already in `out` are loaded, not redone (a killed run resumes).
     let t = Instant::now();
+    let mut handover_interaction = RealInteraction::default();
     let task_policy = if out.join(TASK_ACTOR).exists() && out.join(TASK_VALUE).exists() {
         log("task policy: reusing the checkpoint in the output folder");
         GaussianPolicy::load(out.join(TASK_ACTOR))?
@@ -339,7 +364,8 @@ pub fn pretrain(
         )?;
         metrics.extend_prefixed("task", &task_out.metrics);
         task_out.value.save(out.join(TASK_VALUE))?;
-        let policy = hand_over_by_eval(task, task_out, cfg, seed, &mut metrics, log)?;
+        let (policy, spent) = hand_over_by_eval(task, task_out, cfg, seed, &mut metrics, log)?;
+        handover_interaction = spent;
         policy.save(out.join(TASK_ACTOR))?;
         policy
     };
@@ -513,6 +539,7 @@ pub fn pretrain(
         policy_success_rate: eval.success_rate,
         policy_failure_episodes: eval.failure_episodes,
         eval_episodes: cfg.eval_episodes,
+        handover_interaction,
         recovery_transitions: rec_data.len(),
         failure_transitions: failure.len(),
         failure_collected_here: collected_here,
@@ -537,7 +564,7 @@ pub fn pretrain(
 /// The task policy to hand over: the best member by OPE, or, among the members whose OPE is
 /// within `handover_ope_tolerance` of it, the one with the best mean return over
 /// `handover_eval_episodes` real episodes (the same seeds for each, none shared with the final
-/// evaluation).
+/// evaluation), with the real interaction that evaluation took.
 fn hand_over_by_eval(
     task: Task,
     out: uni_o4::UniO4Output,
@@ -545,7 +572,7 @@ fn hand_over_by_eval(
     seed: u64,
     metrics: &mut Metrics,
     log: &mut dyn FnMut(&str),
-) -> Result<GaussianPolicy> {
+) -> Result<(GaussianPolicy, RealInteraction)> {
     let best_ope = out
         .members
         .iter()
@@ -555,8 +582,9 @@ fn hand_over_by_eval(
     let near: Vec<usize> = (0..out.members.len())
         .filter(|&m| out.members[m].1 >= floor)
         .collect();
+    let mut spent = RealInteraction::default();
     if cfg.handover_eval_episodes == 0 || near.len() < 2 {
-        return Ok(out.policy);
+        return Ok((out.policy, spent));
     }
     let mut env = FailureBench::new(task, TaskConfig::default());
     let mut best: Option<(usize, f64)> = None;
@@ -568,6 +596,7 @@ fn hand_over_by_eval(
             cfg.handover_eval_episodes,
             derive_seed(seed, 11),
         )?;
+        spent.add(&stats);
         metrics.insert(
             format!("task/handover/eval_return_member{m}"),
             stats.mean_return,
@@ -579,12 +608,18 @@ fn hand_over_by_eval(
     let (m, r) = best.expect("at least two candidates");
     metrics.insert("task/handover/member_by_eval", m as f64);
     log(&format!(
-        "task policy hand-over: {} members within {:.0}% of the best OPE; member {m} by a {}-episode real evaluation (mean return {r:.1})",
+        "task policy hand-over: {} members within {:.0}% of the best OPE; member {m} by a {}-episode real evaluation (mean return {r:.1}); it took {} real episodes, {} steps, {} with a failure",
         near.len(),
         100.0 * cfg.handover_ope_tolerance,
-        cfg.handover_eval_episodes
+        cfg.handover_eval_episodes,
+        spent.episodes,
+        spent.steps,
+        spent.failure_episodes
     ));
-    Ok(out.members.into_iter().nth(m).expect("member index").0)
+    Ok((
+        out.members.into_iter().nth(m).expect("member index").0,
+        spent,
+    ))
 }
 
 #[cfg(test)]
@@ -627,8 +662,11 @@ mod tests {
         };
         let scored = || vec![(member(1), 1.0), (member(2), 4.0), (member(3), 3.9)];
         let mut metrics = Metrics::new();
-        let chosen =
+        let (chosen, spent) =
             hand_over_by_eval(task, out(scored()), &cfg, 7, &mut metrics, &mut |_| {}).unwrap();
+        // Two near-tied members, two episodes each, every step counted.
+        assert_eq!(spent.episodes, 4);
+        assert!(spent.steps >= 4 && spent.steps <= 4 * spec.max_episode_steps);
         let want = if returns[2] > returns[1] { 3 } else { 2 };
         assert_eq!(
             metrics.get("task/handover/member_by_eval"),
@@ -653,7 +691,7 @@ mod tests {
             handover_eval_episodes: 0,
             ..cfg
         };
-        let chosen = hand_over_by_eval(
+        let (chosen, spent) = hand_over_by_eval(
             task,
             out(scored()),
             &off,
@@ -663,5 +701,6 @@ mod tests {
         )
         .unwrap();
         assert_eq!(act(&chosen), act(&member(2)));
+        assert_eq!(spent, RealInteraction::default());
     }
 }

@@ -78,6 +78,13 @@ pub fn run(args: PretrainArgs) -> anyhow::Result<()> {
         s.policy_failure_episodes,
         s.eval_episodes
     );
+    let h = s.handover_interaction;
+    if h.episodes > 0 {
+        println!(
+            "  hand-over tie-break: {} real episodes ({} steps), {} with a failure, outside any fine-tuning budget",
+            h.episodes, h.steps, h.failure_episodes
+        );
+    }
     println!(
         "  recovery policy: trained on {} transitions",
         s.recovery_transitions
