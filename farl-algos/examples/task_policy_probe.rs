@@ -50,7 +50,9 @@ fn main() -> anyhow::Result<()> {
         mean_normalized_return(task, &task_data)
     );
     let t = std::time::Instant::now();
-    let out = uni_o4::train(&task_data, &norm, &cfg, derive_seed(seed, 1), &mut |_| {})?;
+    let out = uni_o4::train(&task_data, &norm, &cfg, derive_seed(seed, 1), &mut |m| {
+        println!("  {m}")
+    })?;
     println!("trained in {:.0}s", t.elapsed().as_secs_f32());
     let expert = expert_reference_return(task);
     // How far each clone's mean action is from the scripted expert's on the demo states.

@@ -433,8 +433,13 @@ pub fn train(
         metrics.insert(format!("ope/member{m}_bc"), base as f64);
         metrics.insert(format!("ope/member{m}_final"), best as f64);
         metrics.insert(format!("ope/member{m}_accepted"), accepted as f64);
+        // How far the improvement moved the member from the demos' actions: the OPE gate scores
+        // with the same Q that the update climbs, so it cannot see Q being exploited off the data.
+        let ll = mean_log_likelihood(&pi_old, data)?;
+        metrics.insert(format!("ope/member{m}_loglik"), ll);
         log(&format!(
-            "member {m}: OPE {base:.3} -> {best:.3} ({accepted} accepted updates)"
+            "member {m}: OPE {base:.3} -> {best:.3} ({accepted} accepted updates), log-likelihood {:.2} -> {ll:.2}",
+            ll_bc[m]
         ));
         if best > best_score {
             best_score = best;
