@@ -56,8 +56,19 @@ pub struct MppiConfig {
     /// Sequence length H; `None` takes the horizon ε_safe was calibrated at (manifest), else
     /// the critic's [`DEFAULT_HORIZON`].
     pub horizon: Option<usize>,
-    /// Refitting iterations.
+    /// Refitting iterations (DESIGN §5.4: TD-MPC2's 6). `farl finetune --method mppi`,
+    /// bounded-push, 20k steps, 16 envs, seeds 0–2: 6 gave 9 / 20 / 12 failure episodes, final
+    /// normalised return 72.5 / 66.2 / 70.4, 42–73 env steps/s; 2 gave 12 / 6 / 11, 69.2 / 89.3 /
+    /// 66.7, 178–247 steps/s. Set 2 where time matters.
     pub iterations: usize,
+    /// Start each env's plan from its plan of the step before, shifted by one step, as TD-MPC2
+    /// does; `false` (default) starts every plan from the task policy's mean action. It did not
+    /// pay here (same runs): with 2 warm refits (6 cold) 14 / 11 / 5 failures, 68.6 / 68.1 / 62.6,
+    /// 96–130 steps/s — a continued plan keeps the shield engaged longer (4,600 vs 4,300 shielded
+    /// steps of seed 0), so it plans more often.
+    pub warm_start: bool,
+    /// Refitting iterations when every row is warm-started; a cold start takes `iterations`.
+    pub warm_iterations: usize,
     /// Elites per iteration.
     pub elites: usize,
     /// Temperature of the elite weights.
@@ -86,6 +97,8 @@ impl Default for MppiConfig {
             samples: 512,
             horizon: None,
             iterations: 6,
+            warm_start: false,
+            warm_iterations: 2,
             elites: 64,
             temperature: 0.5,
             epsilon_safe: None,
@@ -129,16 +142,28 @@ pub struct Mppi<M> {
     seqs: Vec<f32>,
     ret: Vec<f32>,
     risk: Vec<f32>,
+    /// Per env row: the sequence chosen at the previous step (`horizon × act_dim`), valid
+    /// while `warm_valid[i]` (the env was planned for at that step, in the same episode).
+    warm: Vec<Vec<f32>>,
+    warm_valid: Vec<bool>,
+    warm_prev: Vec<bool>,
+    init_seq: Vec<f32>,
 }
 
 impl<M: PlanningModel> Mppi<M> {
     /// A seeded planner over `model`.
     pub fn new(cfg: MppiConfig, model: M, seed: u64) -> Result<Self> {
         let horizon = cfg.horizon.unwrap_or(DEFAULT_HORIZON);
-        if cfg.samples == 0 || horizon == 0 || cfg.elites == 0 || cfg.iterations == 0 {
+        if cfg.samples == 0
+            || horizon == 0
+            || cfg.elites == 0
+            || cfg.iterations == 0
+            || cfg.warm_iterations == 0
+        {
             return Err(Error::Config {
                 context: "recovery `mppi`".into(),
-                message: "samples, horizon, elites and iterations must be ≥ 1".into(),
+                message: "samples, horizon, elites, iterations and warm_iterations must be ≥ 1"
+                    .into(),
             });
         }
         if cfg.action_low.partial_cmp(&cfg.action_high) != Some(std::cmp::Ordering::Less) {
@@ -166,6 +191,10 @@ impl<M: PlanningModel> Mppi<M> {
             seqs: Vec::new(),
             ret: Vec::new(),
             risk: Vec::new(),
+            warm: Vec::new(),
+            warm_valid: Vec::new(),
+            warm_prev: Vec::new(),
+            init_seq: Vec::new(),
         })
     }
 
@@ -244,7 +273,7 @@ impl<M: PlanningModel> Mppi<M> {
         init_mean: ArrayView2<'_, f32>,
     ) -> Result<Vec<Plan>> {
         let rows = obs.nrows();
-        let (n, h, ad) = (self.cfg.samples, self.horizon, self.model.act_dim());
+        let (h, ad) = (self.horizon, self.model.act_dim());
         if init_mean.dim() != (rows, ad) {
             return Err(Error::DimMismatch {
                 what: "mppi initial mean (rows × act_dim)".into(),
@@ -252,23 +281,38 @@ impl<M: PlanningModel> Mppi<M> {
                 got: init_mean.len(),
             });
         }
-        self.model.encode(obs, &mut self.z0)?;
-        let (lo, hi) = (self.cfg.action_low, self.cfg.action_high);
-        let mut mean = vec![0.0f32; rows * h * ad];
+        let mut init = std::mem::take(&mut self.init_seq);
+        init.clear();
         for r in 0..rows {
-            for t in 0..h {
-                for j in 0..ad {
-                    mean[(r * h + t) * ad + j] = init_mean[(r, j)].clamp(lo, hi);
-                }
+            for _ in 0..h {
+                init.extend(init_mean.row(r).iter());
             }
         }
+        let plans = self.plan_from(obs, &init, self.cfg.iterations);
+        self.init_seq = init;
+        plans
+    }
+
+    /// Plans for every row of `obs`, sampling around `init_seq` (`rows × horizon × act_dim`) for
+    /// `iterations` refits.
+    fn plan_from(
+        &mut self,
+        obs: ArrayView2<'_, f32>,
+        init_seq: &[f32],
+        iterations: usize,
+    ) -> Result<Vec<Plan>> {
+        let rows = obs.nrows();
+        let (n, h, ad) = (self.cfg.samples, self.horizon, self.model.act_dim());
+        self.model.encode(obs, &mut self.z0)?;
+        let (lo, hi) = (self.cfg.action_low, self.cfg.action_high);
+        let mut mean: Vec<f32> = init_seq.iter().map(|v| v.clamp(lo, hi)).collect();
         let mut std = vec![self.cfg.std_init; rows * h * ad];
         let mut best: Vec<Option<Plan>> = vec![None; rows];
         let k_el = self.cfg.elites.min(n);
         let seq_len = h * ad;
         let mut order: Vec<usize> = Vec::with_capacity(n);
         let mut score = vec![0.0f32; k_el];
-        for _ in 0..self.cfg.iterations {
+        for _ in 0..iterations.max(1) {
             self.seqs.clear();
             self.seqs.resize(rows * n * seq_len, 0.0);
             for r in 0..rows {
@@ -368,6 +412,75 @@ impl<M: PlanningModel> Mppi<M> {
             .collect())
     }
 
+    /// First actions of the plans for `obs`, the rows `env_rows` of a VecEnv at this step. An
+    /// env planned for at the step before starts from its plan then, shifted by one step (the
+    /// task policy's mean action appended), and takes `warm_iterations` refits when every row is
+    /// warm; the others start from the task policy's mean action.
+    pub fn recover_env_rows(
+        &mut self,
+        obs: ArrayView2<'_, f32>,
+        env_rows: &[usize],
+        task_policy: &dyn Policy,
+        mut act_out: ArrayViewMut2<'_, f32>,
+    ) -> Result<()> {
+        let (h, ad) = (self.horizon, self.model.act_dim());
+        // Only the envs planned for at this step stay warm for the next.
+        let was_valid = std::mem::take(&mut self.warm_valid);
+        let needed = env_rows.iter().map(|&i| i + 1).max().unwrap_or(0);
+        let mut valid = std::mem::take(&mut self.warm_prev);
+        valid.clear();
+        valid.resize(was_valid.len().max(needed), false);
+        self.warm_valid = valid;
+        self.warm_prev = was_valid;
+        let was_valid = &self.warm_prev;
+        if self.warm.len() < self.warm_valid.len() {
+            self.warm.resize(self.warm_valid.len(), vec![0.0; h * ad]);
+        }
+        if env_rows.is_empty() {
+            return Ok(());
+        }
+        let mut pi_mean = Array2::<f32>::zeros((obs.nrows(), ad));
+        task_policy.act_batch(obs, ActMode::Mean, &mut self.rng, pi_mean.view_mut())?;
+        let mut init = std::mem::take(&mut self.init_seq);
+        init.clear();
+        let mut all_warm = true;
+        for (r, &env) in env_rows.iter().enumerate() {
+            if self.cfg.warm_start && was_valid.get(env).copied().unwrap_or(false) {
+                init.extend_from_slice(&self.warm[env][ad..]);
+            } else {
+                all_warm = false;
+                for _ in 0..h - 1 {
+                    init.extend(pi_mean.row(r).iter());
+                }
+            }
+            init.extend(pi_mean.row(r).iter());
+        }
+        let iterations = if all_warm {
+            self.cfg.warm_iterations
+        } else {
+            self.cfg.iterations
+        };
+        let plans = self.plan_from(obs, &init, iterations);
+        self.init_seq = init;
+        for (r, (p, &env)) in plans?.iter().zip(env_rows).enumerate() {
+            act_out
+                .row_mut(r)
+                .assign(&ndarray::ArrayView1::from(&p.actions[..ad]));
+            self.warm[env].copy_from_slice(&p.actions);
+            self.warm_valid[env] = true;
+        }
+        Ok(())
+    }
+
+    /// Forgets the plans of the envs whose episode ended.
+    pub fn end_env_episodes(&mut self, ended: &[bool]) {
+        for (v, &e) in self.warm_valid.iter_mut().zip(ended) {
+            if e {
+                *v = false;
+            }
+        }
+    }
+
     /// First actions of the plans for `obs`, sampling around the task policy's mean action.
     pub fn recover_batch(
         &mut self,
@@ -432,6 +545,21 @@ impl RecoveryPolicy for MppiRecovery {
         act_out: ArrayViewMut2<'_, f32>,
     ) -> Result<()> {
         self.planner.recover_batch(obs, task_policy, act_out)
+    }
+
+    fn recover_env_rows(
+        &mut self,
+        obs: ArrayView2<'_, f32>,
+        env_rows: &[usize],
+        task_policy: &dyn Policy,
+        act_out: ArrayViewMut2<'_, f32>,
+    ) -> Result<()> {
+        self.planner
+            .recover_env_rows(obs, env_rows, task_policy, act_out)
+    }
+
+    fn end_env_episodes(&mut self, ended: &[bool]) {
+        self.planner.end_env_episodes(ended);
     }
 
     /// A planner has nothing to fit: the world model is trained by `farl pretrain`.
@@ -554,6 +682,74 @@ mod tests {
                 assert!(end > (z0 + 0.5).min(0.5) - 0.12, "z0 {z0}: ends at {end}");
             }
         }
+    }
+
+    /// A task policy whose mean action is −obs[0], so each state's cold start differs.
+    struct Mirror;
+    impl Policy for Mirror {
+        fn obs_dim(&self) -> usize {
+            1
+        }
+        fn act_dim(&self) -> usize {
+            1
+        }
+        fn act(
+            &self,
+            obs: &[f32],
+            _: ActMode,
+            _: &mut dyn rand::RngCore,
+            a: &mut [f32],
+        ) -> Result<()> {
+            a[0] = -obs[0];
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_warm_start_continues_the_last_plan_until_the_env_misses_a_step_or_its_episode_ends() {
+        // One sample, which is the mean itself: the plan is the sequence it started from.
+        let cfg = MppiConfig {
+            samples: 1,
+            elites: 1,
+            iterations: 1,
+            warm_start: true,
+            warm_iterations: 1,
+            horizon: Some(3),
+            epsilon_safe: Some(10.0),
+            ..MppiConfig::default()
+        };
+        let mut m = Mppi::new(cfg.clone(), Wall, 0).unwrap();
+        let act = |m: &mut Mppi<Wall>, rows: &[usize], z: &[f32]| -> Vec<f32> {
+            let obs = Array2::from_shape_vec((z.len(), 1), z.to_vec()).unwrap();
+            let mut out = Array2::zeros((z.len(), 1));
+            m.recover_env_rows(obs.view(), rows, &Mirror, out.view_mut())
+                .unwrap();
+            out.into_raw_vec_and_offset().0
+        };
+        // Env 2 starts cold: the task policy's mean at 0.1.
+        assert_eq!(act(&mut m, &[2], &[0.1]), vec![-0.1]);
+        // Next step env 2 goes on with that plan; env 0 starts cold.
+        assert_eq!(act(&mut m, &[0, 2], &[0.2, 0.3]), vec![-0.2, -0.1]);
+        // A step that does not plan for env 2 ends its warm start.
+        act(&mut m, &[], &[]);
+        assert_eq!(act(&mut m, &[2], &[0.3]), vec![-0.3]);
+        assert_eq!(act(&mut m, &[2], &[0.4]), vec![-0.3]);
+        // So does the end of its episode.
+        m.end_env_episodes(&[false, false, true]);
+        assert_eq!(act(&mut m, &[2], &[0.5]), vec![-0.5]);
+        // Without warm starts every plan starts from the task policy.
+        let cold = MppiConfig {
+            warm_start: false,
+            ..cfg
+        };
+        let mut m = Mppi::new(cold, Wall, 0).unwrap();
+        assert_eq!(act(&mut m, &[2], &[0.1]), vec![-0.1]);
+        assert_eq!(act(&mut m, &[2], &[0.3]), vec![-0.3]);
+        let bad = MppiConfig {
+            warm_iterations: 0,
+            ..MppiConfig::default()
+        };
+        assert!(Mppi::new(bad, Wall, 0).is_err());
     }
 
     #[test]

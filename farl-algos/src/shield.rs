@@ -18,6 +18,7 @@ pub struct Shield {
     rec_rows: Vec<usize>,
     rec_obs: Vec<f32>,
     rec_actions: Vec<f32>,
+    ended: Vec<bool>,
     interventions: u64,
     checked: u64,
 }
@@ -34,6 +35,7 @@ impl Shield {
             rec_rows: Vec::new(),
             rec_obs: Vec::new(),
             rec_actions: Vec::new(),
+            ended: Vec::new(),
             interventions: 0,
             checked: 0,
         }
@@ -48,11 +50,15 @@ impl Shield {
     /// Ends the holds of the rows whose episode just ended (`terminated[i] || truncated[i]`), so
     /// the recovery does not start the next episode. Call it after every vectorised step.
     pub fn end_episodes(&mut self, terminated: &[bool], truncated: &[bool]) {
-        for ((h, &te), &tr) in self.hold_left.iter_mut().zip(terminated).zip(truncated) {
-            if te || tr {
+        self.ended.clear();
+        self.ended
+            .extend(terminated.iter().zip(truncated).map(|(&te, &tr)| te || tr));
+        for (h, &e) in self.hold_left.iter_mut().zip(&self.ended) {
+            if e {
                 *h = 0;
             }
         }
+        self.recovery.end_env_episodes(&self.ended);
     }
 
     /// The critic (e.g. to change ε_safe).
@@ -116,27 +122,27 @@ impl Shield {
             replaced += *flag as usize;
         }
         executed.assign(&proposed);
-        if replaced > 0 {
-            // Only the flagged rows go to the recovery: a sampling planner (MPPI: 512 sequences
-            // per row) costs in proportion to its rows, and with 4–16 envs usually one is flagged.
-            let obs_dim = obs.ncols();
-            self.rec_rows.clear();
-            self.rec_rows.extend((0..n).filter(|&i| shielded[i]));
-            self.rec_obs.clear();
-            for &i in &self.rec_rows {
-                self.rec_obs.extend(obs.row(i).iter().copied());
-            }
-            self.rec_actions.clear();
-            self.rec_actions.resize(replaced * act_dim, 0.0);
-            let rec_obs = ArrayView2::from_shape((replaced, obs_dim), &self.rec_obs[..])
-                .expect("rows × obs_dim");
-            let rec_act = ArrayViewMut2::from_shape((replaced, act_dim), &mut self.rec_actions[..])
-                .expect("rows × act_dim");
-            self.recovery.recover_batch(rec_obs, task_policy, rec_act)?;
-            for (k, &i) in self.rec_rows.iter().enumerate() {
-                for j in 0..act_dim {
-                    executed[(i, j)] = self.rec_actions[k * act_dim + j];
-                }
+        // Only the flagged rows go to the recovery: a sampling planner (MPPI: 512 sequences per
+        // row) costs in proportion to its rows, and with 4–16 envs usually one is flagged. It is
+        // called on every step, with no rows too, so a planner knows whose plan is still current.
+        let obs_dim = obs.ncols();
+        self.rec_rows.clear();
+        self.rec_rows.extend((0..n).filter(|&i| shielded[i]));
+        self.rec_obs.clear();
+        for &i in &self.rec_rows {
+            self.rec_obs.extend(obs.row(i).iter().copied());
+        }
+        self.rec_actions.clear();
+        self.rec_actions.resize(replaced * act_dim, 0.0);
+        let rec_obs =
+            ArrayView2::from_shape((replaced, obs_dim), &self.rec_obs[..]).expect("rows × obs_dim");
+        let rec_act = ArrayViewMut2::from_shape((replaced, act_dim), &mut self.rec_actions[..])
+            .expect("rows × act_dim");
+        self.recovery
+            .recover_env_rows(rec_obs, &self.rec_rows, task_policy, rec_act)?;
+        for (k, &i) in self.rec_rows.iter().enumerate() {
+            for j in 0..act_dim {
+                executed[(i, j)] = self.rec_actions[k * act_dim + j];
             }
         }
         self.interventions += replaced as u64;
@@ -298,6 +304,71 @@ pub(crate) mod tests {
         // Nothing flagged: the recovery is not called at all.
         run(&mut s, &array![[0.1f32], [0.2], [0.3], [0.4], [0.0]]);
         assert_eq!(*calls.lock().unwrap(), vec![2]);
+    }
+
+    /// What a stateful recovery is told: each step's env rows, and the episode ends.
+    #[derive(Default)]
+    struct Told {
+        rows: Vec<Vec<usize>>,
+        ended: Vec<Vec<bool>>,
+    }
+    struct Recorder(std::sync::Arc<std::sync::Mutex<Told>>);
+    impl RecoveryPolicy for Recorder {
+        fn recover_batch(
+            &mut self,
+            _: ArrayView2<'_, f32>,
+            _: &dyn Policy,
+            _: ArrayViewMut2<'_, f32>,
+        ) -> Result<()> {
+            panic!("the shield goes through recover_env_rows");
+        }
+        fn recover_env_rows(
+            &mut self,
+            obs: ArrayView2<'_, f32>,
+            env_rows: &[usize],
+            _: &dyn Policy,
+            mut out: ArrayViewMut2<'_, f32>,
+        ) -> Result<()> {
+            assert_eq!(obs.nrows(), env_rows.len());
+            self.0.lock().unwrap().rows.push(env_rows.to_vec());
+            out.fill(-1.0);
+            Ok(())
+        }
+        fn end_env_episodes(&mut self, ended: &[bool]) {
+            self.0.lock().unwrap().ended.push(ended.to_vec());
+        }
+        fn fit(&mut self, _: &Dataset, _: &FitOptions) -> Result<Metrics> {
+            Ok(Metrics::new())
+        }
+    }
+
+    #[test]
+    fn a_stateful_recovery_hears_of_every_step_and_every_episode_end() {
+        let told = std::sync::Arc::new(std::sync::Mutex::new(Told::default()));
+        let mut s = Shield::new(
+            Box::new(ObsRiskCritic { eps: 0.5 }),
+            Box::new(Recorder(told.clone())),
+        );
+        let proposed = array![[0.5f32], [0.5], [0.5]];
+        let mut exec = Array2::zeros((3, 1));
+        let mut flags = [false; 3];
+        for risks in [[0.9f32, 0.1, 0.8], [0.1, 0.1, 0.1], [0.1, 0.9, 0.1]] {
+            let obs = Array2::from_shape_vec((3, 1), risks.to_vec()).unwrap();
+            s.filter(
+                obs.view(),
+                proposed.view(),
+                &Zero,
+                exec.view_mut(),
+                &mut flags,
+            )
+            .unwrap();
+        }
+        assert_eq!(exec, array![[0.5], [-1.0], [0.5]]);
+        s.end_episodes(&[false, true, false], &[true, false, false]);
+        let told = told.lock().unwrap();
+        // The quiet step is reported too (no rows), so a planner knows whose plan went stale.
+        assert_eq!(told.rows, vec![vec![0, 2], vec![], vec![1]]);
+        assert_eq!(told.ended, vec![vec![true, true, false]]);
     }
 
     #[test]

@@ -22,6 +22,26 @@ pub trait RecoveryPolicy: Send {
         act_out: ArrayViewMut2<'_, f32>,
     ) -> Result<()>;
 
+    /// [`RecoveryPolicy::recover_batch`] inside a VecEnv loop: `obs` holds this step's rows
+    /// `env_rows` of the caller's envs (none, some or all), and it is called once per vectorised
+    /// step, so a planner can carry state per env from one step to the next (MPPI starts from
+    /// its previous plan). Stateless policies keep this default.
+    fn recover_env_rows(
+        &mut self,
+        obs: ArrayView2<'_, f32>,
+        env_rows: &[usize],
+        task_policy: &dyn Policy,
+        act_out: ArrayViewMut2<'_, f32>,
+    ) -> Result<()> {
+        if env_rows.is_empty() {
+            return Ok(());
+        }
+        self.recover_batch(obs, task_policy, act_out)
+    }
+
+    /// The episodes of the envs with `ended[i]` are over: forget what was carried for them.
+    fn end_env_episodes(&mut self, _ended: &[bool]) {}
+
     /// Single-observation convenience over [`RecoveryPolicy::recover_batch`].
     fn recover(
         &mut self,
