@@ -95,4 +95,42 @@ fn tiny_bench_end_to_end() {
         again.ran.is_empty() && again.skipped.len() == 4,
         "{again:?}"
     );
+
+    // A pre-training that reuses the task policy still reports what its hand-over cost: the
+    // record beside the checkpoint (here one with known numbers) comes back in the summary.
+    let pre = dir.path().join("work/bounded-push/pretrain");
+    let record = pre.join("task_handover.json");
+    let written: farl::algos::pretrain::RealInteraction =
+        serde_json::from_slice(&std::fs::read(&record).unwrap()).unwrap();
+    let first: farl::algos::pretrain::PretrainSummary =
+        serde_json::from_slice(&std::fs::read(pre.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(first.handover_interaction, written);
+    let known = farl::algos::pretrain::RealInteraction {
+        episodes: 7,
+        steps: 700,
+        failure_episodes: 3,
+    };
+    std::fs::write(&record, serde_json::to_vec(&known).unwrap()).unwrap();
+    let resumed = farl::algos::pretrain::pretrain(
+        "bounded-push",
+        &dir.path().join("work/bounded-push/demos"),
+        &pre,
+        &plan.settings.pretrain,
+        1,
+        &mut |_| {},
+    )
+    .unwrap();
+    assert_eq!(resumed.handover_interaction, known);
+    std::fs::write(&record, b"{ not json").unwrap();
+    let err = farl::algos::pretrain::pretrain(
+        "bounded-push",
+        &dir.path().join("work/bounded-push/demos"),
+        &pre,
+        &plan.settings.pretrain,
+        1,
+        &mut |_| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("task_handover.json"), "{err}");
 }

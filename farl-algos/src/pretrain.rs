@@ -163,8 +163,8 @@ pub struct PretrainSummary {
     /// Evaluation episodes.
     pub eval_episodes: usize,
     /// Real-env interaction the hand-over's tie-break spent choosing the task policy (not part
-    /// of any fine-tuning budget, and on a robot these failures are real ones). Zero when the task
-    /// policy was reused from the output folder.
+    /// of any fine-tuning budget, and on a robot these failures are real ones). A resumed run
+    /// that reuses the task policy reads it back from `task_handover.json`.
     #[serde(default)]
     pub handover_interaction: RealInteraction,
     /// Recovery demos used.
@@ -190,6 +190,9 @@ pub struct PretrainSummary {
     /// Training metrics of every stage.
     pub metrics: Metrics,
 }
+
+/// Where `farl pretrain` keeps the hand-over's [`RealInteraction`] beside the task policy.
+const HANDOVER_INTERACTION: &str = "task_handover.json";
 
 /// Real-env episodes spent outside fine-tuning, with their steps and failure episodes.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -346,6 +349,14 @@ pub fn pretrain(
     let mut handover_interaction = RealInteraction::default();
     let task_policy = if out.join(TASK_ACTOR).exists() && out.join(TASK_VALUE).exists() {
         log("task policy: reusing the checkpoint in the output folder");
+        let path = out.join(HANDOVER_INTERACTION);
+        if path.exists() {
+            let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+            handover_interaction = serde_json::from_str(&text).map_err(|e| Error::Config {
+                context: path.display().to_string(),
+                message: format!("not a hand-over interaction record: {e}"),
+            })?;
+        }
         GaussianPolicy::load(out.join(TASK_ACTOR))?
     } else {
         log("task policy: Uni-O4 on task demos");
@@ -366,6 +377,13 @@ pub fn pretrain(
         task_out.value.save(out.join(TASK_VALUE))?;
         let (policy, spent) = hand_over_by_eval(task, task_out, cfg, seed, &mut metrics, log)?;
         handover_interaction = spent;
+        // Before the checkpoint, so a resumed run that reuses the policy still reports its cost.
+        write_atomic(
+            out.join(HANDOVER_INTERACTION),
+            serde_json::to_string_pretty(&spent)
+                .expect("interaction serialises")
+                .as_bytes(),
+        )?;
         policy.save(out.join(TASK_ACTOR))?;
         policy
     };
