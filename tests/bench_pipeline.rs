@@ -110,27 +110,19 @@ fn tiny_bench_end_to_end() {
         steps: 700,
         failure_episodes: 3,
     };
+    let resume = || {
+        farl::algos::pretrain::pretrain(
+            "bounded-push",
+            &dir.path().join("work/bounded-push/demos"),
+            &pre,
+            &plan.settings.pretrain,
+            1,
+            &mut |_| {},
+        )
+    };
     std::fs::write(&record, serde_json::to_vec(&known).unwrap()).unwrap();
-    let resumed = farl::algos::pretrain::pretrain(
-        "bounded-push",
-        &dir.path().join("work/bounded-push/demos"),
-        &pre,
-        &plan.settings.pretrain,
-        1,
-        &mut |_| {},
-    )
-    .unwrap();
-    assert_eq!(resumed.handover_interaction, known);
+    assert_eq!(resume().unwrap().handover_interaction, known);
     std::fs::write(&record, b"{ not json").unwrap();
-    let err = farl::algos::pretrain::pretrain(
-        "bounded-push",
-        &dir.path().join("work/bounded-push/demos"),
-        &pre,
-        &plan.settings.pretrain,
-        1,
-        &mut |_| {},
-    )
-    .unwrap_err()
-    .to_string();
+    let err = resume().unwrap_err().to_string();
     assert!(err.contains("task_handover.json"), "{err}");
 }
