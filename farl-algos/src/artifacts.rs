@@ -49,21 +49,30 @@ fn horizon_before_it_was_recorded() -> Option<usize> {
     Some(5)
 }
 
+/// Writes `value` as pretty JSON to `path` atomically (temp file + rename).
+pub(crate) fn save_json<T: Serialize>(value: &T, path: &Path) -> Result<()> {
+    let text = serde_json::to_string_pretty(value).expect("artifact records serialise");
+    write_atomic(path, text.as_bytes())
+}
+
+/// Reads a JSON record; a malformed one is an error naming the file.
+pub(crate) fn load_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    serde_json::from_str(&text).map_err(|e| Error::Config {
+        context: path.display().to_string(),
+        message: e.to_string(),
+    })
+}
+
 impl Manifest {
     /// Writes `dir/manifest.json` atomically.
     pub fn save(&self, dir: &Path) -> Result<()> {
-        let text = serde_json::to_string_pretty(self).expect("manifest serialises");
-        write_atomic(dir.join(MANIFEST), text.as_bytes())
+        save_json(self, &dir.join(MANIFEST))
     }
 
     /// Reads `dir/manifest.json`.
     pub fn load(dir: &Path) -> Result<Self> {
-        let path = dir.join(MANIFEST);
-        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
-        serde_json::from_str(&text).map_err(|e| Error::Config {
-            context: path.display().to_string(),
-            message: e.to_string(),
-        })
+        load_json(&dir.join(MANIFEST))
     }
 
     /// Refuses artifacts trained for a task of other sizes.

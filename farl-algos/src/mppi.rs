@@ -142,12 +142,14 @@ pub struct Mppi<M> {
     seqs: Vec<f32>,
     ret: Vec<f32>,
     risk: Vec<f32>,
-    /// Per env row: the sequence chosen at the previous step (`horizon × act_dim`), valid
-    /// while `warm_valid[i]` (the env was planned for at that step, in the same episode).
+    /// Per env row: the last sequence chosen for it (`horizon × act_dim`) and the
+    /// `recover_env_rows` call that chose it (0: none in this episode).
     warm: Vec<Vec<f32>>,
-    warm_valid: Vec<bool>,
-    warm_prev: Vec<bool>,
+    warm_call: Vec<u64>,
+    /// `recover_env_rows` calls so far (one per VecEnv step).
+    calls: u64,
     init_seq: Vec<f32>,
+    pi_mean: Vec<f32>,
 }
 
 impl<M: PlanningModel> Mppi<M> {
@@ -192,9 +194,10 @@ impl<M: PlanningModel> Mppi<M> {
             ret: Vec::new(),
             risk: Vec::new(),
             warm: Vec::new(),
-            warm_valid: Vec::new(),
-            warm_prev: Vec::new(),
+            warm_call: Vec::new(),
+            calls: 0,
             init_seq: Vec::new(),
+            pi_mean: Vec::new(),
         })
     }
 
@@ -424,36 +427,37 @@ impl<M: PlanningModel> Mppi<M> {
         mut act_out: ArrayViewMut2<'_, f32>,
     ) -> Result<()> {
         let (h, ad) = (self.horizon, self.model.act_dim());
-        // Only the envs planned for at this step stay warm for the next.
-        let was_valid = std::mem::take(&mut self.warm_valid);
-        let needed = env_rows.iter().map(|&i| i + 1).max().unwrap_or(0);
-        let mut valid = std::mem::take(&mut self.warm_prev);
-        valid.clear();
-        valid.resize(was_valid.len().max(needed), false);
-        self.warm_valid = valid;
-        self.warm_prev = was_valid;
-        let was_valid = &self.warm_prev;
-        if self.warm.len() < self.warm_valid.len() {
-            self.warm.resize(self.warm_valid.len(), vec![0.0; h * ad]);
-        }
+        // A plan is warm for the next call only: a step without it means the env moved on.
+        self.calls += 1;
         if env_rows.is_empty() {
             return Ok(());
         }
-        let mut pi_mean = Array2::<f32>::zeros((obs.nrows(), ad));
-        task_policy.act_batch(obs, ActMode::Mean, &mut self.rng, pi_mean.view_mut())?;
+        let needed = env_rows.iter().map(|&i| i + 1).max().unwrap_or(0);
+        if self.warm.len() < needed {
+            self.warm.resize(needed, vec![0.0; h * ad]);
+            self.warm_call.resize(needed, 0);
+        }
+        let rows = obs.nrows();
+        self.pi_mean.clear();
+        self.pi_mean.resize(rows * ad, 0.0);
+        let pi_mean =
+            ArrayViewMut2::from_shape((rows, ad), &mut self.pi_mean[..]).expect("rows × act_dim");
+        task_policy.act_batch(obs, ActMode::Mean, &mut self.rng, pi_mean)?;
         let mut init = std::mem::take(&mut self.init_seq);
         init.clear();
         let mut all_warm = true;
         for (r, &env) in env_rows.iter().enumerate() {
-            if self.cfg.warm_start && was_valid.get(env).copied().unwrap_or(false) {
+            let mean = &self.pi_mean[r * ad..(r + 1) * ad];
+            let planned = self.warm_call[env];
+            if self.cfg.warm_start && planned != 0 && planned + 1 == self.calls {
                 init.extend_from_slice(&self.warm[env][ad..]);
             } else {
                 all_warm = false;
                 for _ in 0..h - 1 {
-                    init.extend(pi_mean.row(r).iter());
+                    init.extend_from_slice(mean);
                 }
             }
-            init.extend(pi_mean.row(r).iter());
+            init.extend_from_slice(mean);
         }
         let iterations = if all_warm {
             self.cfg.warm_iterations
@@ -467,16 +471,16 @@ impl<M: PlanningModel> Mppi<M> {
                 .row_mut(r)
                 .assign(&ndarray::ArrayView1::from(&p.actions[..ad]));
             self.warm[env].copy_from_slice(&p.actions);
-            self.warm_valid[env] = true;
+            self.warm_call[env] = self.calls;
         }
         Ok(())
     }
 
     /// Forgets the plans of the envs whose episode ended.
     pub fn end_env_episodes(&mut self, ended: &[bool]) {
-        for (v, &e) in self.warm_valid.iter_mut().zip(ended) {
+        for (c, &e) in self.warm_call.iter_mut().zip(ended) {
             if e {
-                *v = false;
+                *c = 0;
             }
         }
     }

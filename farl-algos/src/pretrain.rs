@@ -8,7 +8,6 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use farl_core::io::write_atomic;
 use farl_core::rng::derive_seed;
 use farl_core::{Dataset, DemoKind, Error, FitOptions, Metrics, Result, SafetyCritic};
 use farl_envs::demos::{collect_failure_demos, DemoConfig};
@@ -351,11 +350,7 @@ pub fn pretrain(
         log("task policy: reusing the checkpoint in the output folder");
         let path = out.join(HANDOVER_INTERACTION);
         if path.exists() {
-            let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
-            handover_interaction = serde_json::from_str(&text).map_err(|e| Error::Config {
-                context: path.display().to_string(),
-                message: format!("not a hand-over interaction record: {e}"),
-            })?;
+            handover_interaction = crate::artifacts::load_json(&path)?;
         }
         GaussianPolicy::load(out.join(TASK_ACTOR))?
     } else {
@@ -378,12 +373,7 @@ pub fn pretrain(
         let (policy, spent) = hand_over_by_eval(task, task_out, cfg, seed, &mut metrics, log)?;
         handover_interaction = spent;
         // Before the checkpoint, so a resumed run that reuses the policy still reports its cost.
-        write_atomic(
-            out.join(HANDOVER_INTERACTION),
-            serde_json::to_string_pretty(&spent)
-                .expect("interaction serialises")
-                .as_bytes(),
-        )?;
+        crate::artifacts::save_json(&spent, &out.join(HANDOVER_INTERACTION))?;
         policy.save(out.join(TASK_ACTOR))?;
         policy
     };
@@ -570,12 +560,7 @@ pub fn pretrain(
         seconds,
         metrics,
     };
-    write_atomic(
-        out.join("summary.json"),
-        serde_json::to_string_pretty(&summary)
-            .expect("summary serialises")
-            .as_bytes(),
-    )?;
+    crate::artifacts::save_json(&summary, &out.join("summary.json"))?;
     Ok(summary)
 }
 
