@@ -38,6 +38,7 @@ fn write_run(dir: &Path, task: &str, method: &str, seed: u64, failures: u64, ret
         expert_return: 400.0,
         curve,
         wall_time_s: 2.0,
+        pretrain_interaction: Default::default(),
     }
     .write_in(dir)
     .unwrap();

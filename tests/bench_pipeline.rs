@@ -105,6 +105,18 @@ fn tiny_bench_end_to_end() {
     let first: farl::algos::pretrain::PretrainSummary =
         serde_json::from_slice(&std::fs::read(pre.join("summary.json")).unwrap()).unwrap();
     assert_eq!(first.handover_interaction, written);
+    // Every run file carries what its pre-training spent, and the report shows it.
+    for r in &runs {
+        assert_eq!(
+            r.pretrain_interaction, first.handover_interaction,
+            "{}",
+            r.method
+        );
+    }
+    assert!(
+        report.contains("## Real interaction before fine-tuning"),
+        "{report}"
+    );
     let known = farl::algos::pretrain::RealInteraction {
         episodes: 7,
         steps: 700,

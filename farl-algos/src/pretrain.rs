@@ -190,6 +190,17 @@ pub struct PretrainSummary {
     pub metrics: Metrics,
 }
 
+/// File name of [`PretrainSummary`] in a pre-training folder.
+pub const PRETRAIN_SUMMARY: &str = "summary.json";
+
+impl PretrainSummary {
+    /// Reads the summary a pre-training wrote into `dir`; a missing or malformed one is an error
+    /// naming the file.
+    pub fn load(dir: &Path) -> Result<Self> {
+        crate::artifacts::load_json(&dir.join(PRETRAIN_SUMMARY))
+    }
+}
+
 /// Where `farl pretrain` keeps the hand-over's [`RealInteraction`] beside the task policy.
 const HANDOVER_INTERACTION: &str = "task_handover.json";
 
@@ -560,7 +571,7 @@ pub fn pretrain(
         seconds,
         metrics,
     };
-    crate::artifacts::save_json(&summary, &out.join("summary.json"))?;
+    crate::artifacts::save_json(&summary, &out.join(PRETRAIN_SUMMARY))?;
     Ok(summary)
 }
 

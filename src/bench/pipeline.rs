@@ -755,6 +755,7 @@ mod tests {
                     cumulative_failure_episodes: failures,
                 }],
                 wall_time_s: 0.0,
+                pretrain_interaction: Default::default(),
             })
         }
     }

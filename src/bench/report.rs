@@ -178,6 +178,39 @@ pub fn ablation_table(res: &Results) -> String {
     s
 }
 
+/// Real-env interaction each task's pre-training spent outside fine-tuning (the task-policy
+/// hand-over's tie-break), over every run of the task: one value where the runs share one
+/// pre-training, mean ± std where they do not.
+pub fn pretrain_interaction_table(res: &Results) -> String {
+    let mut s =
+        String::from("| Task | Episodes | Env steps | Failure episodes |\n|---|---:|---:|---:|\n");
+    let show = |vals: Vec<f64>| {
+        Stats::of(&vals).map_or(MISSING.to_string(), |st| {
+            if st.std == 0.0 {
+                format!("{:.0}", st.mean)
+            } else {
+                format!("{:.1} ± {:.1}", st.mean, st.std)
+            }
+        })
+    };
+    for task in task_order(res) {
+        let spent: Vec<_> = res.tasks[task]
+            .methods
+            .values()
+            .flat_map(|m| m.pretrain_interaction.iter())
+            .collect();
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} |",
+            task_label(task),
+            show(spent.iter().map(|i| i.episodes as f64).collect()),
+            show(spent.iter().map(|i| i.steps as f64).collect()),
+            show(spent.iter().map(|i| i.failure_episodes as f64).collect()),
+        );
+    }
+    s
+}
+
 /// Every method of every task side by side: what `farl run` prints at the end.
 pub fn comparison_table(res: &Results) -> String {
     let mut s = String::from(
@@ -243,6 +276,14 @@ pub fn render(
     s.push_str(&ablation_table(res));
     s.push_str("\n## All methods\n\n");
     s.push_str(&comparison_table(res));
+    s.push_str(
+        "\n## Real interaction before fine-tuning\n\n\
+         The pre-training breaks near-ties between task-policy members by their return in real \
+         episodes (`handover_eval_episodes`). Every method of a task starts from that one \
+         pre-training, so these episodes are shared and not counted in the failure episodes \
+         above; on a robot their failures are real ones.\n\n",
+    );
+    s.push_str(&pretrain_interaction_table(res));
     if !figures.is_empty() {
         s.push_str("\n## Figures\n\n");
         for f in figures {
@@ -279,6 +320,22 @@ mod tests {
             run("bounded-soccer", "mppi", 0, 70, 100.0),
         ];
         Results::aggregate(&runs).unwrap()
+    }
+
+    #[test]
+    fn pretrain_interaction_is_one_value_per_shared_pretraining_and_a_spread_otherwise() {
+        let t = pretrain_interaction_table(&sample());
+        // Soccer's runs all started from seed 0's pre-training (20000 steps); push's from two.
+        assert!(t.contains("| Bounded Soccer | 60 | 20000 | 7 |"), "{t}");
+        assert!(
+            t.contains("| Bounded Push | 60 | 20000.4 ± 0.5 | 7 |"),
+            "{t}"
+        );
+        let report = render(&sample(), &[], Path::new("."), None);
+        assert!(
+            report.contains("## Real interaction before fine-tuning") && report.contains(&t),
+            "{report}"
+        );
     }
 
     #[test]

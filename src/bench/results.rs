@@ -8,6 +8,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use farl_algos::pretrain::RealInteraction;
 use serde::{Deserialize, Serialize};
 
 use super::BenchError;
@@ -64,6 +65,11 @@ pub struct RunResult {
     pub curve: Vec<CurvePoint>,
     /// Wall-clock seconds the cell took.
     pub wall_time_s: f64,
+    /// Real-env interaction of the pre-training this run started from, spent outside every
+    /// fine-tuning budget: the task-policy hand-over's tie-break evaluation. Shared by every run
+    /// of the task and not part of `failure_episodes`; zero in run files of older versions.
+    #[serde(default)]
+    pub pretrain_interaction: RealInteraction,
 }
 
 /// Normalises a return so that `expert_return` maps to 100 (DESIGN §1).
@@ -282,6 +288,9 @@ pub struct MethodResults {
     pub env_steps: Vec<u64>,
     /// Online episodes per seed.
     pub episodes: Vec<u64>,
+    /// Real-env interaction of the pre-training each seed started from (outside fine-tuning).
+    #[serde(default)]
+    pub pretrain_interaction: Vec<RealInteraction>,
 }
 
 impl MethodResults {
@@ -363,6 +372,7 @@ impl Results {
             m.seeds.push(r.seed);
             m.env_steps.push(r.env_steps);
             m.episodes.push(r.episodes);
+            m.pretrain_interaction.push(r.pretrain_interaction);
         }
         Ok(out)
     }
@@ -484,6 +494,11 @@ pub(crate) mod tests {
             expert_return: 500.0,
             curve,
             wall_time_s: 1.0,
+            pretrain_interaction: RealInteraction {
+                episodes: 60,
+                steps: 20_000 + seed as usize,
+                failure_episodes: 7,
+            },
         }
     }
 

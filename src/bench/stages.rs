@@ -19,7 +19,7 @@ use std::time::Instant;
 
 use farl_algos::finetune::{build_experiment, SUMMARY_WINDOW};
 use farl_algos::methods::{find_method, METHODS as ALGO_METHODS};
-use farl_algos::pretrain::pretrain;
+use farl_algos::pretrain::{pretrain, PretrainSummary, RealInteraction};
 use farl_algos::runner::{run_online, RunOptions, RunReport};
 use farl_core::rng::derive_seed;
 use farl_core::{Env, Policy};
@@ -108,6 +108,7 @@ pub fn run_result(
     before: &RolloutStats,
     after: &RolloutStats,
     expert_return: f64,
+    pretrain_interaction: RealInteraction,
     wall_time_s: f64,
 ) -> RunResult {
     let mut cumulative = 0u64;
@@ -139,6 +140,7 @@ pub fn run_result(
         expert_return,
         curve,
         wall_time_s,
+        pretrain_interaction,
     }
 }
 
@@ -268,12 +270,15 @@ impl Stages for FailureBenchStages {
             episodes,
             derive_seed(seed, SEED_EVAL_AFTER),
         )?;
+        // The pre-training's own real episodes belong beside this run's failure count.
+        let pretrain_interaction = PretrainSummary::load(&pretrained)?.handover_interaction;
         Ok(run_result(
             cell,
             &report,
             &before,
             &after,
             expert_return,
+            pretrain_interaction,
             t0.elapsed().as_secs_f64(),
         ))
     }
@@ -368,7 +373,13 @@ mod tests {
             mean_return: m,
             ..Default::default()
         };
-        let r = run_result(&cell, &report, &stats(5.0), &stats(8.0), 10.0, 1.5);
+        let spent = RealInteraction {
+            episodes: 4,
+            steps: 900,
+            failure_episodes: 1,
+        };
+        let r = run_result(&cell, &report, &stats(5.0), &stats(8.0), 10.0, spent, 1.5);
+        assert_eq!(r.pretrain_interaction, spent);
         r.validate("test").unwrap();
         assert_eq!(r.failure_episodes, 2);
         assert_eq!(r.episodes, 3);
