@@ -160,6 +160,39 @@ impl Batches<'_> {
     }
 }
 
+/// Batches a fitted loss is reported over: one batch swings 100-fold with whether it holds one of
+/// the few failure-terminal rows, whose target drops to the last reward (fragile-push-wall's Q:
+/// 0.1–1 on most batches, 20–45 on some, so one batch once read as a bad fit).
+const LOSS_WINDOW: usize = 100;
+
+/// Mean of the values recorded over the last `window` of `steps` steps.
+struct TailMean {
+    from: usize,
+    sum: f64,
+    count: usize,
+}
+
+impl TailMean {
+    fn over_last(window: usize, steps: usize) -> Self {
+        Self {
+            from: steps.saturating_sub(window),
+            sum: 0.0,
+            count: 0,
+        }
+    }
+
+    fn record(&mut self, step: usize, value: f32) {
+        if step >= self.from {
+            self.sum += value as f64;
+            self.count += 1;
+        }
+    }
+
+    fn mean(&self) -> f64 {
+        self.sum / self.count.max(1) as f64
+    }
+}
+
 fn sample_idx(rng: &mut FarlRng, n: usize, k: usize) -> Vec<usize> {
     (0..k).map(|_| rng.gen_range(0..n)).collect()
 }
@@ -225,19 +258,22 @@ pub fn train(
     )?;
     let mut adam = Adam::new(AdamConfig::default().lr(cfg.value_lr));
     let dev = value.dev().clone();
-    let mut vloss = 0.0;
-    for _ in 0..cfg.value_steps {
+    let mut vloss = TailMean::over_last(LOSS_WINDOW, cfg.value_steps);
+    for step in 0..cfg.value_steps {
         let idx = sample_idx(&mut rng, n, cfg.batch);
         let (o, _) = b.gather(&idx, false);
         let y = dev.tensor_from_vec(idx.iter().map(|&i| returns[i]).collect(), (idx.len(), 1));
         let v = value.forward(trace(value.obs_tensor(o.view())?));
         let loss = (v - y).square().mean();
-        vloss = loss.array();
+        vloss.record(step, loss.array());
         let mut g = loss.backward();
         adam.step(value.store_mut(), &mut g);
     }
-    metrics.insert("value/mse", vloss as f64);
-    log(&format!("V fitted: mse {vloss:.4}"));
+    let vloss = vloss.mean();
+    metrics.insert("value/mse", vloss);
+    log(&format!(
+        "V fitted: mse {vloss:.4} (mean of the last {LOSS_WINDOW} batches)"
+    ));
 
     // 1b. Q(s, a) ← r + γ Q'(s', a') (SARSA, twin, Polyak target).
     let (next_idx, bootstrap_v) = sarsa_links(data, &value)?;
@@ -250,8 +286,8 @@ pub fn train(
     let qids: Vec<_> = q.store().ids().collect();
     let mut adam = Adam::new(AdamConfig::default().lr(cfg.value_lr));
     let rewards = data.rewards();
-    let mut qloss = 0.0;
-    for _ in 0..cfg.q_steps {
+    let mut qloss = TailMean::over_last(LOSS_WINDOW, cfg.q_steps);
+    for step in 0..cfg.q_steps {
         let idx = sample_idx(&mut rng, n, cfg.batch);
         let (o, a) = b.gather(&idx, false);
         let nxt: Vec<usize> = idx.iter().map(|&i| next_idx[i].unwrap_or(i)).collect();
@@ -280,13 +316,16 @@ pub fn train(
             });
         }
         let loss = loss.expect("at least one member");
-        qloss = loss.array();
+        qloss.record(step, loss.array());
         let mut g = loss.backward();
         adam.step(q.store_mut(), &mut g);
         polyak_update(q_target.store_mut(), &qids, q.store(), &qids, cfg.tau);
     }
-    metrics.insert("q/mse", qloss as f64);
-    log(&format!("Q fitted (SARSA): mse {qloss:.4}"));
+    let qloss = qloss.mean();
+    metrics.insert("q/mse", qloss);
+    log(&format!(
+        "Q fitted (SARSA): TD mse {qloss:.4} (sum over the twins, mean of the last {LOSS_WINDOW} batches)"
+    ));
 
     // 2. Ensemble BC with the diversity term.
     let members = cfg.members.max(1);
@@ -594,6 +633,21 @@ mod tests {
         // The handed-over V predicts the scaled returns' sign and size roughly (rewards ≤ 1).
         let v = out.value.predict(data.obs()).unwrap();
         assert!(v.iter().all(|x| x.is_finite() && x.abs() < 5.0));
+    }
+
+    #[test]
+    fn a_fitted_loss_is_the_mean_of_the_last_window_of_batches() {
+        let mut tail = TailMean::over_last(2, 5);
+        for (step, v) in [1.0, 2.0, 3.0, 40.0, 6.0].into_iter().enumerate() {
+            tail.record(step, v);
+        }
+        assert_eq!(tail.mean(), 23.0);
+        // Fewer steps than the window: every step counts.
+        let mut short = TailMean::over_last(100, 3);
+        for step in 0..3 {
+            short.record(step, step as f32);
+        }
+        assert_eq!(short.mean(), 1.0);
     }
 
     #[test]
