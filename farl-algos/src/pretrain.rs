@@ -602,6 +602,7 @@ fn hand_over_by_eval(
     }
     let mut env = FailureBench::new(task, TaskConfig::default());
     let mut best: Option<(usize, f64)> = None;
+    let mut reads = Vec::with_capacity(near.len());
     for &m in &near {
         let stats = evaluate(
             &mut env,
@@ -615,17 +616,19 @@ fn hand_over_by_eval(
             format!("task/handover/eval_return_member{m}"),
             stats.mean_return,
         );
+        reads.push(format!("member {m} {:.1}", stats.mean_return));
         if best.is_none_or(|(_, r)| stats.mean_return > r) {
             best = Some((m, stats.mean_return));
         }
     }
-    let (m, r) = best.expect("at least two candidates");
+    let (m, _) = best.expect("at least two candidates");
     metrics.insert("task/handover/member_by_eval", m as f64);
     log(&format!(
-        "task policy hand-over: {} members within {:.0}% of the best OPE; member {m} by a {}-episode real evaluation (mean return {r:.1}); it took {} real episodes, {} steps, {} with a failure",
+        "task policy hand-over: {} members within {:.0}% of the best OPE; member {m} by a {}-episode real evaluation (mean returns: {}); it took {} real episodes, {} steps, {} with a failure",
         near.len(),
         100.0 * cfg.handover_ope_tolerance,
         cfg.handover_eval_episodes,
+        reads.join(", "),
         spent.episodes,
         spent.steps,
         spent.failure_episodes
