@@ -6,7 +6,7 @@
 //! evaluation episodes (30), `SAMPLE=1` stochastic members, `DISTIL=1` a student distilled from
 //! the ensemble mean, `TRACE=K|worst` one episode of member 0, `COLLECT=N` N fresh task demos
 //! (seed SEED) instead of the folder's, `ECHO=1` the policy reads the previous action's echo
-//! (`farl pretrain` hides it).
+//! (`farl pretrain` hides it), `WM=PRETRAIN_DIR` each member's C_H by that folder's world model.
 use farl_algos::pretrain::load_data_dir;
 use farl_algos::uni_o4::{self, UniO4Config};
 use farl_core::rng::derive_seed;
@@ -79,6 +79,39 @@ fn main() -> anyhow::Result<()> {
             }
         }
         println!("member {m}: mean |clone - E[clip(expert + noise)]| per action dim {err:.3?}");
+    }
+    // WM=DIR: each member's failure risk by a pre-trained world model (DIR's `world_model.ckpt`):
+    // mean C_H (H 10, γ_risk 0.9) of its own mean action from 4096 evenly spaced demo states.
+    // Would a world-model score rank the members where OPE does not?
+    if let Ok(wm_dir) = std::env::var("WM") {
+        use farl_models::Checkpoint as _;
+        let wm = farl_models::WorldModel::load(
+            std::path::Path::new(&wm_dir).join(farl_algos::artifacts::WORLD_MODEL),
+        )?;
+        let step = (task_data.len() / 4096).max(1);
+        let rows: Vec<usize> = (0..task_data.len()).step_by(step).collect();
+        let mut o = ndarray::Array2::zeros((rows.len(), task_data.obs_dim()));
+        for (r, &i) in rows.iter().enumerate() {
+            o.row_mut(r).assign(&obs.row(i));
+        }
+        let mut acts = ndarray::Array2::zeros((rows.len(), task_data.act_dim()));
+        let mut risk = vec![0.0f32; rows.len()];
+        for (m, (p, _)) in out.members.iter().enumerate() {
+            farl_core::Policy::act_batch(
+                p,
+                o.view(),
+                farl_core::ActMode::Mean,
+                &mut rng,
+                acts.view_mut(),
+            )?;
+            wm.constraint_rollout_into(o.view(), acts.view(), p, 10, 0.9, &mut risk)?;
+            let mean = risk.iter().map(|&v| v as f64).sum::<f64>() / risk.len() as f64;
+            let high = risk.iter().filter(|&&v| v > 0.1).count();
+            println!(
+                "member {m}: world-model C_H mean {mean:.4}, {high} of {} states above 0.1",
+                risk.len()
+            );
+        }
     }
     let mut env = FailureBench::new(task, TaskConfig::default());
     for (m, (p, ope)) in out.members.iter().enumerate() {
