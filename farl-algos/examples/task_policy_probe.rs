@@ -81,15 +81,22 @@ fn main() -> anyhow::Result<()> {
         println!("member {m}: mean |clone - E[clip(expert + noise)]| per action dim {err:.3?}");
     }
     // WM=DIR: each member's failure risk by a pre-trained world model (DIR's `world_model.ckpt`):
-    // mean C_H (H 10, γ_risk 0.9) of its own mean action from 4096 evenly spaced demo states.
+    // mean C_H (H `WM_H` 10, γ_risk `WM_G` 0.9) of its own mean action from 4096 evenly spaced
+    // demo states, or from the demos' episode starts with `WM_STARTS=1`.
     // Would a world-model score rank the members where OPE does not?
     if let Ok(wm_dir) = std::env::var("WM") {
         use farl_models::Checkpoint as _;
         let wm = farl_models::WorldModel::load(
             std::path::Path::new(&wm_dir).join(farl_algos::artifacts::WORLD_MODEL),
         )?;
-        let step = (task_data.len() / 4096).max(1);
-        let rows: Vec<usize> = (0..task_data.len()).step_by(step).collect();
+        let horizon: usize = std::env::var("WM_H").map_or(Ok(10), |v| v.parse())?;
+        let gamma: f32 = std::env::var("WM_G").map_or(Ok(0.9), |v| v.parse())?;
+        let rows: Vec<usize> = if std::env::var("WM_STARTS").is_ok() {
+            task_data.episodes().iter().map(|e| e.range.start).collect()
+        } else {
+            let step = (task_data.len() / 4096).max(1);
+            (0..task_data.len()).step_by(step).collect()
+        };
         let mut o = ndarray::Array2::zeros((rows.len(), task_data.obs_dim()));
         for (r, &i) in rows.iter().enumerate() {
             o.row_mut(r).assign(&obs.row(i));
@@ -104,7 +111,7 @@ fn main() -> anyhow::Result<()> {
                 &mut rng,
                 acts.view_mut(),
             )?;
-            wm.constraint_rollout_into(o.view(), acts.view(), p, 10, 0.9, &mut risk)?;
+            wm.constraint_rollout_into(o.view(), acts.view(), p, horizon, gamma, &mut risk)?;
             let mean = risk.iter().map(|&v| v as f64).sum::<f64>() / risk.len() as f64;
             let high = risk.iter().filter(|&&v| v > 0.1).count();
             println!(
