@@ -102,8 +102,7 @@ fn tiny_bench_end_to_end() {
     let record = pre.join("task_handover.json");
     let written: farl::algos::pretrain::RealInteraction =
         serde_json::from_slice(&std::fs::read(&record).unwrap()).unwrap();
-    let first: farl::algos::pretrain::PretrainSummary =
-        serde_json::from_slice(&std::fs::read(pre.join("summary.json")).unwrap()).unwrap();
+    let first = farl::algos::pretrain::PretrainSummary::load(&pre).unwrap();
     assert_eq!(first.handover_interaction, written);
     // Every run file carries what its pre-training spent, and the report shows it.
     for r in &runs {

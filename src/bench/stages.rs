@@ -226,6 +226,9 @@ impl Stages for FailureBenchStages {
         let cfg =
             find_method(cell.method)?.experiment(cell.task, derive_seed(seed, SEED_EXPERIMENT));
         let pretrained = cell.prepared.stage_dir(PRETRAINED_STAGE);
+        // The pre-training's own real episodes belong beside this run's failure count; read
+        // before fine-tuning so a missing summary fails the cell at once.
+        let pretrain_interaction = PretrainSummary::load(&pretrained)?.handover_interaction;
         let mut ex = build_experiment(&cfg, &pretrained, cell.settings.num_envs)?;
         let episodes = cell.settings.eval_episodes;
         let before = Self::evaluate_policy(
@@ -270,8 +273,6 @@ impl Stages for FailureBenchStages {
             episodes,
             derive_seed(seed, SEED_EVAL_AFTER),
         )?;
-        // The pre-training's own real episodes belong beside this run's failure count.
-        let pretrain_interaction = PretrainSummary::load(&pretrained)?.handover_interaction;
         Ok(run_result(
             cell,
             &report,
