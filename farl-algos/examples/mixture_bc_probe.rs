@@ -1,10 +1,15 @@
-//! Development aid: does a mixture-of-Gaussians clone of the task demos avoid the unimodal clone's
-//! hover at the scripted expert's switches (README, "fragile-push-wall's clones hover")?
+//! Development aid: which behaviour-cloning head and loss clone fragile-push-wall's noisy expert
+//! best, measured by the clone's action error against the demos' expected label and by real
+//! episodes (README, "fragile-push-wall's clones hover"). Nothing here is used by `farl`.
 //!
 //! `cargo run --release -p farl-algos --example mixture_bc_probe -- DEMOS_DIR TASK SEED [K] [STEPS] [INITS]`
-//! trains INITS (3) clones with K (3) components for STEPS (4000) BC steps, each acting with the
-//! mean of its most probable component, and evaluates them for real (`EPISODES`, 100). K = 1 is
-//! the plain Gaussian clone, for comparison. Nothing here is used by `farl`; it is a measurement.
+//! trains INITS (3) clones for STEPS (4000) BC steps and evaluates them for real (`EPISODES`,
+//! 100). The default head is a mixture of K (3) Gaussians acting with the mean of its most
+//! probable component; K = 1 is the plain Gaussian clone. Env: `LOSS=mse` (K = 1) fits the mean by
+//! squared error instead of the likelihood; `HEAD=cat` (`BINS`, 21) a per-dimension categorical
+//! acting with its most probable bin; `FEAT=rel` adds the hand→object and object→goal offsets as
+//! inputs; `SMOOTH=W` replaces each label by the mean of the next W actions; `WIDTH` (256), `LR`
+//! (1e-3).
 use farl_algos::pretrain::load_data_dir;
 use farl_core::rng::{derive_seed, rng_from_seed};
 use farl_core::{ActMode, DemoKind, ObsNormalizer, Policy};
@@ -28,19 +33,32 @@ struct MixturePolicy {
     logits: Mlp,
     obs_dim: usize,
     act_dim: usize,
+    /// Appends the hand→object and object→goal offsets in units of 2 cm (FEAT=rel).
+    rel: bool,
 }
 
+/// Extra inputs of FEAT=rel.
+const REL_FEATURES: usize = 6;
+
 impl MixturePolicy {
-    fn new(obs_dim: usize, act_dim: usize, k: usize, norm: ObsNormalizer, seed: u64) -> Self {
+    fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        k: usize,
+        width: usize,
+        norm: ObsNormalizer,
+        rel: bool,
+        seed: u64,
+    ) -> Self {
         let mut rng = rng_from_seed(seed);
         let mut store = ParamStore::new();
-        let trunk = Mlp::builder(obs_dim)
-            .hidden(256, Activation::Relu)
-            .hidden(256, Activation::Relu)
-            .hidden(256, Activation::Relu)
+        let trunk = Mlp::builder(obs_dim + if rel { REL_FEATURES } else { 0 })
+            .hidden(width, Activation::Relu)
+            .hidden(width, Activation::Relu)
+            .hidden(width, Activation::Relu)
             .build(&mut store, "trunk", &mut rng);
         let head = |store: &mut ParamStore, name: &str, out, act, rng: &mut _| {
-            Mlp::builder(256)
+            Mlp::builder(width)
                 .out(out, act)
                 .init(Init::Orthogonal { gain: 0.01 })
                 .build(store, name, rng)
@@ -87,17 +105,27 @@ impl MixturePolicy {
             logits,
             obs_dim,
             act_dim,
+            rel,
         }
     }
 
     fn input(&self, dev: &Dev, rows: &[&[f32]]) -> Mat {
-        let mut v = Vec::with_capacity(rows.len() * self.obs_dim);
+        let extra = if self.rel { REL_FEATURES } else { 0 };
+        let mut v = Vec::with_capacity(rows.len() * (self.obs_dim + extra));
         for r in rows {
             for (d, &x) in r.iter().enumerate() {
                 v.push((x - self.norm.mean[d]) / self.norm.std[d]);
             }
+            if self.rel {
+                for d in 0..3 {
+                    v.push((r[4 + d] - r[d]) / 0.02);
+                }
+                for d in 0..3 {
+                    v.push((r[36 + d] - r[4 + d]) / 0.02);
+                }
+            }
         }
-        dev.tensor_from_vec(v, (rows.len(), self.obs_dim))
+        dev.tensor_from_vec(v, (rows.len(), self.obs_dim + extra))
     }
 
     /// Mean log-likelihood of `actions` under the mixture, differentiable.
@@ -146,6 +174,14 @@ impl MixturePolicy {
         (lse(comps, shift_c) - log_norm).mean().negate()
     }
 
+    /// Mean squared error of the first component's mean (the other heads get no gradient): the
+    /// mean fitted without a learned σ weighting the rows.
+    fn mse(&self, x: Mat, actions: &Mat) -> Tensor<(), f32, Dev, OwnedTape<f32, Dev>> {
+        let h = self.trunk.forward(&self.store, trace(x));
+        let mean = self.means[0].forward(&self.store, h);
+        (mean - actions.clone()).square().mean()
+    }
+
     /// Mean action of the most probable component.
     fn mode(&self, obs: &[f32], out: &mut [f32]) {
         let dev = self.store.dev();
@@ -157,6 +193,137 @@ impl MixturePolicy {
             .expect("components");
         let m = self.means[best].forward(&self.store, h).as_vec();
         out.copy_from_slice(&m);
+    }
+}
+
+/// Per action dimension, a categorical over `bins` equal bins of [−1, 1] (HEAD=cat): trained by
+/// cross-entropy, it acts with each dimension's most probable bin, refined by the probability-
+/// weighted centre of that bin and its two neighbours, so it picks one of two modes at a
+/// switch instead of averaging them.
+struct CategoricalPolicy {
+    store: ParamStore,
+    norm: ObsNormalizer,
+    trunk: Mlp,
+    head: Mlp,
+    obs_dim: usize,
+    act_dim: usize,
+    bins: usize,
+}
+
+impl CategoricalPolicy {
+    fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        bins: usize,
+        width: usize,
+        norm: ObsNormalizer,
+        seed: u64,
+    ) -> Self {
+        let mut rng = rng_from_seed(seed);
+        let mut store = ParamStore::new();
+        let trunk = Mlp::builder(obs_dim)
+            .hidden(width, Activation::Relu)
+            .hidden(width, Activation::Relu)
+            .hidden(width, Activation::Relu)
+            .build(&mut store, "trunk", &mut rng);
+        let head = Mlp::builder(width)
+            .out(act_dim * bins, Activation::Identity)
+            .init(Init::Orthogonal { gain: 0.01 })
+            .build(&mut store, "logits", &mut rng);
+        Self {
+            store,
+            norm,
+            trunk,
+            head,
+            obs_dim,
+            act_dim,
+            bins,
+        }
+    }
+
+    fn input(&self, dev: &Dev, rows: &[&[f32]]) -> Mat {
+        let mut v = Vec::with_capacity(rows.len() * self.obs_dim);
+        for r in rows {
+            for (d, &x) in r.iter().enumerate() {
+                v.push((x - self.norm.mean[d]) / self.norm.std[d]);
+            }
+        }
+        dev.tensor_from_vec(v, (rows.len(), self.obs_dim))
+    }
+
+    fn bin_of(&self, a: f32) -> usize {
+        let b = ((a.clamp(-1.0, 1.0) + 1.0) / 2.0 * self.bins as f32) as usize;
+        b.min(self.bins - 1)
+    }
+
+    fn centre(&self, b: usize) -> f32 {
+        -1.0 + (b as f32 + 0.5) * 2.0 / self.bins as f32
+    }
+
+    /// Mean cross-entropy over rows and action dims, differentiable.
+    fn loss(&self, x: Mat, actions: &[f32]) -> Tensor<(), f32, Dev, OwnedTape<f32, Dev>> {
+        let rows = x.shape().0;
+        let (ad, nb) = (self.act_dim, self.bins);
+        let dev = self.store.dev().clone();
+        let h = self.trunk.forward(&self.store, trace(x));
+        let logits = self.head.forward(&self.store, h);
+        let mut slices: Vec<Mat<OwnedTape<f32, Dev>>> = (0..ad - 1)
+            .map(|d| slice_cols(logits.with_empty_tape(), d * nb, (d + 1) * nb))
+            .collect();
+        slices.push(slice_cols(logits, (ad - 1) * nb, ad * nb));
+        let mut total: Option<Tensor<(), f32, Dev, OwnedTape<f32, Dev>>> = None;
+        for (d, l) in slices.into_iter().enumerate() {
+            let mut onehot = vec![0.0f32; rows * nb];
+            for r in 0..rows {
+                onehot[r * nb + self.bin_of(actions[r * ad + d])] = 1.0;
+            }
+            let t = dev.tensor_from_vec(onehot, (rows, nb));
+            let ce =
+                (l.log_softmax::<Axis<1>>() * t).sum::<Rank0, _>() * (-1.0 / (rows * ad) as f32);
+            total = Some(match total {
+                None => ce,
+                Some(acc) => acc + ce,
+            });
+        }
+        total.expect("one action dim")
+    }
+}
+
+impl Policy for CategoricalPolicy {
+    fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+    fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+    fn act(
+        &self,
+        obs: &[f32],
+        _mode: ActMode,
+        _rng: &mut dyn rand::RngCore,
+        act_out: &mut [f32],
+    ) -> farl_core::Result<()> {
+        let dev = self.store.dev();
+        let x = self.input(dev, &[obs]);
+        let h = self.trunk.forward(&self.store, x);
+        let l = self.head.forward(&self.store, h).as_vec();
+        let nb = self.bins;
+        for (d, out) in act_out.iter_mut().enumerate() {
+            let z = &l[d * nb..(d + 1) * nb];
+            let best = (0..nb)
+                .max_by(|&a, &b| z[a].total_cmp(&z[b]))
+                .expect("bins");
+            let lo = best.saturating_sub(1);
+            let hi = (best + 1).min(nb - 1);
+            let (mut w, mut acc) = (0.0f32, 0.0f32);
+            for b in lo..=hi {
+                let p = (z[b] - z[best]).exp();
+                w += p;
+                acc += p * self.centre(b);
+            }
+            *out = acc / w;
+        }
+        Ok(())
     }
 }
 
@@ -191,8 +358,24 @@ fn main() -> anyhow::Result<()> {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(100);
+    let mse = std::env::var("LOSS").is_ok_and(|l| l == "mse");
+    anyhow::ensure!(!mse || k == 1, "LOSS=mse needs K = 1");
+    let width: usize = std::env::var("WIDTH")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(256);
+    let lr: f32 = std::env::var("LR")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1e-3);
+    let smooth: usize = std::env::var("SMOOTH")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1);
+    let rel = std::env::var("FEAT").is_ok_and(|f| f == "rel");
     let all = load_data_dir(&dir)?;
     let data = all.filter_kind(DemoKind::Task);
+    let labels = forward_mean_actions(&data, smooth);
     let mut norm_data = data.clone();
     norm_data.extend_from(&all.filter_kind(DemoKind::Recovery))?;
     // As `farl pretrain`: the policy does not read the previous action's echo.
@@ -207,15 +390,58 @@ fn main() -> anyhow::Result<()> {
     let expert = expert_reference_return(task);
     let (od, ad) = (data.obs_dim(), data.act_dim());
     let mut env = FailureBench::new(task, TaskConfig::default());
+    if std::env::var("HEAD").is_ok_and(|h| h == "cat") {
+        let bins: usize = std::env::var("BINS")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(21);
+        for init in 0..inits {
+            let mut pi = CategoricalPolicy::new(
+                od,
+                ad,
+                bins,
+                width,
+                norm.clone(),
+                derive_seed(seed, 100 + init as u64),
+            );
+            let mut adam = Adam::new(AdamConfig::default().lr(lr));
+            let mut rng = rng_from_seed(derive_seed(seed, 200 + init as u64));
+            let dev = pi.store.dev().clone();
+            let t = std::time::Instant::now();
+            let mut last = 0.0;
+            for _ in 0..steps {
+                let idx: Vec<usize> = (0..256).map(|_| rng.gen_range(0..data.len())).collect();
+                let obs: Vec<&[f32]> = idx.iter().map(|&i| data.get(i).obs).collect();
+                let acts: Vec<f32> = idx.iter().flat_map(|&i| labels.row(i).to_vec()).collect();
+                let x = pi.input(&dev, &obs);
+                let loss = pi.loss(x, &acts);
+                last = loss.array();
+                let mut g = loss.backward();
+                adam.step(&mut pi.store, &mut g);
+            }
+            let (e_mean, e_med, e_p90) = action_error(&pi, &data, task)?;
+            let s = evaluate(&mut env, &pi, 0.0, episodes, derive_seed(seed, 7))?;
+            println!(
+                "init {init}: {bins} bins, cross-entropy {last:.3} ({:.0}s)  |clone - E[clip(expert + noise)]| xyz mean {e_mean:.3} median {e_med:.3} p90 {e_p90:.3}  real {:.1}  success {:.2}  failures {}",
+                t.elapsed().as_secs_f32(),
+                100.0 * s.mean_return / expert,
+                s.success_rate,
+                s.failure_episodes
+            );
+        }
+        return Ok(());
+    }
     for init in 0..inits {
         let mut pi = MixturePolicy::new(
             od,
             ad,
             k,
+            width,
             norm.clone(),
+            rel,
             derive_seed(seed, 100 + init as u64),
         );
-        let mut adam = Adam::new(AdamConfig::default().lr(1e-3));
+        let mut adam = Adam::new(AdamConfig::default().lr(lr));
         let mut rng = rng_from_seed(derive_seed(seed, 200 + init as u64));
         let dev = pi.store.dev().clone();
         let t = std::time::Instant::now();
@@ -223,20 +449,18 @@ fn main() -> anyhow::Result<()> {
         for _ in 0..steps {
             let idx: Vec<usize> = (0..256).map(|_| rng.gen_range(0..data.len())).collect();
             let obs: Vec<&[f32]> = idx.iter().map(|&i| data.get(i).obs).collect();
-            let acts: Vec<f32> = idx
-                .iter()
-                .flat_map(|&i| data.get(i).action.to_vec())
-                .collect();
+            let acts: Vec<f32> = idx.iter().flat_map(|&i| labels.row(i).to_vec()).collect();
             let x = pi.input(&dev, &obs);
             let a = dev.tensor_from_vec(acts, (idx.len(), ad));
-            let loss = pi.nll(x, &a);
+            let loss = if mse { pi.mse(x, &a) } else { pi.nll(x, &a) };
             last = loss.array();
             let mut g = loss.backward();
             adam.step(&mut pi.store, &mut g);
         }
+        let (e_mean, e_med, e_p90) = action_error(&pi, &data, task)?;
         let s = evaluate(&mut env, &pi, 0.0, episodes, derive_seed(seed, 7))?;
         println!(
-            "init {init}: nll {last:.3} ({:.0}s)  real {:.1}  success {:.2}  failures {}",
+            "init {init}: loss {last:.3} ({:.0}s)  |clone - E[clip(expert + noise)]| xyz mean {e_mean:.3} median {e_med:.3} p90 {e_p90:.3}  real {:.1}  success {:.2}  failures {}",
             t.elapsed().as_secs_f32(),
             100.0 * s.mean_return / expert,
             s.success_rate,
@@ -244,4 +468,57 @@ fn main() -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// Mean, median and 90th percentile over the demo states of the clone's mean |error| in the hand's
+/// three action dims, against the demos' expected label E[clip(expert + N(0, σ²))].
+fn action_error(
+    pi: &dyn Policy,
+    data: &farl_core::Dataset,
+    task: Task,
+) -> anyhow::Result<(f64, f64, f64)> {
+    let scripted = farl_envs::scripted::expert(task);
+    let sigma = farl_envs::demos::medium_expert_noise(task) as f64;
+    let mut rng = rng_from_seed(0);
+    let (mut a, mut b) = (vec![0.0f32; data.act_dim()], vec![0.0f32; data.act_dim()]);
+    let mut errs = Vec::with_capacity(data.len());
+    for row in data.obs().rows() {
+        let o = row.as_slice().expect("dataset rows are contiguous");
+        pi.act(o, ActMode::Mean, &mut rng, &mut a)?;
+        scripted.act(o, ActMode::Mean, &mut rng, &mut b)?;
+        let e: f64 = (0..3)
+            .map(|d| {
+                (a[d] as f64 - farl_envs::scripted::expected_noisy_action(b[d] as f64, sigma)).abs()
+            })
+            .sum::<f64>()
+            / 3.0;
+        errs.push(e);
+    }
+    errs.sort_by(f64::total_cmp);
+    let n = errs.len();
+    Ok((
+        errs.iter().sum::<f64>() / n as f64,
+        errs[n / 2],
+        errs[n * 9 / 10],
+    ))
+}
+
+/// Each action replaced by the mean of the next `window` actions of its episode (fewer at its
+/// end). A feedback expert corrects its own action noise on the next step, so over a window the
+/// noise largely cancels while the intended motion adds up.
+fn forward_mean_actions(data: &farl_core::Dataset, window: usize) -> ndarray::Array2<f32> {
+    let acts = data.actions();
+    let mut out = acts.to_owned();
+    for ep in data.episodes() {
+        for t in ep.range.clone() {
+            let end = (t + window.max(1)).min(ep.range.end);
+            let mut row = out.row_mut(t);
+            row.fill(0.0);
+            for u in t..end {
+                row += &acts.row(u);
+            }
+            row /= (end - t) as f32;
+        }
+    }
+    out
 }

@@ -72,7 +72,7 @@ fn main() -> anyhow::Result<()> {
             scripted.act(o, farl_core::ActMode::Mean, &mut rng, &mut b)?;
             // The demos' labels are clip(expert + N(0, σ²)): compare with their expectation.
             for x in b.iter_mut() {
-                *x = clipped_mean(*x as f64, sigma) as f32;
+                *x = farl_envs::scripted::expected_noisy_action(*x as f64, sigma) as f32;
             }
             for d in 0..a.len() {
                 err[d] += (a[d] - b[d]).abs() as f64 / obs.nrows() as f64;
@@ -231,24 +231,6 @@ fn main() -> anyhow::Result<()> {
         println!("{o:?}");
     }
     Ok(())
-}
-
-/// E[clip(a + N(0, σ²), -1, 1)].
-fn clipped_mean(a: f64, sigma: f64) -> f64 {
-    let phi = |x: f64| (-0.5 * x * x).exp() / (2.0 * std::f64::consts::PI).sqrt();
-    // Abramowitz–Stegun 7.1.26 erf, good to 1e-7: enough for a diagnostic.
-    let cdf = |x: f64| {
-        let z = x / std::f64::consts::SQRT_2;
-        let t = 1.0 / (1.0 + 0.3275911 * z.abs());
-        let y = 1.0
-            - (((((1.061405429 * t - 1.453152027) * t) + 1.421413741) * t - 0.284496736) * t
-                + 0.254829592)
-                * t
-                * (-z * z).exp();
-        0.5 * (1.0 + if z >= 0.0 { y } else { -y })
-    };
-    let (lo, hi) = ((-1.0 - a) / sigma, (1.0 - a) / sigma);
-    -cdf(lo) + (1.0 - cdf(hi)) + a * (cdf(hi) - cdf(lo)) + sigma * (phi(lo) - phi(hi))
 }
 
 /// Acts with the average of its members' mean actions.

@@ -641,3 +641,56 @@ pub fn add_noise(act: &mut [f32], sigma: f32, rng: &mut dyn RngCore) {
         }
     }
 }
+
+/// E[clip(a + N(0, σ²), −1, 1)]: the label a clone of demos noised by [`add_noise`] converges to
+/// at a state where the expert acts `a` (clipping pulls it in from ±1). Diagnostics compare clones
+/// with it rather than with `a`.
+pub fn expected_noisy_action(a: f64, sigma: f64) -> f64 {
+    if sigma <= 0.0 {
+        return a.clamp(-1.0, 1.0);
+    }
+    let phi = |x: f64| (-0.5 * x * x).exp() / (2.0 * std::f64::consts::PI).sqrt();
+    // Abramowitz–Stegun 7.1.26 erf, good to 1e-7: enough for a diagnostic.
+    let cdf = |x: f64| {
+        let z = x / std::f64::consts::SQRT_2;
+        let t = 1.0 / (1.0 + 0.3275911 * z.abs());
+        let y = 1.0
+            - (((((1.061405429 * t - 1.453152027) * t) + 1.421413741) * t - 0.284496736) * t
+                + 0.254829592)
+                * t
+                * (-z * z).exp();
+        0.5 * (1.0 + if z >= 0.0 { y } else { -y })
+    };
+    let (lo, hi) = ((-1.0 - a) / sigma, (1.0 - a) / sigma);
+    -cdf(lo) + (1.0 - cdf(hi)) + a * (cdf(hi) - cdf(lo)) + sigma * (phi(lo) - phi(hi))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use farl_core::rng::rng_from_seed;
+
+    #[test]
+    fn expected_noisy_action_matches_a_monte_carlo_mean_of_clipped_noise() {
+        let mut rng = rng_from_seed(3);
+        for &(a, sigma) in &[(0.0, 0.4), (0.3, 0.4), (0.9, 0.4), (1.0, 0.7), (-0.8, 0.9)] {
+            let n = 200_000;
+            let mut sum = 0.0f64;
+            let mut x = [0.0f32];
+            for _ in 0..n {
+                x[0] = a as f32;
+                add_noise(&mut x, sigma as f32, &mut rng);
+                sum += x[0] as f64;
+            }
+            let mc = sum / n as f64;
+            let exact = expected_noisy_action(a, sigma);
+            assert!(
+                (mc - exact).abs() < 0.005,
+                "a {a} σ {sigma}: {mc} vs {exact}"
+            );
+        }
+        // Near ±1 clipping pulls the label in; without noise it is the action itself.
+        assert!(expected_noisy_action(1.0, 0.4) < 0.9);
+        assert_eq!(expected_noisy_action(0.25, 0.0), 0.25);
+    }
+}
