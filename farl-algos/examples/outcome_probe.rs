@@ -5,7 +5,8 @@
 //! `cargo run --release -p farl-algos --example outcome_probe -- TASK EPISODES WHO...` where each
 //! WHO is a folder holding a `task_actor.ckpt` (mean actions), `sample:DIR` (sampled actions),
 //! `expert` (the scripted expert with its demo noise) or `expert0` (without noise). Env `TRACE=1`
-//! prints every 10th step of each policy's first time-out (hand, object, action).
+//! prints every 10th step of each policy's first time-out (hand, object, action, and the noiseless
+//! expert's action there).
 use farl_algos::artifacts::TASK_ACTOR;
 use farl_core::Policy;
 use farl_envs::rollout::{episode_seed, run_episode, EpisodeBuffers};
@@ -45,6 +46,7 @@ fn main() -> anyhow::Result<()> {
     let trace_on = std::env::var("TRACE").is_ok();
     let mut env = FailureBench::new(task, TaskConfig::default());
     let mut bufs = EpisodeBuffers::new(&env);
+    let scripted = farl_envs::scripted::expert(task);
     for who in &args[2..] {
         let (policy, noise) = load(who, task)?;
         let (mut successes, mut failures, mut timeouts) = (0, 0, 0);
@@ -64,10 +66,21 @@ fn main() -> anyhow::Result<()> {
                 |s| {
                     if trace_on {
                         let v = View::decode(task, s.obs);
+                        // What the noiseless expert would do here, beside what was done.
+                        let mut e = [0.0f32; 4];
+                        let mut r = farl_core::rng::rng_from_seed(0);
+                        scripted
+                            .act(
+                                s.obs,
+                                farl_core::ActMode::Mean,
+                                &mut r,
+                                &mut e[..s.action.len()],
+                            )
+                            .expect("the expert reads the task's observation");
                         trace.push(format!(
-                            "hand ({:+.3}, {:+.3}, {:.3}) object ({:+.3}, {:+.3}) action ({:+.2}, {:+.2}, {:+.2})",
+                            "hand ({:+.3}, {:+.3}, {:.3}) object ({:+.3}, {:+.3}) action ({:+.2}, {:+.2}, {:+.2}) expert ({:+.2}, {:+.2}, {:+.2})",
                             v.hand.x, v.hand.y, v.hand.z, v.object.x, v.object.y,
-                            s.action[0], s.action[1], s.action[2]
+                            s.action[0], s.action[1], s.action[2], e[0], e[1], e[2]
                         ));
                     }
                     let object = View::decode(task, s.next_obs).object;

@@ -6,7 +6,8 @@
 //! evaluation episodes (30), `SAMPLE=1` stochastic members, `DISTIL=1` a student distilled from
 //! the ensemble mean, `TRACE=K|worst` one episode of member 0, `COLLECT=N` N fresh task demos
 //! (seed SEED) instead of the folder's, `ECHO=1` the policy reads the previous action's echo
-//! (`farl pretrain` hides it), `WM=PRETRAIN_DIR` each member's C_H by that folder's world model.
+//! (`farl pretrain` hides it), `WM=PRETRAIN_DIR` each member's C_H by that folder's world model,
+//! `QARGMAX=1` a policy that acts with the member whose mean action the offline Q rates highest.
 use farl_algos::pretrain::load_data_dir;
 use farl_algos::uni_o4::{self, UniO4Config};
 use farl_core::rng::derive_seed;
@@ -145,6 +146,21 @@ fn main() -> anyhow::Result<()> {
         s.success_rate,
         s.failure_episodes
     );
+    // QARGMAX=1: at each step the member whose mean action the offline Q rates highest acts.
+    // Does a per-state comparison of a few candidate actions use Q where the hand-over cannot?
+    if std::env::var("QARGMAX").is_ok() {
+        let pick = QArgmax {
+            members: out.members.iter().map(|(p, _)| p.clone()).collect(),
+            q: out.q.clone(),
+        };
+        let s = evaluate(&mut env, &pick, 0.0, episodes, derive_seed(seed, 7))?;
+        println!(
+            "Q-argmax over members: real {:.1}  success {:.2}  failures {}",
+            100.0 * s.mean_return / expert,
+            s.success_rate,
+            s.failure_episodes
+        );
+    }
     if std::env::var("DISTIL").is_ok() {
         // DISTIL=1: does one network trained on the ensemble's average action keep its gain?
         let mut relabelled =
@@ -269,6 +285,49 @@ impl farl_core::Policy for EnsembleMean {
                 *o += x / self.members.len() as f32;
             }
         }
+        Ok(())
+    }
+}
+
+/// Acts with the mean action of whichever member the offline Q rates highest at this state.
+struct QArgmax {
+    members: Vec<farl_models::GaussianPolicy>,
+    q: farl_models::QNet,
+}
+
+impl farl_core::Policy for QArgmax {
+    fn obs_dim(&self) -> usize {
+        farl_core::Policy::obs_dim(&self.members[0])
+    }
+    fn act_dim(&self) -> usize {
+        farl_core::Policy::act_dim(&self.members[0])
+    }
+    fn act(
+        &self,
+        obs: &[f32],
+        mode: farl_core::ActMode,
+        rng: &mut dyn rand::RngCore,
+        act_out: &mut [f32],
+    ) -> farl_core::Result<()> {
+        let ad = act_out.len();
+        let k = self.members.len();
+        let mut acts = ndarray::Array2::zeros((k, ad));
+        let mut o = ndarray::Array2::zeros((k, obs.len()));
+        for (m, p) in self.members.iter().enumerate() {
+            o.row_mut(m).assign(&ndarray::ArrayView1::from(obs));
+            farl_core::Policy::act(
+                p,
+                obs,
+                mode,
+                rng,
+                acts.row_mut(m).as_slice_mut().expect("contiguous"),
+            )?;
+        }
+        let qv = self.q.predict_min(o.view(), acts.view())?;
+        let best = (0..k)
+            .max_by(|&a, &b| qv[a].total_cmp(&qv[b]))
+            .expect("members");
+        act_out.copy_from_slice(acts.row(best).as_slice().expect("contiguous"));
         Ok(())
     }
 }

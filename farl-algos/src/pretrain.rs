@@ -675,6 +675,8 @@ mod tests {
             policy: members[1].0.clone(),
             members,
             value: ValueNet::new(ValueNetConfig::new(spec.obs_dim), 0).unwrap(),
+            q: farl_models::QNet::new(farl_models::QNetConfig::new(spec.obs_dim, spec.act_dim), 0)
+                .unwrap(),
             metrics: Metrics::new(),
         };
         let scored = || vec![(member(1), 1.0), (member(2), 4.0), (member(3), 3.9)];

@@ -131,6 +131,8 @@ pub struct UniO4Output {
     pub members: Vec<(GaussianPolicy, f32)>,
     /// V(s) on the online reward scale (initialises PPO's critic).
     pub value: ValueNet,
+    /// The SARSA Q(s, a) of the demos' behaviour, on the same scale (what the improvement climbed).
+    pub q: QNet,
     /// Losses, log-likelihoods and OPE scores.
     pub metrics: Metrics,
 }
@@ -494,6 +496,7 @@ pub fn train(
         policy,
         members: handed,
         value,
+        q,
         metrics,
     })
 }
