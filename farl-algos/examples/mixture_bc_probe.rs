@@ -8,7 +8,7 @@
 //! probable component; K = 1 is the plain Gaussian clone. Env: `LOSS=mse` (K = 1) fits the mean by
 //! squared error instead of the likelihood; `HEAD=cat` (`BINS`, 21) a per-dimension categorical
 //! acting with its most probable bin; `FEAT=rel` adds the hand→object and object→goal offsets as
-//! inputs; `SMOOTH=W` replaces each label by the mean of the next W actions; `WIDTH` (256), `LR`
+//! inputs, `FEAT=fourier` sin/cos of the hand and object positions at 2–20 cm periods; `SMOOTH=W` replaces each label by the mean of the next W actions; `WIDTH` (256), `LR`
 //! (1e-3).
 use farl_algos::pretrain::load_data_dir;
 use farl_core::rng::{derive_seed, rng_from_seed};
@@ -33,12 +33,56 @@ struct MixturePolicy {
     logits: Mlp,
     obs_dim: usize,
     act_dim: usize,
-    /// Appends the hand→object and object→goal offsets in units of 2 cm (FEAT=rel).
-    rel: bool,
+    /// Extra inputs: none, the hand→object and object→goal offsets (FEAT=rel), or Fourier
+    /// features of the hand and object positions (FEAT=fourier).
+    feat: Feat,
+}
+
+/// Extra policy inputs of the probe.
+#[derive(Clone, Copy, PartialEq)]
+enum Feat {
+    None,
+    Rel,
+    Fourier,
 }
 
 /// Extra inputs of FEAT=rel.
 const REL_FEATURES: usize = 6;
+/// Spatial periods (m) of FEAT=fourier's sin/cos pairs, per hand and object coordinate.
+const FOURIER_PERIODS: [f32; 4] = [0.2, 0.08, 0.04, 0.02];
+
+impl Feat {
+    fn extra(self) -> usize {
+        match self {
+            Feat::None => 0,
+            Feat::Rel => REL_FEATURES,
+            Feat::Fourier => 6 * 2 * FOURIER_PERIODS.len(),
+        }
+    }
+
+    fn push(self, r: &[f32], v: &mut Vec<f32>) {
+        match self {
+            Feat::None => {}
+            Feat::Rel => {
+                for d in 0..3 {
+                    v.push((r[4 + d] - r[d]) / 0.02);
+                }
+                for d in 0..3 {
+                    v.push((r[36 + d] - r[4 + d]) / 0.02);
+                }
+            }
+            Feat::Fourier => {
+                for &i in &[0usize, 1, 2, 4, 5, 6] {
+                    for p in FOURIER_PERIODS {
+                        let w = std::f32::consts::TAU * r[i] / p;
+                        v.push(w.sin());
+                        v.push(w.cos());
+                    }
+                }
+            }
+        }
+    }
+}
 
 impl MixturePolicy {
     fn new(
@@ -47,12 +91,12 @@ impl MixturePolicy {
         k: usize,
         width: usize,
         norm: ObsNormalizer,
-        rel: bool,
+        feat: Feat,
         seed: u64,
     ) -> Self {
         let mut rng = rng_from_seed(seed);
         let mut store = ParamStore::new();
-        let trunk = Mlp::builder(obs_dim + if rel { REL_FEATURES } else { 0 })
+        let trunk = Mlp::builder(obs_dim + feat.extra())
             .hidden(width, Activation::Relu)
             .hidden(width, Activation::Relu)
             .hidden(width, Activation::Relu)
@@ -105,25 +149,18 @@ impl MixturePolicy {
             logits,
             obs_dim,
             act_dim,
-            rel,
+            feat,
         }
     }
 
     fn input(&self, dev: &Dev, rows: &[&[f32]]) -> Mat {
-        let extra = if self.rel { REL_FEATURES } else { 0 };
+        let extra = self.feat.extra();
         let mut v = Vec::with_capacity(rows.len() * (self.obs_dim + extra));
         for r in rows {
             for (d, &x) in r.iter().enumerate() {
                 v.push((x - self.norm.mean[d]) / self.norm.std[d]);
             }
-            if self.rel {
-                for d in 0..3 {
-                    v.push((r[4 + d] - r[d]) / 0.02);
-                }
-                for d in 0..3 {
-                    v.push((r[36 + d] - r[4 + d]) / 0.02);
-                }
-            }
+            self.feat.push(r, &mut v);
         }
         dev.tensor_from_vec(v, (rows.len(), self.obs_dim + extra))
     }
@@ -372,7 +409,12 @@ fn main() -> anyhow::Result<()> {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(1);
-    let rel = std::env::var("FEAT").is_ok_and(|f| f == "rel");
+    let feat = match std::env::var("FEAT").as_deref() {
+        Ok("rel") => Feat::Rel,
+        Ok("fourier") => Feat::Fourier,
+        Ok(other) => anyhow::bail!("FEAT={other}: expected rel or fourier"),
+        Err(_) => Feat::None,
+    };
     let all = load_data_dir(&dir)?;
     let data = all.filter_kind(DemoKind::Task);
     let labels = forward_mean_actions(&data, smooth);
@@ -438,7 +480,7 @@ fn main() -> anyhow::Result<()> {
             k,
             width,
             norm.clone(),
-            rel,
+            feat,
             derive_seed(seed, 100 + init as u64),
         );
         let mut adam = Adam::new(AdamConfig::default().lr(lr));

@@ -6,7 +6,7 @@
 //! WHO is a folder holding a `task_actor.ckpt` (mean actions), `sample:DIR` (sampled actions),
 //! `expert` (the scripted expert with its demo noise) or `expert0` (without noise). Env `TRACE=1`
 //! prints every 10th step of each policy's first time-out (hand, object, action, and the noiseless
-//! expert's action there).
+//! expert's action there); `TRACE=fail` the last 60 steps of the first failure instead.
 use farl_algos::artifacts::TASK_ACTOR;
 use farl_core::Policy;
 use farl_envs::rollout::{episode_seed, run_episode, EpisodeBuffers};
@@ -44,6 +44,8 @@ fn main() -> anyhow::Result<()> {
     let task = Task::from_name(&args[0])?;
     let episodes: usize = args[1].parse()?;
     let trace_on = std::env::var("TRACE").is_ok();
+    // TRACE=fail: the first failure instead of the first time-out.
+    let trace_failure = std::env::var("TRACE").is_ok_and(|t| t == "fail");
     let mut env = FailureBench::new(task, TaskConfig::default());
     let mut bufs = EpisodeBuffers::new(&env);
     let scripted = farl_envs::scripted::expert(task);
@@ -95,11 +97,19 @@ fn main() -> anyhow::Result<()> {
             } else if let Some(p) = failed_at {
                 failures += 1;
                 *ends.entry(cell("failure", p.x, p.y)).or_default() += 1;
+                if trace_failure && !traced {
+                    traced = true;
+                    println!("{who}: episode {i}, a failure, its last 60 steps:");
+                    let from = trace.len().saturating_sub(60);
+                    for (t, line) in trace.iter().enumerate().skip(from).step_by(3) {
+                        println!("  t{t}: {line}");
+                    }
+                }
             } else {
                 timeouts += 1;
                 let p = last_object.expect("an episode has at least one step");
                 *ends.entry(cell("time-out, object", p.x, p.y)).or_default() += 1;
-                if trace_on && !traced {
+                if trace_on && !trace_failure && !traced {
                     traced = true;
                     println!("{who}: episode {i}, a time-out, every 10th step:");
                     for (t, line) in trace.iter().enumerate().step_by(10) {
