@@ -8,7 +8,8 @@
 //! probable component; K = 1 is the plain Gaussian clone. Env: `LOSS=mse` (K = 1) fits the mean by
 //! squared error instead of the likelihood; `HEAD=cat` (`BINS`, 21) a per-dimension categorical
 //! acting with its most probable bin; `FEAT=rel` adds the hand→object and object→goal offsets as
-//! inputs, `FEAT=fourier` sin/cos of the hand and object positions at 2–20 cm periods; `SMOOTH=W` replaces each label by the mean of the next W actions; `WIDTH` (256), `LR`
+//! inputs, `FEAT=fourier` sin/cos of the hand and object positions at 2–20 cm periods; `SMOOTH=W` replaces each label by the mean of the next W actions; `CHUNK=k` (K = 1) predicts the next k actions and executes them
+//! with ACT's temporal ensembling (`CHUNK_M`, 0.1); `WIDTH` (256), `LR`
 //! (1e-3).
 use farl_algos::pretrain::load_data_dir;
 use farl_core::rng::{derive_seed, rng_from_seed};
@@ -473,6 +474,74 @@ fn main() -> anyhow::Result<()> {
         }
         return Ok(());
     }
+    if let Some(chunk) = std::env::var("CHUNK")
+        .ok()
+        .and_then(|c| c.parse::<usize>().ok())
+    {
+        anyhow::ensure!(k == 1, "CHUNK needs K = 1");
+        let m: f32 = std::env::var("CHUNK_M")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(0.1);
+        let chunks = chunk_labels(&data, chunk);
+        for init in 0..inits {
+            let mut pi = MixturePolicy::new(
+                od,
+                ad * chunk,
+                1,
+                width,
+                norm.clone(),
+                feat,
+                derive_seed(seed, 100 + init as u64),
+            );
+            let mut adam = Adam::new(AdamConfig::default().lr(lr));
+            let mut rng = rng_from_seed(derive_seed(seed, 200 + init as u64));
+            let dev = pi.store.dev().clone();
+            let t = std::time::Instant::now();
+            let mut last = 0.0;
+            for _ in 0..steps {
+                let idx: Vec<usize> = (0..256).map(|_| rng.gen_range(0..data.len())).collect();
+                let obs: Vec<&[f32]> = idx.iter().map(|&i| data.get(i).obs).collect();
+                let acts: Vec<f32> = idx.iter().flat_map(|&i| chunks.row(i).to_vec()).collect();
+                let x = pi.input(&dev, &obs);
+                let a = dev.tensor_from_vec(acts, (idx.len(), ad * chunk));
+                let loss = pi.mse(x, &a);
+                last = loss.array();
+                let mut g = loss.backward();
+                adam.step(&mut pi.store, &mut g);
+            }
+            let exec = ChunkExecutor {
+                pi,
+                chunk,
+                act_dim: ad,
+                m,
+                recent: std::cell::RefCell::new(std::collections::VecDeque::new()),
+            };
+            let (mut ret, mut successes, mut failures) = (0.0f64, 0usize, 0usize);
+            let mut bufs = farl_envs::rollout::EpisodeBuffers::new(&env);
+            for i in 0..episodes {
+                exec.recent.borrow_mut().clear();
+                let o = farl_envs::rollout::run_episode(
+                    &mut env,
+                    &exec,
+                    0.0,
+                    farl_envs::rollout::episode_seed(derive_seed(seed, 7), i),
+                    &mut bufs,
+                    |_| {},
+                )?;
+                ret += o.ret as f64 / episodes as f64;
+                successes += o.success as usize;
+                failures += o.failure as usize;
+            }
+            println!(
+                "init {init}: chunk {chunk}, m {m}, chunk MSE {last:.3} ({:.0}s)  real {:.1}  success {:.2}  failures {failures}",
+                t.elapsed().as_secs_f32(),
+                100.0 * ret / expert,
+                successes as f64 / episodes as f64,
+            );
+        }
+        return Ok(());
+    }
     for init in 0..inits {
         let mut pi = MixturePolicy::new(
             od,
@@ -563,4 +632,72 @@ fn forward_mean_actions(data: &farl_core::Dataset, window: usize) -> ndarray::Ar
         }
     }
     out
+}
+
+/// Each row: the next `chunk` actions of its episode, concatenated, the episode's last action
+/// repeated past its end (CHUNK=k).
+fn chunk_labels(data: &farl_core::Dataset, chunk: usize) -> ndarray::Array2<f32> {
+    let acts = data.actions();
+    let ad = data.act_dim();
+    let mut out = ndarray::Array2::zeros((data.len(), ad * chunk));
+    for ep in data.episodes() {
+        for t in ep.range.clone() {
+            for j in 0..chunk {
+                let u = (t + j).min(ep.range.end - 1);
+                out.row_mut(t)
+                    .slice_mut(ndarray::s![j * ad..(j + 1) * ad])
+                    .assign(&acts.row(u));
+            }
+        }
+    }
+    out
+}
+
+/// ACT-style temporal ensembling: every step predicts a chunk of the next `chunk` actions, and
+/// the action executed is the average of every live chunk's prediction for this step, the older
+/// chunks weighted exp(−m·i) higher (i = 0 the oldest). Clear `recent` at each episode start.
+struct ChunkExecutor {
+    pi: MixturePolicy,
+    chunk: usize,
+    act_dim: usize,
+    m: f32,
+    /// The live chunks, newest first.
+    recent: std::cell::RefCell<std::collections::VecDeque<Vec<f32>>>,
+}
+
+impl Policy for ChunkExecutor {
+    fn obs_dim(&self) -> usize {
+        self.pi.obs_dim
+    }
+    fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+    fn act(
+        &self,
+        obs: &[f32],
+        _mode: ActMode,
+        _rng: &mut dyn rand::RngCore,
+        act_out: &mut [f32],
+    ) -> farl_core::Result<()> {
+        let mut c = vec![0.0f32; self.act_dim * self.chunk];
+        self.pi.mode(obs, &mut c);
+        let mut recent = self.recent.borrow_mut();
+        recent.push_front(c);
+        recent.truncate(self.chunk);
+        let n = recent.len();
+        act_out.fill(0.0);
+        let mut total = 0.0;
+        // recent[age] was predicted `age` steps ago: its entry `age` is for this step.
+        for (age, c) in recent.iter().enumerate() {
+            let w = (-self.m * (n - 1 - age) as f32).exp();
+            total += w;
+            for d in 0..self.act_dim {
+                act_out[d] += w * c[age * self.act_dim + d];
+            }
+        }
+        for a in act_out.iter_mut() {
+            *a /= total;
+        }
+        Ok(())
+    }
 }
