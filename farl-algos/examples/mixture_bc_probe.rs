@@ -9,7 +9,8 @@
 //! squared error instead of the likelihood; `HEAD=cat` (`BINS`, 21) a per-dimension categorical
 //! acting with its most probable bin; `FEAT=rel` adds the hand→object and object→goal offsets as
 //! inputs, `FEAT=fourier` sin/cos of the hand and object positions at 2–20 cm periods; `SMOOTH=W` replaces each label by the mean of the next W actions; `CHUNK=k` (K = 1) predicts the next k actions and executes them
-//! with ACT's temporal ensembling (`CHUNK_M`, 0.1); `WIDTH` (256), `LR`
+//! with ACT's temporal ensembling (`CHUNK_M`, 0.1); `TEMP=τ` acts with τ·σ of noise around
+//! the mean; `WIDTH` (256), `LR`
 //! (1e-3).
 use farl_algos::pretrain::load_data_dir;
 use farl_core::rng::{derive_seed, rng_from_seed};
@@ -37,6 +38,8 @@ struct MixturePolicy {
     /// Extra inputs: none, the hand→object and object→goal offsets (FEAT=rel), or Fourier
     /// features of the hand and object positions (FEAT=fourier).
     feat: Feat,
+    /// Acting noise as a fraction of the most probable component's σ (TEMP; 0 = its mean).
+    temp: f32,
 }
 
 /// Extra policy inputs of the probe.
@@ -151,6 +154,7 @@ impl MixturePolicy {
             obs_dim,
             act_dim,
             feat,
+            temp: 0.0,
         }
     }
 
@@ -376,10 +380,23 @@ impl Policy for MixturePolicy {
         &self,
         obs: &[f32],
         _mode: ActMode,
-        _rng: &mut dyn rand::RngCore,
+        rng: &mut dyn rand::RngCore,
         act_out: &mut [f32],
     ) -> farl_core::Result<()> {
         self.mode(obs, act_out);
+        if self.temp > 0.0 {
+            let dev = self.store.dev();
+            let h = self.trunk.forward(&self.store, self.input(dev, &[obs]));
+            let l = self.logits.forward(&self.store, h.clone()).as_vec();
+            let best = (0..l.len())
+                .max_by(|&a, &b| l[a].total_cmp(&l[b]))
+                .expect("components");
+            let ls = self.log_stds[best].forward(&self.store, h).as_vec();
+            for (a, ls) in act_out.iter_mut().zip(ls) {
+                let z: f32 = rand_distr::Distribution::sample(&rand_distr::StandardNormal, rng);
+                *a = (*a + self.temp * ls.clamp(-5.0, 0.0).exp() * z).clamp(-1.0, 1.0);
+            }
+        }
         Ok(())
     }
 }
@@ -552,6 +569,10 @@ fn main() -> anyhow::Result<()> {
             feat,
             derive_seed(seed, 100 + init as u64),
         );
+        pi.temp = std::env::var("TEMP")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(0.0);
         let mut adam = Adam::new(AdamConfig::default().lr(lr));
         let mut rng = rng_from_seed(derive_seed(seed, 200 + init as u64));
         let dev = pi.store.dev().clone();

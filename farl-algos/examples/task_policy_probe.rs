@@ -7,7 +7,8 @@
 //! the ensemble mean, `TRACE=K|worst` one episode of member 0, `COLLECT=N` N fresh task demos
 //! (seed SEED) instead of the folder's, `ECHO=1` the policy reads the previous action's echo
 //! (`farl pretrain` hides it), `WM=PRETRAIN_DIR` each member's C_H by that folder's world model,
-//! `QARGMAX=1` a policy that acts with the member whose mean action the offline Q rates highest.
+//! `QARGMAX=1` a policy that acts with the member whose mean action the offline Q rates highest,
+//! `TEMP=τ` each member also acting with τ·σ of its own noise around its mean.
 use farl_algos::pretrain::load_data_dir;
 use farl_algos::uni_o4::{self, UniO4Config};
 use farl_core::rng::derive_seed;
@@ -136,6 +137,20 @@ fn main() -> anyhow::Result<()> {
             s.success_rate,
             s.failure_episodes
         );
+        // TEMP=τ: the same member acting with τ·σ of its own noise around its mean.
+        if let Some(temp) = std::env::var("TEMP")
+            .ok()
+            .and_then(|t| t.parse::<f32>().ok())
+        {
+            let tempered = Tempered { p: p.clone(), temp };
+            let s = evaluate(&mut env, &tempered, 1e-9, episodes, derive_seed(seed, 7))?;
+            println!(
+                "member {m}: acting with {temp}·σ  real {:.1}  success {:.2}  failures {}",
+                100.0 * s.mean_return / expert,
+                s.success_rate,
+                s.failure_episodes
+            );
+        }
     }
     // The ensemble's average mean action: are the members' errors independent?
     let avg = EnsembleMean::new(out.members.iter().map(|(p, _)| p.clone()).collect());
@@ -328,6 +343,36 @@ impl farl_core::Policy for QArgmax {
             .max_by(|&a, &b| qv[a].total_cmp(&qv[b]))
             .expect("members");
         act_out.copy_from_slice(acts.row(best).as_slice().expect("contiguous"));
+        Ok(())
+    }
+}
+
+/// A member acting with `temp`·σ of its own noise around its mean (TEMP=τ).
+struct Tempered {
+    p: farl_models::GaussianPolicy,
+    temp: f32,
+}
+
+impl farl_core::Policy for Tempered {
+    fn obs_dim(&self) -> usize {
+        farl_core::Policy::obs_dim(&self.p)
+    }
+    fn act_dim(&self) -> usize {
+        farl_core::Policy::act_dim(&self.p)
+    }
+    fn act(
+        &self,
+        obs: &[f32],
+        _mode: farl_core::ActMode,
+        rng: &mut dyn rand::RngCore,
+        act_out: &mut [f32],
+    ) -> farl_core::Result<()> {
+        let mut mean = vec![0.0f32; act_out.len()];
+        farl_core::Policy::act(&self.p, obs, farl_core::ActMode::Mean, rng, &mut mean)?;
+        farl_core::Policy::act(&self.p, obs, farl_core::ActMode::Sample, rng, act_out)?;
+        for (a, m) in act_out.iter_mut().zip(mean) {
+            *a = (m + self.temp * (*a - m)).clamp(-1.0, 1.0);
+        }
         Ok(())
     }
 }
