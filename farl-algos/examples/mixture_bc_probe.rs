@@ -50,6 +50,19 @@ enum Feat {
     Fourier,
 }
 
+/// Normalised observation rows, each followed by its `feat` inputs.
+fn network_input(norm: &ObsNormalizer, feat: Feat, dev: &Dev, rows: &[&[f32]]) -> Mat {
+    let width = norm.mean.len() + feat.extra();
+    let mut v = Vec::with_capacity(rows.len() * width);
+    for r in rows {
+        for (d, &x) in r.iter().enumerate() {
+            v.push((x - norm.mean[d]) / norm.std[d]);
+        }
+        feat.push(r, &mut v);
+    }
+    dev.tensor_from_vec(v, (rows.len(), width))
+}
+
 /// Extra inputs of FEAT=rel.
 const REL_FEATURES: usize = 6;
 /// Spatial periods (m) of FEAT=fourier's sin/cos pairs, per hand and object coordinate.
@@ -159,15 +172,7 @@ impl MixturePolicy {
     }
 
     fn input(&self, dev: &Dev, rows: &[&[f32]]) -> Mat {
-        let extra = self.feat.extra();
-        let mut v = Vec::with_capacity(rows.len() * (self.obs_dim + extra));
-        for r in rows {
-            for (d, &x) in r.iter().enumerate() {
-                v.push((x - self.norm.mean[d]) / self.norm.std[d]);
-            }
-            self.feat.push(r, &mut v);
-        }
-        dev.tensor_from_vec(v, (rows.len(), self.obs_dim + extra))
+        network_input(&self.norm, self.feat, dev, rows)
     }
 
     /// Mean log-likelihood of `actions` under the mixture, differentiable.
@@ -284,13 +289,7 @@ impl CategoricalPolicy {
     }
 
     fn input(&self, dev: &Dev, rows: &[&[f32]]) -> Mat {
-        let mut v = Vec::with_capacity(rows.len() * self.obs_dim);
-        for r in rows {
-            for (d, &x) in r.iter().enumerate() {
-                v.push((x - self.norm.mean[d]) / self.norm.std[d]);
-            }
-        }
-        dev.tensor_from_vec(v, (rows.len(), self.obs_dim))
+        network_input(&self.norm, Feat::None, dev, rows)
     }
 
     fn bin_of(&self, a: f32) -> usize {
