@@ -229,8 +229,9 @@ impl MixturePolicy {
         (mean - actions.clone()).square().mean()
     }
 
-    /// Mean action of the most probable component.
-    fn mode(&self, obs: &[f32], out: &mut [f32]) {
+    /// Mean action of the most probable component; with `log_std`, also that component's
+    /// clamped log σ (one trunk pass for both).
+    fn mode(&self, obs: &[f32], out: &mut [f32], log_std: Option<&mut [f32]>) {
         let dev = self.store.dev();
         let x = self.input(dev, &[obs]);
         let h = self.trunk.forward(&self.store, x);
@@ -238,6 +239,12 @@ impl MixturePolicy {
         let best = (0..l.len())
             .max_by(|&a, &b| l[a].total_cmp(&l[b]))
             .expect("components");
+        if let Some(ls) = log_std {
+            let v = self.log_stds[best].forward(&self.store, h.clone()).as_vec();
+            for (o, x) in ls.iter_mut().zip(v) {
+                *o = x.clamp(-5.0, 0.0);
+            }
+        }
         let m = self.means[best].forward(&self.store, h).as_vec();
         out.copy_from_slice(&m);
     }
@@ -382,19 +389,15 @@ impl Policy for MixturePolicy {
         rng: &mut dyn rand::RngCore,
         act_out: &mut [f32],
     ) -> farl_core::Result<()> {
-        self.mode(obs, act_out);
-        if self.temp > 0.0 {
-            let dev = self.store.dev();
-            let h = self.trunk.forward(&self.store, self.input(dev, &[obs]));
-            let l = self.logits.forward(&self.store, h.clone()).as_vec();
-            let best = (0..l.len())
-                .max_by(|&a, &b| l[a].total_cmp(&l[b]))
-                .expect("components");
-            let ls = self.log_stds[best].forward(&self.store, h).as_vec();
-            for (a, ls) in act_out.iter_mut().zip(ls) {
-                let z: f32 = rand_distr::Distribution::sample(&rand_distr::StandardNormal, rng);
-                *a = (*a + self.temp * ls.clamp(-5.0, 0.0).exp() * z).clamp(-1.0, 1.0);
-            }
+        if self.temp <= 0.0 {
+            self.mode(obs, act_out, None);
+            return Ok(());
+        }
+        let mut ls = vec![0.0f32; act_out.len()];
+        self.mode(obs, act_out, Some(&mut ls));
+        for (a, ls) in act_out.iter_mut().zip(ls) {
+            let z: f32 = rand_distr::Distribution::sample(&rand_distr::StandardNormal, rng);
+            *a = (*a + self.temp * ls.exp() * z).clamp(-1.0, 1.0);
         }
         Ok(())
     }
@@ -426,6 +429,10 @@ fn main() -> anyhow::Result<()> {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(1);
+    let temp: f32 = std::env::var("TEMP")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0.0);
     let feat = match std::env::var("FEAT").as_deref() {
         Ok("rel") => Feat::Rel,
         Ok("fourier") => Feat::Fourier,
@@ -463,30 +470,21 @@ fn main() -> anyhow::Result<()> {
                 norm.clone(),
                 derive_seed(seed, 100 + init as u64),
             );
-            let mut adam = Adam::new(AdamConfig::default().lr(lr));
-            let mut rng = rng_from_seed(derive_seed(seed, 200 + init as u64));
-            let dev = pi.store.dev().clone();
             let t = std::time::Instant::now();
-            let mut last = 0.0;
-            for _ in 0..steps {
-                let idx: Vec<usize> = (0..256).map(|_| rng.gen_range(0..data.len())).collect();
-                let obs: Vec<&[f32]> = idx.iter().map(|&i| data.get(i).obs).collect();
-                let acts: Vec<f32> = idx.iter().flat_map(|&i| labels.row(i).to_vec()).collect();
-                let x = pi.input(&dev, &obs);
-                let loss = pi.loss(x, &acts);
-                last = loss.array();
-                let mut g = loss.backward();
-                adam.step(&mut pi.store, &mut g);
-            }
-            let (e_mean, e_med, e_p90) = action_error(&pi, &data, task)?;
-            let s = evaluate(&mut env, &pi, 0.0, episodes, derive_seed(seed, 7))?;
-            println!(
-                "init {init}: {bins} bins, cross-entropy {last:.3} ({:.0}s)  |clone - E[clip(expert + noise)]| xyz mean {e_mean:.3} median {e_med:.3} p90 {e_p90:.3}  real {:.1}  success {:.2}  failures {}",
-                t.elapsed().as_secs_f32(),
-                100.0 * s.mean_return / expert,
-                s.success_rate,
-                s.failure_episodes
+            let fit = Fit {
+                data: &data,
+                labels: &labels,
+                steps,
+                lr,
+                seed: derive_seed(seed, 200 + init as u64),
+            };
+            let last = fit.run(
+                &mut pi,
+                |p| &mut p.store,
+                |p, obs, acts| p.loss(p.input(p.store.dev(), obs), acts),
             );
+            let what = format!("{bins} bins, cross-entropy {last:.3}");
+            report(&mut env, &pi, &data, task, episodes, seed, init, &what, t)?;
         }
         return Ok(());
     }
@@ -510,22 +508,23 @@ fn main() -> anyhow::Result<()> {
                 feat,
                 derive_seed(seed, 100 + init as u64),
             );
-            let mut adam = Adam::new(AdamConfig::default().lr(lr));
-            let mut rng = rng_from_seed(derive_seed(seed, 200 + init as u64));
-            let dev = pi.store.dev().clone();
             let t = std::time::Instant::now();
-            let mut last = 0.0;
-            for _ in 0..steps {
-                let idx: Vec<usize> = (0..256).map(|_| rng.gen_range(0..data.len())).collect();
-                let obs: Vec<&[f32]> = idx.iter().map(|&i| data.get(i).obs).collect();
-                let acts: Vec<f32> = idx.iter().flat_map(|&i| chunks.row(i).to_vec()).collect();
-                let x = pi.input(&dev, &obs);
-                let a = dev.tensor_from_vec(acts, (idx.len(), ad * chunk));
-                let loss = pi.mse(x, &a);
-                last = loss.array();
-                let mut g = loss.backward();
-                adam.step(&mut pi.store, &mut g);
-            }
+            let fit = Fit {
+                data: &data,
+                labels: &chunks,
+                steps,
+                lr,
+                seed: derive_seed(seed, 200 + init as u64),
+            };
+            let last = fit.run(
+                &mut pi,
+                |p| &mut p.store,
+                |p, obs, acts| {
+                    let dev = p.store.dev();
+                    let a = dev.tensor_from_vec(acts.to_vec(), (obs.len(), ad * chunk));
+                    p.mse(p.input(dev, obs), &a)
+                },
+            );
             let exec = ChunkExecutor {
                 pi,
                 chunk,
@@ -568,36 +567,109 @@ fn main() -> anyhow::Result<()> {
             feat,
             derive_seed(seed, 100 + init as u64),
         );
-        pi.temp = std::env::var("TEMP")
-            .ok()
-            .and_then(|s| s.parse().ok())
-            .unwrap_or(0.0);
-        let mut adam = Adam::new(AdamConfig::default().lr(lr));
-        let mut rng = rng_from_seed(derive_seed(seed, 200 + init as u64));
-        let dev = pi.store.dev().clone();
+        pi.temp = temp;
         let t = std::time::Instant::now();
-        let mut last = 0.0;
-        for _ in 0..steps {
-            let idx: Vec<usize> = (0..256).map(|_| rng.gen_range(0..data.len())).collect();
-            let obs: Vec<&[f32]> = idx.iter().map(|&i| data.get(i).obs).collect();
-            let acts: Vec<f32> = idx.iter().flat_map(|&i| labels.row(i).to_vec()).collect();
-            let x = pi.input(&dev, &obs);
-            let a = dev.tensor_from_vec(acts, (idx.len(), ad));
-            let loss = if mse { pi.mse(x, &a) } else { pi.nll(x, &a) };
-            last = loss.array();
-            let mut g = loss.backward();
-            adam.step(&mut pi.store, &mut g);
-        }
-        let (e_mean, e_med, e_p90) = action_error(&pi, &data, task)?;
-        let s = evaluate(&mut env, &pi, 0.0, episodes, derive_seed(seed, 7))?;
-        println!(
-            "init {init}: loss {last:.3} ({:.0}s)  |clone - E[clip(expert + noise)]| xyz mean {e_mean:.3} median {e_med:.3} p90 {e_p90:.3}  real {:.1}  success {:.2}  failures {}",
-            t.elapsed().as_secs_f32(),
-            100.0 * s.mean_return / expert,
-            s.success_rate,
-            s.failure_episodes
+        let fit = Fit {
+            data: &data,
+            labels: &labels,
+            steps,
+            lr,
+            seed: derive_seed(seed, 200 + init as u64),
+        };
+        let last = fit.run(
+            &mut pi,
+            |p| &mut p.store,
+            |p, obs, acts| {
+                let dev = p.store.dev();
+                let a = dev.tensor_from_vec(acts.to_vec(), (obs.len(), ad));
+                let x = p.input(dev, obs);
+                if mse {
+                    p.mse(x, &a)
+                } else {
+                    p.nll(x, &a)
+                }
+            },
         );
+        report(
+            &mut env,
+            &pi,
+            &data,
+            task,
+            episodes,
+            seed,
+            init,
+            &format!("loss {last:.3}"),
+            t,
+        )?;
     }
+    Ok(())
+}
+
+/// A probe head's BC budget: `steps` Adam steps on minibatches of 256 random demo rows and their
+/// `labels` rows, the minibatches drawn from `seed`.
+struct Fit<'a> {
+    data: &'a farl_core::Dataset,
+    labels: &'a ndarray::Array2<f32>,
+    steps: usize,
+    lr: f32,
+    seed: u64,
+}
+
+/// A differentiable scalar loss.
+type Loss = Tensor<(), f32, Dev, OwnedTape<f32, Dev>>;
+
+impl Fit<'_> {
+    /// Trains `pi` (whose parameters `store` reaches) on `loss(pi, observation rows, flat label
+    /// rows)`; returns the last minibatch's loss.
+    fn run<P>(
+        &self,
+        pi: &mut P,
+        store: impl Fn(&mut P) -> &mut ParamStore,
+        loss: impl Fn(&P, &[&[f32]], &[f32]) -> Loss,
+    ) -> f32 {
+        let mut adam = Adam::new(AdamConfig::default().lr(self.lr));
+        let mut rng = rng_from_seed(self.seed);
+        let mut last = 0.0;
+        for _ in 0..self.steps {
+            let idx: Vec<usize> = (0..256)
+                .map(|_| rng.gen_range(0..self.data.len()))
+                .collect();
+            let obs: Vec<&[f32]> = idx.iter().map(|&i| self.data.get(i).obs).collect();
+            let acts: Vec<f32> = idx
+                .iter()
+                .flat_map(|&i| self.labels.row(i).to_vec())
+                .collect();
+            let l = loss(pi, &obs, &acts);
+            last = l.array();
+            let mut g = l.backward();
+            adam.step(store(pi), &mut g);
+        }
+        last
+    }
+}
+
+/// Prints one trained clone's action error and real return (`what`: its head and final loss).
+#[allow(clippy::too_many_arguments)]
+fn report(
+    env: &mut FailureBench,
+    pi: &dyn Policy,
+    data: &farl_core::Dataset,
+    task: Task,
+    episodes: usize,
+    seed: u64,
+    init: usize,
+    what: &str,
+    started: std::time::Instant,
+) -> anyhow::Result<()> {
+    let (e_mean, e_med, e_p90) = action_error(pi, data, task)?;
+    let s = evaluate(env, pi, 0.0, episodes, derive_seed(seed, 7))?;
+    println!(
+        "init {init}: {what} ({:.0}s)  |clone - E[clip(expert + noise)]| xyz mean {e_mean:.3} median {e_med:.3} p90 {e_p90:.3}  real {:.1}  success {:.2}  failures {}",
+        started.elapsed().as_secs_f32(),
+        100.0 * s.mean_return / expert_reference_return(task),
+        s.success_rate,
+        s.failure_episodes
+    );
     Ok(())
 }
 
@@ -700,7 +772,7 @@ impl Policy for ChunkExecutor {
         act_out: &mut [f32],
     ) -> farl_core::Result<()> {
         let mut c = vec![0.0f32; self.act_dim * self.chunk];
-        self.pi.mode(obs, &mut c);
+        self.pi.mode(obs, &mut c, None);
         let mut recent = self.recent.borrow_mut();
         recent.push_front(c);
         recent.truncate(self.chunk);
