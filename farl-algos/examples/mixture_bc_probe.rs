@@ -10,8 +10,9 @@
 //! acting with its most probable bin; `FEAT=rel` adds the hand→object and object→goal offsets as
 //! inputs, `FEAT=fourier` sin/cos of the hand and object positions at 2–20 cm periods; `SMOOTH=W` replaces each label by the mean of the next W actions; `CHUNK=k` (K = 1) predicts the next k actions and executes them
 //! with ACT's temporal ensembling (`CHUNK_M`, 0.1); `TEMP=τ` acts with τ·σ of noise around
-//! the mean; `WIDTH` (256), `LR`
-//! (1e-3).
+//! the mean; `KEYFRAME=w` samples the `KF_FRAC` (0.18) of rows where the demos' action
+//! switches most (`farl_algos::uni_o4::switch_scores` over `KF_W`, 8, steps) w times as often;
+//! `WIDTH` (256), `LR` (1e-3).
 use farl_algos::pretrain::load_data_dir;
 use farl_core::rng::{derive_seed, rng_from_seed};
 use farl_core::{ActMode, DemoKind, ObsNormalizer, Policy};
@@ -442,6 +443,38 @@ fn main() -> anyhow::Result<()> {
     let all = load_data_dir(&dir)?;
     let data = all.filter_kind(DemoKind::Task);
     let labels = forward_mean_actions(&data, smooth);
+    // KEYFRAME=w: the library's switch weighting (`UniO4Config::bc_switch_weight`) on this clone.
+    let cumulative = match std::env::var("KEYFRAME")
+        .ok()
+        .and_then(|s| s.parse::<f32>().ok())
+    {
+        None => None,
+        Some(boost) => {
+            let window: usize = std::env::var("KF_W")
+                .ok()
+                .and_then(|s| s.parse().ok())
+                .unwrap_or(8);
+            let fraction: f32 = std::env::var("KF_FRAC")
+                .ok()
+                .and_then(|s| s.parse().ok())
+                .unwrap_or(0.18);
+            let w = farl_algos::uni_o4::switch_weights(&data, boost, window, fraction);
+            println!(
+                "keyframes: {} of {} rows (window {window}) weighted {boost}x",
+                w.iter().filter(|&&x| x != 1.0).count(),
+                w.len()
+            );
+            let mut acc = 0.0;
+            Some(
+                w.iter()
+                    .map(|&x| {
+                        acc += x as f64;
+                        acc
+                    })
+                    .collect::<Vec<f64>>(),
+            )
+        }
+    };
     let mut norm_data = data.clone();
     norm_data.extend_from(&all.filter_kind(DemoKind::Recovery))?;
     // As `farl pretrain`: the policy does not read the previous action's echo.
@@ -477,6 +510,7 @@ fn main() -> anyhow::Result<()> {
                 steps,
                 lr,
                 seed: derive_seed(seed, 200 + init as u64),
+                cumulative: cumulative.as_deref(),
             };
             let last = fit.run(
                 &mut pi,
@@ -515,6 +549,7 @@ fn main() -> anyhow::Result<()> {
                 steps,
                 lr,
                 seed: derive_seed(seed, 200 + init as u64),
+                cumulative: cumulative.as_deref(),
             };
             let last = fit.run(
                 &mut pi,
@@ -575,6 +610,7 @@ fn main() -> anyhow::Result<()> {
             steps,
             lr,
             seed: derive_seed(seed, 200 + init as u64),
+            cumulative: cumulative.as_deref(),
         };
         let last = fit.run(
             &mut pi,
@@ -613,6 +649,8 @@ struct Fit<'a> {
     steps: usize,
     lr: f32,
     seed: u64,
+    /// Cumulative sampling weights of the rows (KEYFRAME); `None` samples them uniformly.
+    cumulative: Option<&'a [f64]>,
 }
 
 /// A differentiable scalar loss.
@@ -632,7 +670,13 @@ impl Fit<'_> {
         let mut last = 0.0;
         for _ in 0..self.steps {
             let idx: Vec<usize> = (0..256)
-                .map(|_| rng.gen_range(0..self.data.len()))
+                .map(|_| match self.cumulative {
+                    None => rng.gen_range(0..self.data.len()),
+                    Some(c) => {
+                        let u = rng.gen::<f64>() * c[c.len() - 1];
+                        c.partition_point(|&x| x <= u).min(c.len() - 1)
+                    }
+                })
                 .collect();
             let obs: Vec<&[f32]> = idx.iter().map(|&i| self.data.get(i).obs).collect();
             let acts: Vec<f32> = idx

@@ -60,6 +60,18 @@ pub struct UniO4Config {
     /// constant). Decaying to 0 did not make fragile-push-wall's members better or less spread
     /// (4 × 4000 steps, 30 episodes each: 44 / 65 / 43 / 45 decayed, 52 / 57 / 45 / 40 constant).
     pub bc_lr_end_fraction: f32,
+    /// How much more often BC samples the demo rows where the demonstrator's intended action
+    /// switches (`switch_scores`) than the others (1 = uniform). Keyframe-focused imitation
+    /// (Wen et al. 2021): a clone of a noisy switching expert otherwise averages the few rows
+    /// just past a switch into the many before it and keeps doing the old thing. Off by default:
+    /// on fragile-push-wall (5×, window 8, fraction 0.18, the `farl pretrain` recipe, 100
+    /// episodes per member) it cut the wall hits (data seed 2: 1–9 failure episodes against
+    /// 22–32) but the members stood still more, 41–57 vs demos 63.2 and 45–58 vs 70.7 on seed 1.
+    pub bc_switch_weight: f32,
+    /// Steps on each side of a row that `switch_scores` averages the actions over.
+    pub bc_switch_window: usize,
+    /// Fraction of the rows, those with the highest switch score, that `bc_switch_weight` boosts.
+    pub bc_switch_fraction: f32,
     /// Diversity weight α.
     pub alpha: f32,
     /// Dynamics-ensemble gradient steps.
@@ -101,6 +113,9 @@ impl Default for UniO4Config {
             bc_steps: 1500,
             bc_lr: 1e-3,
             bc_lr_end_fraction: 1.0,
+            bc_switch_weight: 1.0,
+            bc_switch_window: 8,
+            bc_switch_fraction: 0.18,
             alpha: 0.1,
             dyn_steps: 800,
             improve_steps: 300,
@@ -199,6 +214,102 @@ fn sample_idx(rng: &mut FarlRng, n: usize, k: usize) -> Vec<usize> {
     (0..k).map(|_| rng.gen_range(0..n)).collect()
 }
 
+/// Per demo row, how sharply the demonstrator's intended action changes there: the norm of the
+/// action's mean over the next `window` steps of its episode minus its mean over the previous
+/// `window` (fewer at the episode's ends; 0 at its first step). White action noise largely
+/// averages out of both means, a switch of the demonstrator's plan does not.
+pub fn switch_scores(data: &Dataset, window: usize) -> Vec<f32> {
+    let acts = data.actions();
+    let ad = data.act_dim();
+    let window = window.max(1);
+    let mut out = vec![0.0; data.len()];
+    let mut fwd = vec![0.0f64; ad];
+    let mut bwd = vec![0.0f64; ad];
+    for ep in data.episodes() {
+        let r = ep.range.clone();
+        for t in r.clone() {
+            let fwd_rows = t..(t + window).min(r.end);
+            let bwd_rows = t.saturating_sub(window).max(r.start)..t;
+            if bwd_rows.is_empty() {
+                continue;
+            }
+            let mean_into = |rows: std::ops::Range<usize>, m: &mut [f64]| {
+                m.fill(0.0);
+                let k = rows.len() as f64;
+                for u in rows {
+                    for (d, v) in m.iter_mut().enumerate() {
+                        *v += acts[[u, d]] as f64 / k;
+                    }
+                }
+            };
+            mean_into(fwd_rows, &mut fwd);
+            mean_into(bwd_rows, &mut bwd);
+            let d2: f64 = fwd.iter().zip(&bwd).map(|(f, b)| (f - b).powi(2)).sum();
+            out[t] = d2.sqrt() as f32;
+        }
+    }
+    out
+}
+
+/// Minibatch rows drawn with probability proportional to a row weight, or uniformly.
+enum RowSampler {
+    Uniform(usize),
+    /// Running sums of the row weights.
+    Weighted(Vec<f64>),
+}
+
+/// Per demo row, its BC sampling weight: `weight` for the `fraction` of rows with the highest
+/// `switch_scores` over `window` (ties included), 1 for the rest.
+pub fn switch_weights(data: &Dataset, weight: f32, window: usize, fraction: f32) -> Vec<f32> {
+    let n = data.len();
+    let scores = switch_scores(data, window);
+    let mut sorted = scores.clone();
+    sorted.sort_by(|a, b| b.total_cmp(a));
+    let k = ((fraction.clamp(0.0, 1.0) * n as f32).round() as usize).clamp(1, n.max(1));
+    let Some(&threshold) = sorted.get(k - 1) else {
+        return Vec::new();
+    };
+    scores
+        .iter()
+        .map(|&s| if s >= threshold { weight } else { 1.0 })
+        .collect()
+}
+
+impl RowSampler {
+    /// BC's sampler: rows weighted by `switch_weights` (uniform when `weight` is 1 or `fraction`
+    /// is 0, drawing the same rows as before the option existed).
+    fn for_switches(data: &Dataset, weight: f32, window: usize, fraction: f32) -> Self {
+        if weight == 1.0 || fraction <= 0.0 {
+            return RowSampler::Uniform(data.len());
+        }
+        let mut acc = 0.0f64;
+        RowSampler::Weighted(
+            switch_weights(data, weight, window, fraction)
+                .into_iter()
+                .map(|w| {
+                    acc += w as f64;
+                    acc
+                })
+                .collect(),
+        )
+    }
+
+    fn sample(&self, rng: &mut FarlRng, k: usize) -> Vec<usize> {
+        match self {
+            RowSampler::Uniform(n) => sample_idx(rng, *n, k),
+            RowSampler::Weighted(cum) => {
+                let total = cum[cum.len() - 1];
+                (0..k)
+                    .map(|_| {
+                        let u = rng.gen::<f64>() * total;
+                        cum.partition_point(|&c| c <= u).min(cum.len() - 1)
+                    })
+                    .collect()
+            }
+        }
+    }
+}
+
 /// Discounted Monte-Carlo returns of scaled rewards, per episode.
 fn mc_returns(data: &Dataset, gamma: f32, scale: f32) -> Vec<f32> {
     let r = data.rewards();
@@ -242,6 +353,15 @@ pub fn train(
         return Err(Error::Config {
             context: "uni-o4".into(),
             message: format!("needs at least 2 transitions, got {}", data.len()),
+        });
+    }
+    if !(cfg.bc_switch_weight.is_finite() && cfg.bc_switch_weight > 0.0) {
+        return Err(Error::Config {
+            context: "uni-o4".into(),
+            message: format!(
+                "bc_switch_weight must be a positive number, got {}",
+                cfg.bc_switch_weight
+            ),
         });
     }
     let (od, ad) = (data.obs_dim(), data.act_dim());
@@ -347,12 +467,18 @@ pub fn train(
         .map(|_| Adam::new(AdamConfig::default().lr(cfg.bc_lr)))
         .collect();
     let mut bc_loss = 0.0;
+    let bc_rows = RowSampler::for_switches(
+        data,
+        cfg.bc_switch_weight,
+        cfg.bc_switch_window,
+        cfg.bc_switch_fraction,
+    );
     for step in 0..cfg.bc_steps {
         let lr = linear_decay(cfg.bc_lr, cfg.bc_lr_end_fraction, step, cfg.bc_steps);
         for adam in &mut adams {
             adam.cfg.lr = lr;
         }
-        let idx = sample_idx(&mut rng, n, cfg.batch);
+        let idx = bc_rows.sample(&mut rng, cfg.batch);
         let (o, a) = b.gather(&idx, false);
         let x = pis[0].obs_tensor(o.view())?;
         let at = farl_models::nn::mat_from_view(&dev, a.view());
@@ -636,6 +762,74 @@ mod tests {
         // The handed-over V predicts the scaled returns' sign and size roughly (rewards ≤ 1).
         let v = out.value.predict(data.obs()).unwrap();
         assert!(v.iter().all(|x| x.is_finite() && x.abs() < 5.0));
+    }
+
+    /// One episode of a 1-D demonstrator that pushes at −0.5 for 20 steps, then switches to +0.5,
+    /// with alternating ±0.2 "noise" on top.
+    fn switching_demo() -> Dataset {
+        let mut d = Dataset::new("switch", 1, 1);
+        for t in 0..40u32 {
+            let plan = if t < 20 { -0.5 } else { 0.5 };
+            let noise = if t % 2 == 0 { 0.2 } else { -0.2 };
+            d.push(TransitionRef {
+                obs: &[t as f32],
+                action: &[plan + noise],
+                reward: 0.0,
+                cost: 0.0,
+                next_obs: &[t as f32 + 1.0],
+                terminated: false,
+                truncated: t == 39,
+                episode: 0,
+                kind: DemoKind::Task,
+            })
+            .unwrap();
+        }
+        d
+    }
+
+    #[test]
+    fn switch_scores_peak_where_the_plan_switches_not_at_the_noise() {
+        let data = switching_demo();
+        let s = switch_scores(&data, 4);
+        let peak = (0..s.len()).max_by(|&a, &b| s[a].total_cmp(&s[b])).unwrap();
+        assert_eq!(peak, 20, "scores {s:?}");
+        // Both windows of 4 hold two +0.2 and two −0.2: the noise cancels, the plan's jump is 1.
+        assert!((s[20] - 1.0).abs() < 1e-6, "{}", s[20]);
+        // Far from the switch, only the noise's imbalance over odd windows is left.
+        assert!(s[10] < 1e-6 && s[30] < 1e-6, "{} {}", s[10], s[30]);
+        assert_eq!(s[0], 0.0);
+    }
+
+    #[test]
+    fn bc_rows_near_a_switch_are_drawn_as_often_as_their_weight_says() {
+        let data = switching_demo();
+        let mut rng = rng_from_seed(5);
+        // The top 7.5% of 40 rows: the 3 with the highest scores, steps 19–21 (1 at the switch,
+        // 0.75 on each side).
+        let sampler = RowSampler::for_switches(&data, 9.0, 4, 0.075);
+        let draws = sampler.sample(&mut rng, 100_000);
+        let boosted = draws.iter().filter(|&&i| (19..=21).contains(&i)).count();
+        // 3 rows × 9 against 37 rows × 1.
+        let share = boosted as f64 / draws.len() as f64;
+        assert!((share - 27.0 / 64.0).abs() < 0.01, "boosted share {share}");
+        assert!(draws.iter().all(|&i| i < data.len()));
+        assert!(matches!(
+            RowSampler::for_switches(&data, 1.0, 4, 0.1),
+            RowSampler::Uniform(40)
+        ));
+    }
+
+    #[test]
+    fn a_non_positive_switch_weight_is_refused_by_name() {
+        let data = reach_demos(2, 1);
+        let cfg = UniO4Config {
+            bc_switch_weight: 0.0,
+            ..UniO4Config::default()
+        };
+        let err = train(&data, &data.obs_normalizer(), &cfg, 1, &mut |_| {})
+            .err()
+            .expect("refused");
+        assert!(err.to_string().contains("bc_switch_weight"), "{err}");
     }
 
     #[test]
