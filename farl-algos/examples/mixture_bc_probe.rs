@@ -412,28 +412,13 @@ fn main() -> anyhow::Result<()> {
     let k: usize = args.get(3).map_or(Ok(3), |s| s.parse())?;
     let steps: usize = args.get(4).map_or(Ok(4000), |s| s.parse())?;
     let inits: usize = args.get(5).map_or(Ok(3), |s| s.parse())?;
-    let episodes: usize = std::env::var("EPISODES")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(100);
+    let episodes: usize = env_or("EPISODES", 100);
     let mse = std::env::var("LOSS").is_ok_and(|l| l == "mse");
     anyhow::ensure!(!mse || k == 1, "LOSS=mse needs K = 1");
-    let width: usize = std::env::var("WIDTH")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(256);
-    let lr: f32 = std::env::var("LR")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(1e-3);
-    let smooth: usize = std::env::var("SMOOTH")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(1);
-    let temp: f32 = std::env::var("TEMP")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(0.0);
+    let width: usize = env_or("WIDTH", 256);
+    let lr: f32 = env_or("LR", 1e-3);
+    let smooth: usize = env_or("SMOOTH", 1);
+    let temp: f32 = env_or("TEMP", 0.0);
     let feat = match std::env::var("FEAT").as_deref() {
         Ok("rel") => Feat::Rel,
         Ok("fourier") => Feat::Fourier,
@@ -450,14 +435,8 @@ fn main() -> anyhow::Result<()> {
     {
         None => None,
         Some(boost) => {
-            let window: usize = std::env::var("KF_W")
-                .ok()
-                .and_then(|s| s.parse().ok())
-                .unwrap_or(8);
-            let fraction: f32 = std::env::var("KF_FRAC")
-                .ok()
-                .and_then(|s| s.parse().ok())
-                .unwrap_or(0.18);
+            let window: usize = env_or("KF_W", 8);
+            let fraction: f32 = env_or("KF_FRAC", 0.18);
             let w = farl_algos::uni_o4::switch_weights(&data, boost, window, fraction);
             println!(
                 "keyframes: {} of {} rows (window {window}) weighted {boost}x",
@@ -490,10 +469,7 @@ fn main() -> anyhow::Result<()> {
     let (od, ad) = (data.obs_dim(), data.act_dim());
     let mut env = FailureBench::new(task, TaskConfig::default());
     if std::env::var("HEAD").is_ok_and(|h| h == "cat") {
-        let bins: usize = std::env::var("BINS")
-            .ok()
-            .and_then(|s| s.parse().ok())
-            .unwrap_or(21);
+        let bins: usize = env_or("BINS", 21);
         for init in 0..inits {
             let mut pi = CategoricalPolicy::new(
                 od,
@@ -527,10 +503,7 @@ fn main() -> anyhow::Result<()> {
         .and_then(|c| c.parse::<usize>().ok())
     {
         anyhow::ensure!(k == 1, "CHUNK needs K = 1");
-        let m: f32 = std::env::var("CHUNK_M")
-            .ok()
-            .and_then(|s| s.parse().ok())
-            .unwrap_or(0.1);
+        let m: f32 = env_or("CHUNK_M", 0.1);
         let chunks = chunk_labels(&data, chunk);
         for init in 0..inits {
             let mut pi = MixturePolicy::new(
@@ -639,6 +612,14 @@ fn main() -> anyhow::Result<()> {
         )?;
     }
     Ok(())
+}
+
+/// The environment variable `name` parsed, or `default` when it is unset or does not parse.
+fn env_or<T: std::str::FromStr>(name: &str, default: T) -> T {
+    std::env::var(name)
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(default)
 }
 
 /// A probe head's BC budget: `steps` Adam steps on minibatches of 256 random demo rows and their
