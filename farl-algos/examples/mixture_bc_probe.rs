@@ -57,7 +57,7 @@ fn network_input(norm: &ObsNormalizer, feat: Feat, dev: &Dev, rows: &[&[f32]]) -
     let mut v = Vec::with_capacity(rows.len() * width);
     for r in rows {
         for (d, &x) in r.iter().enumerate() {
-            v.push((x - norm.mean[d]) / norm.std[d]);
+            v.push(norm.normalize(d, x));
         }
         feat.push(r, &mut v);
     }

@@ -5,7 +5,8 @@
 use farl_core::ObsNormalizer;
 use ndarray::{ArrayView2, ArrayViewMut2};
 
-/// Writes `(src - mean) / std` row by row into `dst` (same shape).
+/// Writes `(src - mean) / std`, clamped as `ObsNormalizer::normalize` does, row by row into
+/// `dst` (same shape).
 pub fn normalize_rows(
     norm: &ObsNormalizer,
     src: ArrayView2<'_, f32>,
@@ -14,7 +15,7 @@ pub fn normalize_rows(
     debug_assert_eq!(src.dim(), dst.dim());
     for (s, mut d) in src.rows().into_iter().zip(dst.rows_mut()) {
         for (j, (sv, dv)) in s.iter().zip(d.iter_mut()).enumerate() {
-            *dv = (sv - norm.mean[j]) / norm.std[j];
+            *dv = norm.normalize(j, *sv);
         }
     }
 }

@@ -218,10 +218,23 @@ impl ObsNormalizer {
         self
     }
 
-    /// Normalises `obs` in place.
+    /// Largest |normalised value|: observations further than this many standard deviations
+    /// from the offline data's mean are clamped to it (as RL observation normalisers do, e.g.
+    /// SB3's `clip_obs`). Without it one out-of-distribution state dominates a network: a puck
+    /// pushed off the table falls to z = −37 m while the demos' z std is the 1e-3 floor, a
+    /// normalised −37,000 whose squared error drowned every other row of a world-model batch.
+    pub const CLIP: f32 = 10.0;
+
+    /// Dimension `d` of an observation, normalised and clamped to ±[`Self::CLIP`].
+    #[inline]
+    pub fn normalize(&self, d: usize, x: f32) -> f32 {
+        ((x - self.mean[d]) / self.std[d]).clamp(-Self::CLIP, Self::CLIP)
+    }
+
+    /// Normalises `obs` in place (see [`Self::normalize`]).
     pub fn apply(&self, obs: &mut [f32]) {
-        for ((o, m), s) in obs.iter_mut().zip(&self.mean).zip(&self.std) {
-            *o = (*o - m) / s;
+        for (d, o) in obs.iter_mut().enumerate().take(self.mean.len()) {
+            *o = self.normalize(d, *o);
         }
     }
 }
@@ -488,6 +501,25 @@ pub(crate) mod tests {
         }
         // Checkpoints are JSON: the ignored std must stay a finite number.
         assert!(n.std.iter().all(|s| s.is_finite()));
+    }
+
+    #[test]
+    fn far_out_of_distribution_values_are_clamped_and_the_rest_kept() {
+        // z of a resting puck (std at the floor) and a hand coordinate.
+        let n = ObsNormalizer {
+            mean: vec![0.02, 0.5],
+            std: vec![ObsNormalizer::MIN_STD, 0.1],
+        };
+        // A puck fallen off the table to z = −37 m, a hand 0.3 m off: −10 (clamped), 3 (kept).
+        let mut o = [-37.0, 0.8];
+        n.apply(&mut o);
+        assert_eq!(o[0], -ObsNormalizer::CLIP);
+        assert!((o[1] - 3.0).abs() < 1e-5, "{}", o[1]);
+        let mut o = [0.025, -1e6];
+        n.apply(&mut o);
+        assert!((o[0] - 5.0).abs() < 1e-3, "{}", o[0]);
+        assert_eq!(o[1], -ObsNormalizer::CLIP);
+        assert_eq!(n.normalize(0, 1e9), ObsNormalizer::CLIP);
     }
 
     /// A small dataset: `episodes` episodes of 5 steps, alternating kinds, the last step of odd
