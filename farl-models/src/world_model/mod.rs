@@ -680,6 +680,35 @@ mod tests {
     }
 
     #[test]
+    fn an_object_fallen_off_the_table_reaches_the_model_clamped() {
+        // Object z rests at 0.02 in the offline data (std at the floor); a fallen puck reads −37.
+        let norm = ObsNormalizer {
+            mean: vec![0.02, 0.5, 0.0],
+            std: vec![ObsNormalizer::MIN_STD, 0.1, 1.0],
+        };
+        let cfg = WorldModelConfig::new(3, 2)
+            .latent(16)
+            .hidden(32)
+            .normalizer(norm);
+        let wm = WorldModel::new(cfg, 2).unwrap();
+        let fallen = ndarray::array![[-37.0f32, 0.6, 0.1]];
+        let at_clip = ndarray::array![[
+            0.02 - ObsNormalizer::CLIP * ObsNormalizer::MIN_STD,
+            0.6,
+            0.1
+        ]];
+        let x = wm.obs_mat(fallen.as_slice().unwrap(), 1).unwrap().as_vec();
+        assert!(x.iter().all(|v| v.abs() <= ObsNormalizer::CLIP), "{x:?}");
+        let (za, zb) = (
+            wm.encode_latent(fallen.view()).unwrap(),
+            wm.encode_latent(at_clip.view()).unwrap(),
+        );
+        for (a, b) in za.iter().zip(&zb) {
+            assert!((a - b).abs() < 1e-5, "latent {a} vs {b}");
+        }
+    }
+
+    #[test]
     fn planning_steps_match_tape_forward() {
         let cfg = WorldModelConfig::new(3, 2).latent(16).hidden(32);
         let mut wm = WorldModel::new(cfg, 4).unwrap();
