@@ -218,12 +218,13 @@ impl ObsNormalizer {
         self
     }
 
-    /// Largest |normalised value|: observations further than this many standard deviations
-    /// from the offline data's mean are clamped to it (as RL observation normalisers do, e.g.
-    /// SB3's `clip_obs`). Without it one out-of-distribution state dominates a network: a puck
-    /// pushed off the table falls to z = −37 m while the demos' z std is the 1e-3 floor, a
+    /// Largest |normalised value|: an observation further than this many standard deviations
+    /// from the offline data's mean is clamped to it. It is far beyond anything in the offline
+    /// data (FailureBench's task demos reach 11.5 σ, the puck's yaw in failure demos 24 σ), so
+    /// it never changes what a network learns from, only physically broken states: a puck
+    /// pushed off the table falls to z = −37 m where the demos' z std is the 1e-3 floor, a
     /// normalised −37,000 whose squared error drowned every other row of a world-model batch.
-    pub const CLIP: f32 = 10.0;
+    pub const CLIP: f32 = 100.0;
 
     /// Dimension `d` of an observation, normalised and clamped to ±[`Self::CLIP`].
     #[inline]
@@ -510,14 +511,15 @@ pub(crate) mod tests {
             mean: vec![0.02, 0.5],
             std: vec![ObsNormalizer::MIN_STD, 0.1],
         };
-        // A puck fallen off the table to z = −37 m, a hand 0.3 m off: −10 (clamped), 3 (kept).
+        // A puck fallen off the table to z = −37 m, a hand 0.3 m off: −100 (clamped), 3 (kept).
         let mut o = [-37.0, 0.8];
         n.apply(&mut o);
         assert_eq!(o[0], -ObsNormalizer::CLIP);
         assert!((o[1] - 3.0).abs() < 1e-5, "{}", o[1]);
-        let mut o = [0.025, -1e6];
+        // 25 σ, as far as a spinning puck's yaw goes in failure demos: kept.
+        let mut o = [0.045, -1e6];
         n.apply(&mut o);
-        assert!((o[0] - 5.0).abs() < 1e-3, "{}", o[0]);
+        assert!((o[0] - 25.0).abs() < 1e-3, "{}", o[0]);
         assert_eq!(o[1], -ObsNormalizer::CLIP);
         assert_eq!(n.normalize(0, 1e9), ObsNormalizer::CLIP);
     }
