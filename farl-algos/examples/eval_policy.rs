@@ -2,7 +2,8 @@
 //! e.g. the `policy/` folders `farl finetune --out` writes, as the benchmark evaluates them.
 //!
 //! `cargo run --release -p farl-algos --example eval_policy -- TASK EPISODES SEED DIR...`
-//! (each DIR holds a `task_actor.ckpt`).
+//! (each DIR holds a `task_actor.ckpt`; a path ending in `.ckpt`, e.g. a pre-training's
+//! `task_member<m>_actor.ckpt`, is loaded as it is).
 use farl_envs::reference::expert_reference_return;
 use farl_envs::rollout::evaluate;
 use farl_envs::{FailureBench, Task, TaskConfig};
@@ -17,7 +18,13 @@ fn main() -> anyhow::Result<()> {
     let expert = expert_reference_return(task);
     let mut env = FailureBench::new(task, TaskConfig::default());
     for dir in &args[3..] {
-        let policy = GaussianPolicy::load(std::path::Path::new(dir).join("task_actor.ckpt"))?;
+        let path = std::path::Path::new(dir);
+        let path = if path.extension().is_some_and(|e| e == "ckpt") {
+            path.to_path_buf()
+        } else {
+            path.join("task_actor.ckpt")
+        };
+        let policy = GaussianPolicy::load(path)?;
         let s = evaluate(&mut env, &policy, 0.0, episodes, seed)?;
         println!(
             "{dir}: normalised {:.1}  success {:.2}  failure episodes {}",

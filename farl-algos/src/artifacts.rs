@@ -12,6 +12,11 @@ use serde::{Deserialize, Serialize};
 pub const MANIFEST: &str = "manifest.json";
 /// Task policy (Uni-O4 hand-over member).
 pub const TASK_ACTOR: &str = "task_actor.ckpt";
+/// Every Uni-O4 member of the task policy, the handed-over one included, so that another
+/// hand-over rule can be tried without re-training: `task_member<m>_actor.ckpt`.
+pub fn task_member_actor(member: usize) -> String {
+    format!("task_member{member}_actor.ckpt")
+}
 /// State-value net V(s) of the task policy (initialises PPO's critic).
 pub const TASK_VALUE: &str = "task_value.ckpt";
 /// Recovery policy π_rec.

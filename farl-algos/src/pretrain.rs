@@ -381,6 +381,9 @@ pub fn pretrain(
         )?;
         metrics.extend_prefixed("task", &task_out.metrics);
         task_out.value.save(out.join(TASK_VALUE))?;
+        for (m, (member, _)) in task_out.members.iter().enumerate() {
+            member.save(out.join(crate::artifacts::task_member_actor(m)))?;
+        }
         let (policy, spent) = hand_over_by_eval(task, task_out, cfg, seed, &mut metrics, log)?;
         handover_interaction = spent;
         // Before the checkpoint, so a resumed run that reuses the policy still reports its cost.

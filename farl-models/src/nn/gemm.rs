@@ -162,7 +162,7 @@ pub fn gemm(a: Lhs<'_>, w: &PackedMatrix, y: &mut [f32], store: Store) {
         }
         if super::activation::has_avx2() {
             // SAFETY: as above.
-            unsafe { portable_avx2(a, w, y, acc) };
+            unsafe { avx2::gemm(a, w, y, acc) };
             return;
         }
     }
@@ -275,14 +275,138 @@ fn portable_body(a: Lhs<'_>, w: &PackedMatrix, y: &mut [f32], acc: bool) {
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn portable_avx2(a: Lhs<'_>, w: &PackedMatrix, y: &mut [f32], acc: bool) {
+fn portable(a: Lhs<'_>, w: &PackedMatrix, y: &mut [f32], acc: bool) {
     portable_body(a, w, y, acc)
 }
 
-fn portable(a: Lhs<'_>, w: &PackedMatrix, y: &mut [f32], acc: bool) {
-    portable_body(a, w, y, acc)
+/// The AVX2 micro-kernel: a `6 × 16` output tile in 12 ymm registers (2 panel loads and 6
+/// broadcasts per 12 FMAs), each 32-column panel taken as two 16-column halves. The portable
+/// `4 × 32` tile compiled with AVX2 needs all 16 ymm registers for its accumulators alone, so
+/// it spilled them on every FMA: 33.8 ms per fwd+bwd+Adam step of the 39-256-256-8 MLP at
+/// batch 256 on an AVX2-only EPYC, against ~2 ms for this kernel (`cargo bench -p farl-models`).
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{Lhs, PackedMatrix, NR};
+    use std::arch::x86_64::*;
+
+    /// Rows per tile.
+    const MR: usize = 6;
+
+    /// Pointers and strides of one product, shared by every tile.
+    #[derive(Clone, Copy)]
+    struct Job {
+        x: *const f32,
+        rs: usize,
+        cs: usize,
+        k: usize,
+        y: *mut f32,
+        n: usize,
+        acc: bool,
+    }
+
+    /// One `R × (8·V)` tile at rows `r0..r0 + R`, output columns `j0..j0 + cols` (`cols ≤ 8·V`),
+    /// reading the panel columns that start at `p` (a row of the panel every [`NR`] floats).
+    ///
+    /// # Safety
+    /// AVX2 and FMA available; the job's pointers cover the rows, columns and panel.
+    #[inline(always)]
+    unsafe fn tile<const R: usize, const V: usize>(
+        job: Job,
+        r0: usize,
+        p: *const f32,
+        j0: usize,
+        cols: usize,
+    ) {
+        let mut acc = [[_mm256_setzero_ps(); V]; R];
+        let x = job.x.add(r0 * job.rs);
+        let mut pp = p;
+        for kk in 0..job.k {
+            let mut wv = [_mm256_setzero_ps(); V];
+            for (v, w) in wv.iter_mut().enumerate() {
+                *w = _mm256_loadu_ps(pp.add(8 * v));
+            }
+            let xk = x.add(kk * job.cs);
+            for (r, row) in acc.iter_mut().enumerate() {
+                let xv = _mm256_set1_ps(*xk.add(r * job.rs));
+                for v in 0..V {
+                    row[v] = _mm256_fmadd_ps(xv, wv[v], row[v]);
+                }
+            }
+            pp = pp.add(NR);
+        }
+        for (r, row) in acc.iter().enumerate() {
+            for (v, a) in row.iter().enumerate() {
+                let c = cols.saturating_sub(8 * v).min(8);
+                if c == 0 {
+                    continue;
+                }
+                let dst = job.y.add((r0 + r) * job.n + j0 + 8 * v);
+                if c == 8 {
+                    let val = if job.acc {
+                        _mm256_add_ps(*a, _mm256_loadu_ps(dst))
+                    } else {
+                        *a
+                    };
+                    _mm256_storeu_ps(dst, val);
+                } else {
+                    let mut part = [0.0f32; 8];
+                    _mm256_storeu_ps(part.as_mut_ptr(), *a);
+                    for (i, &pv) in part.iter().enumerate().take(c) {
+                        let d = dst.add(i);
+                        *d = if job.acc { *d + pv } else { pv };
+                    }
+                }
+            }
+        }
+    }
+
+    /// Every row of one 16-column half panel: full `MR` tiles, then one of the leftover rows.
+    #[inline(always)]
+    unsafe fn half<const V: usize>(job: Job, rows: usize, p: *const f32, j0: usize, cols: usize) {
+        let mut r = 0;
+        while r + MR <= rows {
+            tile::<MR, V>(job, r, p, j0, cols);
+            r += MR;
+        }
+        match rows - r {
+            0 => {}
+            1 => tile::<1, V>(job, r, p, j0, cols),
+            2 => tile::<2, V>(job, r, p, j0, cols),
+            3 => tile::<3, V>(job, r, p, j0, cols),
+            4 => tile::<4, V>(job, r, p, j0, cols),
+            _ => tile::<5, V>(job, r, p, j0, cols),
+        }
+    }
+
+    /// # Safety
+    /// AVX2 and FMA available; sizes checked by the caller.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn gemm(a: Lhs<'_>, w: &PackedMatrix, y: &mut [f32], acc: bool) {
+        let job = Job {
+            x: a.data.as_ptr(),
+            rs: a.rs,
+            cs: a.cs,
+            k: a.k,
+            y: y.as_mut_ptr(),
+            n: w.n,
+            acc,
+        };
+        for s in 0..w.n.div_ceil(NR) {
+            let p = w.panel(s).as_ptr();
+            for h in 0..NR / 16 {
+                let j0 = s * NR + 16 * h;
+                if j0 >= w.n {
+                    break;
+                }
+                let cols = (w.n - j0).min(16);
+                if cols > 8 {
+                    half::<2>(job, a.rows, p.add(16 * h), j0, cols);
+                } else {
+                    half::<1>(job, a.rows, p.add(16 * h), j0, cols);
+                }
+            }
+        }
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -504,6 +628,31 @@ mod tests {
         // Every leftover-row count of the 8-row tile.
         for rows in 0..=17 {
             check(rows, 21, 45, gemm);
+        }
+    }
+
+    /// `gemm` takes AVX-512 where the CPU has it, so the AVX2 kernel is checked on its own.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx2_kernel_matches_naive_product() {
+        if !crate::nn::activation::has_avx2() {
+            return;
+        }
+        let kernel = |a: Lhs<'_>, w: &PackedMatrix, y: &mut [f32], s: Store| {
+            // SAFETY: AVX2 and FMA detected above.
+            unsafe { avx2::gemm(a, w, y, s == Store::Accumulate) }
+        };
+        for &(rows, k, n) in SHAPES {
+            if n > 1 {
+                check(rows, k, n, kernel);
+            }
+        }
+        // Every leftover-row count of the 6-row tile; column counts around the 8- and 16-wide
+        // halves of a panel.
+        for rows in 0..=13 {
+            for n in [2, 8, 9, 16, 17, 24, 31, 32, 40, 47] {
+                check(rows, 21, n, kernel);
+            }
         }
     }
 
