@@ -51,10 +51,11 @@ pub struct PretrainConfig {
     pub heldout_fraction: f32,
     /// Evaluation episodes of the pre-trained task policy in the real env.
     pub eval_episodes: usize,
-    /// Task-policy hand-over: members whose OPE score is within this fraction of the best are
-    /// near-ties, broken by a short real evaluation (DESIGN §5.1).
-    pub handover_ope_tolerance: f32,
-    /// Episodes of that evaluation per near-tied member (0: hand over by OPE alone).
+    /// Task-policy hand-over (DESIGN §5.1): which members a short real evaluation compares.
+    /// `None`: all of them; `Some(f)`: those whose OPE score is within the fraction `f` of the
+    /// best (near-ties), the others dropped on OPE alone.
+    pub handover_ope_tolerance: Option<f32>,
+    /// Episodes of that evaluation per compared member (0: hand over by OPE alone).
     pub handover_eval_episodes: usize,
     /// Gradient steps of the `q-safe` critic (Recovery RL ablation; same data as the world model).
     pub q_safe_steps: usize,
@@ -114,9 +115,13 @@ impl Default for PretrainConfig {
             // fragile-push-wall policies read 71.0 / 57.3 / 58.1 in 30 episodes and 67.9 / 57.0 /
             // 58.4 in 200, another 69.9 in 30 and 58.4 in 200. 100 (~5 s) is as many as the demos'.
             eval_episodes: 100,
-            // The members' OPE scores differ by 1–5% (bounded-push 3.86–4.05, fragile-push-wall
-            // 3.51–3.60) while the handed-over policy's real return varied 74–87 across seeds.
-            handover_ope_tolerance: 0.05,
+            // Every member: OPE does not rank them by real return (Spearman ρ −0.4 to 0.8, mean
+            // −0.1, over six fragile-push-wall runs), so a near-tie filter only drops candidates.
+            // With the filter at 5% (the default before 2026-12-17), fragile-push-wall data seed 2,
+            // `--seed 2` dropped its best member on OPE (real 74.4) and handed over 58.8 (demos
+            // 63.2); `handover_probe` on the same members: every member × 30 episodes hands over
+            // 74.0 on average over resampled hand-over episodes.
+            handover_ope_tolerance: None,
             // 10 episodes picked a member 10–15 points below the best one's real return on some
             // data sets; with 30 (~10 s more): bounded-push 91.4 / 97.2 / 94.9 on three data sets
             // (was 91.4 / 93.5 / 93.3), fragile-push-wall 71.0 / 57.3 / 58.1 (was 71.0 / 53.4 / 60.3).
@@ -578,8 +583,8 @@ pub fn pretrain(
     Ok(summary)
 }
 
-/// The task policy to hand over: the best member by OPE, or, among the members whose OPE is
-/// within `handover_ope_tolerance` of it, the one with the best mean return over
+/// The task policy to hand over: the best member by OPE, or, among all members (or those whose
+/// OPE is within `handover_ope_tolerance` of the best), the one with the best mean return over
 /// `handover_eval_episodes` real episodes (the same seeds for each, none shared with the final
 /// evaluation), with the real interaction that evaluation took.
 fn hand_over_by_eval(
@@ -595,10 +600,19 @@ fn hand_over_by_eval(
         .iter()
         .map(|(_, s)| *s)
         .fold(f32::NEG_INFINITY, f32::max);
-    let floor = best_ope - cfg.handover_ope_tolerance * best_ope.abs();
-    let near: Vec<usize> = (0..out.members.len())
-        .filter(|&m| out.members[m].1 >= floor)
-        .collect();
+    let near: Vec<usize> = match cfg.handover_ope_tolerance {
+        None => (0..out.members.len()).collect(),
+        Some(tol) => {
+            let floor = best_ope - tol * best_ope.abs();
+            (0..out.members.len())
+                .filter(|&m| out.members[m].1 >= floor)
+                .collect()
+        }
+    };
+    let compared = match cfg.handover_ope_tolerance {
+        None => "all members compared".to_string(),
+        Some(tol) => format!("members within {:.0}% of the best OPE", 100.0 * tol),
+    };
     let mut spent = RealInteraction::default();
     if cfg.handover_eval_episodes == 0 || near.len() < 2 {
         return Ok((out.policy, spent));
@@ -627,9 +641,8 @@ fn hand_over_by_eval(
     let (m, _) = best.expect("at least two candidates");
     metrics.insert("task/handover/member_by_eval", m as f64);
     log(&format!(
-        "task policy hand-over: {} members within {:.0}% of the best OPE; member {m} by a {}-episode real evaluation (mean returns: {}); it took {} real episodes, {} steps, {} with a failure",
+        "task policy hand-over: {} {compared}; member {m} by a {}-episode real evaluation (mean returns: {}); it took {} real episodes, {} steps, {} with a failure",
         near.len(),
-        100.0 * cfg.handover_ope_tolerance,
         cfg.handover_eval_episodes,
         reads.join(", "),
         spent.episodes,
@@ -649,7 +662,7 @@ mod tests {
     use farl_models::{GaussianPolicyConfig, ValueNet, ValueNetConfig};
 
     #[test]
-    fn near_tied_members_are_handed_over_by_their_real_return() {
+    fn members_are_handed_over_by_their_real_return() {
         let task = Task::BoundedPush;
         let spec = FailureBench::new(task, TaskConfig::default())
             .spec()
@@ -662,6 +675,7 @@ mod tests {
         };
         let cfg = PretrainConfig {
             handover_eval_episodes: 2,
+            handover_ope_tolerance: Some(0.05),
             ..PretrainConfig::default()
         };
         let returns: Vec<f64> = (1..=3)
@@ -709,6 +723,23 @@ mod tests {
         assert_eq!(act(&chosen), act(&member(want)));
         // The far-behind member was never evaluated; without evaluation episodes OPE decides.
         assert!(metrics.get("task/handover/eval_return_member0").is_none());
+        // By default OPE drops no one: the far-behind member is evaluated too.
+        let all = PretrainConfig {
+            handover_ope_tolerance: None,
+            ..cfg.clone()
+        };
+        let mut metrics = Metrics::new();
+        let (chosen, spent) =
+            hand_over_by_eval(task, out(scored()), &all, 7, &mut metrics, &mut |_| {}).unwrap();
+        assert_eq!(spent.episodes, 6);
+        // The first of equals, as the hand-over breaks ties.
+        let best = (0..3).fold(0, |b, m| if returns[m] > returns[b] { m } else { b });
+        assert!(metrics.get("task/handover/eval_return_member0").is_some());
+        assert_eq!(
+            metrics.get("task/handover/member_by_eval"),
+            Some(best as f64)
+        );
+        assert_eq!(act(&chosen), act(&member(best as u64 + 1)));
         let off = PretrainConfig {
             handover_eval_episodes: 0,
             ..cfg
