@@ -279,6 +279,34 @@ fn portable(a: Lhs<'_>, w: &PackedMatrix, y: &mut [f32], acc: bool) {
     portable_body(a, w, y, acc)
 }
 
+/// Pointers and strides of one product, shared by every tile of the SIMD kernels.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct Job {
+    x: *const f32,
+    rs: usize,
+    cs: usize,
+    k: usize,
+    y: *mut f32,
+    n: usize,
+    acc: bool,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Job {
+    fn new(a: Lhs<'_>, w: &PackedMatrix, y: &mut [f32], acc: bool) -> Self {
+        Self {
+            x: a.data.as_ptr(),
+            rs: a.rs,
+            cs: a.cs,
+            k: a.k,
+            y: y.as_mut_ptr(),
+            n: w.n,
+            acc,
+        }
+    }
+}
+
 /// The AVX2 micro-kernel: a `6 × 16` output tile in 12 ymm registers (2 panel loads and 6
 /// broadcasts per 12 FMAs), each 32-column panel taken as two 16-column halves. The portable
 /// `4 × 32` tile compiled with AVX2 needs all 16 ymm registers for its accumulators alone, so
@@ -286,23 +314,11 @@ fn portable(a: Lhs<'_>, w: &PackedMatrix, y: &mut [f32], acc: bool) {
 /// batch 256 on an AVX2-only EPYC, against ~2 ms for this kernel (`cargo bench -p farl-models`).
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{Lhs, PackedMatrix, NR};
+    use super::{Job, Lhs, PackedMatrix, NR};
     use std::arch::x86_64::*;
 
     /// Rows per tile.
     const MR: usize = 6;
-
-    /// Pointers and strides of one product, shared by every tile.
-    #[derive(Clone, Copy)]
-    struct Job {
-        x: *const f32,
-        rs: usize,
-        cs: usize,
-        k: usize,
-        y: *mut f32,
-        n: usize,
-        acc: bool,
-    }
 
     /// One `R × (8·V)` tile at rows `r0..r0 + R`, output columns `j0..j0 + cols` (`cols ≤ 8·V`),
     /// reading the panel columns that start at `p` (a row of the panel every [`NR`] floats).
@@ -382,15 +398,7 @@ mod avx2 {
     /// AVX2 and FMA available; sizes checked by the caller.
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn gemm(a: Lhs<'_>, w: &PackedMatrix, y: &mut [f32], acc: bool) {
-        let job = Job {
-            x: a.data.as_ptr(),
-            rs: a.rs,
-            cs: a.cs,
-            k: a.k,
-            y: y.as_mut_ptr(),
-            n: w.n,
-            acc,
-        };
+        let job = Job::new(a, w, y, acc);
         for s in 0..w.n.div_ceil(NR) {
             let p = w.panel(s).as_ptr();
             for h in 0..NR / 16 {
@@ -411,20 +419,8 @@ mod avx2 {
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::{Lhs, PackedMatrix, MR, NR};
+    use super::{Job, Lhs, PackedMatrix, MR, NR};
     use std::arch::x86_64::*;
-
-    /// Pointers and strides of one product, shared by every tile.
-    #[derive(Clone, Copy)]
-    struct Job {
-        x: *const f32,
-        rs: usize,
-        cs: usize,
-        k: usize,
-        y: *mut f32,
-        n: usize,
-        acc: bool,
-    }
 
     /// One `R × (16·V)` tile at rows `r0..r0 + R`, columns `j0..j0 + cols`: `V` = 2 for a full
     /// 32-column panel, 1 for a last panel of ≤ 16 columns (half the FMAs); partial columns
@@ -503,15 +499,7 @@ mod avx512 {
     /// AVX-512F and FMA available; sizes checked by the caller.
     #[target_feature(enable = "avx512f,fma")]
     pub(super) unsafe fn gemm(a: Lhs<'_>, w: &PackedMatrix, y: &mut [f32], acc: bool) {
-        let job = Job {
-            x: a.data.as_ptr(),
-            rs: a.rs,
-            cs: a.cs,
-            k: a.k,
-            y: y.as_mut_ptr(),
-            n: w.n,
-            acc,
-        };
+        let job = Job::new(a, w, y, acc);
         for s in 0..w.n.div_ceil(NR) {
             let j0 = s * NR;
             let cols = (w.n - j0).min(NR);
