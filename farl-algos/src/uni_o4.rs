@@ -10,8 +10,8 @@
 //!    OPE (rollouts in the dynamics ensemble from dataset states, score = mean Q(s, π(s))) and
 //!    π_old advances only if the score improved;
 //! 5. hand-over of the member with the best OPE score. Every member comes back too, with its
-//!    score, so a caller with an env can break near-ties by a short real evaluation (DESIGN §5.1;
-//!    `farl pretrain` does).
+//!    score, so a caller with an env can pick by a short real evaluation instead (DESIGN §5.1
+//!    breaks ties that way; `farl pretrain` compares every member, since OPE does not rank them).
 //!
 //! Rewards are scaled by `reward_scale` (0.1, as online PPO) so the V handed to PPO is on its scale.
 

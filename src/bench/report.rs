@@ -278,8 +278,8 @@ pub fn render(
     s.push_str(&comparison_table(res));
     s.push_str(
         "\n## Real interaction before fine-tuning\n\n\
-         The pre-training breaks near-ties between task-policy members by their return in real \
-         episodes (`handover_eval_episodes`). Every method of a task starts from that one \
+         The pre-training hands over the task-policy member with the best return in real \
+         episodes (`handover_eval_episodes` per member). Every method of a task starts from that one \
          pre-training, so these episodes are shared and not counted in the failure episodes \
          above; on a robot their failures are real ones.\n\n",
     );
