@@ -595,23 +595,25 @@ fn hand_over_by_eval(
     metrics: &mut Metrics,
     log: &mut dyn FnMut(&str),
 ) -> Result<(GaussianPolicy, RealInteraction)> {
-    let best_ope = out
-        .members
-        .iter()
-        .map(|(_, s)| *s)
-        .fold(f32::NEG_INFINITY, f32::max);
-    let near: Vec<usize> = match cfg.handover_ope_tolerance {
-        None => (0..out.members.len()).collect(),
+    let (near, compared): (Vec<usize>, String) = match cfg.handover_ope_tolerance {
+        None => (
+            (0..out.members.len()).collect(),
+            "all members compared".into(),
+        ),
         Some(tol) => {
+            let best_ope = out
+                .members
+                .iter()
+                .map(|(_, s)| *s)
+                .fold(f32::NEG_INFINITY, f32::max);
             let floor = best_ope - tol * best_ope.abs();
-            (0..out.members.len())
-                .filter(|&m| out.members[m].1 >= floor)
-                .collect()
+            (
+                (0..out.members.len())
+                    .filter(|&m| out.members[m].1 >= floor)
+                    .collect(),
+                format!("members within {:.0}% of the best OPE", 100.0 * tol),
+            )
         }
-    };
-    let compared = match cfg.handover_ope_tolerance {
-        None => "all members compared".to_string(),
-        Some(tol) => format!("members within {:.0}% of the best OPE", 100.0 * tol),
     };
     let mut spent = RealInteraction::default();
     if cfg.handover_eval_episodes == 0 || near.len() < 2 {
