@@ -595,7 +595,7 @@ fn hand_over_by_eval(
     metrics: &mut Metrics,
     log: &mut dyn FnMut(&str),
 ) -> Result<(GaussianPolicy, RealInteraction)> {
-    let (near, compared): (Vec<usize>, String) = match cfg.handover_ope_tolerance {
+    let (candidates, compared): (Vec<usize>, String) = match cfg.handover_ope_tolerance {
         None => (
             (0..out.members.len()).collect(),
             "all members compared".into(),
@@ -616,13 +616,13 @@ fn hand_over_by_eval(
         }
     };
     let mut spent = RealInteraction::default();
-    if cfg.handover_eval_episodes == 0 || near.len() < 2 {
+    if cfg.handover_eval_episodes == 0 || candidates.len() < 2 {
         return Ok((out.policy, spent));
     }
     let mut env = FailureBench::new(task, TaskConfig::default());
     let mut best: Option<(usize, f64)> = None;
-    let mut reads = Vec::with_capacity(near.len());
-    for &m in &near {
+    let mut reads = Vec::with_capacity(candidates.len());
+    for &m in &candidates {
         let stats = evaluate(
             &mut env,
             &out.members[m].0,
@@ -644,7 +644,7 @@ fn hand_over_by_eval(
     metrics.insert("task/handover/member_by_eval", m as f64);
     log(&format!(
         "task policy hand-over: {} {compared}; member {m} by a {}-episode real evaluation (mean returns: {}); it took {} real episodes, {} steps, {} with a failure",
-        near.len(),
+        candidates.len(),
         cfg.handover_eval_episodes,
         reads.join(", "),
         spent.episodes,
