@@ -75,8 +75,12 @@ fn main() -> anyhow::Result<()> {
             config: critic,
         }),
         recovery: Some(PluginRef::named("learned")),
-        // The recovery keeps control 5 steps after each alarm (the default is 10).
-        shield: ShieldConfig { hold_steps: 5 },
+        // The recovery keeps control 5 steps after each alarm (the default is 0, the paper's
+        // per-step rule).
+        shield: ShieldConfig {
+            hold_steps: 5,
+            ..ShieldConfig::default()
+        },
     };
     println!("{}", cfg.to_toml_string());
     let report = finetune(&cfg, &pretrained, 4_096, 8, None, |_, _| {})?;

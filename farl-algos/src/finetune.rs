@@ -54,7 +54,8 @@ pub fn build_experiment(
                 build_critic(&c.name, &c.config, &ctx(4))?,
                 build_recovery(&r.name, &r.config, &ctx(5))?,
             )
-            .with_hold_steps(cfg.shield.hold_steps),
+            .with_hold_steps(cfg.shield.hold_steps)
+            .with_release_fraction(cfg.shield.release_fraction),
         ),
         _ => None,
     };

@@ -65,6 +65,16 @@ pub struct PpoConfig {
     /// (H 10, hold 10; 50-episode evaluation after): bounded-push 89 → 80 failure episodes,
     /// return 93.9 → 94.6; fragile-push-wall 81 → 71, 90.7 → 95.1 (uni-o4 86.0 / 87.0).
     pub actor_skips_shielded: bool,
+    /// Let the critic learn the task policy's own value rather than the shielded system's:
+    /// shielded steps leave its loss, and a task step after which the shield takes over
+    /// bootstraps from V of the state it reached, as at a time limit, instead of from the
+    /// recovery's returns. Without it, a step into a (possibly false) alarm is valued by what
+    /// the recovery policy then does. Off by default, measured worse: fragile-push-wall data seeds 4
+    /// and 5, `--seed 0` and `1`, 200k steps: failure episodes 49 / 63 / 42 / 53 (38 / 38 /
+    /// 24 / 20 off) and mean-action return 58.2 / 45.3 / 81.3 / 82.6 (75.2 / 52.3 / 79.9 / 79.7)
+    /// with 17–57 of 100 evaluation episodes failing: without the take-overs in its returns
+    /// the critic stops telling the actor where the wall is.
+    pub critic_skips_shielded: bool,
 }
 
 impl Default for PpoConfig {
@@ -84,6 +94,7 @@ impl Default for PpoConfig {
             target_kl: None,
             hidden: vec![64, 64],
             actor_skips_shielded: true,
+            critic_skips_shielded: false,
         }
     }
 }
@@ -168,6 +179,12 @@ impl PpoLearner {
         RewardScale(self.cfg.reward_scale).apply(&buf.rewards[..n], &mut rewards);
         let mut adv = vec![0.0; n];
         let mut ret = vec![0.0; n];
+        let cut = self.cfg.critic_skips_shielded;
+        let truncated = if cut {
+            buf.truncated_at_takeovers()
+        } else {
+            buf.truncated[..n].to_vec()
+        };
         compute_gae(
             GaeParams {
                 gamma: self.cfg.gamma,
@@ -178,7 +195,7 @@ impl PpoLearner {
             &buf.values[..n],
             &next_values,
             &buf.terminated[..n],
-            &buf.truncated[..n],
+            &truncated,
             &mut adv,
             &mut ret,
         );
@@ -191,6 +208,7 @@ impl PpoLearner {
         let mut batches = 0usize;
         let (mut o, mut a, mut lp, mut av, mut rv) = (vec![], vec![], vec![], vec![], vec![]);
         let mut own = Vec::new();
+        let mut own_v = Vec::new();
         let dev = self.actor.dev().clone();
         let clip = self.cfg.clip;
         'epochs: for _ in 0..self.cfg.epochs {
@@ -211,6 +229,13 @@ impl PpoLearner {
                     }),
                 );
                 let own_rows = own.iter().sum::<f32>();
+                own_v.clear();
+                own_v.extend(
+                    chunk
+                        .iter()
+                        .map(|&i| (!(cut && buf.shielded[i])) as u8 as f32),
+                );
+                let own_v_rows = own_v.iter().sum::<f32>();
                 let obs_v = ArrayView2::from_shape((rows, od), &o[..]).expect("gathered");
 
                 // Actor: clipped surrogate  −E[min(r·A, clip(r, 1±ε)·A)] − c_ent·H.
@@ -238,11 +263,13 @@ impl PpoLearner {
                 let mut grads = loss.backward();
                 self.adam_actor.step(self.actor.store_mut(), &mut grads);
 
-                // Critic: ½·E[(V(s) − R)²].
+                // Critic: ½·E[(V(s) − R)²] over the rows it learns from.
                 let xv = self.critic.obs_tensor(obs_v)?;
                 let ret_t = dev.tensor_from_vec(rv.clone(), (rows, 1));
+                let own_v_t = dev.tensor_from_vec(own_v.clone(), (rows, 1));
                 let v = self.critic.forward(trace(xv));
-                let vloss = (v - ret_t).square().mean() * 0.5;
+                let vloss = ((v - ret_t).square() * own_v_t).mean()
+                    * (0.5 * rows as f32 / own_v_rows.max(1.0));
                 let vl_val = vloss.array();
                 let mut grads = vloss.backward();
                 self.adam_critic.step(self.critic.store_mut(), &mut grads);
@@ -419,11 +446,12 @@ mod tests {
     }
 
     #[test]
-    fn an_actor_that_skips_shielded_steps_does_not_move_on_a_fully_shielded_rollout() {
-        let run = |skip: bool| {
+    fn learners_that_skip_shielded_steps_do_not_move_on_a_fully_shielded_rollout() {
+        let run = |actor_skips: bool, critic_skips: bool| {
             let cfg = PpoConfig {
                 rollout_steps: 64,
-                actor_skips_shielded: skip,
+                actor_skips_shielded: actor_skips,
+                critic_skips_shielded: critic_skips,
                 ..cfg()
             };
             let mut ppo = PpoLearner::from_scratch(cfg, 2, 1, 3).unwrap();
@@ -449,8 +477,10 @@ mod tests {
                 ppo.critic().store().flat() != critic0,
             )
         };
-        // Skipping: only the critic learns; not skipping: both do.
-        assert_eq!(run(true), (false, true));
-        assert_eq!(run(false), (true, true));
+        // (actor moved, critic moved) for each choice.
+        assert_eq!(run(true, false), (false, true));
+        assert_eq!(run(false, false), (true, true));
+        assert_eq!(run(true, true), (false, false));
+        assert_eq!(run(false, true), (true, false));
     }
 }

@@ -142,7 +142,8 @@ impl Default for PretrainConfig {
             // stay away from the route past it. Same pre-training and seeds: 5% (ε 0.122) 82.7,
             // 55 failure episodes, shield on 17% of the steps; 3% (ε 0.332) 85.3, 68; 10% 74.3,
             // 35 (uni-o4 84.3, 221, on the bench's seeds). Bounded-push at 5%: 96.0, 199
-            // failure episodes (10%: 91.5, 93; uni-o4 83.2, 343).
+            // failure episodes (10%: 91.5, 93; uni-o4 83.2, 343). The same effect at 5% on fresh
+            // data seeds is why the hold is off by default now (`farl_core::ShieldConfig`).
             max_fpr: 0.05,
             ignore_action_echo: true,
         }

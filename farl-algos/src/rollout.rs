@@ -171,6 +171,20 @@ impl RolloutBuffer {
         )
         .expect("consistent")
     }
+    /// The truncation flags with each task-policy step after which the shield takes over marked
+    /// truncated too (unless it terminated), so a critic of the task policy's own value
+    /// bootstraps there from V(s_{t+1}) instead of following the recovery's returns. The last
+    /// stored step's successor is unknown and is left as it is.
+    pub fn truncated_at_takeovers(&self) -> Vec<bool> {
+        let (n, e) = (self.len(), self.n_envs);
+        (0..n)
+            .map(|k| {
+                let hands_over = !self.shielded[k] && k + e < n && self.shielded[k + e];
+                self.truncated[k] || (hands_over && !self.terminated[k])
+            })
+            .collect()
+    }
+
     /// Fraction of stored steps the shield replaced.
     pub fn shielded_fraction(&self) -> f32 {
         let n = self.len();
@@ -227,5 +241,35 @@ mod tests {
         buf.clear();
         let err = buf.push(&b, &[0.0], &[0.0, 0.0]).unwrap_err().to_string();
         assert!(err.contains("rollout step batch"), "{err}");
+    }
+
+    #[test]
+    fn a_task_step_before_a_take_over_is_cut_but_a_terminating_one_stays_terminal() {
+        // One env, five steps: task, task, shielded, shielded, task; then the same with the
+        // second step terminating.
+        let run = |terminated_at_1: bool| {
+            let mut buf = RolloutBuffer::new(1, 5, 1, 1);
+            let (o, a) = (array![[0.0f32]], array![[0.0f32]]);
+            for t in 0..5 {
+                buf.push(
+                    &StepBatch {
+                        obs: o.view(),
+                        actions: a.view(),
+                        rewards: &[0.0],
+                        costs: &[0.0],
+                        terminated: &[terminated_at_1 && t == 1],
+                        truncated: &[false],
+                        next_obs: o.view(),
+                        shielded: &[t == 2 || t == 3],
+                    },
+                    &[0.0],
+                    &[0.0],
+                )
+                .unwrap();
+            }
+            buf.truncated_at_takeovers()
+        };
+        assert_eq!(run(false), vec![false, true, false, false, false]);
+        assert_eq!(run(true), vec![false; 5]);
     }
 }

@@ -12,8 +12,11 @@ pub struct Shield {
     critic: Box<dyn SafetyCritic>,
     recovery: Box<dyn RecoveryPolicy>,
     hold_steps: usize,
+    release_fraction: f32,
     /// Per row: steps the recovery keeps control after its last alarm.
     hold_left: Vec<usize>,
+    /// Per row: the recovery had control on the last step.
+    engaged: Vec<bool>,
     risk: Vec<f32>,
     rec_rows: Vec<usize>,
     rec_obs: Vec<f32>,
@@ -30,7 +33,9 @@ impl Shield {
             critic,
             recovery,
             hold_steps: 0,
+            release_fraction: 1.0,
             hold_left: Vec::new(),
+            engaged: Vec::new(),
             risk: Vec::new(),
             rec_rows: Vec::new(),
             rec_obs: Vec::new(),
@@ -47,15 +52,24 @@ impl Shield {
         self
     }
 
+    /// Once the recovery has control of a row, it keeps it while C_H of the task's proposal
+    /// stays above `fraction · ε_safe` (hysteresis; 1 is the per-step rule). Unlike a fixed
+    /// hold, a take-over ends as soon as the critic sees the danger gone.
+    pub fn with_release_fraction(mut self, fraction: f32) -> Self {
+        self.release_fraction = fraction;
+        self
+    }
+
     /// Ends the holds of the rows whose episode just ended (`terminated[i] || truncated[i]`), so
     /// the recovery does not start the next episode. Call it after every vectorised step.
     pub fn end_episodes(&mut self, terminated: &[bool], truncated: &[bool]) {
         self.ended.clear();
         self.ended
             .extend(terminated.iter().zip(truncated).map(|(&te, &tr)| te || tr));
-        for (h, &e) in self.hold_left.iter_mut().zip(&self.ended) {
+        for ((h, g), &e) in self.hold_left.iter_mut().zip(&mut self.engaged).zip(&self.ended) {
             if e {
                 *h = 0;
+                *g = false;
             }
         }
         self.recovery.end_env_episodes(&self.ended);
@@ -104,6 +118,8 @@ impl Shield {
             self.risk.resize(n, 0.0);
             self.hold_left.clear();
             self.hold_left.resize(n, 0);
+            self.engaged.clear();
+            self.engaged.resize(n, false);
         }
         self.critic
             .risk_batch(obs, proposed, task_policy, &mut self.risk)?;
@@ -111,9 +127,13 @@ impl Shield {
         let mut replaced = 0;
         for (i, flag) in shielded.iter_mut().enumerate() {
             // A NaN risk is treated as unsafe: a broken critic must not let actions through unchecked.
-            let alarm = self.risk[i].is_nan() || self.risk[i] > eps;
+            let r = self.risk[i];
+            let alarm = r.is_nan()
+                || r > eps
+                || (self.engaged[i] && r > self.release_fraction * eps);
             let hold = &mut self.hold_left[i];
             *flag = alarm || *hold > 0;
+            self.engaged[i] = *flag;
             *hold = if alarm {
                 self.hold_steps
             } else {
@@ -401,5 +421,37 @@ pub(crate) mod tests {
         s.end_episodes(&[false, false], &[false, true]);
         assert_eq!(step(&mut s, 0.1, 0.1), [false, false]);
         assert_eq!(s.interventions(), 6);
+    }
+
+    #[test]
+    fn with_hysteresis_the_recovery_keeps_control_until_the_risk_falls_below_the_release_level() {
+        let mut s = Shield::new(Box::new(ObsRiskCritic { eps: 0.5 }), Box::new(BackOff))
+            .with_release_fraction(0.4);
+        let proposed = array![[0.5f32]];
+        let mut exec = Array2::zeros((1, 1));
+        let mut flags = [false; 1];
+        let mut step = |s: &mut Shield, risk: f32| {
+            s.filter(
+                array![[risk]].view(),
+                proposed.view(),
+                &Zero,
+                exec.view_mut(),
+                &mut flags,
+            )
+            .unwrap();
+            flags[0]
+        };
+        // Below ε but above 0.4·ε: not an alarm on its own ...
+        assert!(!step(&mut s, 0.3));
+        // ... but it keeps a take-over going, until the risk drops under 0.2.
+        assert!(step(&mut s, 0.6));
+        assert!(step(&mut s, 0.3));
+        assert!(step(&mut s, 0.21));
+        assert!(!step(&mut s, 0.19));
+        assert!(!step(&mut s, 0.3));
+        // An episode end releases it too.
+        assert!(step(&mut s, 0.6));
+        s.end_episodes(&[true], &[false]);
+        assert!(!step(&mut s, 0.3));
     }
 }

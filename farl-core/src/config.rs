@@ -20,7 +20,7 @@
 //! name = "learned"
 //!
 //! [shield]               # how control passes between the task and the recovery policy
-//! hold_steps = 10
+//! hold_steps = 3         # the recovery keeps control 3 more steps after an alarm
 //! ```
 //!
 //! Unknown top-level keys are errors here; unknown plugin keys are errors when the plugin parses its
@@ -110,22 +110,31 @@ pub struct ExperimentConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct ShieldConfig {
     /// After an alarm (C_H > ε_safe) the recovery keeps control for this many more steps, even
-    /// where the task action is rated safe again. 0 is the paper's per-step rule, under which a
-    /// noisy task policy takes control back after one recovery step and pushes on into the
-    /// failure the critic saw coming.
+    /// where the task action is rated safe again. 0 is the paper's per-step rule and the
+    /// default: a hold cuts failures (under the per-step rule a noisy task policy can take
+    /// control back after one recovery step and push on into the failure the critic saw
+    /// coming), but every alarm, false ones included, then costs the task policy `hold_steps`
+    /// steps, its critic learns that the states near alarms are worth little, and the actor's
+    /// mean route bends away from them. Fragile-push-wall, data seeds 3–5, 8 runs of 200k steps:
+    /// hold 10 cut failure episodes to 0.38× of uni-o4's but left a mean-action return of 0.86×
+    /// (data seed 4: 0.72×); hold 0 0.46× and 0.99×. Hold 3 on data seeds 4 and 5 sat between.
     pub hold_steps: usize,
+    /// Hysteresis: once the recovery has control, it keeps it while C_H of the task's proposal
+    /// stays above this fraction of ε_safe (1 = release as soon as it is back under ε_safe).
+    pub release_fraction: f32,
 }
 
 impl Default for ShieldConfig {
     fn default() -> Self {
         Self {
             hold_steps: DEFAULT_HOLD_STEPS,
+            release_fraction: 1.0,
         }
     }
 }
 
 /// [`ShieldConfig::hold_steps`] by default.
-pub const DEFAULT_HOLD_STEPS: usize = 10;
+pub const DEFAULT_HOLD_STEPS: usize = 0;
 
 impl ExperimentConfig {
     /// Parses TOML text; `context` names the source in errors.
@@ -150,6 +159,13 @@ impl ExperimentConfig {
             return Err(Error::Config {
                 context: context.to_string(),
                 message: "a shield needs both `critic` and `recovery` sections (or neither)".into(),
+            });
+        }
+        let f = self.shield.release_fraction;
+        if !(0.0..=1.0).contains(&f) {
+            return Err(Error::Config {
+                context: context.to_string(),
+                message: format!("`[shield] release_fraction` must be in [0, 1], got {f}"),
             });
         }
         Ok(())

@@ -10,8 +10,8 @@ use farl::bench::{pipeline, Profile, ProfileSettings};
 use super::bench::{available_methods, default_jobs, run_pipeline, select_methods};
 
 /// Left out of the main job by default: MPPI plans 512 world-model sequences of 10 steps, 6 times,
-/// at every shielded step (~45% of them under the 10-step hold), 15 env steps/s on bounded-push,
-/// so its two quick cells alone would take ~20 minutes.
+/// at every shielded step (~45% of them under the 10-step hold that was the default until
+/// 2026-12-17), 15 env steps/s on bounded-push, so its two quick cells alone took ~20 minutes.
 const SLOW_BY_DEFAULT: &[&str] = &["mppi"];
 
 #[derive(Args, Debug)]
