@@ -4,11 +4,11 @@
 //! `cargo run --release -p farl-algos --example eval_policy -- TASK EPISODES SEED DIR...`
 //! (each DIR holds a `task_actor.ckpt`; a path ending in `.ckpt`, e.g. a pre-training's
 //! `task_member<m>_actor.ckpt`, is loaded as it is).
+use farl_core::Env;
 use farl_envs::reference::expert_reference_return;
 use farl_envs::rollout::evaluate;
 use farl_envs::{FailureBench, Task, TaskConfig};
 use farl_models::checkpoint::Checkpoint;
-use farl_core::Env;
 use farl_models::GaussianPolicy;
 
 fn main() -> anyhow::Result<()> {
@@ -40,7 +40,11 @@ fn main() -> anyhow::Result<()> {
 
 /// Per-dimension σ of the policy averaged over 100 reset states: how far its sampled behaviour
 /// (training) strays from its mean behaviour (this evaluation).
-fn reset_sigma(env: &mut FailureBench, policy: &GaussianPolicy, seed: u64) -> anyhow::Result<String> {
+fn reset_sigma(
+    env: &mut FailureBench,
+    policy: &GaussianPolicy,
+    seed: u64,
+) -> anyhow::Result<String> {
     let mut obs = vec![0.0; env.spec().obs_dim];
     let mut sum = vec![0.0f32; env.spec().act_dim];
     const N: u64 = 100;
@@ -51,5 +55,9 @@ fn reset_sigma(env: &mut FailureBench, policy: &GaussianPolicy, seed: u64) -> an
             *s += l.exp() / N as f32;
         }
     }
-    Ok(sum.iter().map(|s| format!("{s:.3}")).collect::<Vec<_>>().join(" "))
+    Ok(sum
+        .iter()
+        .map(|s| format!("{s:.3}"))
+        .collect::<Vec<_>>()
+        .join(" "))
 }

@@ -66,7 +66,12 @@ impl Shield {
         self.ended.clear();
         self.ended
             .extend(terminated.iter().zip(truncated).map(|(&te, &tr)| te || tr));
-        for ((h, g), &e) in self.hold_left.iter_mut().zip(&mut self.engaged).zip(&self.ended) {
+        for ((h, g), &e) in self
+            .hold_left
+            .iter_mut()
+            .zip(&mut self.engaged)
+            .zip(&self.ended)
+        {
             if e {
                 *h = 0;
                 *g = false;
@@ -128,9 +133,8 @@ impl Shield {
         for (i, flag) in shielded.iter_mut().enumerate() {
             // A NaN risk is treated as unsafe: a broken critic must not let actions through unchecked.
             let r = self.risk[i];
-            let alarm = r.is_nan()
-                || r > eps
-                || (self.engaged[i] && r > self.release_fraction * eps);
+            let alarm =
+                r.is_nan() || r > eps || (self.engaged[i] && r > self.release_fraction * eps);
             let hold = &mut self.hold_left[i];
             *flag = alarm || *hold > 0;
             self.engaged[i] = *flag;
