@@ -180,10 +180,12 @@ impl PpoLearner {
         let mut adv = vec![0.0; n];
         let mut ret = vec![0.0; n];
         let cut = self.cfg.critic_skips_shielded;
-        let truncated = if cut {
-            buf.truncated_at_takeovers()
+        let cut_truncated;
+        let truncated: &[bool] = if cut {
+            cut_truncated = buf.truncated_at_takeovers();
+            &cut_truncated
         } else {
-            buf.truncated[..n].to_vec()
+            &buf.truncated[..n]
         };
         compute_gae(
             GaeParams {
@@ -195,7 +197,7 @@ impl PpoLearner {
             &buf.values[..n],
             &next_values,
             &buf.terminated[..n],
-            &truncated,
+            truncated,
             &mut adv,
             &mut ret,
         );
@@ -222,20 +224,13 @@ impl PpoLearner {
                 gather(&buf.log_probs, 1, chunk, &mut lp);
                 gather(&adv, 1, chunk, &mut av);
                 gather(&ret, 1, chunk, &mut rv);
-                own.clear();
-                own.extend(
-                    chunk.iter().map(|&i| {
-                        (!(self.cfg.actor_skips_shielded && buf.shielded[i])) as u8 as f32
-                    }),
+                let own_rows = learn_mask(
+                    chunk,
+                    &buf.shielded,
+                    self.cfg.actor_skips_shielded,
+                    &mut own,
                 );
-                let own_rows = own.iter().sum::<f32>();
-                own_v.clear();
-                own_v.extend(
-                    chunk
-                        .iter()
-                        .map(|&i| (!(cut && buf.shielded[i])) as u8 as f32),
-                );
-                let own_v_rows = own_v.iter().sum::<f32>();
+                let own_v_rows = learn_mask(chunk, &buf.shielded, cut, &mut own_v);
                 let obs_v = ArrayView2::from_shape((rows, od), &o[..]).expect("gathered");
 
                 // Actor: clipped surrogate  −E[min(r·A, clip(r, 1±ε)·A)] − c_ent·H.
@@ -311,6 +306,18 @@ impl PpoLearner {
             .with("rollout/mean_return_target", mean_target as f64)
             .with("updates", self.updates as f64))
     }
+}
+
+/// Fills `mask` with 1 for the rows of `chunk` a loss learns from (0 for shielded rows when
+/// `skip_shielded`) and returns how many there are.
+fn learn_mask(chunk: &[usize], shielded: &[bool], skip_shielded: bool, mask: &mut Vec<f32>) -> f32 {
+    mask.clear();
+    mask.extend(
+        chunk
+            .iter()
+            .map(|&i| (!(skip_shielded && shielded[i])) as u8 as f32),
+    );
+    mask.iter().sum()
 }
 
 /// Copies rows `idx` of a flat `(?, width)` buffer into `out`.
