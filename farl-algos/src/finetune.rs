@@ -39,7 +39,9 @@ pub fn build_experiment(
     let envs: Vec<Box<dyn Env>> = (0..n_envs.max(1))
         .map(|_| build_env(&cfg.task, &cfg.env, &env_ctx))
         .collect::<Result<_>>()?;
-    let venv = VecEnv::new(envs, derive_seed(cfg.seed, 2))?;
+    // Physics steps of the envs spread over the cores; PPO's update uses a second core too.
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let venv = VecEnv::new(envs, derive_seed(cfg.seed, 2))?.with_step_threads(cores);
     let spec = venv.spec().clone();
     manifest.check_dims(spec.obs_dim, spec.act_dim, &cfg.method)?;
     let ctx = |stream: u64| BuildContext {

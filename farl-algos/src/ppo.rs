@@ -208,83 +208,93 @@ impl PpoLearner {
         let (mut sum_pl, mut sum_vl, mut sum_ent, mut sum_kl, mut sum_cf) =
             (0.0, 0.0, 0.0, 0.0, 0.0);
         let mut batches = 0usize;
-        let (mut o, mut a, mut lp, mut av, mut rv) = (vec![], vec![], vec![], vec![], vec![]);
+        let (mut o, mut a, mut lp, mut av) = (vec![], vec![], vec![], vec![]);
         let mut own = Vec::new();
-        let mut own_v = Vec::new();
+        let mut critic_scratch = CriticScratch::default();
         let dev = self.actor.dev().clone();
         let clip = self.cfg.clip;
+        let skip_actor = self.cfg.actor_skips_shielded;
+        let ent_coef = self.cfg.ent_coef;
+        let Self {
+            actor,
+            critic,
+            adam_actor,
+            adam_critic,
+            rng,
+            ..
+        } = self;
         'epochs: for _ in 0..self.cfg.epochs {
-            idx.shuffle(&mut self.rng);
+            idx.shuffle(rng);
             let mut epoch_kl = 0.0f32;
             let mut epoch_batches = 0usize;
-            for chunk in idx.chunks(mb) {
-                let rows = chunk.len();
-                gather(&buf.obs, od, chunk, &mut o);
-                gather(&buf.actions, ad, chunk, &mut a);
-                gather(&buf.log_probs, 1, chunk, &mut lp);
-                gather(&adv, 1, chunk, &mut av);
-                gather(&ret, 1, chunk, &mut rv);
-                let own_rows = learn_mask(
-                    chunk,
-                    &buf.shielded,
-                    self.cfg.actor_skips_shielded,
-                    &mut own,
-                );
-                let own_v_rows = learn_mask(chunk, &buf.shielded, cut, &mut own_v);
-                let obs_v = ArrayView2::from_shape((rows, od), &o[..]).expect("gathered");
+            // Actor and critic share the minibatches but no parameters, so the critic's epoch runs
+            // on the second core while the actor's runs here: the same updates in the same order
+            // as one after the other, bit for bit, in about half the time.
+            let critic_epoch = std::thread::scope(|scope| -> Result<f32> {
+                let critic_job = scope.spawn(|| {
+                    critic_epoch(
+                        critic,
+                        adam_critic,
+                        buf,
+                        &ret,
+                        &idx,
+                        mb,
+                        cut,
+                        &mut critic_scratch,
+                    )
+                });
+                for chunk in idx.chunks(mb) {
+                    let rows = chunk.len();
+                    gather(&buf.obs, od, chunk, &mut o);
+                    gather(&buf.actions, ad, chunk, &mut a);
+                    gather(&buf.log_probs, 1, chunk, &mut lp);
+                    gather(&adv, 1, chunk, &mut av);
+                    let own_rows = learn_mask(chunk, &buf.shielded, skip_actor, &mut own);
+                    let obs_v = ArrayView2::from_shape((rows, od), &o[..]).expect("gathered");
 
-                // Actor: clipped surrogate  −E[min(r·A, clip(r, 1±ε)·A)] − c_ent·H.
-                let x = self.actor.obs_tensor(obs_v)?;
-                let act_t = dev.tensor_from_vec(a.clone(), (rows, ad));
-                let old_t = dev.tensor_from_vec(lp.clone(), (rows, 1));
-                let adv_t = dev.tensor_from_vec(av.clone(), (rows, 1));
-                let (new_lp, ent) = self.actor.dist(trace(x)).log_prob_and_entropy(&act_t);
-                // Recovery actions can sit far in the task policy's tail, where a small change of
-                // σ moves log π by thousands; clamping log r keeps exp finite (outside the clip
-                // range the surrogate has no gradient anyway).
-                let log_ratio = (new_lp - old_t).clamp(-MAX_LOG_RATIO, MAX_LOG_RATIO);
-                let lr_vals = log_ratio.as_vec();
-                let ratio = log_ratio.exp();
-                let surr1 = ratio.with_empty_tape() * adv_t.clone();
-                let surr2 = ratio.clamp(1.0 - clip, 1.0 + clip) * adv_t;
-                // Mean over the rows the actor learns from (all, unless it skips shielded ones).
-                let own_t = dev.tensor_from_vec(own.clone(), (rows, 1));
-                let policy_loss = (surr1.minimum(surr2) * own_t).mean().negate()
-                    * (rows as f32 / own_rows.max(1.0));
-                let ent_mean = ent.mean();
-                let ent_val = ent_mean.array();
-                let pl_val = policy_loss.array();
-                let loss = policy_loss - ent_mean * self.cfg.ent_coef;
-                let mut grads = loss.backward();
-                self.adam_actor.step(self.actor.store_mut(), &mut grads);
+                    // Actor: clipped surrogate  −E[min(r·A, clip(r, 1±ε)·A)] − c_ent·H.
+                    let x = actor.obs_tensor(obs_v)?;
+                    let act_t = dev.tensor_from_vec(a.clone(), (rows, ad));
+                    let old_t = dev.tensor_from_vec(lp.clone(), (rows, 1));
+                    let adv_t = dev.tensor_from_vec(av.clone(), (rows, 1));
+                    let (new_lp, ent) = actor.dist(trace(x)).log_prob_and_entropy(&act_t);
+                    // Recovery actions can sit far in the task policy's tail, where a small change
+                    // of σ moves log π by thousands; clamping log r keeps exp finite (outside the
+                    // clip range the surrogate has no gradient anyway).
+                    let log_ratio = (new_lp - old_t).clamp(-MAX_LOG_RATIO, MAX_LOG_RATIO);
+                    let lr_vals = log_ratio.as_vec();
+                    let ratio = log_ratio.exp();
+                    let surr1 = ratio.with_empty_tape() * adv_t.clone();
+                    let surr2 = ratio.clamp(1.0 - clip, 1.0 + clip) * adv_t;
+                    // Mean over the rows the actor learns from (all, unless it skips shielded ones).
+                    let own_t = dev.tensor_from_vec(own.clone(), (rows, 1));
+                    let policy_loss = (surr1.minimum(surr2) * own_t).mean().negate()
+                        * (rows as f32 / own_rows.max(1.0));
+                    let ent_mean = ent.mean();
+                    let ent_val = ent_mean.array();
+                    let pl_val = policy_loss.array();
+                    let loss = policy_loss - ent_mean * ent_coef;
+                    let mut grads = loss.backward();
+                    adam_actor.step(actor.store_mut(), &mut grads);
 
-                // Critic: ½·E[(V(s) − R)²] over the rows it learns from.
-                let xv = self.critic.obs_tensor(obs_v)?;
-                let ret_t = dev.tensor_from_vec(rv.clone(), (rows, 1));
-                let own_v_t = dev.tensor_from_vec(own_v.clone(), (rows, 1));
-                let v = self.critic.forward(trace(xv));
-                let vloss = ((v - ret_t).square() * own_v_t).mean()
-                    * (0.5 * rows as f32 / own_v_rows.max(1.0));
-                let vl_val = vloss.array();
-                let mut grads = vloss.backward();
-                self.adam_critic.step(self.critic.store_mut(), &mut grads);
-
-                // Diagnostics: KL(old‖new) ≈ E[(r − 1) − log r], clip fraction.
-                let kl = lr_vals.iter().map(|&l| l.exp() - 1.0 - l).sum::<f32>() / rows as f32;
-                let cf = lr_vals
-                    .iter()
-                    .filter(|&&l| (l.exp() - 1.0).abs() > clip)
-                    .count() as f32
-                    / rows as f32;
-                sum_pl += pl_val;
-                sum_vl += vl_val;
-                sum_ent += ent_val;
-                sum_kl += kl;
-                sum_cf += cf;
-                batches += 1;
-                epoch_kl += kl;
-                epoch_batches += 1;
-            }
+                    // Diagnostics: KL(old‖new) ≈ E[(r − 1) − log r], clip fraction.
+                    let kl = lr_vals.iter().map(|&l| l.exp() - 1.0 - l).sum::<f32>() / rows as f32;
+                    let cf = lr_vals
+                        .iter()
+                        .filter(|&&l| (l.exp() - 1.0).abs() > clip)
+                        .count() as f32
+                        / rows as f32;
+                    sum_pl += pl_val;
+                    sum_ent += ent_val;
+                    sum_kl += kl;
+                    sum_cf += cf;
+                    batches += 1;
+                    epoch_kl += kl;
+                    epoch_batches += 1;
+                }
+                critic_job.join().expect("critic update thread panicked")
+            })?;
+            sum_vl += critic_epoch;
             if let Some(t) = self.cfg.target_kl {
                 if epoch_kl / epoch_batches.max(1) as f32 > t {
                     break 'epochs;
@@ -306,6 +316,48 @@ impl PpoLearner {
             .with("rollout/mean_return_target", mean_target as f64)
             .with("updates", self.updates as f64))
     }
+}
+
+/// Gather buffers of [`critic_epoch`], kept across epochs.
+#[derive(Default)]
+struct CriticScratch {
+    obs: Vec<f32>,
+    ret: Vec<f32>,
+    own: Vec<f32>,
+}
+
+/// One epoch of critic minibatches, ½·E[(V(s) − R)²] over the rows it learns from (all, unless it
+/// skips shielded ones); returns the sum of the minibatch losses.
+#[allow(clippy::too_many_arguments)]
+fn critic_epoch(
+    critic: &mut ValueNet,
+    adam: &mut Adam,
+    buf: &RolloutBuffer,
+    ret: &[f32],
+    idx: &[usize],
+    mb: usize,
+    skip_shielded: bool,
+    s: &mut CriticScratch,
+) -> Result<f32> {
+    let od = critic.config().obs_dim;
+    let dev = critic.dev().clone();
+    let mut sum = 0.0;
+    for chunk in idx.chunks(mb) {
+        let rows = chunk.len();
+        gather(&buf.obs, od, chunk, &mut s.obs);
+        gather(ret, 1, chunk, &mut s.ret);
+        let own_rows = learn_mask(chunk, &buf.shielded, skip_shielded, &mut s.own);
+        let obs_v = ArrayView2::from_shape((rows, od), &s.obs[..]).expect("gathered");
+        let xv = critic.obs_tensor(obs_v)?;
+        let ret_t = dev.tensor_from_vec(s.ret.clone(), (rows, 1));
+        let own_t = dev.tensor_from_vec(s.own.clone(), (rows, 1));
+        let v = critic.forward(trace(xv));
+        let vloss = ((v - ret_t).square() * own_t).mean() * (0.5 * rows as f32 / own_rows.max(1.0));
+        sum += vloss.array();
+        let mut grads = vloss.backward();
+        adam.step(critic.store_mut(), &mut grads);
+    }
+    Ok(sum)
 }
 
 /// Fills `mask` with 1 for the rows of `chunk` a loss learns from (0 for shielded rows when

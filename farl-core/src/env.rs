@@ -194,6 +194,8 @@ pub struct VecEnv {
     ep_cost: Vec<f32>,
     ep_len: Vec<usize>,
     finished: Vec<EpisodeSummary>,
+    results: Vec<Result<StepResult>>,
+    step_threads: usize,
 }
 
 impl VecEnv {
@@ -230,8 +232,24 @@ impl VecEnv {
             ep_cost: vec![0.0; n],
             ep_len: vec![0; n],
             finished: Vec::with_capacity(n),
+            results: Vec::with_capacity(n),
+            step_threads: 1,
             spec,
         })
+    }
+
+    /// Steps the envs on up to `threads` threads (each taking a contiguous block of envs); resets
+    /// and bookkeeping stay on the caller's thread. Envs are independent, so the results are the
+    /// same for every thread count; worth it when a step costs tens of microseconds (rapier
+    /// scenes), not for toy envs, where spawning costs more than the step.
+    pub fn with_step_threads(mut self, threads: usize) -> Self {
+        self.step_threads = threads.clamp(1, self.envs.len());
+        self
+    }
+
+    /// How many threads [`VecEnv::step`] uses.
+    pub fn step_threads(&self) -> usize {
+        self.step_threads
     }
 
     /// Number of envs.
@@ -279,17 +297,17 @@ impl VecEnv {
                 got: actions.nrows() * actions.ncols(),
             });
         }
-        self.finished.clear();
-        for i in 0..self.envs.len() {
-            let a_row = actions.row(i);
-            let a = a_row.as_slice().ok_or_else(|| Error::DimMismatch {
+        if actions.as_slice().is_none() {
+            return Err(Error::DimMismatch {
                 what: "VecEnv actions must be in standard (row-major) layout".into(),
                 expected: self.spec.act_dim,
                 got: 0,
-            })?;
-            let mut fo = self.final_obs.row_mut(i);
-            let buf = fo.as_slice_mut().expect("final_obs rows are contiguous");
-            let r = self.envs[i].step(a, buf)?;
+            });
+        }
+        self.finished.clear();
+        self.step_envs(actions.as_slice().expect("checked"));
+        for i in 0..self.envs.len() {
+            let r = std::mem::replace(&mut self.results[i], Ok(StepResult::default()))?;
             self.rewards[i] = r.reward;
             self.costs[i] = r.cost;
             self.terminated[i] = r.terminated;
@@ -313,6 +331,46 @@ impl VecEnv {
             }
         }
         Ok(())
+    }
+
+    /// One control step of every env into `final_obs` and `results`, in blocks of envs over
+    /// [`VecEnv::step_threads`] threads.
+    fn step_envs(&mut self, actions: &[f32]) {
+        let (n, od, ad) = (self.envs.len(), self.spec.obs_dim, self.spec.act_dim);
+        self.results.clear();
+        self.results.resize_with(n, || Ok(StepResult::default()));
+        let final_obs = self
+            .final_obs
+            .as_slice_mut()
+            .expect("final_obs is contiguous");
+        let block = n.div_ceil(self.step_threads);
+        let run = |envs: &mut [Box<dyn Env>],
+                   acts: &[f32],
+                   obs: &mut [f32],
+                   out: &mut [Result<StepResult>]| {
+            for (((env, a), o), r) in envs
+                .iter_mut()
+                .zip(acts.chunks_exact(ad))
+                .zip(obs.chunks_exact_mut(od))
+                .zip(out.iter_mut())
+            {
+                *r = env.step(a, o);
+            }
+        };
+        let mut blocks = self
+            .envs
+            .chunks_mut(block)
+            .zip(actions.chunks(block * ad))
+            .zip(final_obs.chunks_mut(block * od))
+            .zip(self.results.chunks_mut(block));
+        let first = blocks.next().expect("a VecEnv holds at least one env");
+        std::thread::scope(|scope| {
+            for (((envs, acts), obs), out) in blocks {
+                scope.spawn(move || run(envs, acts, obs, out));
+            }
+            let (((envs, acts), obs), out) = first;
+            run(envs, acts, obs, out);
+        });
     }
 
     /// Current observations (after auto-reset for envs whose episode ended).
@@ -439,6 +497,46 @@ pub(crate) mod tests {
             err.contains("`other` cannot be restored into `line`"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn vec_env_steps_the_same_on_any_number_of_threads() {
+        let run = |threads: usize| {
+            let envs: Vec<Box<dyn Env>> = (0..5)
+                .map(|_| Box::new(LineEnv::new()) as Box<dyn Env>)
+                .collect();
+            let mut v = VecEnv::new(envs, 7).unwrap().with_step_threads(threads);
+            v.reset_all().unwrap();
+            let mut trace = Vec::new();
+            for t in 0..40 {
+                let a = Array2::from_shape_fn((5, 1), |(i, _)| {
+                    ((i * 7 + t * 3) % 11) as f32 / 5.0 - 1.0
+                });
+                v.step(a.view()).unwrap();
+                trace.extend(v.obs().iter().copied());
+                trace.extend(v.final_obs().iter().copied());
+                trace.extend_from_slice(v.rewards());
+                trace.extend(v.finished().iter().map(|e| e.ret + e.env_index as f32));
+            }
+            (v.step_threads(), trace)
+        };
+        let (one, serial) = run(1);
+        assert_eq!(one, 1);
+        for threads in [2, 3, 9] {
+            let (used, parallel) = run(threads);
+            assert_eq!(used, threads.min(5));
+            assert_eq!(parallel, serial, "{threads} threads");
+        }
+        // A failing env still surfaces its error, whichever thread stepped it.
+        let envs: Vec<Box<dyn Env>> = (0..4)
+            .map(|_| Box::new(LineEnv::new()) as Box<dyn Env>)
+            .collect();
+        let mut v = VecEnv::new(envs, 7).unwrap().with_step_threads(2);
+        v.reset_all().unwrap();
+        let mut a = Array2::zeros((4, 1));
+        a[(3, 0)] = f32::NAN;
+        let err = v.step(a.view()).unwrap_err().to_string();
+        assert!(err.contains("not finite"), "{err}");
     }
 
     #[test]
