@@ -14,7 +14,7 @@ use farl_envs::demos::{collect_failure_demos, DemoConfig};
 use farl_envs::reference::{expert_reference_return, mean_normalized_return, normalized_return};
 use farl_envs::rollout::evaluate;
 use farl_envs::{FailureBench, Task, TaskConfig};
-use farl_models::{GaussianPolicy, WorldModel, WorldModelConfig};
+use farl_models::{ConstraintLoss, GaussianPolicy, WorldModel, WorldModelConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{Manifest, RECOVERY_ACTOR, TASK_ACTOR, TASK_VALUE, WORLD_MODEL};
@@ -39,6 +39,10 @@ pub struct PretrainConfig {
     pub wm_latent: usize,
     /// World-model hidden width.
     pub wm_hidden: usize,
+    /// Temporal weight λ of the world model's H-step loss (step i weighs λ^i).
+    pub wm_rho: f32,
+    /// How the world model's constraint head is fitted.
+    pub wm_constraint_loss: ConstraintLoss,
     /// C_H horizon H (training horizon of the world model too).
     pub horizon: usize,
     /// γ_risk.
@@ -102,6 +106,8 @@ impl Default for PretrainConfig {
             wm_batch: 128,
             wm_latent: 64,
             wm_hidden: 128,
+            wm_rho: 0.5,
+            wm_constraint_loss: ConstraintLoss::Mse,
             horizon: crate::world_model_critic::DEFAULT_HORIZON,
             gamma_risk: crate::world_model_critic::DEFAULT_GAMMA_RISK,
             // 30k transitions held only ~35 failing episodes (each failure ends one): held-out
@@ -263,7 +269,7 @@ fn without_failed_episodes(data: &Dataset) -> Result<Dataset> {
 }
 
 /// Splits episodes of `data` into (train, held-out) with every k-th episode held out.
-fn split_episodes(data: &Dataset, heldout_fraction: f32) -> Result<(Dataset, Dataset)> {
+pub fn split_episodes(data: &Dataset, heldout_fraction: f32) -> Result<(Dataset, Dataset)> {
     let k = (1.0 / heldout_fraction.clamp(0.01, 0.5)).round() as usize;
     let mut train = Dataset::new(data.task(), data.obs_dim(), data.act_dim());
     let mut held = Dataset::new(data.task(), data.obs_dim(), data.act_dim());
@@ -474,6 +480,8 @@ pub fn pretrain(
         .latent(cfg.wm_latent)
         .hidden(cfg.wm_hidden)
         .horizon(cfg.horizon)
+        .rho(cfg.wm_rho)
+        .constraint_loss(cfg.wm_constraint_loss)
         .normalizer(normalizer.clone());
     let wm = if out.join(WORLD_MODEL).exists() {
         log("  reusing world_model.ckpt in the output folder");

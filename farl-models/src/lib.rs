@@ -50,7 +50,9 @@ pub use nets::{
     QNetConfig, QSafeNet, ValueNet, ValueNetConfig,
 };
 
-pub use world_model::{SequenceBatch, SequenceSampler, WorldModel, WorldModelConfig};
+pub use world_model::{
+    ConstraintLoss, SequenceBatch, SequenceSampler, WorldModel, WorldModelConfig,
+};
 
 /// Referenced by the facade so the linker keeps this crate (DESIGN §9). farl-models registers no
 /// plugins; the world-model critic is registered in farl-algos.

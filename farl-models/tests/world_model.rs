@@ -5,7 +5,7 @@
 //! The system: a point mass on the plane, obs = (x, y, vx, vy), v' = 0.7·v + 0.3·a, p' = p + 0.1·v'. Crossing the wall x = 1 is a failure (cost 1, terminated).
 
 use farl_core::{ActMode, Dataset, DemoKind, FitOptions, Policy, TransitionRef};
-use farl_models::{WorldModel, WorldModelConfig};
+use farl_models::{ConstraintLoss, WorldModel, WorldModelConfig};
 use ndarray::{Array2, ArrayView2, ArrayViewMut2};
 use rand::Rng;
 
@@ -276,5 +276,44 @@ fn malformed_batches_are_refused() {
     assert!(
         e.contains("C_H actions") && e.contains("expected 2, got 4"),
         "{e}"
+    );
+}
+
+#[test]
+fn cross_entropy_constraint_head_separates_held_out_failures() {
+    let train = point_mass_dataset(200, 1);
+    let test = point_mass_dataset(60, 2);
+    let cfg = WorldModelConfig::new(OBS, 2)
+        .latent(32)
+        .hidden(64)
+        .lr(1e-3)
+        .constraint_loss(ConstraintLoss::Bce)
+        .normalizer(train.obs_normalizer());
+    let mut wm = WorldModel::new(cfg, 7).unwrap();
+    let before = wm.predict_constraint(test.obs(), test.actions()).unwrap();
+    let m = wm.fit(&train, 400, 64, 3).unwrap();
+    let costs: Vec<bool> = test.costs().iter().map(|&c| c > 0.5).collect();
+    let c = wm.predict_constraint(test.obs(), test.actions()).unwrap();
+    let (auc0, auc) = (roc_auc(&before, &costs), roc_auc(&c, &costs));
+    eprintln!("BCE constraint head: held-out ROC-AUC {auc0:.4} → {auc:.4}; {m:?}");
+    assert!(
+        auc >= 0.9,
+        "constraint head ROC-AUC {auc} (untrained {auc0})"
+    );
+    // Probabilities, not scores: safe steps near 0, the failure steps well above them.
+    let mean = |f: bool| {
+        let v: Vec<f32> = c
+            .iter()
+            .zip(&costs)
+            .filter(|(_, &l)| l == f)
+            .map(|(&p, _)| p)
+            .collect();
+        v.iter().sum::<f32>() / v.len() as f32
+    };
+    assert!(
+        mean(true) > 5.0 * mean(false),
+        "failure {} vs safe {}",
+        mean(true),
+        mean(false)
     );
 }

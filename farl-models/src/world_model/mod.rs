@@ -142,6 +142,11 @@ impl WorldModelConfig {
         self.horizon = h;
         self
     }
+    /// Sets the temporal weight λ of the H-step loss.
+    pub fn rho(mut self, rho: f32) -> Self {
+        self.rho = rho;
+        self
+    }
     /// Sets the learning rate.
     pub fn lr(mut self, lr: f32) -> Self {
         self.adam.lr = lr;

@@ -1,0 +1,83 @@
+//! Development aid: where the world-model critic's held-out ROC-AUC is lost. On the held-out
+//! failure episodes `farl pretrain` judges C_H on, it scores every step three ways against the
+//! same label ("a failure within H steps"):
+//! - `policy`: C_H as the shield computes it (later actions from the task policy's mean), the
+//!   number `pretrain` prints;
+//! - `replay`: the same latent rollout fed the actions the episode really took next (the noisy
+//!   collection policy's), so only the world model's own prediction error is left;
+//! - `one-step`: C(h(s), a) alone.
+//!
+//! `cargo run --release -p farl-algos --example critic_replay_probe -- PRETRAINED [HELDOUT_FRACTION]`
+use farl_algos::artifacts::{Manifest, TASK_ACTOR, WORLD_MODEL};
+use farl_algos::critic_eval::{precedes_failure_labels, roc_auc};
+use farl_algos::pretrain::split_episodes;
+use farl_core::Dataset;
+use farl_models::checkpoint::Checkpoint;
+use farl_models::{GaussianPolicy, WorldModel};
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let dir = std::path::PathBuf::from(&args[0]);
+    let fraction: f32 = args.get(1).map_or(Ok(0.2), |s| s.parse())?;
+    let manifest = Manifest::load(&dir)?;
+    let h = manifest.critic_horizon.unwrap_or(10);
+    let g = manifest.gamma_risk.unwrap_or(0.9);
+    let wm = WorldModel::load(dir.join(WORLD_MODEL))?;
+    let policy = GaussianPolicy::load(dir.join(TASK_ACTOR))?;
+    let failure = Dataset::load_mcap(dir.join("failure.mcap"))?;
+    let (_, held) = split_episodes(&failure, fraction)?;
+    let labels = precedes_failure_labels(&held, h);
+    let n = held.len();
+    let (l, ad) = (wm.latent_dim(), held.act_dim());
+
+    let policy_scores = wm.constraint_rollout(held.obs(), held.actions(), &policy, h, g)?;
+
+    // Replay: row t's i-th action is the episode's action at t + i; rows whose episode ended
+    // stop adding (their C_H sums fewer terms, as the label looks no further than the end).
+    let mut end = vec![0usize; n];
+    for ep in held.episodes() {
+        for i in ep.range.clone() {
+            end[i] = ep.range.end;
+        }
+    }
+    let acts = held.actions();
+    let mut z = wm.encode_latent(held.obs())?;
+    let (mut zn, mut r, mut c) = (Vec::new(), Vec::new(), Vec::new());
+    let mut replay = vec![0.0f32; n];
+    let mut one_step = vec![0.0f32; n];
+    let mut a = vec![0.0f32; n * ad];
+    for i in 0..h {
+        for t in 0..n {
+            let src = (t + i).min(end[t] - 1);
+            a[t * ad..(t + 1) * ad].copy_from_slice(acts.row(src).as_slice().expect("rows"));
+        }
+        wm.latent_step_into(&z, &a, n, &mut zn, &mut r, &mut c)?;
+        for t in 0..n {
+            if t + i < end[t] {
+                replay[t] += g.powi(i as i32) * c[t];
+            }
+            if i == 0 {
+                one_step[t] = c[t];
+            }
+        }
+        std::mem::swap(&mut z, &mut zn);
+        debug_assert_eq!(z.len(), n * l);
+    }
+    let pos = labels.iter().filter(|&&b| b).count();
+    println!(
+        "{}: {n} held-out steps, {pos} labelled 'failure within {h}', {} episodes",
+        dir.display(),
+        held.episodes().len()
+    );
+    for (name, s) in [
+        ("policy", &policy_scores),
+        ("replay", &replay),
+        ("one-step", &one_step),
+    ] {
+        println!(
+            "  {name:>8}: ROC-AUC {:.4}",
+            roc_auc(s, &labels).unwrap_or(f64::NAN)
+        );
+    }
+    Ok(())
+}
