@@ -39,9 +39,17 @@ pub struct PretrainConfig {
     pub wm_latent: usize,
     /// World-model hidden width.
     pub wm_hidden: usize,
-    /// Temporal weight λ of the world model's H-step loss (step i weighs λ^i).
+    /// Temporal weight λ of the world model's H-step loss (step i weighs λ^i; DESIGN §5.3's 0.5).
+    /// At H = 10, 0.5 leaves steps 5–9 nearly untrained (0.5⁹ ≈ 0.002), but 0.8 did not help:
+    /// bounded-push data seed 5, held-out C_H ROC-AUC 0.892 → 0.899, with the real next actions
+    /// replayed (`critic_replay_probe`) 0.825 → 0.813.
     pub wm_rho: f32,
-    /// How the world model's constraint head is fitted.
+    /// How the world model's constraint head is fitted: the paper's ‖σ(C) − c‖² (default) or
+    /// binary cross-entropy (DESIGN allows both). BCE moved the held-out C_H ROC-AUC by −0.013 to
+    /// +0.032 (bounded-push data seeds 3 / 5: 0.907 → 0.922, 0.892 → 0.903; fragile-push-wall 0 /
+    /// 3 / 4: 0.934 → 0.925, 0.937 → 0.969, 0.949 → 0.936), but its ε_safe (5% FPR) let the
+    /// shield drive 16–22% of fragile-push-wall data seeds 0 and 3's steps, and on data seed 0 the fine-tuned return
+    /// fell to 0.9× of `uni-o4`'s (see the README), so MSE stays.
     pub wm_constraint_loss: ConstraintLoss,
     /// C_H horizon H (training horizon of the world model too).
     pub horizon: usize,
