@@ -28,7 +28,7 @@ fn main() -> anyhow::Result<()> {
     let (_, held) = split_episodes(&failure, fraction)?;
     let labels = precedes_failure_labels(&held, h);
     let n = held.len();
-    let (l, ad) = (wm.latent_dim(), held.act_dim());
+    let ad = held.act_dim();
 
     let policy_scores = wm.constraint_rollout(held.obs(), held.actions(), &policy, h, g)?;
 
@@ -61,7 +61,6 @@ fn main() -> anyhow::Result<()> {
             }
         }
         std::mem::swap(&mut z, &mut zn);
-        debug_assert_eq!(z.len(), n * l);
     }
     let pos = labels.iter().filter(|&&b| b).count();
     println!(

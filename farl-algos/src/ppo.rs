@@ -230,7 +230,7 @@ impl PpoLearner {
             // Actor and critic share the minibatches but no parameters, so the critic's epoch runs
             // on the second core while the actor's runs here: the same updates in the same order
             // as one after the other, bit for bit, in about half the time.
-            let critic_epoch = std::thread::scope(|scope| -> Result<f32> {
+            let epoch_vl = std::thread::scope(|scope| -> Result<f32> {
                 let critic_job = scope.spawn(|| {
                     critic_epoch(
                         critic,
@@ -294,7 +294,7 @@ impl PpoLearner {
                 }
                 critic_job.join().expect("critic update thread panicked")
             })?;
-            sum_vl += critic_epoch;
+            sum_vl += epoch_vl;
             if let Some(t) = self.cfg.target_kl {
                 if epoch_kl / epoch_batches.max(1) as f32 > t {
                     break 'epochs;

@@ -297,15 +297,15 @@ impl VecEnv {
                 got: actions.nrows() * actions.ncols(),
             });
         }
-        if actions.as_slice().is_none() {
+        let Some(acts) = actions.as_slice() else {
             return Err(Error::DimMismatch {
                 what: "VecEnv actions must be in standard (row-major) layout".into(),
                 expected: self.spec.act_dim,
                 got: 0,
             });
-        }
+        };
         self.finished.clear();
-        self.step_envs(actions.as_slice().expect("checked"));
+        self.step_envs(acts);
         for i in 0..self.envs.len() {
             let r = std::mem::replace(&mut self.results[i], Ok(StepResult::default()))?;
             self.rewards[i] = r.reward;

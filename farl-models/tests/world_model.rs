@@ -107,16 +107,20 @@ impl Policy for Constant {
     }
 }
 
+/// The model size and learning rate the point-mass tests train with.
+fn small_config(train: &Dataset) -> WorldModelConfig {
+    WorldModelConfig::new(OBS, 2)
+        .latent(32)
+        .hidden(64)
+        .lr(1e-3)
+        .normalizer(train.obs_normalizer())
+}
+
 #[test]
 fn world_model_predicts_held_out_failures_and_reconstructs_states() {
     let train = point_mass_dataset(200, 1);
     let test = point_mass_dataset(60, 2);
-    let cfg = WorldModelConfig::new(OBS, 2)
-        .latent(32)
-        .hidden(64)
-        .lr(1e-3)
-        .normalizer(train.obs_normalizer());
-    let mut wm = WorldModel::new(cfg, 7).unwrap();
+    let mut wm = WorldModel::new(small_config(&train), 7).unwrap();
     let m = wm
         .fit_with(
             &train,
@@ -283,12 +287,7 @@ fn malformed_batches_are_refused() {
 fn cross_entropy_constraint_head_separates_held_out_failures() {
     let train = point_mass_dataset(200, 1);
     let test = point_mass_dataset(60, 2);
-    let cfg = WorldModelConfig::new(OBS, 2)
-        .latent(32)
-        .hidden(64)
-        .lr(1e-3)
-        .constraint_loss(ConstraintLoss::Bce)
-        .normalizer(train.obs_normalizer());
+    let cfg = small_config(&train).constraint_loss(ConstraintLoss::Bce);
     let mut wm = WorldModel::new(cfg, 7).unwrap();
     let before = wm.predict_constraint(test.obs(), test.actions()).unwrap();
     let m = wm.fit(&train, 400, 64, 3).unwrap();
