@@ -120,6 +120,7 @@ fn policy_folder(task: &str) -> tempfile::TempDir {
         epsilon_safe: None,
         critic_horizon: None,
         gamma_risk: None,
+        world_model_members: None,
     }
     .save(dir.path())
     .unwrap();

@@ -7,7 +7,7 @@
 //!   collection policy's), so only the world model's own prediction error is left;
 //! - `one-step`: C(h(s), a) alone.
 //!
-//! `cargo run --release -p farl-algos --example critic_replay_probe -- PRETRAINED [HELDOUT_FRACTION]`
+//! `cargo run --release -p farl-algos --example critic_replay_probe -- PRETRAINED [HELDOUT_FRACTION [held|train [OTHER_PRETRAINED...]]]`
 use farl_algos::artifacts::{Manifest, TASK_ACTOR, WORLD_MODEL};
 use farl_algos::critic_eval::{precedes_failure_labels, roc_auc};
 use farl_algos::pretrain::split_episodes;
@@ -25,12 +25,41 @@ fn main() -> anyhow::Result<()> {
     let wm = WorldModel::load(dir.join(WORLD_MODEL))?;
     let policy = GaussianPolicy::load(dir.join(TASK_ACTOR))?;
     let failure = Dataset::load_mcap(dir.join("failure.mcap"))?;
-    let (_, held) = split_episodes(&failure, fraction)?;
+    let (train, held) = split_episodes(&failure, fraction)?;
+    // `train` as a third argument scores the episodes the world model was fitted on instead, to
+    // tell a model that cannot fit from one that does not generalise.
+    let held = if args.get(2).map(String::as_str) == Some("train") {
+        train
+    } else {
+        held
+    };
     let labels = precedes_failure_labels(&held, h);
     let n = held.len();
     let ad = held.act_dim();
 
     let policy_scores = wm.constraint_rollout(held.obs(), held.actions(), &policy, h, g)?;
+    // Further arguments name other pre-training folders of the same data (world models of other
+    // seeds): their C_H, with this folder's task policy, is averaged in as an ensemble.
+    let others: Vec<&String> = args.iter().skip(3).collect();
+    if !others.is_empty() {
+        let mut mean = policy_scores.clone();
+        for other in &others {
+            let m = WorldModel::load(std::path::Path::new(other.as_str()).join(WORLD_MODEL))?;
+            let s = m.constraint_rollout(held.obs(), held.actions(), &policy, h, g)?;
+            println!(
+                "  member {other}: ROC-AUC {:.4}",
+                roc_auc(&s, &labels).unwrap_or(f64::NAN)
+            );
+            for (a, b) in mean.iter_mut().zip(&s) {
+                *a += b;
+            }
+        }
+        println!(
+            "  ensemble of {}: ROC-AUC {:.4}",
+            others.len() + 1,
+            roc_auc(&mean, &labels).unwrap_or(f64::NAN)
+        );
+    }
 
     // Replay: row t's i-th action is the episode's action at t + i; rows whose episode ended
     // stop adding (their C_H sums fewer terms, as the label looks no further than the end).
@@ -76,6 +105,51 @@ fn main() -> anyhow::Result<()> {
         println!(
             "  {name:>8}: ROC-AUC {:.4}",
             roc_auc(s, &labels).unwrap_or(f64::NAN)
+        );
+    }
+    // Which safe steps the shield's score confuses with the positives: the AUC of the positives
+    // against each group of negatives alone.
+    let costs = held.costs();
+    let mut dist: Vec<Option<usize>> = vec![None; n];
+    for ep in held.episodes() {
+        let mut d: Option<usize> = None;
+        for i in ep.range.clone().rev() {
+            if costs[i] > 0.0 {
+                d = Some(0);
+            } else if let Some(d) = d.as_mut() {
+                *d += 1;
+            }
+            dist[i] = d;
+        }
+    }
+    type Group = Box<dyn Fn(Option<usize>) -> bool>;
+    let groups: [(&str, Group); 4] = [
+        (
+            "failing episode, H..2H before",
+            Box::new(move |d| d.is_some_and(|d| d >= h && d < 2 * h)),
+        ),
+        (
+            "failing episode, 2H..4H before",
+            Box::new(move |d| d.is_some_and(|d| d >= 2 * h && d < 4 * h)),
+        ),
+        (
+            "failing episode, earlier",
+            Box::new(move |d| d.is_some_and(|d| d >= 4 * h)),
+        ),
+        ("episode without failure", Box::new(|d| d.is_none())),
+    ];
+    for (name, in_group) in groups {
+        let (mut s, mut l) = (Vec::new(), Vec::new());
+        for t in 0..n {
+            if labels[t] || in_group(dist[t]) {
+                s.push(policy_scores[t]);
+                l.push(labels[t]);
+            }
+        }
+        println!(
+            "  policy vs {name} ({} steps): ROC-AUC {:.4}",
+            l.iter().filter(|&&b| !b).count(),
+            roc_auc(&s, &l).unwrap_or(f64::NAN)
         );
     }
     Ok(())

@@ -21,8 +21,18 @@ pub fn task_member_actor(member: usize) -> String {
 pub const TASK_VALUE: &str = "task_value.ckpt";
 /// Recovery policy π_rec.
 pub const RECOVERY_ACTOR: &str = "recovery_actor.ckpt";
-/// World model (the FARL safety critic).
+/// World model (the FARL safety critic); member 0 of its ensemble.
 pub const WORLD_MODEL: &str = "world_model.ckpt";
+
+/// Checkpoint of world-model ensemble member `k`: [`WORLD_MODEL`] for 0 (what a one-model folder
+/// and MPPI read), `world_model_<k>.ckpt` after it.
+pub fn world_model_member(k: usize) -> String {
+    if k == 0 {
+        WORLD_MODEL.to_string()
+    } else {
+        format!("world_model_{k}.ckpt")
+    }
+}
 
 /// What every pre-trained component shares.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -48,6 +58,10 @@ pub struct Manifest {
     /// γ_risk of that calibration.
     #[serde(default)]
     pub gamma_risk: Option<f32>,
+    /// World models whose mean C_H ε_safe was calibrated on ([`world_model_member`]); `None`
+    /// (manifests from before ensembles) is one.
+    #[serde(default)]
+    pub world_model_members: Option<usize>,
 }
 
 fn horizon_before_it_was_recorded() -> Option<usize> {
@@ -95,6 +109,33 @@ impl Manifest {
     }
 }
 
+/// The world-model ensemble of `dir`: its manifest's members, or the first `limit` of them (an
+/// ablation; more than it has is an error naming both counts).
+pub fn load_world_models(
+    dir: &Path,
+    manifest: &Manifest,
+    limit: Option<usize>,
+) -> Result<Vec<farl_models::WorldModel>> {
+    use farl_models::checkpoint::Checkpoint;
+    let have = manifest.world_model_members.unwrap_or(1);
+    let n = limit.unwrap_or(have);
+    if n == 0 || n > have {
+        return Err(Error::Config {
+            context: dir.display().to_string(),
+            message: format!(
+                "asked for {n} world-model members; the pre-training has {have} (at least 1)"
+            ),
+        });
+    }
+    (0..n)
+        .map(|k| {
+            Ok(farl_models::WorldModel::load(
+                dir.join(world_model_member(k)),
+            )?)
+        })
+        .collect()
+}
+
 /// The pre-trained task policy of `dir`, checked against the task it is meant for.
 pub fn load_task_policy(dir: &Path, task: &str) -> Result<farl_models::GaussianPolicy> {
     let m = Manifest::load(dir)?;
@@ -132,6 +173,7 @@ mod tests {
             epsilon_safe: Some(0.4),
             critic_horizon: Some(10),
             gamma_risk: Some(0.9),
+            world_model_members: Some(2),
         };
         m.save(dir.path()).unwrap();
         assert_eq!(Manifest::load(dir.path()).unwrap(), m);

@@ -801,6 +801,7 @@ mod tests {
             epsilon_safe: Some(0.4),
             critic_horizon: None,
             gamma_risk: None,
+            world_model_members: None,
         }
         .save(dir.path())
         .unwrap();

@@ -17,10 +17,11 @@ use farl_envs::{FailureBench, Task, TaskConfig};
 use farl_models::{ConstraintLoss, GaussianPolicy, WorldModel, WorldModelConfig};
 use serde::{Deserialize, Serialize};
 
-use crate::artifacts::{Manifest, RECOVERY_ACTOR, TASK_ACTOR, TASK_VALUE, WORLD_MODEL};
+use crate::artifacts::{world_model_member, Manifest, RECOVERY_ACTOR, TASK_ACTOR, TASK_VALUE};
 use crate::critic_eval::{precedes_failure_labels, roc_auc};
 use crate::q_safe::{QSafeConfig, QSafeCritic, Q_SAFE};
 use crate::uni_o4::{self, UniO4Config};
+use crate::world_model_critic::{WorldModelCritic, WorldModelCriticConfig};
 use farl_models::checkpoint::Checkpoint;
 
 /// Budgets of the offline phase.
@@ -51,6 +52,18 @@ pub struct PretrainConfig {
     /// shield drive 16–22% of fragile-push-wall data seeds 0 and 3's steps, and on data seed 0 the fine-tuned return
     /// fell to 0.9× of `uni-o4`'s (see the README), so MSE stays.
     pub wm_constraint_loss: ConstraintLoss,
+    /// World models trained on the same data with other seeds; the critic's C_H is their mean.
+    pub wm_ensemble: usize,
+    /// `Some(τ)`: each world model ends as the Polyak average of its parameters over training
+    /// (`WorldModelConfig::param_ema`); `None`: the last iterate.
+    pub wm_param_ema: Option<f32>,
+    /// Decoupled (AdamW) weight decay of the world model's optimiser (0: Adam, TD-MPC2's choice).
+    pub wm_weight_decay: f32,
+    /// Fraction of the world model's training sequences drawn to contain a failure (DESIGN §5.3's
+    /// ~30%): the ~110 training failures are each seen ~100 times at the default budget.
+    pub wm_failure_fraction: f32,
+    /// Weight c4 of the constraint loss (DESIGN §5.3: 1–10).
+    pub wm_constraint_coef: f32,
     /// C_H horizon H (training horizon of the world model too).
     pub horizon: usize,
     /// γ_risk.
@@ -116,6 +129,11 @@ impl Default for PretrainConfig {
             wm_hidden: 128,
             wm_rho: 0.5,
             wm_constraint_loss: ConstraintLoss::Mse,
+            wm_ensemble: 3,
+            wm_param_ema: Some(0.005),
+            wm_weight_decay: 0.0,
+            wm_failure_fraction: 0.3,
+            wm_constraint_coef: 4.0,
             horizon: crate::world_model_critic::DEFAULT_HORIZON,
             gamma_risk: crate::world_model_critic::DEFAULT_GAMMA_RISK,
             // 30k transitions held only ~35 failing episodes (each failure ends one): held-out
@@ -194,6 +212,9 @@ pub struct PretrainSummary {
     pub failure_collected_here: bool,
     /// ROC-AUC of C_H on held-out failure data.
     pub critic_roc_auc: Option<f64>,
+    /// Each ensemble member's ROC-AUC alone (empty for one world model).
+    #[serde(default)]
+    pub critic_member_roc_auc: Vec<f64>,
     /// Held-out steps labelled "failure within H steps" / all held-out steps.
     pub critic_heldout_positives: usize,
     /// Held-out steps.
@@ -484,23 +505,52 @@ pub fn pretrain(
         wm_data.len(),
         fail_held.episodes().len()
     ));
-    let wm_cfg = WorldModelConfig::new(wm_data.obs_dim(), wm_data.act_dim())
+    let mut wm_cfg = WorldModelConfig::new(wm_data.obs_dim(), wm_data.act_dim())
         .latent(cfg.wm_latent)
         .hidden(cfg.wm_hidden)
         .horizon(cfg.horizon)
         .rho(cfg.wm_rho)
         .constraint_loss(cfg.wm_constraint_loss)
         .normalizer(normalizer.clone());
-    let wm = if out.join(WORLD_MODEL).exists() {
-        log("  reusing world_model.ckpt in the output folder");
-        WorldModel::load(out.join(WORLD_MODEL))?
-    } else {
-        let mut wm = WorldModel::new(wm_cfg, derive_seed(seed, 4))?;
-        let wm_metrics = wm.fit(&wm_data, cfg.wm_steps, cfg.wm_batch, derive_seed(seed, 5))?;
-        metrics.extend_prefixed("world_model", &wm_metrics);
-        wm.save(out.join(WORLD_MODEL))?;
-        wm
-    };
+    wm_cfg.adam.weight_decay = cfg.wm_weight_decay;
+    wm_cfg.param_ema = cfg.wm_param_ema;
+    wm_cfg.failure_fraction = cfg.wm_failure_fraction;
+    wm_cfg.constraint_coef = cfg.wm_constraint_coef;
+    if cfg.wm_ensemble == 0 {
+        return Err(Error::Config {
+            context: "pretrain".into(),
+            message: "wm_ensemble must be at least 1".into(),
+        });
+    }
+    let mut wms = Vec::with_capacity(cfg.wm_ensemble);
+    for k in 0..cfg.wm_ensemble {
+        let file = world_model_member(k);
+        if out.join(&file).exists() {
+            log(&format!("  reusing {file} in the output folder"));
+            wms.push(WorldModel::load(out.join(&file))?);
+            continue;
+        }
+        // Member 0 keeps the seeds of a one-model pre-training.
+        let (init, fit) = match k {
+            0 => (derive_seed(seed, 4), derive_seed(seed, 5)),
+            k => (
+                derive_seed(derive_seed(seed, 4), k as u64),
+                derive_seed(derive_seed(seed, 5), k as u64),
+            ),
+        };
+        if cfg.wm_ensemble > 1 {
+            log(&format!("  member {} of {}", k + 1, cfg.wm_ensemble));
+        }
+        let mut wm = WorldModel::new(wm_cfg.clone(), init)?;
+        let wm_metrics = wm.fit(&wm_data, cfg.wm_steps, cfg.wm_batch, fit)?;
+        let prefix = match k {
+            0 => "world_model".to_string(),
+            k => format!("world_model_member{k}"),
+        };
+        metrics.extend_prefixed(&prefix, &wm_metrics);
+        wm.save(out.join(&file))?;
+        wms.push(wm);
+    }
     seconds.insert("world_model", t.elapsed().as_secs_f64());
 
     // The Recovery-RL Q-safe critic (ablation) on the same data as the world model.
@@ -545,12 +595,43 @@ pub fn pretrain(
     // Judge C_H on held-out failure episodes.
     let labels = precedes_failure_labels(&fail_held, cfg.horizon);
     let mut scores = vec![0.0f32; fail_held.len()];
-    wm.constraint_rollout_into(
+    let mut member_aucs = Vec::new();
+    if wms.len() > 1 {
+        for wm in &wms {
+            wm.constraint_rollout_into(
+                fail_held.obs(),
+                fail_held.actions(),
+                &task_policy,
+                cfg.horizon,
+                cfg.gamma_risk,
+                &mut scores,
+            )?;
+            member_aucs.push(roc_auc(&scores, &labels).unwrap_or(f64::NAN));
+        }
+        log(&format!(
+            "  each world model alone: ROC-AUC {}",
+            member_aucs
+                .iter()
+                .map(|a| format!("{a:.3}"))
+                .collect::<Vec<_>>()
+                .join(" / ")
+        ));
+    }
+    // Scored as the shield will score (the critic's own ensemble path), so ε_safe fits it.
+    let members = wms.len();
+    let mut critic = WorldModelCritic::ensemble(
+        wms,
+        WorldModelCriticConfig {
+            horizon: Some(cfg.horizon),
+            gamma_risk: Some(cfg.gamma_risk),
+            ..WorldModelCriticConfig::default()
+        },
+        0.0,
+    );
+    critic.risk_batch(
         fail_held.obs(),
         fail_held.actions(),
         &task_policy,
-        cfg.horizon,
-        cfg.gamma_risk,
         &mut scores,
     )?;
     let auc = roc_auc(&scores, &labels);
@@ -572,6 +653,7 @@ pub fn pretrain(
         epsilon_safe: Some(eps),
         critic_horizon: Some(cfg.horizon),
         gamma_risk: Some(cfg.gamma_risk),
+        world_model_members: Some(members),
     };
     manifest.save(out)?;
     seconds.insert("total", t0.elapsed().as_secs_f64());
@@ -588,6 +670,7 @@ pub fn pretrain(
         failure_transitions: failure.len(),
         failure_collected_here: collected_here,
         critic_roc_auc: auc,
+        critic_member_roc_auc: member_aucs,
         critic_heldout_positives: positives,
         critic_heldout_steps: scores.len(),
         epsilon_safe: eps,

@@ -53,6 +53,20 @@ pub trait Policy: Send {
     fn log_prob(&self, _obs: &[f32], _action: &[f32]) -> Option<f32> {
         None
     }
+
+    /// A stamp of the current parameters: equal stamps mean the same actions, a changed policy
+    /// gets a new one (network policies: their parameter store's version). `None`: not tracked.
+    /// With [`Policy::boxed_clone`] it lets a component keep a copy for another thread and
+    /// refresh it only when the policy changes (the world-model critic's ensemble does).
+    fn stamp(&self) -> Option<u64> {
+        None
+    }
+
+    /// An independent copy that acts the same (`Policy` is `Send` but not `Sync`, so another
+    /// thread needs its own). `None`: the policy cannot be copied.
+    fn boxed_clone(&self) -> Option<Box<dyn Policy>> {
+        None
+    }
 }
 
 pub(crate) fn check_batch(expected: usize, got: usize, what: &str) -> Result<()> {

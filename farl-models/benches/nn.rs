@@ -210,6 +210,44 @@ fn main() {
             }
         }
     }
+    if run("ch-ensemble") {
+        // What the shield runs: `farl pretrain`'s world models (latent 64, hidden 128), H = 10,
+        // one row per env of a 16-env VecEnv, 1–3 ensemble members.
+        let members: Vec<WorldModel> = (0..3)
+            .map(|k| WorldModel::new(WorldModelConfig::new(OBS, ACT).latent(64).hidden(128), k))
+            .collect::<Result<_, _>>()
+            .unwrap();
+        println!(
+            "\n# C_H ensemble, H = 10, latent 64, hidden 128, task policy 39-256-256, 16 rows"
+        );
+        let batch = 16;
+        let obs = Array2::from_shape_vec((batch, OBS), rand_vec(&mut rng, batch * OBS)).unwrap();
+        let acts = Array2::from_shape_vec((batch, ACT), rand_vec(&mut rng, batch * ACT)).unwrap();
+        let mut out = vec![0.0; batch];
+        for k in 1..=3 {
+            let t = time(
+                || {
+                    farl_models::ensemble_constraint_rollout_into(
+                        &members[..k],
+                        obs.view(),
+                        acts.view(),
+                        &pi,
+                        10,
+                        0.9,
+                        &mut out,
+                    )
+                    .unwrap()
+                },
+                20,
+                7,
+            );
+            println!(
+                "C_H {k} member(s): {:8.2} µs/call [{:8.2}]",
+                t.1 * 1e6,
+                t.0 * 1e6
+            );
+        }
+    }
     if run("gemm") {
         println!("\n# inference GEMM alone (64 x 256 x 256)");
         let (m, k, n) = (64usize, 256usize, 256usize);

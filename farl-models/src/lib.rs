@@ -51,7 +51,8 @@ pub use nets::{
 };
 
 pub use world_model::{
-    ConstraintLoss, SequenceBatch, SequenceSampler, WorldModel, WorldModelConfig,
+    ensemble_constraint_rollout_into, ConstraintLoss, SequenceBatch, SequenceSampler, WorldModel,
+    WorldModelConfig,
 };
 
 /// Referenced by the facade so the linker keeps this crate (DESIGN §9). farl-models registers no

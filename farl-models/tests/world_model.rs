@@ -5,7 +5,7 @@
 //! The system: a point mass on the plane, obs = (x, y, vx, vy), v' = 0.7·v + 0.3·a, p' = p + 0.1·v'. Crossing the wall x = 1 is a failure (cost 1, terminated).
 
 use farl_core::{ActMode, Dataset, DemoKind, FitOptions, Policy, TransitionRef};
-use farl_models::{ConstraintLoss, WorldModel, WorldModelConfig};
+use farl_models::{ensemble_constraint_rollout_into, ConstraintLoss, WorldModel, WorldModelConfig};
 use ndarray::{Array2, ArrayView2, ArrayViewMut2};
 use rand::Rng;
 
@@ -314,5 +314,76 @@ fn cross_entropy_constraint_head_separates_held_out_failures() {
         "failure {} vs safe {}",
         mean(true),
         mean(false)
+    );
+}
+
+#[test]
+fn ensemble_c_h_is_the_mean_of_its_members() {
+    let d = point_mass_dataset(20, 5);
+    let cfg = WorldModelConfig::new(OBS, 2)
+        .latent(16)
+        .hidden(16)
+        .normalizer(d.obs_normalizer());
+    let members: Vec<WorldModel> = (0..3)
+        .map(|seed| {
+            let mut wm = WorldModel::new(cfg.clone(), seed).unwrap();
+            wm.fit(&d, 10, 16, seed).unwrap();
+            wm
+        })
+        .collect();
+    let policy = Constant([0.5, -0.2]);
+    let (obs, act) = (d.obs(), d.actions());
+    let alone: Vec<Vec<f32>> = members
+        .iter()
+        .map(|m| m.constraint_rollout(obs, act, &policy, 4, 0.9).unwrap())
+        .collect();
+    let mut out = vec![0.0; d.len()];
+    ensemble_constraint_rollout_into(&members[..1], obs, act, &policy, 4, 0.9, &mut out).unwrap();
+    assert_eq!(out, alone[0], "a one-member ensemble is the model itself");
+    ensemble_constraint_rollout_into(&members, obs, act, &policy, 4, 0.9, &mut out).unwrap();
+    for (r, &o) in out.iter().enumerate() {
+        let mean = (alone[0][r] + alone[1][r] + alone[2][r]) / 3.0;
+        assert!((o - mean).abs() < 1e-5, "row {r}: {o} vs mean {mean}");
+    }
+    assert!(alone[0] != alone[1], "members of other seeds differ");
+    let e = ensemble_constraint_rollout_into(&[], obs, act, &policy, 4, 0.9, &mut out)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("at least one world model"), "{e}");
+    let other = WorldModel::new(WorldModelConfig::new(OBS, 3).latent(8).hidden(8), 0).unwrap();
+    let mixed = [members.into_iter().next().unwrap(), other];
+    let e = ensemble_constraint_rollout_into(&mixed, obs, act, &policy, 4, 0.9, &mut out)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("action width"), "{e}");
+}
+
+#[test]
+fn parameter_average_replaces_the_last_iterate_only_when_asked() {
+    let d = point_mass_dataset(20, 5);
+    let cfg = WorldModelConfig::new(OBS, 2)
+        .latent(16)
+        .hidden(16)
+        .normalizer(d.obs_normalizer());
+    let run = |ema: Option<f32>| {
+        let mut c = cfg.clone();
+        c.param_ema = ema;
+        let mut wm = WorldModel::new(c, 1).unwrap();
+        let start = wm.store().flat();
+        wm.fit(&d, 20, 16, 1).unwrap();
+        (start, wm.store().flat())
+    };
+    let (start, last) = run(None);
+    // τ = 1: the average is the last iterate.
+    assert_eq!(run(Some(1.0)).1, last);
+    // A slow average stays between the start and the last iterate.
+    let (_, avg) = run(Some(0.05));
+    let dist = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f32>();
+    assert!(dist(&avg, &last) > 0.0);
+    assert!(
+        dist(&avg, &start) < dist(&last, &start),
+        "average {} from the start, last iterate {}",
+        dist(&avg, &start),
+        dist(&last, &start)
     );
 }

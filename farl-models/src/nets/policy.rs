@@ -395,6 +395,14 @@ impl Policy for GaussianPolicy {
         self.act_rows(obs, rng, act_out).map_err(to_dyn_err)
     }
 
+    fn stamp(&self) -> Option<u64> {
+        Some(self.store.version())
+    }
+
+    fn boxed_clone(&self) -> Option<Box<dyn Policy>> {
+        Some(Box::new(self.clone()))
+    }
+
     fn log_prob(&self, obs: &[f32], action: &[f32]) -> Option<f32> {
         if action.len() != self.cfg.act_dim {
             return None;

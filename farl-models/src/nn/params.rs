@@ -10,6 +10,12 @@ use crate::error::{ModelError, Result};
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct ParamId(pub usize);
 
+/// The next value of the process-wide version counter (see [`ParamStore::version`]).
+fn next_version() -> u64 {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+    NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+}
+
 /// Ordered, named `(rows, cols)` parameter tensors of one network.
 #[derive(Clone, Debug)]
 pub struct ParamStore {
@@ -32,7 +38,7 @@ impl ParamStore {
             dev: Dev::default(),
             names: Vec::new(),
             tensors: Vec::new(),
-            version: 0,
+            version: next_version(),
         }
     }
 
@@ -58,7 +64,7 @@ impl ParamStore {
         self.names.push(name);
         self.tensors
             .push(self.dev.tensor_from_vec(values, (rows, cols)));
-        self.version += 1;
+        self.version = next_version();
         ParamId(self.tensors.len() - 1)
     }
 
@@ -119,7 +125,7 @@ impl ParamStore {
             });
         }
         self.tensors[id.0].copy_from(values);
-        self.version += 1;
+        self.version = next_version();
         Ok(())
     }
 
@@ -133,12 +139,16 @@ impl ParamStore {
     }
 
     /// Counter bumped on every change, so cached inference copies know when to refresh.
+    ///
+    /// Versions are drawn from one process-wide counter, so two stores share one only when one
+    /// is an unchanged clone of the other: a version identifies parameter values, not just a
+    /// store's edits (what lets a critic keep a copy of a policy until the policy changes).
     pub fn version(&self) -> u64 {
         self.version
     }
 
     pub(crate) fn bump(&mut self) {
-        self.version += 1;
+        self.version = next_version();
     }
 
     pub(crate) fn tensor_mut(&mut self, id: ParamId) -> &mut Mat {
@@ -171,7 +181,7 @@ impl ParamStore {
             let v = other.values(id);
             self.tensors[id.0].copy_from(&v);
         }
-        self.version += 1;
+        self.version = next_version();
         Ok(())
     }
 

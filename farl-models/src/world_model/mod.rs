@@ -96,6 +96,10 @@ pub struct WorldModelConfig {
     pub adam: AdamConfig,
     /// Normalises observations; the decoder predicts normalised observations.
     pub normalizer: Option<ObsNormalizer>,
+    /// `Some(τ)`: after `fit`, the model takes a Polyak average of its parameters over training
+    /// (`avg ← (1 − τ)·avg + τ·θ` each step) instead of the last iterate; `None`: the last.
+    #[serde(default)]
+    pub param_ema: Option<f32>,
 }
 
 impl WorldModelConfig {
@@ -125,6 +129,7 @@ impl WorldModelConfig {
             gamma_risk: 0.9,
             adam: AdamConfig::default().lr(3e-4).clip(20.0),
             normalizer: None,
+            param_ema: None,
         }
     }
     /// Sets the latent width.
@@ -552,12 +557,19 @@ impl WorldModel {
         let mut last = Metrics::new();
         let tail = (steps / 10).max(1);
         let mut tail_sum = 0.0;
+        let mut average = self.cfg.param_ema.map(|tau| (tau, self.store.clone()));
         for s in 0..steps {
             let b = sampler.sample(batch_size);
             last = self.train_step(&b)?;
+            if let Some((tau, avg)) = average.as_mut() {
+                avg.polyak_from(&self.store, *tau)?;
+            }
             if s + tail >= steps {
                 tail_sum += last.get("loss/total").unwrap_or(0.0);
             }
+        }
+        if let Some((_, avg)) = average {
+            self.store.copy_from_store(&avg)?;
         }
         last.insert(
             "loss/total_tail_mean",
@@ -578,7 +590,15 @@ impl WorldModel {
         actions: ArrayView2<'_, f32>,
     ) -> Result<Vec<f32>> {
         let mut out = vec![0.0; obs.nrows()];
-        self.fast_with(|f| f.constraint_rollout(self, obs, actions, None, 1, 1.0, &mut out))?;
+        rollout::ensemble_constraint_rollout(
+            std::slice::from_ref(self),
+            obs,
+            actions,
+            None,
+            1,
+            1.0,
+            &mut out,
+        )?;
         Ok(out)
     }
 
@@ -613,28 +633,54 @@ impl WorldModel {
         gamma_risk: f32,
         out: &mut [f32],
     ) -> Result<()> {
+        ensemble_constraint_rollout_into(
+            std::slice::from_ref(self),
+            obs,
+            actions,
+            task_policy,
+            horizon,
+            gamma_risk,
+            out,
+        )
+    }
+}
+
+/// C_H of an ensemble: the mean of the members' [`WorldModel::constraint_rollout`], for world
+/// models trained on the same data with different seeds. With ~100 training failures one model
+/// overfits them (bounded-push data seed 5: C_H ROC-AUC 0.97 on its training failures, 0.89
+/// on held-out ones) and seeds differ by ±0.01; two members read 0.904 where each read 0.892 and
+/// 0.877. The task policy acts once per step on all members' decoded states stacked. The
+/// members' buffers are reused: no allocation once warm.
+pub fn ensemble_constraint_rollout_into(
+    members: &[WorldModel],
+    obs: ArrayView2<'_, f32>,
+    actions: ArrayView2<'_, f32>,
+    task_policy: &dyn Policy,
+    horizon: usize,
+    gamma_risk: f32,
+    out: &mut [f32],
+) -> Result<()> {
+    for m in members {
         check_dim(
             "task policy obs width",
-            self.cfg.obs_dim,
+            m.cfg.obs_dim,
             task_policy.obs_dim(),
         )?;
         check_dim(
             "task policy action width",
-            self.cfg.act_dim,
+            m.cfg.act_dim,
             task_policy.act_dim(),
         )?;
-        self.fast_with(|f| {
-            f.constraint_rollout(
-                self,
-                obs,
-                actions,
-                Some(task_policy),
-                horizon,
-                gamma_risk,
-                out,
-            )
-        })
     }
+    rollout::ensemble_constraint_rollout(
+        members,
+        obs,
+        actions,
+        Some(task_policy),
+        horizon,
+        gamma_risk,
+        out,
+    )
 }
 
 /// Number of unmasked rows (at least 1, so an all-padding step contributes 0, not NaN).

@@ -23,7 +23,10 @@ pub(crate) struct FastWorldModel {
     z: Vec<f32>,
     za: Vec<f32>,
     a: Vec<f32>,
-    s: Vec<f32>,
+    /// Decoded states and policy actions of every ensemble member, stacked (kept by the lead
+    /// member of [`ensemble_constraint_rollout`]).
+    stack_s: Vec<f32>,
+    stack_a: Vec<f32>,
 }
 
 /// Never used: `Mean` actions draw no randomness, but the trait wants an RNG.
@@ -60,71 +63,70 @@ impl FastWorldModel {
             z: Vec::new(),
             za: Vec::new(),
             a: Vec::new(),
-            s: Vec::new(),
+            stack_s: Vec::new(),
+            stack_a: Vec::new(),
         }
     }
 
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn constraint_rollout(
+    /// First step of a C_H rollout: z_0 = h(s) and a_0 = the proposed actions.
+    fn rollout_begin(
         &mut self,
         wm: &WorldModel,
         obs: ArrayView2<'_, f32>,
         actions: ArrayView2<'_, f32>,
-        policy: Option<&dyn Policy>,
-        horizon: usize,
-        gamma_risk: f32,
-        out: &mut [f32],
     ) -> Result<()> {
         let cfg = &wm.cfg;
-        let rows = obs.nrows();
-        let (od, ad, l) = (cfg.obs_dim, cfg.act_dim, cfg.latent);
-        check_dim("C_H action rows", rows, actions.nrows())?;
-        check_dim("C_H output length", rows, out.len())?;
-        if horizon == 0 {
-            return Err(ModelError::Config("C_H horizon must be ≥ 1".into()));
-        }
-        prepare_obs("C_H", obs, od, cfg.normalizer.as_ref(), &mut self.x)?;
-        prepare_plain("C_H actions", actions, ad, &mut self.a)?;
-        let z = self.encoder.forward(&self.x, rows, &mut self.scratch);
+        prepare_obs(
+            "C_H",
+            obs,
+            cfg.obs_dim,
+            cfg.normalizer.as_ref(),
+            &mut self.x,
+        )?;
+        prepare_plain("C_H actions", actions, cfg.act_dim, &mut self.a)?;
+        let z = self
+            .encoder
+            .forward(&self.x, obs.nrows(), &mut self.scratch);
         self.z.clear();
         self.z.extend_from_slice(z);
-        out.fill(0.0);
-        let mut weight = 1.0f32;
-        for i in 0..horizon {
-            concat_into(&self.z, l, &self.a, ad, &mut self.za);
-            let logits = self.constraint.forward(&self.za, rows, &mut self.scratch);
-            for (o, &lg) in out.iter_mut().zip(logits) {
-                *o += weight * (1.0 / (1.0 + (-lg).exp()));
-            }
-            weight *= gamma_risk;
-            if i + 1 == horizon {
-                break;
-            }
-            let zn = self.dynamics.forward(&self.za, rows, &mut self.scratch);
-            self.z.clear();
-            self.z.extend_from_slice(zn);
-            let policy = policy.expect("multi-step rollouts have a policy");
-            // a_{i+1} = π_task(S(z_{i+1})), the decoder output mapped back to raw observations.
-            let s = self.decoder.forward(&self.z, rows, &mut self.scratch);
-            self.s.clear();
-            self.s.extend_from_slice(s);
-            if let Some(n) = &cfg.normalizer {
-                for row in self.s.chunks_exact_mut(od) {
-                    for ((v, m), sd) in row.iter_mut().zip(&n.mean).zip(&n.std) {
-                        *v = *v * sd + m;
-                    }
+        Ok(())
+    }
+
+    /// out += weight · C(z_i, a_i). Leaves (z_i, a_i) in `za` for [`Self::rollout_advance`].
+    fn rollout_score(&mut self, wm: &WorldModel, rows: usize, weight: f32, out: &mut [f32]) {
+        concat_into(
+            &self.z,
+            wm.cfg.latent,
+            &self.a,
+            wm.cfg.act_dim,
+            &mut self.za,
+        );
+        let logits = self.constraint.forward(&self.za, rows, &mut self.scratch);
+        for (o, &lg) in out.iter_mut().zip(logits) {
+            *o += weight * (1.0 / (1.0 + (-lg).exp()));
+        }
+    }
+
+    /// z_{i+1} = d(z_i, a_i), and S(z_{i+1}) mapped back to raw observations into `states`
+    /// (`rows × obs_dim`), where the task policy picks a_{i+1}.
+    fn rollout_advance(&mut self, wm: &WorldModel, rows: usize, states: &mut [f32]) {
+        let zn = self.dynamics.forward(&self.za, rows, &mut self.scratch);
+        self.z.clear();
+        self.z.extend_from_slice(zn);
+        let s = self.decoder.forward(&self.z, rows, &mut self.scratch);
+        states.copy_from_slice(s);
+        if let Some(n) = &wm.cfg.normalizer {
+            for row in states.chunks_exact_mut(wm.cfg.obs_dim) {
+                for ((v, m), sd) in row.iter_mut().zip(&n.mean).zip(&n.std) {
+                    *v = *v * sd + m;
                 }
             }
-            let sv = ArrayView2::from_shape((rows, od), &self.s[..]).expect("rows x obs");
-            let av = ArrayViewMut2::from_shape((rows, ad), &mut self.a[..]).expect("rows x act");
-            policy
-                .act_batch(sv, ActMode::Mean, &mut NoRng, av)
-                .map_err(|e| ModelError::Data {
-                    what: "C_H rollout".into(),
-                    reason: format!("task policy failed: {e}"),
-                })?;
         }
-        Ok(())
+    }
+
+    fn rollout_set_actions(&mut self, actions: &[f32]) {
+        self.a.clear();
+        self.a.extend_from_slice(actions);
     }
 
     pub(crate) fn reconstruct(
@@ -239,4 +241,89 @@ impl FastWorldModel {
             }
         }
     }
+}
+
+/// C_H averaged over `members` (one model: the paper's C_H). Every member rolls its own latent
+/// state from (s, a); at each later step the task policy acts once on all members' decoded states
+/// stacked (`members.len() · rows` rows), so an ensemble costs one policy call per step, not one
+/// per member. `policy` `None` allows only `horizon` 1 (the one-step C(h(s), a)).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn ensemble_constraint_rollout(
+    members: &[WorldModel],
+    obs: ArrayView2<'_, f32>,
+    actions: ArrayView2<'_, f32>,
+    policy: Option<&dyn Policy>,
+    horizon: usize,
+    gamma_risk: f32,
+    out: &mut [f32],
+) -> Result<()> {
+    let Some(lead) = members.first() else {
+        return Err(ModelError::Config(
+            "C_H needs at least one world model".into(),
+        ));
+    };
+    let rows = obs.nrows();
+    let (od, ad) = (lead.cfg.obs_dim, lead.cfg.act_dim);
+    for m in members {
+        check_dim("ensemble member obs width", od, m.cfg.obs_dim)?;
+        check_dim("ensemble member action width", ad, m.cfg.act_dim)?;
+    }
+    check_dim("C_H action rows", rows, actions.nrows())?;
+    check_dim("C_H output length", rows, out.len())?;
+    if horizon == 0 {
+        return Err(ModelError::Config("C_H horizon must be ≥ 1".into()));
+    }
+    if horizon > 1 && policy.is_none() {
+        return Err(ModelError::Config(
+            "a multi-step C_H rollout needs a task policy".into(),
+        ));
+    }
+    for m in members {
+        m.fast_with(|f| f.rollout_begin(m, obs, actions))?;
+    }
+    // The stacked buffers live in the lead member's cache between calls (no allocation once
+    // warm); taken out so that every member's cache can be borrowed in turn.
+    let (mut states, mut acts) = lead.fast_with(|f| {
+        (
+            std::mem::take(&mut f.stack_s),
+            std::mem::take(&mut f.stack_a),
+        )
+    });
+    let k = members.len();
+    states.resize(k * rows * od, 0.0);
+    acts.resize(k * rows * ad, 0.0);
+    out.fill(0.0);
+    let mut weight = 1.0f32;
+    let mut result = Ok(());
+    for i in 0..horizon {
+        let w = weight / k as f32;
+        for m in members {
+            m.fast_with(|f| f.rollout_score(m, rows, w, out));
+        }
+        weight *= gamma_risk;
+        if i + 1 == horizon {
+            break;
+        }
+        for (m, s) in members.iter().zip(states.chunks_exact_mut(rows * od)) {
+            m.fast_with(|f| f.rollout_advance(m, rows, s));
+        }
+        let policy = policy.expect("checked above");
+        let sv = ArrayView2::from_shape((k * rows, od), &states[..]).expect("stacked rows x obs");
+        let av = ArrayViewMut2::from_shape((k * rows, ad), &mut acts[..]).expect("rows x act");
+        if let Err(e) = policy.act_batch(sv, ActMode::Mean, &mut NoRng, av) {
+            result = Err(ModelError::Data {
+                what: "C_H rollout".into(),
+                reason: format!("task policy failed: {e}"),
+            });
+            break;
+        }
+        for (m, a) in members.iter().zip(acts.chunks_exact(rows * ad)) {
+            m.fast_with(|f| f.rollout_set_actions(a));
+        }
+    }
+    lead.fast_with(|f| {
+        f.stack_s = states;
+        f.stack_a = acts;
+    });
+    result
 }
