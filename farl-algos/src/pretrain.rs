@@ -53,9 +53,25 @@ pub struct PretrainConfig {
     /// fell to 0.9× of `uni-o4`'s (see the README), so MSE stays.
     pub wm_constraint_loss: ConstraintLoss,
     /// World models trained on the same data with other seeds; the critic's C_H is their mean.
+    /// One world model overfits the ~110 training failures (bounded-push data seed 5: C_H
+    /// ROC-AUC 0.96 on them, 0.89 held out; with the real next actions replayed 0.97 / 0.82),
+    /// and its held-out AUC swings with the seed: 0.892 / 0.877 / 0.851 on three seeds,
+    /// bounded-push data seed 3 0.907 / 0.834 (fragile-push-wall 0.934 / 0.935, 0.949 / 0.948).
+    /// Regularising one model did not help (weight decay 1.0: 0.872; 30% → 10% / 50% failure
+    /// sequences 0.797 / 0.885; c4 1 / 10: 0.838 / 0.884; 1500 / 6000 steps 0.868 / 0.881;
+    /// DESIGN's 128/256 size 0.883; twice the failure data 0.885). Averaging did: the three
+    /// seeds' mean C_H 0.901, pairs 0.877–0.904; with `wm_param_ema` 0.908, pairs 0.896–0.906.
+    /// `wm_ensemble = 3` with `wm_param_ema = 0.005`, as a whole pre-training: bounded-push data
+    /// seed 5 0.911, fragile-push-wall data seed 4 0.959. Not the default: its shield cut
+    /// fragile-push-wall data seed 4's fine-tuned mean-action return to 51.7 / 25.6 / 35.3
+    /// (one model: 89.4 / 91.9 / 78.1; `uni-o4` 102.3 / 80.4 / 74.3), though it helped
+    /// bounded-push data seed 5 (failure episodes 58 / 58 / 38, return 86.3 / 94.7 / 93.9;
+    /// `uni-o4` 84 / 78 / 92, 87.3 / 84.8 / 79.7). See the README.
     pub wm_ensemble: usize,
     /// `Some(τ)`: each world model ends as the Polyak average of its parameters over training
-    /// (`WorldModelConfig::param_ema`); `None`: the last iterate.
+    /// (`WorldModelConfig::param_ema`); `None`: the last iterate. τ = 0.005 (the last ~200 of
+    /// 3000 steps) on bounded-push data seed 5, three seeds: 0.892 / 0.877 / 0.851 → 0.894 /
+    /// 0.892 / 0.862, at no inference cost.
     pub wm_param_ema: Option<f32>,
     /// Decoupled (AdamW) weight decay of the world model's optimiser (0: Adam, TD-MPC2's choice).
     pub wm_weight_decay: f32,
@@ -129,8 +145,8 @@ impl Default for PretrainConfig {
             wm_hidden: 128,
             wm_rho: 0.5,
             wm_constraint_loss: ConstraintLoss::Mse,
-            wm_ensemble: 3,
-            wm_param_ema: Some(0.005),
+            wm_ensemble: 1,
+            wm_param_ema: None,
             wm_weight_decay: 0.0,
             wm_failure_fraction: 0.3,
             wm_constraint_coef: 4.0,
