@@ -66,7 +66,8 @@ pub struct PretrainConfig {
     /// fragile-push-wall data seed 4's fine-tuned mean-action return to 51.7 / 25.6 / 35.3
     /// (one model: 89.4 / 91.9 / 78.1; `uni-o4` 102.3 / 80.4 / 74.3), though it helped
     /// bounded-push data seed 5 (failure episodes 58 / 58 / 38, return 86.3 / 94.7 / 93.9;
-    /// `uni-o4` 84 / 78 / 92, 87.3 / 84.8 / 79.7). See the README.
+    /// `uni-o4` 84 / 78 / 92, 87.3 / 84.8 / 79.7), and bounded-push 3 and fragile-push-wall 0; and
+    /// the shield ran at 2,616–2,781 env steps/s instead of 3,279–3,713. See the README.
     pub wm_ensemble: usize,
     /// `Some(τ)`: each world model ends as the Polyak average of its parameters over training
     /// (`WorldModelConfig::param_ema`); `None`: the last iterate. τ = 0.005 (the last ~200 of
