@@ -64,7 +64,8 @@ pub struct PretrainConfig {
     /// `wm_ensemble = 3` with `wm_param_ema = 0.005`, as a whole pre-training: bounded-push data
     /// seed 5 0.911, fragile-push-wall data seed 4 0.959. Not the default: its shield cut
     /// fragile-push-wall data seed 4's fine-tuned mean-action return to 51.7 / 25.6 / 35.3
-    /// (one model: 89.4 / 91.9 / 78.1; `uni-o4` 102.3 / 80.4 / 74.3), though it helped
+    /// (one model: 89.4 / 91.9 / 78.1; `uni-o4` 102.3 / 80.4 / 74.3; over five seeds 0.79× of
+    /// `uni-o4`'s, one model 1.02×), though it helped
     /// bounded-push data seed 5 (failure episodes 58 / 58 / 38, return 86.3 / 94.7 / 93.9;
     /// `uni-o4` 84 / 78 / 92, 87.3 / 84.8 / 79.7), and bounded-push 3 and fragile-push-wall 0; and
     /// the shield ran at 2,616–2,781 env steps/s instead of 3,279–3,713. See the README.
