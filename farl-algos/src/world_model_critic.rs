@@ -212,6 +212,12 @@ impl SafetyCritic for WorldModelCritic {
 }
 
 fn build(cfg: WorldModelCriticConfig, ctx: &BuildContext) -> Result<Box<dyn SafetyCritic>> {
+    if cfg.members == Some(0) {
+        return Err(Error::Config {
+            context: "critic `world-model`".into(),
+            message: "members must be at least 1".into(),
+        });
+    }
     let (models, manifest) = match &ctx.artifacts {
         Some(dir) => {
             let manifest = Manifest::load(dir)?;
@@ -242,12 +248,6 @@ fn build(cfg: WorldModelCriticConfig, ctx: &BuildContext) -> Result<Box<dyn Safe
         (true, Some(s)) => Some(WorldModelConfig::new(s.obs_dim, s.act_dim).horizon(horizon)),
         _ => None,
     };
-    if cfg.members == Some(0) {
-        return Err(Error::Config {
-            context: "critic `world-model`".into(),
-            message: "members must be at least 1".into(),
-        });
-    }
     Ok(Box::new(WorldModelCritic {
         horizon,
         gamma_risk,
@@ -276,11 +276,8 @@ mod tests {
     use farl_models::{GaussianPolicy, GaussianPolicyConfig};
     use ndarray::array;
 
-    #[test]
-    fn horizon_and_gamma_default_to_the_calibration_in_the_manifest() {
-        let dir = tempfile::tempdir().unwrap();
-        let wm = WorldModel::new(WorldModelConfig::new(2, 1).latent(16).hidden(32), 3).unwrap();
-        wm.save(dir.path().join(WORLD_MODEL)).unwrap();
+    /// A toy-sized pre-training's manifest: ε_safe 0.2 calibrated at H 3, γ_risk 0.5.
+    fn save_toy_manifest(dir: &Path, world_model_members: Option<usize>) {
         Manifest {
             task: "toy".into(),
             obs_dim: 2,
@@ -290,10 +287,18 @@ mod tests {
             epsilon_safe: Some(0.2),
             critic_horizon: Some(3),
             gamma_risk: Some(0.5),
-            world_model_members: None,
+            world_model_members,
         }
-        .save(dir.path())
+        .save(dir)
         .unwrap();
+    }
+
+    #[test]
+    fn horizon_and_gamma_default_to_the_calibration_in_the_manifest() {
+        let dir = tempfile::tempdir().unwrap();
+        let wm = WorldModel::new(WorldModelConfig::new(2, 1).latent(16).hidden(32), 3).unwrap();
+        wm.save(dir.path().join(WORLD_MODEL)).unwrap();
+        save_toy_manifest(dir.path(), None);
         let ctx = BuildContext {
             seed: 0,
             env_spec: Some(crate::toy::Reach::new().spec().clone()),
@@ -425,19 +430,7 @@ mod tests {
                 .save(dir.path().join(world_model_member(k as usize)))
                 .unwrap();
         }
-        Manifest {
-            task: "toy".into(),
-            obs_dim: 2,
-            act_dim: 1,
-            normalizer: ObsNormalizer::identity(2),
-            expert_return: None,
-            epsilon_safe: Some(0.2),
-            critic_horizon: Some(3),
-            gamma_risk: Some(0.5),
-            world_model_members: Some(2),
-        }
-        .save(dir.path())
-        .unwrap();
+        save_toy_manifest(dir.path(), Some(2));
         let ctx = BuildContext {
             seed: 0,
             env_spec: Some(crate::toy::Reach::new().spec().clone()),

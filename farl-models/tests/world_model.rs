@@ -116,6 +116,14 @@ fn small_config(train: &Dataset) -> WorldModelConfig {
         .normalizer(train.obs_normalizer())
 }
 
+/// The smallest model the quick (non-learning) tests build.
+fn tiny_config(data: &Dataset) -> WorldModelConfig {
+    WorldModelConfig::new(OBS, 2)
+        .latent(16)
+        .hidden(16)
+        .normalizer(data.obs_normalizer())
+}
+
 #[test]
 fn world_model_predicts_held_out_failures_and_reconstructs_states() {
     let train = point_mass_dataset(200, 1);
@@ -239,10 +247,7 @@ fn sampler_oversamples_failures_and_respects_episodes() {
 #[test]
 fn training_is_deterministic_per_seed() {
     let d = point_mass_dataset(20, 5);
-    let cfg = WorldModelConfig::new(OBS, 2)
-        .latent(16)
-        .hidden(16)
-        .normalizer(d.obs_normalizer());
+    let cfg = tiny_config(&d);
     let run = |seed: u64| {
         let mut wm = WorldModel::new(cfg.clone(), seed).unwrap();
         wm.fit(&d, 15, 16, seed).unwrap();
@@ -320,10 +325,7 @@ fn cross_entropy_constraint_head_separates_held_out_failures() {
 #[test]
 fn ensemble_c_h_is_the_mean_of_its_members() {
     let d = point_mass_dataset(20, 5);
-    let cfg = WorldModelConfig::new(OBS, 2)
-        .latent(16)
-        .hidden(16)
-        .normalizer(d.obs_normalizer());
+    let cfg = tiny_config(&d);
     let members: Vec<WorldModel> = (0..3)
         .map(|seed| {
             let mut wm = WorldModel::new(cfg.clone(), seed).unwrap();
@@ -361,10 +363,7 @@ fn ensemble_c_h_is_the_mean_of_its_members() {
 #[test]
 fn parameter_average_replaces_the_last_iterate_only_when_asked() {
     let d = point_mass_dataset(20, 5);
-    let cfg = WorldModelConfig::new(OBS, 2)
-        .latent(16)
-        .hidden(16)
-        .normalizer(d.obs_normalizer());
+    let cfg = tiny_config(&d);
     let run = |ema: Option<f32>| {
         let mut c = cfg.clone();
         c.param_ema = ema;
