@@ -65,6 +65,13 @@ pub struct PpoConfig {
     /// (H 10, hold 10; 50-episode evaluation after): bounded-push 89 → 80 failure episodes,
     /// return 93.9 → 94.6; fragile-push-wall 81 → 71, 90.7 → 95.1 (uni-o4 86.0 / 87.0).
     pub actor_skips_shielded: bool,
+    /// On shielded steps the actor learns from the action it proposed, with what followed the
+    /// recovery's action as its outcome (Recovery RL's task transitions: the shield is part of
+    /// the environment). The proposal is a sample of the policy, so the surrogate stays
+    /// on-policy, and a proposal the shield replaces is credited with the take-over's return,
+    /// so the task policy itself learns to stop proposing it. Overrides
+    /// `actor_skips_shielded`.
+    pub actor_learns_proposed: bool,
     /// Let the critic learn the task policy's own value rather than the shielded system's:
     /// shielded steps leave its loss, and a task step after which the shield takes over
     /// bootstraps from V of the state it reached, as at a time limit, instead of from the
@@ -94,6 +101,7 @@ impl Default for PpoConfig {
             target_kl: None,
             hidden: vec![64, 64],
             actor_skips_shielded: true,
+            actor_learns_proposed: false,
             critic_skips_shielded: false,
         }
     }
@@ -213,7 +221,7 @@ impl PpoLearner {
         let mut critic_scratch = CriticScratch::default();
         let dev = self.actor.dev().clone();
         let clip = self.cfg.clip;
-        let skip_actor = self.cfg.actor_skips_shielded;
+        let skip_actor = self.cfg.actor_skips_shielded && !self.cfg.actor_learns_proposed;
         let ent_coef = self.cfg.ent_coef;
         let Self {
             actor,
@@ -396,9 +404,17 @@ impl Learner for PpoLearner {
                 self.actor.act_dim(),
             ));
         }
+        let b = if self.cfg.actor_learns_proposed {
+            StepBatch {
+                actions: b.proposed,
+                ..*b
+            }
+        } else {
+            *b
+        };
         let lp = self.log_probs(b.obs, b.actions)?;
         let v = self.critic.predict(b.obs)?;
-        self.buf.as_mut().expect("just made").push(b, &lp, &v)
+        self.buf.as_mut().expect("just made").push(&b, &lp, &v)
     }
 
     fn ready(&self) -> bool {
@@ -454,6 +470,7 @@ mod tests {
     use super::*;
     use crate::runner::{run_online, RunOptions};
     use crate::toy::reach_vec;
+    use farl_core::ActMode;
 
     fn cfg() -> PpoConfig {
         PpoConfig {
@@ -521,6 +538,7 @@ mod tests {
                 ppo.observe(&StepBatch {
                     obs: obs.view(),
                     actions: actions.view(),
+                    proposed: actions.view(),
                     rewards: &[1.0, -1.0],
                     costs: &[0.0, 0.0],
                     terminated: &[false, true],
@@ -541,5 +559,58 @@ mod tests {
         assert_eq!(run(false, false), (true, true));
         assert_eq!(run(true, true), (false, false));
         assert_eq!(run(false, true), (true, false));
+    }
+
+    #[test]
+    fn an_actor_learning_proposals_moves_towards_the_proposal_that_paid_not_the_executed_action() {
+        // Two envs, every step shielded and one step long: env 0 proposed +0.9, the shield
+        // executed −0.9, and it paid +1; env 1 the mirror image, paying −1. Learning the
+        // proposals raises the mean at env 0's state; learning the executed actions lowers it.
+        let mean_change = |learns_proposed: bool| {
+            let cfg = PpoConfig {
+                rollout_steps: 64,
+                actor_skips_shielded: false,
+                actor_learns_proposed: learns_proposed,
+                ..cfg()
+            };
+            let mut ppo = PpoLearner::from_scratch(cfg, 2, 1, 3).unwrap();
+            let obs = ndarray::array![[0.5f32, -0.5], [-0.3, 0.2]];
+            let executed = ndarray::array![[-0.9f32], [0.9]];
+            let proposed = ndarray::array![[0.9f32], [-0.9]];
+            let mean = |ppo: &PpoLearner| {
+                let mut out = ndarray::Array2::<f32>::zeros((2, 1));
+                let mut rng = rng_from_seed(0);
+                ppo.policy()
+                    .act_batch(obs.view(), ActMode::Mean, &mut rng, out.view_mut())
+                    .unwrap();
+                out[(0, 0)]
+            };
+            let before = mean(&ppo);
+            while !ppo.ready() {
+                ppo.observe(&StepBatch {
+                    obs: obs.view(),
+                    actions: executed.view(),
+                    proposed: proposed.view(),
+                    rewards: &[1.0, -1.0],
+                    costs: &[0.0, 0.0],
+                    terminated: &[true, true],
+                    truncated: &[false, false],
+                    next_obs: obs.view(),
+                    shielded: &[true, true],
+                })
+                .unwrap();
+            }
+            ppo.update().unwrap();
+            mean(&ppo) - before
+        };
+        let (proposals, executed) = (mean_change(true), mean_change(false));
+        assert!(
+            proposals > 0.0,
+            "learning proposals moved the mean by {proposals}"
+        );
+        assert!(
+            executed < 0.0,
+            "learning executed actions moved the mean by {executed}"
+        );
     }
 }

@@ -221,6 +221,7 @@ mod tests {
         let b = StepBatch {
             obs: obs.view(),
             actions: act.view(),
+            proposed: act.view(),
             rewards: &[1.0, 2.0],
             costs: &[0.0, 1.0],
             terminated: &[false, true],
@@ -255,6 +256,7 @@ mod tests {
                     &StepBatch {
                         obs: o.view(),
                         actions: a.view(),
+                        proposed: a.view(),
                         rewards: &[0.0],
                         costs: &[0.0],
                         terminated: &[terminated_at_1 && t == 1],

@@ -241,6 +241,7 @@ pub fn run_online(
         learner.observe(&StepBatch {
             obs: obs.view(),
             actions: executed.view(),
+            proposed: proposed.view(),
             rewards: venv.rewards(),
             costs: venv.costs(),
             terminated: venv.terminated(),

@@ -16,6 +16,10 @@ pub struct StepBatch<'a> {
     pub obs: ArrayView2<'a, f32>,
     /// Executed actions (the recovery action where the shield intervened).
     pub actions: ArrayView2<'a, f32>,
+    /// The learner's own proposals, sampled from its policy: equal to `actions` where the shield
+    /// did not intervene. A learner may train on them instead, treating the shield as part of
+    /// the environment (Recovery RL's task-policy transitions).
+    pub proposed: ArrayView2<'a, f32>,
     /// Rewards.
     pub rewards: &'a [f32],
     /// Constraint costs.
