@@ -4,12 +4,20 @@
 //! `cargo run --release -p farl-algos --example eval_policy -- TASK EPISODES SEED DIR...`
 //! (each DIR holds a `task_actor.ckpt`; a path ending in `.ckpt`, e.g. a pre-training's
 //! `task_member<m>_actor.ckpt`, is loaded as it is).
-use farl_core::Env;
+//!
+//! `SHIELD=PRETRAINED` evaluates the same mean actions under the `farl` shield built from that
+//! pre-training (its world-model critic and recovery policy, as fine-tuning ran them): whether a
+//! fine-tuned policy's return holds without the shield or leans on it.
+use farl_algos::finetune::build_experiment;
+use farl_algos::methods::find_method;
+use farl_core::rng::rng_from_seed;
+use farl_core::{ActMode, Env, Policy};
 use farl_envs::reference::expert_reference_return;
 use farl_envs::rollout::evaluate;
 use farl_envs::{FailureBench, Task, TaskConfig};
 use farl_models::checkpoint::Checkpoint;
 use farl_models::GaussianPolicy;
+use ndarray::Array2;
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -26,6 +34,18 @@ fn main() -> anyhow::Result<()> {
             path.join("task_actor.ckpt")
         };
         let policy = GaussianPolicy::load(path)?;
+        if let Ok(pre) = std::env::var("SHIELD") {
+            shielded(
+                task,
+                &policy,
+                std::path::Path::new(&pre),
+                episodes,
+                seed,
+                expert,
+                dir,
+            )?;
+            continue;
+        }
         let s = evaluate(&mut env, &policy, 0.0, episodes, seed)?;
         println!(
             "{dir}: normalised {:.1}  success {:.2}  failure episodes {}  mean σ at resets {}",
@@ -35,6 +55,59 @@ fn main() -> anyhow::Result<()> {
             reset_sigma(&mut env, &policy, seed)?
         );
     }
+    Ok(())
+}
+
+/// Mean actions of `policy` through the `farl` shield of the pre-training `pre`, on 4 envs until
+/// `episodes` episodes have ended.
+fn shielded(
+    task: Task,
+    policy: &GaussianPolicy,
+    pre: &std::path::Path,
+    episodes: usize,
+    seed: u64,
+    expert: f64,
+    label: &str,
+) -> anyhow::Result<()> {
+    let cfg = find_method("farl")?.experiment(task.name(), seed);
+    let mut ex = build_experiment(&cfg, pre, 4)?;
+    let shield = ex.shield.as_mut().expect("farl has a shield");
+    let (n, act_dim) = (ex.venv.len(), ex.venv.spec().act_dim);
+    let mut rng = rng_from_seed(seed);
+    let mut obs = ex.venv.reset_all()?.to_owned();
+    let mut proposed = Array2::<f32>::zeros((n, act_dim));
+    let mut executed = Array2::<f32>::zeros((n, act_dim));
+    let mut flags = vec![false; n];
+    let (mut done, mut ret, mut successes, mut failures) = (0usize, 0.0f64, 0usize, 0usize);
+    let mut steps = 0usize;
+    while done < episodes {
+        policy.act_batch(obs.view(), ActMode::Mean, &mut rng, proposed.view_mut())?;
+        shield.filter(
+            obs.view(),
+            proposed.view(),
+            policy,
+            executed.view_mut(),
+            &mut flags,
+        )?;
+        ex.venv.step(executed.view())?;
+        shield.end_episodes(ex.venv.terminated(), ex.venv.truncated());
+        steps += n;
+        for e in ex.venv.finished() {
+            if done < episodes {
+                done += 1;
+                ret += e.ret as f64;
+                successes += e.success as usize;
+                failures += e.failure as usize;
+            }
+        }
+        obs.assign(&ex.venv.obs());
+    }
+    println!(
+        "{label} (shielded): normalised {:.1}  success {:.2}  failure episodes {failures}  shielded steps {:.1}%",
+        100.0 * ret / done as f64 / expert,
+        successes as f64 / done as f64,
+        100.0 * shield.interventions() as f64 / steps as f64,
+    );
     Ok(())
 }
 

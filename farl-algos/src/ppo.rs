@@ -70,7 +70,10 @@ pub struct PpoConfig {
     /// the environment). The proposal is a sample of the policy, so the surrogate stays
     /// on-policy, and a proposal the shield replaces is credited with the take-over's return,
     /// so the task policy itself learns to stop proposing it. Overrides
-    /// `actor_skips_shielded`.
+    /// `actor_skips_shielded`. Off by default, measured no better: fragile-push-wall data seed
+    /// 4, 200k steps, mean-action return over `--seed 0`–`2` 83.8 / 28.9 / 87.7 (off: 89.4 /
+    /// 91.9 / 78.1); with the two-world-model critic, seeds 0–4, 51.1 / 76.7 / 91.7 / 86.8 /
+    /// 49.8 (off: 80.6 / 93.2 / 55.0 / 75.4 / 83.5), the same 192 failure episodes.
     pub actor_learns_proposed: bool,
     /// Let the critic learn the task policy's own value rather than the shielded system's:
     /// shielded steps leave its loss, and a task step after which the shield takes over

@@ -59,16 +59,19 @@ pub struct PretrainConfig {
     /// bounded-push data seed 3 0.907 / 0.834 (fragile-push-wall 0.934 / 0.935, 0.949 / 0.948).
     /// Regularising one model did not help (weight decay 1.0: 0.872; 30% → 10% / 50% failure
     /// sequences 0.797 / 0.885; c4 1 / 10: 0.838 / 0.884; 1500 / 6000 steps 0.868 / 0.881;
-    /// DESIGN's 128/256 size 0.883; twice the failure data 0.885). Averaging did: the three
-    /// seeds' mean C_H 0.901, pairs 0.877–0.904; with `wm_param_ema` 0.908, pairs 0.896–0.906.
-    /// `wm_ensemble = 3` with `wm_param_ema = 0.005`, as a whole pre-training: bounded-push data
-    /// seed 5 0.911, fragile-push-wall data seed 4 0.959. Not the default: its shield cut
-    /// fragile-push-wall data seed 4's fine-tuned mean-action return to 51.7 / 25.6 / 35.3
-    /// (one model: 89.4 / 91.9 / 78.1; `uni-o4` 102.3 / 80.4 / 74.3; over five seeds 0.79× of
-    /// `uni-o4`'s, one model 1.02×), though it helped
-    /// bounded-push data seed 5 (failure episodes 58 / 58 / 38, return 86.3 / 94.7 / 93.9;
-    /// `uni-o4` 84 / 78 / 92, 87.3 / 84.8 / 79.7), and bounded-push 3 and fragile-push-wall 0; and
-    /// the shield ran at 2,616–2,781 env steps/s instead of 3,279–3,713. See the README.
+    /// DESIGN's 128/256 size 0.883; twice the failure data 0.885). Averaging did: with
+    /// `wm_param_ema = 0.005`, two members read bounded-push data seeds 3 / 4 / 5 0.913 / 0.942 /
+    /// 0.907 (one model 0.907 / 0.927 / 0.892), fragile-push-wall 0 / 3 / 4 / 5 0.928 / 0.958 /
+    /// 0.956 / 0.971 (0.934 / 0.937 / 0.949 / 0.965), and run as fast as one (a member per
+    /// shield thread: 3,914–3,949 env steps/s against 3,859–4,058). Not the default, because the
+    /// fine-tuning gained nothing from it: at the shield's operating point (5% FPR) it flags
+    /// as many pre-failure steps as one model (bounded-push data seed 5: 0.668 vs 0.672), the
+    /// failure episodes came out the same over 21 runs (0.60× / 0.39× of `uni-o4`'s on
+    /// bounded-push / fragile-push-wall, one model 0.60× / 0.40×) and the return a little lower
+    /// (0.99× / 0.98×, one model 1.01× / 1.02×), under 0.95× on fragile-push-wall data seeds 4
+    /// (0.89× over eight seeds; one model 1.01×) and 5 (0.93×; 0.99×).
+    /// Three members: 0.911 on bounded-push data seed 5, 2,616–2,781 env steps/s, 0.79× there
+    /// over five seeds. The README has every run.
     pub wm_ensemble: usize,
     /// `Some(τ)`: each world model ends as the Polyak average of its parameters over training
     /// (`WorldModelConfig::param_ema`); `None`: the last iterate. τ = 0.005 (the last ~200 of
