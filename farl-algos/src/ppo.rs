@@ -524,6 +524,30 @@ mod tests {
         assert_eq!(critic.store().flat(), ppo.critic().store().flat());
     }
 
+    /// Observes one two-env step, both envs shielded, rewards +1 / −1, until a rollout is full.
+    fn fill_with_shielded_step(
+        ppo: &mut PpoLearner,
+        obs: &ndarray::Array2<f32>,
+        executed: &ndarray::Array2<f32>,
+        proposed: &ndarray::Array2<f32>,
+        terminated: &[bool],
+    ) {
+        while !ppo.ready() {
+            ppo.observe(&StepBatch {
+                obs: obs.view(),
+                actions: executed.view(),
+                proposed: proposed.view(),
+                rewards: &[1.0, -1.0],
+                costs: &[0.0, 0.0],
+                terminated,
+                truncated: &[false, false],
+                next_obs: obs.view(),
+                shielded: &[true, true],
+            })
+            .unwrap();
+        }
+    }
+
     #[test]
     fn learners_that_skip_shielded_steps_do_not_move_on_a_fully_shielded_rollout() {
         let run = |actor_skips: bool, critic_skips: bool| {
@@ -537,20 +561,7 @@ mod tests {
             let (actor0, critic0) = (ppo.actor().store().flat(), ppo.critic().store().flat());
             let obs = ndarray::array![[0.5f32, -0.5], [-0.3, 0.2]];
             let actions = ndarray::array![[0.9f32], [-0.9]];
-            while !ppo.ready() {
-                ppo.observe(&StepBatch {
-                    obs: obs.view(),
-                    actions: actions.view(),
-                    proposed: actions.view(),
-                    rewards: &[1.0, -1.0],
-                    costs: &[0.0, 0.0],
-                    terminated: &[false, true],
-                    truncated: &[false, false],
-                    next_obs: obs.view(),
-                    shielded: &[true, true],
-                })
-                .unwrap();
-            }
+            fill_with_shielded_step(&mut ppo, &obs, &actions, &actions, &[false, true]);
             ppo.update().unwrap();
             (
                 ppo.actor().store().flat() != actor0,
@@ -589,20 +600,7 @@ mod tests {
                 out[(0, 0)]
             };
             let before = mean(&ppo);
-            while !ppo.ready() {
-                ppo.observe(&StepBatch {
-                    obs: obs.view(),
-                    actions: executed.view(),
-                    proposed: proposed.view(),
-                    rewards: &[1.0, -1.0],
-                    costs: &[0.0, 0.0],
-                    terminated: &[true, true],
-                    truncated: &[false, false],
-                    next_obs: obs.view(),
-                    shielded: &[true, true],
-                })
-                .unwrap();
-            }
+            fill_with_shielded_step(&mut ppo, &obs, &executed, &proposed, &[true, true]);
             ppo.update().unwrap();
             mean(&ppo) - before
         };
