@@ -9,7 +9,7 @@
 //!
 //! `cargo run --release -p farl-algos --example critic_replay_probe -- PRETRAINED [HELDOUT_FRACTION [held|train [OTHER_PRETRAINED...]]]`
 use farl_algos::artifacts::{Manifest, TASK_ACTOR, WORLD_MODEL};
-use farl_algos::critic_eval::{precedes_failure_labels, roc_auc};
+use farl_algos::critic_eval::{precedes_failure_labels, roc_auc, steps_to_failure};
 use farl_algos::pretrain::split_episodes;
 use farl_core::Dataset;
 use farl_models::checkpoint::Checkpoint;
@@ -109,19 +109,7 @@ fn main() -> anyhow::Result<()> {
     }
     // Which safe steps the shield's score confuses with the positives: the AUC of the positives
     // against each group of negatives alone.
-    let costs = held.costs();
-    let mut dist: Vec<Option<usize>> = vec![None; n];
-    for ep in held.episodes() {
-        let mut d: Option<usize> = None;
-        for i in ep.range.clone().rev() {
-            if costs[i] > 0.0 {
-                d = Some(0);
-            } else if let Some(d) = d.as_mut() {
-                *d += 1;
-            }
-            dist[i] = d;
-        }
-    }
+    let dist = steps_to_failure(&held);
     type Group = Box<dyn Fn(Option<usize>) -> bool>;
     let groups: [(&str, Group); 4] = [
         (

@@ -7,21 +7,30 @@ use farl_core::Dataset;
 /// For each transition, whether a cost-1 step of the same episode occurs at it or within the next
 /// `horizon - 1` steps (i.e. a failure is reached within `horizon` steps).
 pub fn precedes_failure_labels(data: &Dataset, horizon: usize) -> Vec<bool> {
-    let mut labels = vec![false; data.len()];
+    steps_to_failure(data)
+        .into_iter()
+        .map(|d| d.is_some_and(|d| d < horizon))
+        .collect()
+}
+
+/// For each transition, how many steps later its episode reaches a cost-1 step (0 at the failure
+/// itself), or `None` where no failure follows in the episode.
+pub fn steps_to_failure(data: &Dataset) -> Vec<Option<usize>> {
+    let mut dist = vec![None; data.len()];
     let costs = data.costs();
     for ep in data.episodes() {
         // Walk backwards remembering the distance to the next failure.
-        let mut steps_to_failure: Option<usize> = None;
+        let mut next: Option<usize> = None;
         for i in ep.range.clone().rev() {
             if costs[i] > 0.0 {
-                steps_to_failure = Some(0);
-            } else if let Some(d) = steps_to_failure.as_mut() {
+                next = Some(0);
+            } else if let Some(d) = next.as_mut() {
                 *d += 1;
             }
-            labels[i] = steps_to_failure.is_some_and(|d| d < horizon);
+            dist[i] = next;
         }
     }
-    labels
+    dist
 }
 
 #[cfg(test)]
