@@ -15,9 +15,10 @@ pub struct RolloutBuffer {
     filled: usize,
     /// s_t, `(steps * n_envs, obs_dim)`.
     pub obs: Vec<f32>,
-    /// Executed a_t.
+    /// Executed a_t (the task policy's proposal instead where the learner trains on proposals,
+    /// `PpoConfig::actor_learns_proposed`).
     pub actions: Vec<f32>,
-    /// log π_old(a_t | s_t) of the executed action.
+    /// log π_old(a_t | s_t) of the stored action.
     pub log_probs: Vec<f32>,
     /// V(s_t) at collection time.
     pub values: Vec<f32>,
