@@ -104,6 +104,16 @@ fn tiny_bench_end_to_end() {
         serde_json::from_slice(&std::fs::read(&record).unwrap()).unwrap();
     let first = farl::algos::pretrain::PretrainSummary::load(&pre).unwrap();
     assert_eq!(first.handover_interaction, written);
+    // The critic's held-out AUC comes with its bootstrap interval over the held-out episodes.
+    let auc = first
+        .critic_roc_auc
+        .expect("held-out failures to judge the critic on");
+    let [lo, hi] = first
+        .critic_roc_auc_ci95
+        .expect("an interval beside the AUC");
+    // (The tiny run holds out so few episodes that the interval may be a point.)
+    assert!(lo <= auc && auc <= hi, "{lo} ≤ {auc} ≤ {hi}");
+    assert!(first.critic_heldout_failures > 0);
     // Every run file carries what its pre-training spent, and the report shows it.
     for r in &runs {
         assert_eq!(

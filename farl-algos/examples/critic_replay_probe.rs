@@ -7,9 +7,13 @@
 //!   collection policy's), so only the world model's own prediction error is left;
 //! - `one-step`: C(h(s), a) alone.
 //!
+//! Each with a 95% bootstrap interval over the held-out episodes (`critic_eval::heldout_auc_interval`).
+//!
 //! `cargo run --release -p farl-algos --example critic_replay_probe -- PRETRAINED [HELDOUT_FRACTION [held|train [OTHER_PRETRAINED...]]]`
 use farl_algos::artifacts::{Manifest, TASK_ACTOR, WORLD_MODEL};
-use farl_algos::critic_eval::{precedes_failure_labels, roc_auc, steps_to_failure};
+use farl_algos::critic_eval::{
+    heldout_auc_interval, precedes_failure_labels, roc_auc, steps_to_failure,
+};
 use farl_algos::pretrain::split_episodes;
 use farl_core::Dataset;
 use farl_models::checkpoint::Checkpoint;
@@ -54,8 +58,10 @@ fn main() -> anyhow::Result<()> {
                 *a += b;
             }
         }
+        let (lo, hi) =
+            heldout_auc_interval(&mean, &labels, &held, 12).unwrap_or((f64::NAN, f64::NAN));
         println!(
-            "  ensemble of {}: ROC-AUC {:.4}",
+            "  ensemble of {}: ROC-AUC {:.4} (95% CI over episodes {lo:.3}–{hi:.3})",
             others.len() + 1,
             roc_auc(&mean, &labels).unwrap_or(f64::NAN)
         );
@@ -102,8 +108,9 @@ fn main() -> anyhow::Result<()> {
         ("replay", &replay),
         ("one-step", &one_step),
     ] {
+        let (lo, hi) = heldout_auc_interval(s, &labels, &held, 12).unwrap_or((f64::NAN, f64::NAN));
         println!(
-            "  {name:>8}: ROC-AUC {:.4}",
+            "  {name:>8}: ROC-AUC {:.4} (95% CI over episodes {lo:.3}–{hi:.3})",
             roc_auc(s, &labels).unwrap_or(f64::NAN)
         );
     }

@@ -2,7 +2,32 @@
 //! within H steps (the event C_H is meant to predict), and the ROC-AUC of the critic's scores for it.
 
 pub use farl_core::metrics::roc_auc;
+use farl_core::metrics::roc_auc_group_bootstrap;
 use farl_core::Dataset;
+
+/// Bootstrap resamples behind [`heldout_auc_interval`] (~2 s on 20k held-out steps).
+pub const AUC_BOOTSTRAP_RESAMPLES: usize = 1000;
+
+/// 95% interval of the ROC-AUC of `scores` for `labels` on `data`, by resampling its episodes
+/// with replacement (the unit the held-out split draws).
+pub fn heldout_auc_interval(
+    scores: &[f32],
+    labels: &[bool],
+    data: &Dataset,
+    seed: u64,
+) -> Option<(f64, f64)> {
+    let groups: Vec<_> = data.episodes().into_iter().map(|e| e.range).collect();
+    roc_auc_group_bootstrap(scores, labels, &groups, AUC_BOOTSTRAP_RESAMPLES, 0.95, seed)
+}
+
+/// Episodes of `data` with a cost-1 step.
+pub fn failing_episodes(data: &Dataset) -> usize {
+    let dist = steps_to_failure(data);
+    data.episodes()
+        .iter()
+        .filter(|e| dist[e.range.start].is_some())
+        .count()
+}
 
 /// For each transition, whether a cost-1 step of the same episode occurs at it or within the next
 /// `horizon - 1` steps (i.e. a failure is reached within `horizon` steps).

@@ -18,7 +18,7 @@ use farl_models::{ConstraintLoss, GaussianPolicy, WorldModel, WorldModelConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{world_model_member, Manifest, RECOVERY_ACTOR, TASK_ACTOR, TASK_VALUE};
-use crate::critic_eval::{precedes_failure_labels, roc_auc};
+use crate::critic_eval::{heldout_auc_interval, precedes_failure_labels, roc_auc};
 use crate::q_safe::{QSafeConfig, QSafeCritic, Q_SAFE};
 use crate::uni_o4::{self, UniO4Config};
 use crate::world_model_critic::{WorldModelCritic, WorldModelCriticConfig};
@@ -59,7 +59,7 @@ pub struct PretrainConfig {
     /// bounded-push data seed 3 0.907 / 0.834 (fragile-push-wall 0.934 / 0.935, 0.949 / 0.948).
     /// Regularising one model did not help (weight decay 1.0: 0.872; 30% → 10% / 50% failure
     /// sequences 0.797 / 0.885; c4 1 / 10: 0.838 / 0.884; 1500 / 6000 steps 0.868 / 0.881;
-    /// DESIGN's 128/256 size 0.883; twice the failure data 0.885). Averaging did: with
+    /// DESIGN's 128/256 size 0.883; twice the failure data 0.885; `wm_input_noise`). Averaging did: with
     /// `wm_param_ema = 0.005`, two members read bounded-push data seeds 3 / 4 / 5 0.913 / 0.942 /
     /// 0.907 (one model 0.907 / 0.927 / 0.892), fragile-push-wall 0 / 3 / 4 / 5 0.928 / 0.958 /
     /// 0.956 / 0.971 (0.934 / 0.937 / 0.949 / 0.965), and run as fast as one (a member per
@@ -68,16 +68,24 @@ pub struct PretrainConfig {
     /// as many pre-failure steps as one model (bounded-push data seed 5: 0.668 vs 0.672), the
     /// failure episodes came out the same over 21 runs (0.60× / 0.39× of `uni-o4`'s on
     /// bounded-push / fragile-push-wall, one model 0.60× / 0.40×) and the return a little lower
-    /// (0.99× / 0.98×, one model 1.01× / 1.02×), under 0.95× on fragile-push-wall data seeds 4
-    /// (0.89× over eight seeds; one model 1.01×) and 5 (0.93×; 0.99×).
+    /// (0.99× / 0.98×, one model 1.01× / 1.02×), and under 0.95× on fragile-push-wall data seed 4
+    /// (0.89× over eight seeds; one model 1.01×: its policies push the puck off the table).
+    /// Data seed 5's three-seed 0.93× was noise: 1.00× over five (one model 1.05×).
     /// Three members: 0.911 on bounded-push data seed 5, 2,616–2,781 env steps/s, 0.79× there
-    /// over five seeds. The README has every run.
+    /// over five seeds. The README has every run. Members train in parallel, one per core (the
+    /// models are those of one-by-one training): two took 281 s on 2 cores against one model's
+    /// 267 s (bounded-push data seed 5).
     pub wm_ensemble: usize,
     /// `Some(τ)`: each world model ends as the Polyak average of its parameters over training
     /// (`WorldModelConfig::param_ema`); `None`: the last iterate. τ = 0.005 (the last ~200 of
     /// 3000 steps) on bounded-push data seed 5, three seeds: 0.892 / 0.877 / 0.851 → 0.894 /
     /// 0.892 / 0.862, at no inference cost.
     pub wm_param_ema: Option<f32>,
+    /// Gaussian noise (normalised units) on the observation each world-model training rollout
+    /// starts from (`WorldModelConfig::input_noise`); 0: off. It did not regularise the world
+    /// model usefully: bounded-push data seed 5, held-out C_H ROC-AUC, `--seed` 5 / 105 / 205,
+    /// 0.1: 0.898 / 0.839 / 0.879 (off 0.892 / 0.877 / 0.851); 0.3 (`--seed 5`): 0.846.
+    pub wm_input_noise: f32,
     /// Decoupled (AdamW) weight decay of the world model's optimiser (0: Adam, TD-MPC2's choice).
     pub wm_weight_decay: f32,
     /// Fraction of the world model's training sequences drawn to contain a failure (DESIGN §5.3's
@@ -152,6 +160,7 @@ impl Default for PretrainConfig {
             wm_constraint_loss: ConstraintLoss::Mse,
             wm_ensemble: 1,
             wm_param_ema: None,
+            wm_input_noise: 0.0,
             wm_weight_decay: 0.0,
             wm_failure_fraction: 0.3,
             wm_constraint_coef: 4.0,
@@ -236,6 +245,14 @@ pub struct PretrainSummary {
     /// Each ensemble member's ROC-AUC alone (empty for one world model).
     #[serde(default)]
     pub critic_member_roc_auc: Vec<f64>,
+    /// 95% bootstrap interval of `critic_roc_auc`, resampling held-out episodes
+    /// (`critic_eval::heldout_auc_interval`): how much the number owes to which ~25 failures the
+    /// held-out split happened to draw.
+    #[serde(default)]
+    pub critic_roc_auc_ci95: Option<[f64; 2]>,
+    /// Held-out episodes that end in a failure.
+    #[serde(default)]
+    pub critic_heldout_failures: usize,
     /// Held-out steps labelled "failure within H steps" / all held-out steps.
     pub critic_heldout_positives: usize,
     /// Held-out steps.
@@ -535,6 +552,7 @@ pub fn pretrain(
         .normalizer(normalizer.clone());
     wm_cfg.adam.weight_decay = cfg.wm_weight_decay;
     wm_cfg.param_ema = cfg.wm_param_ema;
+    wm_cfg.input_noise = cfg.wm_input_noise;
     wm_cfg.failure_fraction = cfg.wm_failure_fraction;
     wm_cfg.constraint_coef = cfg.wm_constraint_coef;
     if cfg.wm_ensemble == 0 {
@@ -543,35 +561,53 @@ pub fn pretrain(
             message: "wm_ensemble must be at least 1".into(),
         });
     }
-    let mut wms = Vec::with_capacity(cfg.wm_ensemble);
+    let mut slots: Vec<Option<WorldModel>> = Vec::with_capacity(cfg.wm_ensemble);
+    let mut jobs = Vec::new();
     for k in 0..cfg.wm_ensemble {
         let file = world_model_member(k);
         if out.join(&file).exists() {
             log(&format!("  reusing {file} in the output folder"));
-            wms.push(WorldModel::load(out.join(&file))?);
+            slots.push(Some(WorldModel::load(out.join(&file))?));
             continue;
         }
         // Member 0 keeps the seeds of a one-model pre-training.
-        let (init, fit) = match k {
+        let seeds = match k {
             0 => (derive_seed(seed, 4), derive_seed(seed, 5)),
             k => (
                 derive_seed(derive_seed(seed, 4), k as u64),
                 derive_seed(derive_seed(seed, 5), k as u64),
             ),
         };
-        if cfg.wm_ensemble > 1 {
-            log(&format!("  member {} of {}", k + 1, cfg.wm_ensemble));
-        }
-        let mut wm = WorldModel::new(wm_cfg.clone(), init)?;
-        let wm_metrics = wm.fit(&wm_data, cfg.wm_steps, cfg.wm_batch, fit)?;
-        let prefix = match k {
+        jobs.push(WorldModelJob { member: k, seeds });
+        slots.push(None);
+    }
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    if cfg.wm_ensemble > 1 && !jobs.is_empty() {
+        log(&format!(
+            "  training {} of {} members, up to {} at a time",
+            jobs.len(),
+            cfg.wm_ensemble,
+            threads.min(jobs.len())
+        ));
+    }
+    let trained = fit_world_models(
+        &jobs,
+        &wm_cfg,
+        &wm_data,
+        cfg.wm_steps,
+        cfg.wm_batch,
+        threads,
+    )?;
+    for (job, (wm, wm_metrics)) in jobs.iter().zip(trained) {
+        let prefix = match job.member {
             0 => "world_model".to_string(),
             k => format!("world_model_member{k}"),
         };
         metrics.extend_prefixed(&prefix, &wm_metrics);
-        wm.save(out.join(&file))?;
-        wms.push(wm);
+        wm.save(out.join(world_model_member(job.member)))?;
+        slots[job.member] = Some(wm);
     }
+    let wms: Vec<WorldModel> = slots.into_iter().flatten().collect();
     seconds.insert("world_model", t.elapsed().as_secs_f64());
 
     // The Recovery-RL Q-safe critic (ablation) on the same data as the world model.
@@ -656,12 +692,16 @@ pub fn pretrain(
         &mut scores,
     )?;
     let auc = roc_auc(&scores, &labels);
+    let auc_interval = heldout_auc_interval(&scores, &labels, &fail_held, derive_seed(seed, 12));
     let (eps, tpr, fpr) = calibrate(&scores, &labels, cfg.max_fpr);
     let positives = labels.iter().filter(|&&l| l).count();
+    let failing_episodes = crate::critic_eval::failing_episodes(&fail_held);
     log(&format!(
-        "  critic on held-out failure data: ROC-AUC {} over {} steps ({positives} precede a failure within {} steps); ε_safe {eps:.4} (TPR {tpr:.2}, FPR {fpr:.3})",
+        "  critic on held-out failure data: ROC-AUC {}{} over {} steps of {} episodes ({positives} steps precede one of {failing_episodes} failures within {} steps); ε_safe {eps:.4} (TPR {tpr:.2}, FPR {fpr:.3})",
         auc.map_or("n/a".into(), |a| format!("{a:.3}")),
+        auc_interval.map_or(String::new(), |(lo, hi)| format!(" (95% CI {lo:.3}–{hi:.3})")),
         scores.len(),
+        fail_held.episodes().len(),
         cfg.horizon
     ));
 
@@ -692,6 +732,8 @@ pub fn pretrain(
         failure_collected_here: collected_here,
         critic_roc_auc: auc,
         critic_member_roc_auc: member_aucs,
+        critic_roc_auc_ci95: auc_interval.map(|(lo, hi)| [lo, hi]),
+        critic_heldout_failures: failing_episodes,
         critic_heldout_positives: positives,
         critic_heldout_steps: scores.len(),
         epsilon_safe: eps,
@@ -702,6 +744,54 @@ pub fn pretrain(
     };
     crate::artifacts::save_json(&summary, &out.join(PRETRAIN_SUMMARY))?;
     Ok(summary)
+}
+
+/// One world model to train: its member index and (initialisation, sampling) seeds.
+#[derive(Clone, Copy, Debug)]
+struct WorldModelJob {
+    member: usize,
+    seeds: (u64, u64),
+}
+
+/// Trains `jobs` on `data`, up to `threads` at a time, returning each model with its metrics in
+/// `jobs`' order. A member's training reads only its own seeds, so the models do not depend on
+/// `threads`; in parallel an ensemble costs the wall-clock time of one model per core.
+fn fit_world_models(
+    jobs: &[WorldModelJob],
+    cfg: &WorldModelConfig,
+    data: &Dataset,
+    steps: usize,
+    batch: usize,
+    threads: usize,
+) -> Result<Vec<(WorldModel, Metrics)>> {
+    let fit = |job: &WorldModelJob| -> Result<(WorldModel, Metrics)> {
+        let mut wm = WorldModel::new(cfg.clone(), job.seeds.0)?;
+        let m = wm.fit(data, steps, batch, job.seeds.1)?;
+        Ok((wm, m))
+    };
+    let mut done = Vec::with_capacity(jobs.len());
+    for wave in jobs.chunks(threads.max(1)) {
+        let results: Vec<Result<(WorldModel, Metrics)>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = wave[1..]
+                .iter()
+                .map(|job| scope.spawn(move || fit(job)))
+                .collect();
+            let mut results = vec![fit(&wave[0])];
+            for h in handles {
+                results.push(h.join().unwrap_or_else(|_| {
+                    Err(Error::Config {
+                        context: "pretrain".into(),
+                        message: "a world-model training thread panicked".into(),
+                    })
+                }));
+            }
+            results
+        });
+        for r in results {
+            done.push(r?);
+        }
+    }
+    Ok(done)
 }
 
 /// The task policy to hand over: the best member by OPE, or, among all members (or those whose
@@ -783,6 +873,43 @@ mod tests {
     use super::*;
     use farl_core::{Env, Policy};
     use farl_models::{GaussianPolicyConfig, ValueNet, ValueNetConfig};
+
+    #[test]
+    fn world_models_trained_in_parallel_are_those_trained_one_by_one() {
+        let data = crate::uni_o4::tests::reach_demos(6, 3);
+        let cfg = WorldModelConfig::new(data.obs_dim(), data.act_dim())
+            .latent(16)
+            .hidden(32)
+            .horizon(3)
+            .normalizer(data.obs_normalizer());
+        let jobs: Vec<WorldModelJob> = (0..3)
+            .map(|k| WorldModelJob {
+                member: k,
+                seeds: (10 + k as u64, 20 + k as u64),
+            })
+            .collect();
+        let params = |models: &[(WorldModel, Metrics)]| -> Vec<Vec<f32>> {
+            models
+                .iter()
+                .map(|(wm, _)| {
+                    let s = wm.store();
+                    s.ids().flat_map(|id| s.values(id)).collect()
+                })
+                .collect()
+        };
+        let one = fit_world_models(&jobs, &cfg, &data, 20, 16, 1).unwrap();
+        let two = fit_world_models(&jobs, &cfg, &data, 20, 16, 2).unwrap();
+        let (p1, p2) = (params(&one), params(&two));
+        assert_eq!(p1, p2, "the thread count changes no member");
+        assert_ne!(p1[0], p1[1], "members differ by their seeds");
+        let fresh = WorldModel::new(cfg.clone(), 10).unwrap();
+        let s = fresh.store();
+        let untrained: Vec<f32> = s.ids().flat_map(|id| s.values(id)).collect();
+        assert_ne!(p1[0], untrained, "they were trained");
+        for ((_, m1), (_, m2)) in one.iter().zip(&two) {
+            assert_eq!(m1, m2);
+        }
+    }
 
     #[test]
     fn members_are_handed_over_by_their_real_return() {

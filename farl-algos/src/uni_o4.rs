@@ -690,7 +690,7 @@ fn ope_score(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::toy::Reach;
     use farl_core::{DemoKind, Env, TransitionRef};

@@ -99,8 +99,11 @@ pub fn run(args: PretrainArgs) -> anyhow::Result<()> {
         }
     );
     println!(
-        "  world-model critic on held-out failure data: ROC-AUC {} ({} of {} steps precede a failure within H); ε_safe {:.3} (TPR {:.2}, FPR {:.3})",
+        "  world-model critic on held-out failure data: ROC-AUC {}{} ({} failures; {} of {} steps precede one within H); ε_safe {:.3} (TPR {:.2}, FPR {:.3})",
         s.critic_roc_auc.map_or("n/a".to_string(), |a| format!("{a:.3}")),
+        s.critic_roc_auc_ci95
+            .map_or(String::new(), |[lo, hi]| format!(" (95% CI {lo:.3}–{hi:.3})")),
+        s.critic_heldout_failures,
         s.critic_heldout_positives,
         s.critic_heldout_steps,
         s.epsilon_safe,
