@@ -538,7 +538,7 @@ pub fn pretrain(
     let mut wm_data = task_data.clone();
     wm_data.extend_from(&fail_train)?;
     log(&format!(
-        "world model: {} steps on {} transitions ({} failure episodes held out)",
+        "world model: {} steps on {} transitions ({} episodes of failure data held out)",
         cfg.wm_steps,
         wm_data.len(),
         fail_held.episodes().len()
