@@ -39,6 +39,7 @@ fn write_run(dir: &Path, task: &str, method: &str, seed: u64, failures: u64, ret
         curve,
         wall_time_s: 2.0,
         pretrain_interaction: Default::default(),
+        pretrain_quality: None,
     }
     .write_in(dir)
     .unwrap();

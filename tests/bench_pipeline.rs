@@ -114,7 +114,18 @@ fn tiny_bench_end_to_end() {
     // (The tiny run holds out so few episodes that the interval may be a point.)
     assert!(lo <= auc && auc <= hi, "{lo} ≤ {auc} ≤ {hi}");
     assert!(first.critic_heldout_failures > 0);
-    // Every run file carries what its pre-training spent, and the report shows it.
+    // Every run file carries what its pre-training spent and achieved, and the report shows it.
+    for r in &runs {
+        let q = r.pretrain_quality.expect("the pre-training's numbers");
+        assert_eq!(q.critic_roc_auc, first.critic_roc_auc, "{}", r.method);
+        assert_eq!(q.critic_roc_auc_ci95, first.critic_roc_auc_ci95);
+        assert_eq!(q.policy_normalized_return, first.policy_normalized_return);
+    }
+    assert!(
+        report.contains("## Pre-training")
+            && report.contains(&format!("{auc:.3} ({lo:.3}–{hi:.3})")),
+        "{report}"
+    );
     for r in &runs {
         assert_eq!(
             r.pretrain_interaction, first.handover_interaction,

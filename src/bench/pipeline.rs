@@ -756,6 +756,7 @@ mod tests {
                 }],
                 wall_time_s: 0.0,
                 pretrain_interaction: Default::default(),
+                pretrain_quality: None,
             })
         }
     }

@@ -5,7 +5,7 @@
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use super::results::{percent_reduction, MethodResults, Results, Stats};
+use super::results::{percent_reduction, MethodResults, PretrainQuality, Results, Stats};
 use super::{method_label, task_label, METHODS, TASKS};
 
 /// File name of the report inside a bench folder.
@@ -211,6 +211,59 @@ pub fn pretrain_interaction_table(res: &Results) -> String {
     s
 }
 
+/// Per task, what its pre-training achieved offline (the run files' `pretrain_quality`): one row
+/// of values where all its runs share one pre-training, mean ± std over the distinct ones
+/// otherwise.
+pub fn pretrain_quality_table(res: &Results) -> String {
+    let mut s = String::from(
+        "| Task | Demos | Pre-trained policy | C_H ROC-AUC (95% CI) | ε_safe | TPR at ε_safe |\n\
+         |---|---:|---:|---:|---:|---:|\n",
+    );
+    for task in task_order(res) {
+        let mut distinct: Vec<&PretrainQuality> = Vec::new();
+        for q in res.tasks[task]
+            .methods
+            .values()
+            .flat_map(|m| m.pretrain_quality.iter())
+        {
+            if !distinct.contains(&q) {
+                distinct.push(q);
+            }
+        }
+        if distinct.is_empty() {
+            continue;
+        }
+        let show = |f: &dyn Fn(&PretrainQuality) -> Option<f64>, digits: usize| {
+            let vals: Vec<f64> = distinct.iter().filter_map(|q| f(q)).collect();
+            Stats::of(&vals).map_or(MISSING.to_string(), |st| {
+                if st.std == 0.0 {
+                    format!("{:.digits$}", st.mean)
+                } else {
+                    format!("{:.digits$} ± {:.digits$}", st.mean, st.std)
+                }
+            })
+        };
+        let auc = match distinct.as_slice() {
+            [q] => match (q.critic_roc_auc, q.critic_roc_auc_ci95) {
+                (Some(a), Some([lo, hi])) => format!("{a:.3} ({lo:.3}–{hi:.3})"),
+                (Some(a), None) => format!("{a:.3}"),
+                _ => MISSING.to_string(),
+            },
+            _ => show(&|q| q.critic_roc_auc, 3),
+        };
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {auc} | {} | {} |",
+            task_label(task),
+            show(&|q| Some(q.demo_normalized_return), 1),
+            show(&|q| Some(q.policy_normalized_return), 1),
+            show(&|q| Some(q.epsilon_safe), 4),
+            show(&|q| Some(q.critic_tpr), 2),
+        );
+    }
+    s
+}
+
 /// Every method of every task side by side: what `farl run` prints at the end.
 pub fn comparison_table(res: &Results) -> String {
     let mut s = String::from(
@@ -277,6 +330,14 @@ pub fn render(
     s.push_str("\n## All methods\n\n");
     s.push_str(&comparison_table(res));
     s.push_str(
+        "\n## Pre-training\n\n\
+         The task policy handed over against its demos (normalised returns, mean actions), and the \
+         world-model critic on held-out failure episodes: the ROC-AUC of C_H for \"a failure within \
+         H steps\", a 95% bootstrap interval over those episodes, the calibrated ε_safe and the share \
+         of pre-failure steps it flags.\n\n",
+    );
+    s.push_str(&pretrain_quality_table(res));
+    s.push_str(
         "\n## Real interaction before fine-tuning\n\n\
          The pre-training hands over the task-policy member with the best return in real \
          episodes (`handover_eval_episodes` per member). Every method of a task starts from that one \
@@ -336,6 +397,31 @@ mod tests {
             report.contains("## Real interaction before fine-tuning") && report.contains(&t),
             "{report}"
         );
+    }
+
+    #[test]
+    fn pretrain_quality_shows_one_shared_pretraining_whole_and_several_as_a_spread() {
+        let mut runs = vec![
+            run("bounded-soccer", "farl", 0, 25, 300.0),
+            run("bounded-soccer", "uni-o4", 0, 100, 200.0),
+            run("bounded-push", "farl", 0, 60, 400.0),
+            run("bounded-push", "farl", 1, 40, 420.0),
+        ];
+        let mut older = run("bounded-push", "uni-o4", 0, 100, 380.0);
+        older.pretrain_quality = None;
+        runs.push(older);
+        let t = pretrain_quality_table(&Results::aggregate(&runs).unwrap());
+        // Soccer: both methods from seed 0's pre-training; push: seeds 0 and 1 (90 and 91).
+        assert!(
+            t.contains("| Bounded Soccer | 72.0 | 90.0 | 0.910 (0.870–0.950) | 0.0500 | 0.70 |"),
+            "{t}"
+        );
+        assert!(
+            t.contains("| Bounded Push | 72.0 | 90.5 ± 0.7 | 0.910 | 0.0500 | 0.70 |"),
+            "{t}"
+        );
+        let report = render(&sample(), &[], Path::new("."), None);
+        assert!(report.contains("## Pre-training"), "{report}");
     }
 
     #[test]

@@ -8,7 +8,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use farl_algos::pretrain::RealInteraction;
+use farl_algos::pretrain::{PretrainSummary, RealInteraction};
 use serde::{Deserialize, Serialize};
 
 use super::BenchError;
@@ -31,6 +31,39 @@ pub struct CurvePoint {
     pub normalized_return: f64,
     /// Episodes with at least one failure step so far, this one included.
     pub cumulative_failure_episodes: u64,
+}
+
+/// What the pre-training a run started from achieved offline: its task policy against its demos,
+/// and its world-model critic on held-out failure data (copied from its `summary.json`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PretrainQuality {
+    /// Normalised return of the task demos.
+    pub demo_normalized_return: f64,
+    /// Normalised return of the handed-over task policy (mean actions).
+    pub policy_normalized_return: f64,
+    /// ROC-AUC of C_H for "a failure within H steps" on the held-out failure episodes.
+    pub critic_roc_auc: Option<f64>,
+    /// Its 95% bootstrap interval over those episodes.
+    pub critic_roc_auc_ci95: Option<[f64; 2]>,
+    /// The calibrated shield threshold.
+    pub epsilon_safe: f64,
+    /// Share of held-out pre-failure steps that ε_safe flags.
+    pub critic_tpr: f64,
+}
+
+impl PretrainQuality {
+    /// The numbers of one pre-training's summary.
+    pub fn of(s: &PretrainSummary) -> Self {
+        Self {
+            demo_normalized_return: s.task_demo_normalized_return,
+            policy_normalized_return: s.policy_normalized_return,
+            critic_roc_auc: s.critic_roc_auc,
+            critic_roc_auc_ci95: s.critic_roc_auc_ci95,
+            epsilon_safe: s.epsilon_safe as f64,
+            critic_tpr: s.critic_tpr,
+        }
+    }
 }
 
 /// The outcome of fine-tuning one method on one task with one seed, then evaluating it.
@@ -70,6 +103,9 @@ pub struct RunResult {
     /// of the task and not part of `failure_episodes`; zero in run files of older versions.
     #[serde(default)]
     pub pretrain_interaction: RealInteraction,
+    /// What that pre-training achieved offline; absent in run files of older versions.
+    #[serde(default)]
+    pub pretrain_quality: Option<PretrainQuality>,
 }
 
 /// Normalises a return so that `expert_return` maps to 100 (DESIGN §1).
@@ -110,6 +146,30 @@ impl RunResult {
         ] {
             if !v.is_finite() {
                 return Err(bad(format!("{what} is {v}")));
+            }
+        }
+        if let Some(q) = &self.pretrain_quality {
+            let ci = q.critic_roc_auc_ci95.unwrap_or_default();
+            for (what, v) in [
+                (
+                    "pretrain_quality.demo_normalized_return",
+                    q.demo_normalized_return,
+                ),
+                (
+                    "pretrain_quality.policy_normalized_return",
+                    q.policy_normalized_return,
+                ),
+                (
+                    "pretrain_quality.critic_roc_auc",
+                    q.critic_roc_auc.unwrap_or(0.0),
+                ),
+                ("pretrain_quality.critic_roc_auc_ci95", ci[0] + ci[1]),
+                ("pretrain_quality.epsilon_safe", q.epsilon_safe),
+                ("pretrain_quality.critic_tpr", q.critic_tpr),
+            ] {
+                if !v.is_finite() {
+                    return Err(bad(format!("{what} is {v}")));
+                }
             }
         }
         if self.failure_episodes > self.episodes {
@@ -291,6 +351,9 @@ pub struct MethodResults {
     /// Real-env interaction of the pre-training each seed started from (outside fine-tuning).
     #[serde(default)]
     pub pretrain_interaction: Vec<RealInteraction>,
+    /// What those pre-trainings achieved offline, for the seeds whose run files say.
+    #[serde(default)]
+    pub pretrain_quality: Vec<PretrainQuality>,
 }
 
 impl MethodResults {
@@ -373,6 +436,7 @@ impl Results {
             m.env_steps.push(r.env_steps);
             m.episodes.push(r.episodes);
             m.pretrain_interaction.push(r.pretrain_interaction);
+            m.pretrain_quality.extend(r.pretrain_quality);
         }
         Ok(out)
     }
@@ -499,6 +563,14 @@ pub(crate) mod tests {
                 steps: 20_000 + seed as usize,
                 failure_episodes: 7,
             },
+            pretrain_quality: Some(PretrainQuality {
+                demo_normalized_return: 72.0,
+                policy_normalized_return: 90.0 + seed as f64,
+                critic_roc_auc: Some(0.91),
+                critic_roc_auc_ci95: Some([0.87, 0.95]),
+                epsilon_safe: 0.05,
+                critic_tpr: 0.7,
+            }),
         }
     }
 

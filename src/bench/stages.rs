@@ -30,7 +30,7 @@ use farl_envs::{FailureBench, Task};
 use serde::{Deserialize, Serialize};
 
 use super::pipeline::{CellCtx, Progress, StageError, Stages, TaskCtx};
-use super::results::{normalize_return, CurvePoint, RunResult, RUN_FORMAT};
+use super::results::{normalize_return, CurvePoint, PretrainQuality, RunResult, RUN_FORMAT};
 use super::ProfileSettings;
 
 /// Stage collecting the task and recovery demonstrations (DESIGN §4) into its folder, as
@@ -141,6 +141,7 @@ pub fn run_result(
         curve,
         wall_time_s,
         pretrain_interaction,
+        pretrain_quality: None,
     }
 }
 
@@ -228,7 +229,7 @@ impl Stages for FailureBenchStages {
         let pretrained = cell.prepared.stage_dir(PRETRAINED_STAGE);
         // The pre-training's own real episodes belong beside this run's failure count; read
         // before fine-tuning so a missing summary fails the cell at once.
-        let pretrain_interaction = PretrainSummary::load(&pretrained)?.handover_interaction;
+        let pretrain = PretrainSummary::load(&pretrained)?;
         let mut ex = build_experiment(&cfg, &pretrained, cell.settings.num_envs)?;
         let episodes = cell.settings.eval_episodes;
         let before = Self::evaluate_policy(
@@ -273,15 +274,17 @@ impl Stages for FailureBenchStages {
             episodes,
             derive_seed(seed, SEED_EVAL_AFTER),
         )?;
-        Ok(run_result(
+        let mut result = run_result(
             cell,
             &report,
             &before,
             &after,
             expert_return,
-            pretrain_interaction,
+            pretrain.handover_interaction,
             t0.elapsed().as_secs_f64(),
-        ))
+        );
+        result.pretrain_quality = Some(PretrainQuality::of(&pretrain));
+        Ok(result)
     }
 }
 
