@@ -590,22 +590,18 @@ pub fn pretrain(
             threads.min(jobs.len())
         ));
     }
-    let trained = fit_world_models(
-        &jobs,
-        &wm_cfg,
-        &wm_data,
-        cfg.wm_steps,
-        cfg.wm_batch,
-        threads,
-    )?;
-    for (job, (wm, wm_metrics)) in jobs.iter().zip(trained) {
-        let prefix = match job.member {
-            0 => "world_model".to_string(),
-            k => format!("world_model_member{k}"),
-        };
-        metrics.extend_prefixed(&prefix, &wm_metrics);
-        wm.save(out.join(world_model_member(job.member)))?;
-        slots[job.member] = Some(wm);
+    // Saved wave by wave, so a killed run resumes from the members it finished.
+    for wave in jobs.chunks(threads) {
+        let trained = fit_world_models(wave, &wm_cfg, &wm_data, cfg.wm_steps, cfg.wm_batch)?;
+        for (job, (wm, wm_metrics)) in wave.iter().zip(trained) {
+            let prefix = match job.member {
+                0 => "world_model".to_string(),
+                k => format!("world_model_member{k}"),
+            };
+            metrics.extend_prefixed(&prefix, &wm_metrics);
+            wm.save(out.join(world_model_member(job.member)))?;
+            slots[job.member] = Some(wm);
+        }
     }
     let wms: Vec<WorldModel> = slots.into_iter().flatten().collect();
     seconds.insert("world_model", t.elapsed().as_secs_f64());
@@ -753,45 +749,41 @@ struct WorldModelJob {
     seeds: (u64, u64),
 }
 
-/// Trains `jobs` on `data`, up to `threads` at a time, returning each model with its metrics in
-/// `jobs`' order. A member's training reads only its own seeds, so the models do not depend on
-/// `threads`; in parallel an ensemble costs the wall-clock time of one model per core.
+/// Trains `jobs` on `data` at once, one thread each, returning each model with its metrics in
+/// `jobs`' order. A member's training reads only its own seeds, so the models are those of
+/// one-by-one training; in parallel an ensemble costs the wall-clock time of one model per core.
 fn fit_world_models(
     jobs: &[WorldModelJob],
     cfg: &WorldModelConfig,
     data: &Dataset,
     steps: usize,
     batch: usize,
-    threads: usize,
 ) -> Result<Vec<(WorldModel, Metrics)>> {
     let fit = |job: &WorldModelJob| -> Result<(WorldModel, Metrics)> {
         let mut wm = WorldModel::new(cfg.clone(), job.seeds.0)?;
         let m = wm.fit(data, steps, batch, job.seeds.1)?;
         Ok((wm, m))
     };
-    let mut done = Vec::with_capacity(jobs.len());
-    for wave in jobs.chunks(threads.max(1)) {
-        let results: Vec<Result<(WorldModel, Metrics)>> = std::thread::scope(|scope| {
-            let handles: Vec<_> = wave[1..]
-                .iter()
-                .map(|job| scope.spawn(move || fit(job)))
-                .collect();
-            let mut results = vec![fit(&wave[0])];
-            for h in handles {
-                results.push(h.join().unwrap_or_else(|_| {
-                    Err(Error::Config {
-                        context: "pretrain".into(),
-                        message: "a world-model training thread panicked".into(),
-                    })
-                }));
-            }
-            results
-        });
-        for r in results {
-            done.push(r?);
+    let Some((first, rest)) = jobs.split_first() else {
+        return Ok(Vec::new());
+    };
+    let results: Vec<Result<(WorldModel, Metrics)>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = rest
+            .iter()
+            .map(|job| scope.spawn(move || fit(job)))
+            .collect();
+        let mut results = vec![fit(first)];
+        for h in handles {
+            results.push(h.join().unwrap_or_else(|_| {
+                Err(Error::Config {
+                    context: "pretrain".into(),
+                    message: "a world-model training thread panicked".into(),
+                })
+            }));
         }
-    }
-    Ok(done)
+        results
+    });
+    results.into_iter().collect()
 }
 
 /// The task policy to hand over: the best member by OPE, or, among all members (or those whose
@@ -897,10 +889,13 @@ mod tests {
                 })
                 .collect()
         };
-        let one = fit_world_models(&jobs, &cfg, &data, 20, 16, 1).unwrap();
-        let two = fit_world_models(&jobs, &cfg, &data, 20, 16, 2).unwrap();
+        let one: Vec<_> = jobs
+            .chunks(1)
+            .flat_map(|job| fit_world_models(job, &cfg, &data, 20, 16).unwrap())
+            .collect();
+        let two = fit_world_models(&jobs, &cfg, &data, 20, 16).unwrap();
         let (p1, p2) = (params(&one), params(&two));
-        assert_eq!(p1, p2, "the thread count changes no member");
+        assert_eq!(p1, p2, "training side by side changes no member");
         assert_ne!(p1[0], p1[1], "members differ by their seeds");
         let fresh = WorldModel::new(cfg.clone(), 10).unwrap();
         let s = fresh.store();
