@@ -39,6 +39,7 @@ fn tiny_pretrain(dir: &std::path::Path) -> anyhow::Result<PathBuf> {
         recovery_policy: tiny,
         wm_steps: 100,
         failure_transitions: 2_000,
+        critic_eval_transitions: 2_000,
         eval_episodes: 2,
         handover_eval_episodes: 2,
         ..PretrainConfig::default()

@@ -114,6 +114,15 @@ fn tiny_bench_end_to_end() {
     // (The tiny run holds out so few episodes that the interval may be a point.)
     assert!(lo <= auc && auc <= hi, "{lo} ≤ {auc} ≤ {hi}");
     assert!(first.critic_heldout_failures > 0);
+    // And again on failures collected afresh only to judge it, kept beside the others.
+    let fresh = first
+        .critic_fresh_roc_auc
+        .expect("fresh failures to judge the critic on");
+    let [flo, fhi] = first.critic_fresh_roc_auc_ci95.expect("their interval");
+    assert!(flo <= fresh && fresh <= fhi && first.critic_fresh_failures > 0);
+    assert!(pre
+        .join(farl::algos::pretrain::CRITIC_EVAL_FAILURES)
+        .exists());
     // Every run file carries what its pre-training spent and achieved, and the report shows it.
     for r in &runs {
         let q = r.pretrain_quality.expect("the pre-training's numbers");

@@ -9,8 +9,8 @@
 //!
 //! Each with a 95% bootstrap interval over the held-out episodes (`critic_eval::heldout_auc_interval`).
 //!
-//! `cargo run --release -p farl-algos --example critic_replay_probe -- PRETRAINED [HELDOUT_FRACTION [held|train [OTHER_PRETRAINED...]]]`
-use farl_algos::artifacts::{Manifest, TASK_ACTOR, WORLD_MODEL};
+//! `[FAILURE_DATA=FILE] cargo run --release -p farl-algos --example critic_replay_probe -- PRETRAINED [HELDOUT_FRACTION [held|train [OTHER_PRETRAINED...]]]`
+use farl_algos::artifacts::{world_model_member, Manifest, TASK_ACTOR, WORLD_MODEL};
 use farl_algos::critic_eval::{
     heldout_auc_interval, precedes_failure_labels, roc_auc, steps_to_failure,
 };
@@ -32,7 +32,12 @@ fn main() -> anyhow::Result<()> {
     let (train, held) = split_episodes(&failure, fraction)?;
     // `train` as a third argument scores the episodes the world model was fitted on instead, to
     // tell a model that cannot fit from one that does not generalise.
-    let held = if args.get(2).map(String::as_str) == Some("train") {
+    // `FAILURE_DATA=FILE` scores every episode of another failure collection instead (e.g.
+    // `farl collect --kind failure --pretrained PRETRAINED --seed S`), a larger held-out set than
+    // the fifth `pretrain` keeps.
+    let held = if let Ok(file) = std::env::var("FAILURE_DATA") {
+        Dataset::load_mcap(file)?
+    } else if args.get(2).map(String::as_str) == Some("train") {
         train
     } else {
         held
@@ -42,6 +47,24 @@ fn main() -> anyhow::Result<()> {
     let ad = held.act_dim();
 
     let policy_scores = wm.constraint_rollout(held.obs(), held.actions(), &policy, h, g)?;
+    // The folder's own ensemble members (`wm_ensemble`), averaged as the critic averages them.
+    let mut own = policy_scores.clone();
+    let mut members = 1;
+    while dir.join(world_model_member(members)).exists() {
+        let m = WorldModel::load(dir.join(world_model_member(members)))?;
+        let s = m.constraint_rollout(held.obs(), held.actions(), &policy, h, g)?;
+        own.iter_mut().zip(&s).for_each(|(a, b)| *a += b);
+        members += 1;
+    }
+    if members > 1 {
+        own.iter_mut().for_each(|a| *a /= members as f32);
+        let (lo, hi) =
+            heldout_auc_interval(&own, &labels, &held, 12).unwrap_or((f64::NAN, f64::NAN));
+        println!(
+            "  the folder's {members} members: ROC-AUC {:.4} (95% CI over episodes {lo:.3}–{hi:.3})",
+            roc_auc(&own, &labels).unwrap_or(f64::NAN)
+        );
+    }
     // Further arguments name other pre-training folders of the same data (world models of other
     // seeds): their C_H, with this folder's task policy, is averaged in as an ensemble.
     let others: Vec<&String> = args.iter().skip(3).collect();

@@ -101,6 +101,11 @@ pub struct PretrainConfig {
     pub failure_transitions: usize,
     /// Action noise of failure collection.
     pub failure_noise: f32,
+    /// Failure transitions collected afresh (another seed, same policy and noise) only to judge
+    /// the critic a second time; 0: off. The held-out fifth of `failure_transitions` holds only
+    /// ~25 failures, so its ROC-AUC's 95% interval is ±0.04–0.05 wide. ε_safe is still
+    /// calibrated on the held-out fifth.
+    pub critic_eval_transitions: usize,
     /// Fraction of failure episodes held out to judge the critic.
     pub heldout_fraction: f32,
     /// Evaluation episodes of the pre-trained task policy in the real env.
@@ -172,6 +177,10 @@ impl Default for PretrainConfig {
             // TPR 0.89 / 0.83, for 4–9 s more collection.
             failure_transitions: 100_000,
             failure_noise: 0.5,
+            // Bounded-push data seed 5: the held-out fifth (25 failures) read 0.892 (0.845–0.936),
+            // these 200k (273 failures, ~35 s of collection on one core) 0.925 (0.913–0.936),
+            // another 400k (547) 0.912 (0.902–0.921).
+            critic_eval_transitions: 200_000,
             heldout_fraction: 0.2,
             // An episode's return swings with whether the puck reaches the goal at all: the same
             // fragile-push-wall policies read 71.0 / 57.3 / 58.1 in 30 episodes and 67.9 / 57.0 /
@@ -253,6 +262,16 @@ pub struct PretrainSummary {
     /// Held-out episodes that end in a failure.
     #[serde(default)]
     pub critic_heldout_failures: usize,
+    /// ROC-AUC of C_H on the failure data collected afresh to judge it
+    /// (`critic_eval_transitions`; `None` when off).
+    #[serde(default)]
+    pub critic_fresh_roc_auc: Option<f64>,
+    /// Its 95% bootstrap interval over those episodes.
+    #[serde(default)]
+    pub critic_fresh_roc_auc_ci95: Option<[f64; 2]>,
+    /// Episodes of that data that end in a failure.
+    #[serde(default)]
+    pub critic_fresh_failures: usize,
     /// Held-out steps labelled "failure within H steps" / all held-out steps.
     pub critic_heldout_positives: usize,
     /// Held-out steps.
@@ -268,6 +287,9 @@ pub struct PretrainSummary {
     /// Training metrics of every stage.
     pub metrics: Metrics,
 }
+
+/// File name of the failure data `pretrain` collects only to judge the critic.
+pub const CRITIC_EVAL_FAILURES: &str = "critic_eval_failures.mcap";
 
 /// File name of [`PretrainSummary`] in a pre-training folder.
 pub const PRETRAIN_SUMMARY: &str = "summary.json";
@@ -511,16 +533,16 @@ pub fn pretrain(
         log("failure demos: reusing failure.mcap in the output folder");
         failure = Dataset::load_mcap(&collected_path)?;
     }
+    let demo_cfg = DemoConfig {
+        failure_noise: cfg.failure_noise,
+        ..DemoConfig::for_task(task)
+    };
     let collected_here = failure.is_empty();
     if collected_here {
         log(&format!(
             "failure demos: pre-trained policy + noise {}, {} transitions",
             cfg.failure_noise, cfg.failure_transitions
         ));
-        let demo_cfg = DemoConfig {
-            failure_noise: cfg.failure_noise,
-            ..DemoConfig::for_task(task)
-        };
         failure = collect_failure_demos(
             task,
             &task_policy,
@@ -701,6 +723,40 @@ pub fn pretrain(
         cfg.horizon
     ));
 
+    // The same critic on failures collected afresh, only for judging it.
+    let (mut fresh_auc, mut fresh_interval, mut fresh_failures) = (None, None, 0);
+    if cfg.critic_eval_transitions > 0 {
+        let path = out.join(CRITIC_EVAL_FAILURES);
+        let fresh = if path.exists() {
+            log(&format!(
+                "  reusing {CRITIC_EVAL_FAILURES} in the output folder"
+            ));
+            Dataset::load_mcap(&path)?
+        } else {
+            let d = collect_failure_demos(
+                task,
+                &task_policy,
+                cfg.critic_eval_transitions,
+                derive_seed(seed, 13),
+                &demo_cfg,
+            )?;
+            d.save_mcap(&path)?;
+            d
+        };
+        let labels = precedes_failure_labels(&fresh, cfg.horizon);
+        let mut scores = vec![0.0f32; fresh.len()];
+        critic.risk_batch(fresh.obs(), fresh.actions(), &task_policy, &mut scores)?;
+        fresh_auc = roc_auc(&scores, &labels);
+        fresh_interval = heldout_auc_interval(&scores, &labels, &fresh, derive_seed(seed, 14));
+        fresh_failures = crate::critic_eval::failing_episodes(&fresh);
+        log(&format!(
+            "  critic on {} fresh failure transitions ({fresh_failures} failures, collected only to judge it): ROC-AUC {}{}",
+            fresh.len(),
+            fresh_auc.map_or("n/a".into(), |a| format!("{a:.3}")),
+            fresh_interval.map_or(String::new(), |(lo, hi)| format!(" (95% CI {lo:.3}–{hi:.3})")),
+        ));
+    }
+
     let manifest = Manifest {
         task: task_name.to_string(),
         obs_dim: task_data.obs_dim(),
@@ -730,6 +786,9 @@ pub fn pretrain(
         critic_member_roc_auc: member_aucs,
         critic_roc_auc_ci95: auc_interval.map(|(lo, hi)| [lo, hi]),
         critic_heldout_failures: failing_episodes,
+        critic_fresh_roc_auc: fresh_auc,
+        critic_fresh_roc_auc_ci95: fresh_interval.map(|(lo, hi)| [lo, hi]),
+        critic_fresh_failures: fresh_failures,
         critic_heldout_positives: positives,
         critic_heldout_steps: scores.len(),
         epsilon_safe: eps,

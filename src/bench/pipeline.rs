@@ -129,6 +129,7 @@ impl ProfileSettings {
         }
         s.pretrain.wm_steps = 20;
         s.pretrain.failure_transitions = 2_000;
+        s.pretrain.critic_eval_transitions = 2_000;
         s.pretrain.eval_episodes = 2;
         s.pretrain.handover_eval_episodes = 2;
         s

@@ -216,8 +216,8 @@ pub fn pretrain_interaction_table(res: &Results) -> String {
 /// otherwise.
 pub fn pretrain_quality_table(res: &Results) -> String {
     let mut s = String::from(
-        "| Task | Demos | Pre-trained policy | C_H ROC-AUC (95% CI) | ε_safe | TPR at ε_safe |\n\
-         |---|---:|---:|---:|---:|---:|\n",
+        "| Task | Demos | Pre-trained policy | C_H ROC-AUC, held out (95% CI) | on fresh failures (95% CI) | ε_safe | TPR at ε_safe |\n\
+         |---|---:|---:|---:|---:|---:|---:|\n",
     );
     for task in task_order(res) {
         let mut distinct: Vec<&PretrainQuality> = Vec::new();
@@ -243,17 +243,23 @@ pub fn pretrain_quality_table(res: &Results) -> String {
                 }
             })
         };
-        let auc = match distinct.as_slice() {
-            [q] => match (q.critic_roc_auc, q.critic_roc_auc_ci95) {
-                (Some(a), Some([lo, hi])) => format!("{a:.3} ({lo:.3}–{hi:.3})"),
-                (Some(a), None) => format!("{a:.3}"),
-                _ => MISSING.to_string(),
-            },
-            _ => show(&|q| q.critic_roc_auc, 3),
-        };
+        let with_interval =
+            |auc: fn(&PretrainQuality) -> Option<f64>,
+             ci: fn(&PretrainQuality) -> Option<[f64; 2]>| {
+                match distinct.as_slice() {
+                    [q] => match (auc(q), ci(q)) {
+                        (Some(a), Some([lo, hi])) => format!("{a:.3} ({lo:.3}–{hi:.3})"),
+                        (Some(a), None) => format!("{a:.3}"),
+                        _ => MISSING.to_string(),
+                    },
+                    _ => show(&|q| auc(q), 3),
+                }
+            };
+        let auc = with_interval(|q| q.critic_roc_auc, |q| q.critic_roc_auc_ci95);
+        let fresh = with_interval(|q| q.critic_fresh_roc_auc, |q| q.critic_fresh_roc_auc_ci95);
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {auc} | {} | {} |",
+            "| {} | {} | {} | {auc} | {fresh} | {} | {} |",
             task_label(task),
             show(&|q| Some(q.demo_normalized_return), 1),
             show(&|q| Some(q.policy_normalized_return), 1),
@@ -332,9 +338,10 @@ pub fn render(
     s.push_str(
         "\n## Pre-training\n\n\
          The task policy handed over against its demos (normalised returns, mean actions), and the \
-         world-model critic on held-out failure episodes: the ROC-AUC of C_H for \"a failure within \
-         H steps\", a 95% bootstrap interval over those episodes, the calibrated ε_safe and the share \
-         of pre-failure steps it flags.\n\n",
+         world-model critic: the ROC-AUC of C_H for \"a failure within H steps\" on the held-out failure \
+         episodes and on failures collected afresh only to judge it, each with a 95% bootstrap \
+         interval over the episodes, then the ε_safe calibrated on the held-out ones and the share \
+         of their pre-failure steps it flags.\n\n",
     );
     s.push_str(&pretrain_quality_table(res));
     s.push_str(
@@ -413,11 +420,11 @@ mod tests {
         let t = pretrain_quality_table(&Results::aggregate(&runs).unwrap());
         // Soccer: both methods from seed 0's pre-training; push: seeds 0 and 1 (90 and 91).
         assert!(
-            t.contains("| Bounded Soccer | 72.0 | 90.0 | 0.910 (0.870–0.950) | 0.0500 | 0.70 |"),
+            t.contains("| Bounded Soccer | 72.0 | 90.0 | 0.910 (0.870–0.950) | 0.920 (0.910–0.930) | 0.0500 | 0.70 |"),
             "{t}"
         );
         assert!(
-            t.contains("| Bounded Push | 72.0 | 90.5 ± 0.7 | 0.910 | 0.0500 | 0.70 |"),
+            t.contains("| Bounded Push | 72.0 | 90.5 ± 0.7 | 0.910 | 0.920 | 0.0500 | 0.70 |"),
             "{t}"
         );
         let report = render(&sample(), &[], Path::new("."), None);

@@ -46,6 +46,12 @@ pub struct PretrainQuality {
     pub critic_roc_auc: Option<f64>,
     /// Its 95% bootstrap interval over those episodes.
     pub critic_roc_auc_ci95: Option<[f64; 2]>,
+    /// ROC-AUC of C_H on failure data collected afresh only to judge it.
+    #[serde(default)]
+    pub critic_fresh_roc_auc: Option<f64>,
+    /// Its 95% bootstrap interval.
+    #[serde(default)]
+    pub critic_fresh_roc_auc_ci95: Option<[f64; 2]>,
     /// The calibrated shield threshold.
     pub epsilon_safe: f64,
     /// Share of held-out pre-failure steps that ε_safe flags.
@@ -60,6 +66,8 @@ impl PretrainQuality {
             policy_normalized_return: s.policy_normalized_return,
             critic_roc_auc: s.critic_roc_auc,
             critic_roc_auc_ci95: s.critic_roc_auc_ci95,
+            critic_fresh_roc_auc: s.critic_fresh_roc_auc,
+            critic_fresh_roc_auc_ci95: s.critic_fresh_roc_auc_ci95,
             epsilon_safe: s.epsilon_safe as f64,
             critic_tpr: s.critic_tpr,
         }
@@ -164,6 +172,14 @@ impl RunResult {
                     q.critic_roc_auc.unwrap_or(0.0),
                 ),
                 ("pretrain_quality.critic_roc_auc_ci95", ci[0] + ci[1]),
+                (
+                    "pretrain_quality.critic_fresh_roc_auc",
+                    q.critic_fresh_roc_auc.unwrap_or(0.0),
+                ),
+                (
+                    "pretrain_quality.critic_fresh_roc_auc_ci95",
+                    q.critic_fresh_roc_auc_ci95.map_or(0.0, |c| c[0] + c[1]),
+                ),
                 ("pretrain_quality.epsilon_safe", q.epsilon_safe),
                 ("pretrain_quality.critic_tpr", q.critic_tpr),
             ] {
@@ -568,6 +584,8 @@ pub(crate) mod tests {
                 policy_normalized_return: 90.0 + seed as f64,
                 critic_roc_auc: Some(0.91),
                 critic_roc_auc_ci95: Some([0.87, 0.95]),
+                critic_fresh_roc_auc: Some(0.92),
+                critic_fresh_roc_auc_ci95: Some([0.91, 0.93]),
                 epsilon_safe: 0.05,
                 critic_tpr: 0.7,
             }),

@@ -110,6 +110,14 @@ pub fn run(args: PretrainArgs) -> anyhow::Result<()> {
         s.critic_tpr,
         s.critic_fpr
     );
+    if let Some(a) = s.critic_fresh_roc_auc {
+        println!(
+            "  the same critic on fresh failure data ({} failures, collected only to judge it): ROC-AUC {a:.3}{}",
+            s.critic_fresh_failures,
+            s.critic_fresh_roc_auc_ci95
+                .map_or(String::new(), |[lo, hi]| format!(" (95% CI {lo:.3}–{hi:.3})")),
+        );
+    }
     let secs: Vec<String> = s
         .seconds
         .iter()
