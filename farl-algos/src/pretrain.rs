@@ -104,7 +104,8 @@ pub struct PretrainConfig {
     /// Failure transitions collected afresh (another seed, same policy and noise) only to judge
     /// the critic a second time; 0: off. The held-out fifth of `failure_transitions` holds only
     /// ~25 failures, so its ROC-AUC's 95% interval is ±0.04–0.05 wide. ε_safe is still
-    /// calibrated on the held-out fifth.
+    /// calibrated on the held-out fifth. It is extra interaction with failures in it: free in
+    /// simulation, so on by default; on a robot, set it to 0.
     pub critic_eval_transitions: usize,
     /// Fraction of failure episodes held out to judge the critic.
     pub heldout_fraction: f32,
