@@ -3,7 +3,43 @@
 
 pub use farl_core::metrics::roc_auc;
 use farl_core::metrics::roc_auc_group_bootstrap;
-use farl_core::Dataset;
+use farl_core::{Dataset, Policy, SafetyCritic};
+
+/// A critic's scores on one set of failure episodes, judged against "a failure within H steps".
+#[derive(Clone, Debug)]
+pub struct Judgement {
+    /// The critic's risk of each step's (observation, action).
+    pub scores: Vec<f32>,
+    /// Whether each step precedes a failure within H steps.
+    pub labels: Vec<bool>,
+    /// ROC-AUC of `scores` for `labels` (None when one class is empty).
+    pub roc_auc: Option<f64>,
+    /// Its 95% interval over the episodes ([`heldout_auc_interval`]).
+    pub interval: Option<(f64, f64)>,
+    /// Episodes that reach a failure.
+    pub failures: usize,
+}
+
+/// Scores every step of `data` with `critic` (proposals from `task_policy` where it rolls out)
+/// and judges the scores at horizon `horizon`; `seed` draws the bootstrap.
+pub fn judge(
+    critic: &mut dyn SafetyCritic,
+    data: &Dataset,
+    task_policy: &dyn Policy,
+    horizon: usize,
+    seed: u64,
+) -> farl_core::Result<Judgement> {
+    let labels = precedes_failure_labels(data, horizon);
+    let mut scores = vec![0.0f32; data.len()];
+    critic.risk_batch(data.obs(), data.actions(), task_policy, &mut scores)?;
+    Ok(Judgement {
+        roc_auc: roc_auc(&scores, &labels),
+        interval: heldout_auc_interval(&scores, &labels, data, seed),
+        failures: failing_episodes(data),
+        scores,
+        labels,
+    })
+}
 
 /// Bootstrap resamples behind [`heldout_auc_interval`] (~2 s on 20k held-out steps).
 pub const AUC_BOOTSTRAP_RESAMPLES: usize = 1000;

@@ -18,7 +18,7 @@ use farl_models::{ConstraintLoss, GaussianPolicy, WorldModel, WorldModelConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{world_model_member, Manifest, RECOVERY_ACTOR, TASK_ACTOR, TASK_VALUE};
-use crate::critic_eval::{heldout_auc_interval, precedes_failure_labels, roc_auc};
+use crate::critic_eval::{judge, precedes_failure_labels, roc_auc};
 use crate::q_safe::{QSafeConfig, QSafeCritic, Q_SAFE};
 use crate::uni_o4::{self, UniO4Config};
 use crate::world_model_critic::{WorldModelCritic, WorldModelCriticConfig};
@@ -658,7 +658,8 @@ pub fn pretrain(
         &task_policy,
         &mut q_scores,
     )?;
-    let q_auc = roc_auc(&q_scores, &precedes_failure_labels(&fail_held, cfg.horizon));
+    let labels = precedes_failure_labels(&fail_held, cfg.horizon);
+    let q_auc = roc_auc(&q_scores, &labels);
     if let Some(a) = q_auc {
         metrics.insert("q_safe/heldout_roc_auc", a);
     }
@@ -668,11 +669,10 @@ pub fn pretrain(
     ));
     seconds.insert("q_safe", t.elapsed().as_secs_f64());
 
-    // Judge C_H on held-out failure episodes.
-    let labels = precedes_failure_labels(&fail_held, cfg.horizon);
-    let mut scores = vec![0.0f32; fail_held.len()];
+    // Judge C_H on held-out failure episodes: each member alone, then the critic.
     let mut member_aucs = Vec::new();
     if wms.len() > 1 {
+        let mut scores = vec![0.0f32; fail_held.len()];
         for wm in &wms {
             wm.constraint_rollout_into(
                 fail_held.obs(),
@@ -704,28 +704,27 @@ pub fn pretrain(
         },
         0.0,
     );
-    critic.risk_batch(
-        fail_held.obs(),
-        fail_held.actions(),
+    let held = judge(
+        &mut critic,
+        &fail_held,
         &task_policy,
-        &mut scores,
+        cfg.horizon,
+        derive_seed(seed, 12),
     )?;
-    let auc = roc_auc(&scores, &labels);
-    let auc_interval = heldout_auc_interval(&scores, &labels, &fail_held, derive_seed(seed, 12));
-    let (eps, tpr, fpr) = calibrate(&scores, &labels, cfg.max_fpr);
-    let positives = labels.iter().filter(|&&l| l).count();
-    let failing_episodes = crate::critic_eval::failing_episodes(&fail_held);
+    let (auc, auc_interval, failing_episodes) = (held.roc_auc, held.interval, held.failures);
+    let (eps, tpr, fpr) = calibrate(&held.scores, &held.labels, cfg.max_fpr);
+    let positives = held.labels.iter().filter(|&&l| l).count();
     log(&format!(
         "  critic on held-out failure data: ROC-AUC {}{} over {} steps of {} episodes ({positives} steps precede one of {failing_episodes} failures within {} steps); ε_safe {eps:.4} (TPR {tpr:.2}, FPR {fpr:.3})",
         auc.map_or("n/a".into(), |a| format!("{a:.3}")),
         auc_interval.map_or(String::new(), |(lo, hi)| format!(" (95% CI {lo:.3}–{hi:.3})")),
-        scores.len(),
+        held.scores.len(),
         fail_held.episodes().len(),
         cfg.horizon
     ));
 
     // The same critic on failures collected afresh, only for judging it.
-    let (mut fresh_auc, mut fresh_interval, mut fresh_failures) = (None, None, 0);
+    let mut fresh_judgement = None;
     if cfg.critic_eval_transitions > 0 {
         let path = out.join(CRITIC_EVAL_FAILURES);
         let fresh = if path.exists() {
@@ -744,18 +743,21 @@ pub fn pretrain(
             d.save_mcap(&path)?;
             d
         };
-        let labels = precedes_failure_labels(&fresh, cfg.horizon);
-        let mut scores = vec![0.0f32; fresh.len()];
-        critic.risk_batch(fresh.obs(), fresh.actions(), &task_policy, &mut scores)?;
-        fresh_auc = roc_auc(&scores, &labels);
-        fresh_interval = heldout_auc_interval(&scores, &labels, &fresh, derive_seed(seed, 14));
-        fresh_failures = crate::critic_eval::failing_episodes(&fresh);
+        let j = judge(
+            &mut critic,
+            &fresh,
+            &task_policy,
+            cfg.horizon,
+            derive_seed(seed, 14),
+        )?;
         log(&format!(
-            "  critic on {} fresh failure transitions ({fresh_failures} failures, collected only to judge it): ROC-AUC {}{}",
+            "  critic on {} fresh failure transitions ({} failures, collected only to judge it): ROC-AUC {}{}",
             fresh.len(),
-            fresh_auc.map_or("n/a".into(), |a| format!("{a:.3}")),
-            fresh_interval.map_or(String::new(), |(lo, hi)| format!(" (95% CI {lo:.3}–{hi:.3})")),
+            j.failures,
+            j.roc_auc.map_or("n/a".into(), |a| format!("{a:.3}")),
+            j.interval.map_or(String::new(), |(lo, hi)| format!(" (95% CI {lo:.3}–{hi:.3})")),
         ));
+        fresh_judgement = Some(j);
     }
 
     let manifest = Manifest {
@@ -787,11 +789,14 @@ pub fn pretrain(
         critic_member_roc_auc: member_aucs,
         critic_roc_auc_ci95: auc_interval.map(|(lo, hi)| [lo, hi]),
         critic_heldout_failures: failing_episodes,
-        critic_fresh_roc_auc: fresh_auc,
-        critic_fresh_roc_auc_ci95: fresh_interval.map(|(lo, hi)| [lo, hi]),
-        critic_fresh_failures: fresh_failures,
+        critic_fresh_roc_auc: fresh_judgement.as_ref().and_then(|j| j.roc_auc),
+        critic_fresh_roc_auc_ci95: fresh_judgement
+            .as_ref()
+            .and_then(|j| j.interval)
+            .map(|(lo, hi)| [lo, hi]),
+        critic_fresh_failures: fresh_judgement.as_ref().map_or(0, |j| j.failures),
         critic_heldout_positives: positives,
-        critic_heldout_steps: scores.len(),
+        critic_heldout_steps: held.scores.len(),
         epsilon_safe: eps,
         critic_tpr: tpr,
         critic_fpr: fpr,

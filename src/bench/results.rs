@@ -157,34 +157,25 @@ impl RunResult {
             }
         }
         if let Some(q) = &self.pretrain_quality {
-            let ci = q.critic_roc_auc_ci95.unwrap_or_default();
+            let [lo, hi] = q.critic_roc_auc_ci95.map_or([None; 2], |c| c.map(Some));
+            let [flo, fhi] = q
+                .critic_fresh_roc_auc_ci95
+                .map_or([None; 2], |c| c.map(Some));
             for (what, v) in [
+                ("demo_normalized_return", Some(q.demo_normalized_return)),
+                ("policy_normalized_return", Some(q.policy_normalized_return)),
+                ("critic_roc_auc", q.critic_roc_auc),
+                ("critic_roc_auc_ci95", lo.zip(hi).map(|(a, b)| a + b)),
+                ("critic_fresh_roc_auc", q.critic_fresh_roc_auc),
                 (
-                    "pretrain_quality.demo_normalized_return",
-                    q.demo_normalized_return,
+                    "critic_fresh_roc_auc_ci95",
+                    flo.zip(fhi).map(|(a, b)| a + b),
                 ),
-                (
-                    "pretrain_quality.policy_normalized_return",
-                    q.policy_normalized_return,
-                ),
-                (
-                    "pretrain_quality.critic_roc_auc",
-                    q.critic_roc_auc.unwrap_or(0.0),
-                ),
-                ("pretrain_quality.critic_roc_auc_ci95", ci[0] + ci[1]),
-                (
-                    "pretrain_quality.critic_fresh_roc_auc",
-                    q.critic_fresh_roc_auc.unwrap_or(0.0),
-                ),
-                (
-                    "pretrain_quality.critic_fresh_roc_auc_ci95",
-                    q.critic_fresh_roc_auc_ci95.map_or(0.0, |c| c[0] + c[1]),
-                ),
-                ("pretrain_quality.epsilon_safe", q.epsilon_safe),
-                ("pretrain_quality.critic_tpr", q.critic_tpr),
+                ("epsilon_safe", Some(q.epsilon_safe)),
+                ("critic_tpr", Some(q.critic_tpr)),
             ] {
-                if !v.is_finite() {
-                    return Err(bad(format!("{what} is {v}")));
+                if let Some(v) = v.filter(|v| !v.is_finite()) {
+                    return Err(bad(format!("pretrain_quality.{what} is {v}")));
                 }
             }
         }
