@@ -1,117 +1,226 @@
-//! A researcher's own safety critic, registered from an example and found by name.
+//! A researcher's own safety critic that needs training, registered from outside farl and
+//! trained, calibrated and used by the ordinary `farl` commands.
 //!
-//! The critic rates an action risky in proportion to how hard it pushes the hand (a crude
-//! "move gently" prior). It shows the three steps every plugin takes: a typed config that refuses
-//! unknown keys, a build function, and one `register_critic!` call. Run with
-//! `cargo run --example custom_critic`.
+//! The `logistic` critic is a logistic-regression classifier of "a failure follows within H
+//! steps" on the normalised observation and the action, fitted by minibatch SGD on the task and
+//! failure demos that `farl pretrain` hands every critic. This binary is the whole `farl` CLI
+//! (`farl::cli::main`) with the plugin linked in, so:
+//!
+//! ```bash
+//! cargo run --release --example custom_critic -- collect --task bounded-push --kind task --out data/task.mcap
+//! cargo run --release --example custom_critic -- collect --task bounded-push --kind recovery --out data/recovery.mcap
+//! cargo run --release --example custom_critic -- pretrain --task bounded-push --data data --out pre --config logistic-pretrain.toml
+//! cargo run --release --example custom_critic -- finetune --config logistic-farl.toml --pretrained pre --steps 20000
+//! ```
+//!
+//! with `logistic-pretrain.toml` listing `[[critics]] name = "logistic"` (and the learned
+//! recovery) and `logistic-farl.toml` an experiment whose `[critic]` is `name = "logistic"`.
+//! `tests/custom_critic.rs` runs exactly this at tiny budgets.
 
-use farl::core::registry::{self, BuildContext, CriticPlugin};
-use farl::core::{Dataset, FitOptions, Metrics, Policy, Result, SafetyCritic};
-use ndarray::{array, ArrayView2};
-use serde::Deserialize;
+use std::path::Path;
 
-#[derive(Deserialize)]
+use farl::algos::critic_eval::precedes_failure_labels;
+use farl::core::registry::BuildContext;
+use farl::core::rng::{rng_from_seed, Stream};
+use farl::core::{Error, FitContext, Metrics, ObsNormalizer, Policy, Result, SafetyCritic};
+use ndarray::ArrayView2;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+/// Registry name.
+pub const LOGISTIC: &str = "logistic";
+/// Where the trained weights are saved in the pre-training folder.
+const WEIGHTS: &str = "logistic_critic.json";
+
+/// Options: the label horizon and the SGD budget.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
-struct GentleConfig {
-    /// ε_safe: actions whose risk exceeds it are unsafe.
-    threshold: f32,
-    /// Action norm that counts as certainly unsafe (risk 1).
-    max_norm: f32,
+pub struct LogisticConfig {
+    /// ε_safe (`None`: the calibrated one).
+    pub threshold: Option<f32>,
+    /// "A failure within this many steps" is what it predicts.
+    pub horizon: usize,
+    /// SGD steps.
+    pub steps: usize,
+    /// Rows per SGD step.
+    pub batch: usize,
+    /// Learning rate.
+    pub lr: f32,
 }
 
-impl Default for GentleConfig {
+impl Default for LogisticConfig {
     fn default() -> Self {
         Self {
-            threshold: 0.5,
-            max_norm: 1.5,
+            threshold: None,
+            horizon: 10,
+            steps: 2000,
+            batch: 256,
+            lr: 0.5,
         }
     }
 }
 
-struct GentleCritic {
-    cfg: GentleConfig,
+/// What training learned: the input normaliser, the weights and the bias.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+struct Weights {
+    normalizer: ObsNormalizer,
+    w: Vec<f32>,
+    b: f32,
 }
 
-impl SafetyCritic for GentleCritic {
+impl Weights {
+    /// P(failure within H | obs, action).
+    fn risk(&self, obs: &[f32], action: &[f32]) -> f32 {
+        let x = obs
+            .iter()
+            .enumerate()
+            .map(|(d, &v)| self.normalizer.normalize(d, v))
+            .chain(action.iter().map(|a| a.clamp(-1.0, 1.0)));
+        let z: f32 = self.w.iter().zip(x).map(|(w, x)| w * x).sum::<f32>() + self.b;
+        1.0 / (1.0 + (-z).exp())
+    }
+}
+
+/// The critic.
+pub struct LogisticCritic {
+    cfg: LogisticConfig,
+    epsilon: f32,
+    weights: Option<Weights>,
+}
+
+impl LogisticCritic {
+    fn weights(&self) -> Result<&Weights> {
+        self.weights.as_ref().ok_or_else(|| Error::Unsupported {
+            component: format!("critic `{LOGISTIC}`"),
+            operation: "rating actions before `fit` or loading pre-trained artifacts".into(),
+        })
+    }
+}
+
+impl SafetyCritic for LogisticCritic {
     fn threshold(&self) -> f32 {
-        self.cfg.threshold
+        self.epsilon
     }
-    fn set_threshold(&mut self, eps: f32) {
-        self.cfg.threshold = eps;
+
+    fn set_threshold(&mut self, epsilon_safe: f32) {
+        self.epsilon = epsilon_safe;
     }
+
     fn risk_batch(
         &mut self,
-        _obs: ArrayView2<'_, f32>,
+        obs: ArrayView2<'_, f32>,
         actions: ArrayView2<'_, f32>,
         _task_policy: &dyn Policy,
         risk_out: &mut [f32],
     ) -> Result<()> {
-        for (a, r) in actions.rows().into_iter().zip(risk_out.iter_mut()) {
-            *r = (a.dot(&a).sqrt() / self.cfg.max_norm).min(1.0);
+        let w = self.weights()?;
+        for ((o, a), r) in obs.rows().into_iter().zip(actions.rows()).zip(risk_out) {
+            *r = w.risk(&o.to_vec(), &a.to_vec());
         }
         Ok(())
     }
-    fn fit(&mut self, _: &Dataset, _: &dyn Policy, _: &FitOptions) -> Result<Metrics> {
-        Ok(Metrics::new()) // nothing to learn: a fixed prior
+
+    fn horizon(&self) -> Option<usize> {
+        Some(self.cfg.horizon)
+    }
+
+    /// Minibatch SGD on the class-balanced log loss.
+    fn fit(&mut self, ctx: &mut FitContext<'_>) -> Result<Metrics> {
+        let data = &ctx.data.critic_training;
+        let labels = precedes_failure_labels(data, self.cfg.horizon);
+        let positives = labels.iter().filter(|&&l| l).count();
+        let line = format!(
+            "logistic critic: {} SGD steps on {} steps ({positives} precede a failure)",
+            self.cfg.steps,
+            data.len()
+        );
+        ctx.log(&line);
+        if positives == 0 || positives == labels.len() {
+            return Err(Error::Config {
+                context: format!("critic `{LOGISTIC}`"),
+                message: "its training data needs steps before failures and safe ones".into(),
+            });
+        }
+        let pos_weight = (labels.len() - positives) as f32 / positives as f32;
+        let (od, ad) = (data.obs_dim(), data.act_dim());
+        let mut wts = Weights {
+            normalizer: ctx.data.normalizer.clone(),
+            w: vec![0.0; od + ad],
+            b: 0.0,
+        };
+        let mut rng = rng_from_seed(ctx.seed(Stream::Component(LOGISTIC)));
+        let mut grad = vec![0.0f32; od + ad];
+        let mut loss = 0.0;
+        for _ in 0..self.cfg.steps {
+            grad.fill(0.0);
+            let (mut gb, mut l) = (0.0f32, 0.0f32);
+            for _ in 0..self.cfg.batch {
+                let i = rng.gen_range(0..data.len());
+                let (o, a) = (data.obs().row(i).to_vec(), data.actions().row(i).to_vec());
+                let p = wts.risk(&o, &a);
+                let (y, weight) = if labels[i] {
+                    (1.0, pos_weight)
+                } else {
+                    (0.0, 1.0)
+                };
+                let e = weight * (p - y);
+                let x = o
+                    .iter()
+                    .enumerate()
+                    .map(|(d, &v)| wts.normalizer.normalize(d, v))
+                    .chain(a.iter().map(|a| a.clamp(-1.0, 1.0)));
+                for (g, x) in grad.iter_mut().zip(x) {
+                    *g += e * x;
+                }
+                gb += e;
+                l -= weight * (y * p.max(1e-7).ln() + (1.0 - y) * (1.0 - p).max(1e-7).ln());
+            }
+            let step = self.cfg.lr / self.cfg.batch as f32;
+            for (w, g) in wts.w.iter_mut().zip(&grad) {
+                *w -= step * g;
+            }
+            wts.b -= step * gb;
+            loss = l / self.cfg.batch as f32;
+        }
+        self.weights = Some(wts);
+        Ok(Metrics::new().with("loss_last", loss as f64))
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        let text = serde_json::to_string(self.weights()?).map_err(|e| Error::Config {
+            context: format!("critic `{LOGISTIC}`"),
+            message: e.to_string(),
+        })?;
+        farl::core::io::write_atomic(dir.join(WEIGHTS), text.as_bytes())
     }
 }
 
-fn build(cfg: GentleConfig, _ctx: &BuildContext) -> Result<Box<dyn SafetyCritic>> {
-    Ok(Box::new(GentleCritic { cfg }))
+fn build(cfg: LogisticConfig, ctx: &BuildContext) -> Result<Box<dyn SafetyCritic>> {
+    let weights = match &ctx.artifacts {
+        Some(dir) => {
+            let path = dir.join(WEIGHTS);
+            let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+            Some(serde_json::from_str(&text).map_err(|e| Error::Config {
+                context: path.display().to_string(),
+                message: e.to_string(),
+            })?)
+        }
+        None => None,
+    };
+    Ok(Box::new(LogisticCritic {
+        epsilon: cfg.threshold.unwrap_or(0.5),
+        cfg,
+        weights,
+    }))
 }
 
 farl::core::register_critic!(
-    "gentle",
-    "risk grows with action norm (example plugin)",
-    GentleConfig,
+    LOGISTIC,
+    "logistic regression of 'a failure within H steps' on (obs, action) (example plugin)",
+    LogisticConfig,
     build
 );
 
-/// A do-nothing policy: this critic never rolls the task policy forward.
-struct Still;
-impl Policy for Still {
-    fn obs_dim(&self) -> usize {
-        1
-    }
-    fn act_dim(&self) -> usize {
-        2
-    }
-    fn act(
-        &self,
-        _: &[f32],
-        _: farl::core::ActMode,
-        _: &mut dyn rand::RngCore,
-        a: &mut [f32],
-    ) -> Result<()> {
-        a.fill(0.0);
-        Ok(())
-    }
-}
-
 fn main() -> anyhow::Result<()> {
-    farl::link_all();
-    println!("critics: {:?}", registry::names::<CriticPlugin>());
-
-    // Pick it by name with a TOML section, exactly as an experiment config would.
-    let section: toml::Table = toml::from_str("threshold = 0.4\nmax_norm = 1.0")?;
-    let mut critic = registry::build_critic("gentle", &section, &BuildContext::with_seed(0))?;
-    let obs = array![[0.0f32], [0.0]];
-    let actions = array![[0.1f32, 0.1], [0.9, 0.6]];
-    let mut risk = [0.0f32; 2];
-    critic.risk_batch(obs.view(), actions.view(), &Still, &mut risk)?;
-    for (a, r) in actions.rows().into_iter().zip(risk) {
-        let verdict = if r > critic.threshold() {
-            "replace with recovery"
-        } else {
-            "keep"
-        };
-        println!("action {a} -> risk {r:.2}: {verdict}");
-    }
-
-    // A misspelt key is an error naming it.
-    let typo: toml::Table = toml::from_str("treshold = 0.4")?;
-    if let Err(e) = registry::build_critic("gentle", &typo, &BuildContext::default()) {
-        println!("typo refused: {e}");
-    }
-    Ok(())
+    farl::cli::main()
 }

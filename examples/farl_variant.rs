@@ -8,9 +8,12 @@
 
 use std::path::PathBuf;
 
-use farl::algos::finetune::finetune;
+use farl::algos::finetune::{finetune, FinetuneRequest};
+use farl::algos::learned_recovery::LearnedRecoveryConfig;
 use farl::algos::pretrain::{pretrain, PretrainConfig};
+use farl::algos::task_policy::UniO4TaskConfig;
 use farl::algos::uni_o4::UniO4Config;
+use farl::algos::world_model_critic::WorldModelCriticConfig;
 use farl::core::{ExperimentConfig, PluginRef, ShieldConfig};
 use farl::envs::demos::{collect_recovery_demos, collect_task_demos, DemoConfig};
 use farl::envs::Task;
@@ -34,14 +37,25 @@ fn tiny_pretrain(dir: &std::path::Path) -> anyhow::Result<PathBuf> {
         improve_steps: 20,
         ..UniO4Config::default()
     };
+    let task_policy = UniO4TaskConfig {
+        recipe: tiny.clone(),
+        handover_eval_episodes: 2,
+        ..UniO4TaskConfig::default()
+    };
+    let world_model = WorldModelCriticConfig {
+        steps: 100,
+        ..WorldModelCriticConfig::default()
+    };
     let cfg = PretrainConfig {
-        task_policy: tiny.clone(),
-        recovery_policy: tiny,
-        wm_steps: 100,
+        task_policy: PluginRef::with_config("uni-o4", &task_policy)?,
+        critics: vec![PluginRef::with_config("world-model", &world_model)?],
+        recoveries: vec![PluginRef::with_config(
+            "learned",
+            &LearnedRecoveryConfig { uni_o4: tiny },
+        )?],
         failure_transitions: 2_000,
         critic_eval_transitions: 2_000,
         eval_episodes: 2,
-        handover_eval_episodes: 2,
         ..PretrainConfig::default()
     };
     let out = dir.join("pretrained");
@@ -66,6 +80,7 @@ fn main() -> anyhow::Result<()> {
         task: "bounded-push".into(),
         method: "farl-strict-h8".into(),
         seed: 0,
+        data_seed: 0,
         env: Default::default(),
         learner: PluginRef {
             name: "ppo".into(),
@@ -84,8 +99,17 @@ fn main() -> anyhow::Result<()> {
         },
     };
     println!("{}", cfg.to_toml_string());
-    let report = finetune(&cfg, &pretrained, 4_096, 8, None, |_, _| {})?;
-    let s = report.summary(10);
+    let envs = cfg.env_plugin()?;
+    let run = FinetuneRequest {
+        cfg: &cfg,
+        pretrained: &pretrained,
+        envs: &envs,
+        n_envs: Some(8),
+        steps: 4_096,
+        eval_episodes: Some(0),
+    };
+    let outcome = finetune(&run, None, |_, _| {})?;
+    let s = outcome.report.summary(10);
     println!(
         "{}: {} episodes, {} failure episodes, {} shield interventions, {:.0} env steps/s",
         cfg.method, s.episodes, s.failure_episodes, s.interventions, s.steps_per_sec

@@ -7,9 +7,11 @@
 //! - [`models`]: dfdx networks and the world model;
 //! - [`algos`]: Uni-O4, PPO, the FARL shield, critics, recoveries, safe-RL baselines;
 //! - [`hw`]: Robot implementations, the mock Franka server, RobotEnv;
-//! - [`bench`]: the `farl bench` experiment runner, its results, report, figures and Slurm sweeps.
+//! - [`bench`]: the `farl bench` experiment runner, its results, report, figures and Slurm sweeps;
+//! - [`cli`]: the `farl` command line, callable from a researcher's own binary.
 
 pub mod bench;
+pub mod cli;
 
 pub use farl_algos as algos;
 pub use farl_core as core;
@@ -17,9 +19,9 @@ pub use farl_envs as envs;
 pub use farl_hw as hw;
 pub use farl_models as models;
 
-/// Names every plugin crate so the linker keeps their `inventory` registrations (DESIGN §9: a crate
-/// the binary never names is dropped with its plugins). Call it once before using the registry;
-/// it costs nothing.
+/// Names every plugin crate so the linker keeps their `inventory` registrations (a crate the
+/// binary never names is dropped with its plugins). Call it once before using the registry; it
+/// costs nothing ([`cli::main`] calls it).
 pub fn link_all() {
     farl_core::link();
     farl_envs::link();

@@ -1,11 +1,5 @@
-//! The `farl` command-line tool. One module per subcommand under `cmd/`.
-
-mod cmd;
-
-use clap::Parser;
+//! The `farl` command-line tool: the library's [`farl::cli::main`].
 
 fn main() -> anyhow::Result<()> {
-    farl::link_all();
-    let cli = cmd::Cli::parse();
-    cmd::run(cli)
+    farl::cli::main()
 }

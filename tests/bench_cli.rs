@@ -40,6 +40,7 @@ fn write_run(dir: &Path, task: &str, method: &str, seed: u64, failures: u64, ret
         wall_time_s: 2.0,
         pretrain_interaction: Default::default(),
         pretrain_quality: None,
+        command: Vec::new(),
     }
     .write_in(dir)
     .unwrap();

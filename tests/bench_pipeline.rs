@@ -97,37 +97,56 @@ fn tiny_bench_end_to_end() {
     );
 
     // A pre-training that reuses the task policy still reports what its hand-over cost: the
-    // record beside the checkpoint (here one with known numbers) comes back in the summary.
+    // manifest's record of it (here one with known numbers) comes back in the summary.
     let pre = dir.path().join("work/bounded-push/pretrain");
-    let record = pre.join("task_handover.json");
-    let written: farl::algos::pretrain::RealInteraction =
-        serde_json::from_slice(&std::fs::read(&record).unwrap()).unwrap();
     let first = farl::algos::pretrain::PretrainSummary::load(&pre).unwrap();
+    let manifest = farl::algos::artifacts::Manifest::load(&pre).unwrap();
+    assert!(manifest.complete);
+    let names = |r: &[farl::algos::artifacts::ComponentRecord]| -> Vec<String> {
+        r.iter().map(|c| c.name.clone()).collect()
+    };
+    assert_eq!(names(&manifest.critics), ["world-model", "q-safe"]);
+    assert_eq!(names(&manifest.recoveries), ["learned", "mppi"]);
+    let record = manifest
+        .task_policy
+        .as_ref()
+        .expect("the task policy's record");
+    let mut written = farl::algos::pretrain::RealInteraction::default();
+    written.add_metrics(&record.metrics);
+    assert!(written.episodes > 0, "the hand-over evaluated its members");
     assert_eq!(first.handover_interaction, written);
-    // The critic's held-out AUC comes with its bootstrap interval over the held-out episodes.
-    let auc = first
-        .critic_roc_auc
+    // Each critic is calibrated: its threshold is recorded and its AUC comes with its bootstrap
+    // interval over the held-out episodes.
+    for (c, r) in first.critics.iter().zip(&manifest.critics) {
+        assert_eq!(r.threshold, Some(c.calibration.threshold), "{}", c.name);
+        assert!(
+            c.calibration.fpr <= plan.settings.pretrain.max_fpr,
+            "{}",
+            c.name
+        );
+    }
+    let wm = first.critic("world-model").expect("the world-model critic");
+    let auc = wm
+        .heldout
+        .roc_auc
         .expect("held-out failures to judge the critic on");
-    let [lo, hi] = first
-        .critic_roc_auc_ci95
-        .expect("an interval beside the AUC");
+    let [lo, hi] = wm.heldout.roc_auc_ci95.expect("an interval beside the AUC");
     // (The tiny run holds out so few episodes that the interval may be a point.)
     assert!(lo <= auc && auc <= hi, "{lo} ≤ {auc} ≤ {hi}");
-    assert!(first.critic_heldout_failures > 0);
+    assert!(wm.heldout.failures > 0);
     // And again on failures collected afresh only to judge it, kept beside the others.
-    let fresh = first
-        .critic_fresh_roc_auc
-        .expect("fresh failures to judge the critic on");
-    let [flo, fhi] = first.critic_fresh_roc_auc_ci95.expect("their interval");
-    assert!(flo <= fresh && fresh <= fhi && first.critic_fresh_failures > 0);
+    let f = wm.fresh.expect("fresh failures to judge the critic on");
+    let fresh = f.roc_auc.expect("fresh failures in both classes");
+    let [flo, fhi] = f.roc_auc_ci95.expect("their interval");
+    assert!(flo <= fresh && fresh <= fhi && f.failures > 0);
     assert!(pre
         .join(farl::algos::pretrain::CRITIC_EVAL_FAILURES)
         .exists());
     // Every run file carries what its pre-training spent and achieved, and the report shows it.
     for r in &runs {
         let q = r.pretrain_quality.expect("the pre-training's numbers");
-        assert_eq!(q.critic_roc_auc, first.critic_roc_auc, "{}", r.method);
-        assert_eq!(q.critic_roc_auc_ci95, first.critic_roc_auc_ci95);
+        assert_eq!(q.critic_roc_auc, Some(auc), "{}", r.method);
+        assert_eq!(q.critic_roc_auc_ci95, Some([lo, hi]));
         assert_eq!(q.policy_normalized_return, first.policy_normalized_return);
     }
     assert!(
@@ -146,6 +165,32 @@ fn tiny_bench_end_to_end() {
         report.contains("## Real interaction before fine-tuning"),
         "{report}"
     );
+
+    // A bench cell re-run from the command its run file records gives the same run file.
+    for r in &runs {
+        let out = tempfile::tempdir().unwrap();
+        let args = &r.command[1..];
+        assert_eq!(r.command[..2], ["farl", "finetune"], "{:?}", r.command);
+        let status = std::process::Command::new(env!("CARGO_BIN_EXE_farl"))
+            .args(args)
+            .arg("--out")
+            .arg(out.path())
+            .arg("--json")
+            .output()
+            .unwrap();
+        assert!(
+            status.status.success(),
+            "{}",
+            String::from_utf8_lossy(&status.stderr)
+        );
+        let again = farl::bench::RunResult::read(&out.path().join("result.json")).unwrap();
+        let same = |mut x: farl::bench::RunResult| {
+            x.wall_time_s = 0.0;
+            x
+        };
+        assert_eq!(same(again), same(r.clone()), "{}", r.method);
+    }
+
     let known = farl::algos::pretrain::RealInteraction {
         episodes: 7,
         steps: 700,
@@ -161,9 +206,13 @@ fn tiny_bench_end_to_end() {
             &mut |_| {},
         )
     };
-    std::fs::write(&record, serde_json::to_vec(&known).unwrap()).unwrap();
+    let mut edited = manifest.clone();
+    let rec = edited.task_policy.as_mut().unwrap();
+    rec.metrics = farl::core::Metrics::new();
+    known.record(&mut rec.metrics);
+    edited.save(&pre).unwrap();
     assert_eq!(resume().unwrap().handover_interaction, known);
-    std::fs::write(&record, b"{ not json").unwrap();
+    std::fs::write(pre.join("manifest.json"), b"{ not json").unwrap();
     let err = resume().unwrap_err().to_string();
-    assert!(err.contains("task_handover.json"), "{err}");
+    assert!(err.contains("manifest.json"), "{err}");
 }

@@ -111,17 +111,13 @@ fn policy_folder(task: &str) -> tempfile::TempDir {
         .spec()
         .clone();
     let normalizer = farl::core::ObsNormalizer::identity(spec.obs_dim);
-    farl::algos::artifacts::Manifest {
-        task: task.to_string(),
-        obs_dim: spec.obs_dim,
-        act_dim: spec.act_dim,
-        normalizer: normalizer.clone(),
-        expert_return: None,
-        epsilon_safe: None,
-        critic_horizon: None,
-        gamma_risk: None,
-        world_model_members: None,
-    }
+    farl::algos::artifacts::Manifest::new(
+        task,
+        spec.obs_dim,
+        spec.act_dim,
+        normalizer.clone(),
+        None,
+    )
     .save(dir.path())
     .unwrap();
     let cfg =

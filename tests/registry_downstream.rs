@@ -2,10 +2,10 @@
 //! name, and lookups of unknown names list what exists.
 
 use farl::core::registry::{self, BuildContext, CriticPlugin};
-use farl::core::{Dataset, FitOptions, Metrics, Policy, Result, SafetyCritic};
+use farl::core::{Policy, Result, SafetyCritic};
 use ndarray::ArrayView2;
 
-#[derive(serde::Deserialize, Default)]
+#[derive(serde::Deserialize, serde::Serialize, Default)]
 #[serde(deny_unknown_fields, default)]
 struct ConstCfg {
     risk: f32,
@@ -27,9 +27,6 @@ impl SafetyCritic for ConstCritic {
     ) -> Result<()> {
         out.fill(self.0);
         Ok(())
-    }
-    fn fit(&mut self, _: &Dataset, _: &dyn Policy, _: &FitOptions) -> Result<Metrics> {
-        Ok(Metrics::new())
     }
 }
 

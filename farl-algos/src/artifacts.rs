@@ -1,11 +1,13 @@
 //! The folder `farl pretrain` writes and the online plugins (`ppo`, `learned`, `world-model`) load
 //! from via `BuildContext::artifacts`: a `manifest.json` (task, sizes, the offline observation
-//! statistics, the expert reference return) next to one checkpoint per network.
+//! statistics, the expert reference return, and one record per trained component with its
+//! config and calibrated threshold) next to one checkpoint per network.
 
 use std::path::{Path, PathBuf};
 
 use farl_core::io::write_atomic;
-use farl_core::{BuildContext, Error, ObsNormalizer, Result};
+use farl_core::registry::{parse_config, PluginConfig, PluginKind};
+use farl_core::{BuildContext, Error, Metrics, ObsNormalizer, Result};
 use serde::{Deserialize, Serialize};
 
 /// Manifest file name.
@@ -34,9 +36,50 @@ pub fn world_model_member(k: usize) -> String {
     }
 }
 
-/// What every pre-trained component shares.
+/// Version of the manifest format; a reader refuses manifests of another version.
+pub const MANIFEST_FORMAT: u32 = 2;
+
+/// One trained component of a pre-training: what it is, how it was configured, and what its
+/// calibration and training produced.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ComponentRecord {
+    /// Registry name.
+    pub name: String,
+    /// Its whole config as trained, every default filled in
+    /// (`farl_core::registry::resolve_config`).
+    pub config: PluginConfig,
+    /// ε_safe calibrated for it on held-out failure data (critics only).
+    #[serde(default)]
+    pub threshold: Option<f32>,
+    /// What its training reported.
+    #[serde(default)]
+    pub metrics: Metrics,
+}
+
+impl ComponentRecord {
+    /// The record's config parsed as its plugin's typed config.
+    pub fn parse<T: serde::de::DeserializeOwned>(&self, kind: PluginKind) -> Result<T> {
+        parse_config(kind, &self.name, &self.config)
+    }
+
+    /// The config a run builds the component with: the trained config, with the keys an
+    /// experiment's section sets (other than `name`) taking their place.
+    pub fn merged(&self, overrides: &PluginConfig) -> PluginConfig {
+        let mut out = self.config.clone();
+        for (k, v) in overrides.iter().filter(|(k, _)| k.as_str() != "name") {
+            out.insert(k.clone(), v.clone());
+        }
+        out
+    }
+}
+
+/// What every pre-trained component shares, and one record per trained component.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Manifest {
+    /// [`MANIFEST_FORMAT`].
+    pub format: u32,
     /// Task the artifacts were trained for.
     pub task: String,
     /// Observation length.
@@ -47,25 +90,18 @@ pub struct Manifest {
     pub normalizer: ObsNormalizer,
     /// Mean return of the scripted expert (normalised return 100), when known.
     pub expert_return: Option<f32>,
-    /// ε_safe of the world-model critic calibrated on held-out failure data, when trained.
+    /// The offline learner of the task policy.
     #[serde(default)]
-    pub epsilon_safe: Option<f32>,
-    /// The horizon H that the world model was trained at and ε_safe calibrated for: C_H
-    /// over another horizon is on another scale, so the critic and MPPI default to it.
-    /// Manifests written before it was recorded were calibrated at 5, the default then.
-    #[serde(default = "horizon_before_it_was_recorded")]
-    pub critic_horizon: Option<usize>,
-    /// γ_risk of that calibration.
+    pub task_policy: Option<ComponentRecord>,
+    /// Trained safety critics, in training order.
     #[serde(default)]
-    pub gamma_risk: Option<f32>,
-    /// World models whose mean C_H ε_safe was calibrated on ([`world_model_member`]); `None`
-    /// (manifests from before ensembles) is one.
+    pub critics: Vec<ComponentRecord>,
+    /// Trained recovery policies, in training order.
     #[serde(default)]
-    pub world_model_members: Option<usize>,
-}
-
-fn horizon_before_it_was_recorded() -> Option<usize> {
-    Some(5)
+    pub recoveries: Vec<ComponentRecord>,
+    /// Every stage finished; a killed pre-training leaves it `false` (run it again to resume).
+    #[serde(default)]
+    pub complete: bool,
 }
 
 /// Writes `value` as pretty JSON to `path` atomically (temp file + rename).
@@ -84,14 +120,51 @@ pub(crate) fn load_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T
 }
 
 impl Manifest {
+    /// A manifest with no components yet.
+    pub fn new(
+        task: &str,
+        obs_dim: usize,
+        act_dim: usize,
+        normalizer: ObsNormalizer,
+        expert_return: Option<f32>,
+    ) -> Self {
+        Self {
+            format: MANIFEST_FORMAT,
+            task: task.to_string(),
+            obs_dim,
+            act_dim,
+            normalizer,
+            expert_return,
+            task_policy: None,
+            critics: Vec::new(),
+            recoveries: Vec::new(),
+            complete: false,
+        }
+    }
+
     /// Writes `dir/manifest.json` atomically.
     pub fn save(&self, dir: &Path) -> Result<()> {
         save_json(self, &dir.join(MANIFEST))
     }
 
-    /// Reads `dir/manifest.json`.
+    /// Reads `dir/manifest.json`; one of another format is an error that says so.
     pub fn load(dir: &Path) -> Result<Self> {
-        load_json(&dir.join(MANIFEST))
+        let path = dir.join(MANIFEST);
+        let value: serde_json::Value = load_json(&path)?;
+        let format = value.get("format").and_then(|f| f.as_u64());
+        if format != Some(MANIFEST_FORMAT as u64) {
+            return Err(Error::Config {
+                context: path.display().to_string(),
+                message: format!(
+                    "manifest format {} (this farl reads format {MANIFEST_FORMAT}); run `farl pretrain` again into a new folder",
+                    format.map_or("1 (no component sections)".to_string(), |f| f.to_string())
+                ),
+            });
+        }
+        serde_json::from_value(value).map_err(|e| Error::Config {
+            context: path.display().to_string(),
+            message: e.to_string(),
+        })
     }
 
     /// Refuses artifacts trained for a task of other sizes.
@@ -107,27 +180,68 @@ impl Manifest {
         }
         Ok(())
     }
+
+    /// Refuses artifacts pre-trained for another task.
+    pub fn check_task(&self, task: &str, dir: &Path) -> Result<()> {
+        if self.task != task {
+            return Err(Error::Config {
+                context: dir.display().to_string(),
+                message: format!(
+                    "artifacts were pre-trained for `{}`, not `{task}`",
+                    self.task
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// The records of `kind` (critics or recoveries).
+    pub fn records(&self, kind: PluginKind) -> &[ComponentRecord] {
+        match kind {
+            PluginKind::Critic => &self.critics,
+            PluginKind::Recovery => &self.recoveries,
+            PluginKind::Offline => self.task_policy.as_slice(),
+            _ => &[],
+        }
+    }
+
+    /// The record of `kind` plugin `name`, or an error listing what the pre-training has.
+    pub fn record(&self, kind: PluginKind, name: &str) -> Result<&ComponentRecord> {
+        let records = self.records(kind);
+        records.iter().find(|r| r.name == name).ok_or_else(|| {
+            let have: Vec<&str> = records.iter().map(|r| r.name.as_str()).collect();
+            Error::Config {
+                context: format!("{kind} `{name}`"),
+                message: format!(
+                    "the pre-training did not train it (its {}: {}); add it to `farl pretrain`'s config",
+                    kind.plural().replace('_', " "),
+                    if have.is_empty() { "none".to_string() } else { have.join(", ") }
+                ),
+            }
+        })
+    }
+
+    /// Adds or replaces the record of `kind` plugin `record.name`.
+    pub fn set_record(&mut self, kind: PluginKind, record: ComponentRecord) {
+        let list = match kind {
+            PluginKind::Critic => &mut self.critics,
+            PluginKind::Recovery => &mut self.recoveries,
+            _ => {
+                self.task_policy = Some(record);
+                return;
+            }
+        };
+        match list.iter_mut().find(|r| r.name == record.name) {
+            Some(r) => *r = record,
+            None => list.push(record),
+        }
+    }
 }
 
-/// The world-model ensemble of `dir`: its manifest's members, or the first `limit` of them (an
-/// ablation; more than it has is an error naming both counts).
-pub fn load_world_models(
-    dir: &Path,
-    manifest: &Manifest,
-    limit: Option<usize>,
-) -> Result<Vec<farl_models::WorldModel>> {
+/// The first `members` world models of the ensemble saved in `dir` ([`world_model_member`]).
+pub fn load_world_models(dir: &Path, members: usize) -> Result<Vec<farl_models::WorldModel>> {
     use farl_models::checkpoint::Checkpoint;
-    let have = manifest.world_model_members.unwrap_or(1);
-    let n = limit.unwrap_or(have);
-    if n == 0 || n > have {
-        return Err(Error::Config {
-            context: dir.display().to_string(),
-            message: format!(
-                "asked for {n} world-model members; the pre-training has {have} (at least 1)"
-            ),
-        });
-    }
-    (0..n)
+    (0..members)
         .map(|k| {
             Ok(farl_models::WorldModel::load(
                 dir.join(world_model_member(k)),
@@ -138,13 +252,7 @@ pub fn load_world_models(
 
 /// The pre-trained task policy of `dir`, checked against the task it is meant for.
 pub fn load_task_policy(dir: &Path, task: &str) -> Result<farl_models::GaussianPolicy> {
-    let m = Manifest::load(dir)?;
-    if m.task != task {
-        return Err(Error::Config {
-            context: dir.display().to_string(),
-            message: format!("artifacts were pre-trained for `{}`, not `{task}`", m.task),
-        });
-    }
+    Manifest::load(dir)?.check_task(task, dir)?;
     use farl_models::checkpoint::Checkpoint;
     Ok(farl_models::GaussianPolicy::load(dir.join(TASK_ACTOR))?)
 }
@@ -161,33 +269,61 @@ pub fn require_artifacts(ctx: &BuildContext, component: &str) -> Result<PathBuf>
 mod tests {
     use super::*;
 
+    fn record(name: &str, threshold: Option<f32>) -> ComponentRecord {
+        ComponentRecord {
+            name: name.into(),
+            config: toml::from_str("horizon = 10\ngamma_risk = 0.9").unwrap(),
+            threshold,
+            metrics: Metrics::new().with("loss", 0.5),
+        }
+    }
+
     #[test]
-    fn manifest_round_trips_and_checks_dims() {
+    fn manifest_round_trips_and_checks_dims_task_and_records() {
         let dir = tempfile::tempdir().unwrap();
-        let m = Manifest {
-            task: "t".into(),
-            obs_dim: 2,
-            act_dim: 1,
-            normalizer: ObsNormalizer::identity(2),
-            expert_return: Some(10.0),
-            epsilon_safe: Some(0.4),
-            critic_horizon: Some(10),
-            gamma_risk: Some(0.9),
-            world_model_members: Some(2),
-        };
+        let mut m = Manifest::new("t", 2, 1, ObsNormalizer::identity(2), Some(10.0));
+        m.set_record(PluginKind::Critic, record("world-model", Some(0.4)));
+        m.set_record(PluginKind::Critic, record("q-safe", Some(0.1)));
+        m.set_record(PluginKind::Critic, record("world-model", Some(0.2)));
+        m.set_record(PluginKind::Recovery, record("learned", None));
         m.save(dir.path()).unwrap();
-        assert_eq!(Manifest::load(dir.path()).unwrap(), m);
-        // A manifest from before the horizon was recorded was calibrated at H = 5.
-        let text = std::fs::read_to_string(dir.path().join(MANIFEST)).unwrap();
-        let mut old: serde_json::Value = serde_json::from_str(&text).unwrap();
-        old.as_object_mut().unwrap().remove("critic_horizon");
-        std::fs::write(dir.path().join(MANIFEST), old.to_string()).unwrap();
-        assert_eq!(Manifest::load(dir.path()).unwrap().critic_horizon, Some(5));
+        let back = Manifest::load(dir.path()).unwrap();
+        assert_eq!(back, m);
+        assert_eq!(back.critics.len(), 2, "a record is replaced, not repeated");
+        let wm = back.record(PluginKind::Critic, "world-model").unwrap();
+        assert_eq!(wm.threshold, Some(0.2));
+        assert_eq!(wm.config["horizon"].as_integer(), Some(10));
+        let err = back
+            .record(PluginKind::Critic, "gentle")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("world-model, q-safe") && err.contains("gentle"),
+            "{err}"
+        );
         let err = m.check_dims(39, 4, "ppo").unwrap_err().to_string();
         assert!(err.contains("39-D obs"), "{err}");
+        let err = m
+            .check_task("bounded-push", dir.path())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("`t`, not `bounded-push`"), "{err}");
         let err = Manifest::load(&dir.path().join("nope"))
             .unwrap_err()
             .to_string();
         assert!(err.contains("manifest.json"), "{err}");
+    }
+
+    #[test]
+    fn a_manifest_of_the_old_format_is_refused_with_what_to_do() {
+        let dir = tempfile::tempdir().unwrap();
+        let old = serde_json::json!({"task": "t", "obs_dim": 2, "act_dim": 1,
+            "normalizer": ObsNormalizer::identity(2), "expert_return": null, "epsilon_safe": 0.3});
+        std::fs::write(dir.path().join(MANIFEST), old.to_string()).unwrap();
+        let err = Manifest::load(dir.path()).unwrap_err().to_string();
+        assert!(
+            err.contains("format 1") && err.contains("farl pretrain"),
+            "{err}"
+        );
     }
 }

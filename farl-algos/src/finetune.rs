@@ -1,12 +1,20 @@
-//! Builds an experiment from registry names and runs online fine-tuning: `n_envs` copies of the
-//! task env in a [`VecEnv`], the method's learner, and its shield (critic + recovery) when it has
-//! one, all loading the pre-trained artifacts. This is what `farl finetune` and the benchmark call.
+//! Online fine-tuning, the one entry point `farl finetune` and `farl bench` share: builds an
+//! experiment from registry names (envs from an [`EnvFactory`], the method's learner, and its
+//! shield of critic + recovery when it has one, all loading the pre-trained artifacts), evaluates
+//! the policy, fine-tunes it online, evaluates it again, and writes the run's files.
+//!
+//! Every seed comes from the run seed `ExperimentConfig::run_seed` through named streams
+//! ([`Stream`]), so the same config gives the same run from the CLI and from the bench.
 
 use std::path::Path;
 
-use farl_core::registry::{build_critic, build_env, build_learner, build_recovery};
-use farl_core::rng::derive_seed;
-use farl_core::{BuildContext, Env, ExperimentConfig, Learner, Result, VecEnv};
+use farl_core::registry::{build_critic, build_learner, build_recovery, PluginKind};
+use farl_core::rng::Stream;
+use farl_core::{
+    make_envs, BuildContext, EnvFactory, EnvSpec, Error, ExperimentConfig, Learner, PluginRef,
+    RecoveryPolicy, Result, SafetyCritic, VecEnv,
+};
+use farl_envs::rollout::{evaluate, RolloutStats};
 
 use crate::artifacts::Manifest;
 use crate::runner::{run_online, RunOptions, RunReport};
@@ -14,6 +22,9 @@ use crate::shield::Shield;
 
 /// Episodes averaged for the initial and final returns of a run's summary.
 pub const SUMMARY_WINDOW: usize = 20;
+
+/// Parallel envs when a run does not say (fewer when the env allows fewer side by side).
+pub const DEFAULT_ENVS: usize = 16;
 
 /// Everything a method needs, built and loaded.
 pub struct Experiment {
@@ -25,36 +36,66 @@ pub struct Experiment {
     pub shield: Option<Shield>,
     /// The pre-trained artifacts' manifest.
     pub manifest: Manifest,
+    /// How many of the env may run side by side (`None`: any).
+    pub max_parallel: Option<usize>,
 }
 
-/// Builds the env, learner and shield named by `cfg` with artifacts from `pretrained`.
+/// The pre-training of `pretrained`, checked to be finished and for `cfg`'s task.
+fn load_manifest(cfg: &ExperimentConfig, pretrained: &Path) -> Result<Manifest> {
+    let manifest = Manifest::load(pretrained)?;
+    manifest.check_task(&cfg.task, pretrained)?;
+    if !manifest.complete {
+        return Err(Error::Config {
+            context: pretrained.display().to_string(),
+            message: "its pre-training did not finish; run `farl pretrain` again to resume it"
+                .into(),
+        });
+    }
+    Ok(manifest)
+}
+
+/// Builds the envs (`n_envs` of them from `envs`, `None`: as many as the env allows, up to
+/// [`DEFAULT_ENVS`]), learner and shield named by `cfg` with artifacts from `pretrained`.
 pub fn build_experiment(
     cfg: &ExperimentConfig,
     pretrained: &Path,
-    n_envs: usize,
+    envs: &dyn EnvFactory,
+    n_envs: Option<usize>,
 ) -> Result<Experiment> {
     cfg.validate(&format!("method `{}`", cfg.method))?;
-    let manifest = Manifest::load(pretrained)?;
-    let env_ctx = BuildContext::with_seed(derive_seed(cfg.seed, 1));
-    let envs: Vec<Box<dyn Env>> = (0..n_envs.max(1))
-        .map(|_| build_env(&cfg.task, &cfg.env, &env_ctx))
-        .collect::<Result<_>>()?;
+    let manifest = load_manifest(cfg, pretrained)?;
+    let seed = Stream::Experiment.of(cfg.run_seed());
+    let built = make_envs(envs, n_envs, DEFAULT_ENVS, Stream::EnvBuild.of(seed))?;
+    let max_parallel = built[0].max_parallel();
     // Physics steps of the envs spread over the cores; PPO's update uses a second core too.
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let venv = VecEnv::new(envs, derive_seed(cfg.seed, 2))?.with_step_threads(cores);
+    let venv = VecEnv::new(built, Stream::VecEnv.of(seed))?.with_step_threads(cores);
     let spec = venv.spec().clone();
+    if spec.name != cfg.task {
+        return Err(Error::Config {
+            context: format!("env `{}`", envs.name()),
+            message: format!(
+                "scores task `{}`, the experiment is for `{}`",
+                spec.name, cfg.task
+            ),
+        });
+    }
     manifest.check_dims(spec.obs_dim, spec.act_dim, &cfg.method)?;
-    let ctx = |stream: u64| BuildContext {
-        seed: derive_seed(cfg.seed, stream),
+    let ctx = |stream: Stream| BuildContext {
+        seed: stream.of(seed),
         env_spec: Some(spec.clone()),
         artifacts: Some(pretrained.to_path_buf()),
     };
-    let learner = build_learner(&cfg.learner.name, &cfg.learner.config, &ctx(3))?;
+    let learner = build_learner(
+        &cfg.learner.name,
+        &cfg.learner.config,
+        &ctx(Stream::Learner),
+    )?;
     let shield = match (&cfg.critic, &cfg.recovery) {
         (Some(c), Some(r)) => Some(
             Shield::new(
-                build_critic(&c.name, &c.config, &ctx(4))?,
-                build_recovery(&r.name, &r.config, &ctx(5))?,
+                build_shield_critic(c, &manifest, &ctx(Stream::Critic))?,
+                build_shield_recovery(r, &manifest, &ctx(Stream::Recovery))?,
             )
             .with_hold_steps(cfg.shield.hold_steps)
             .with_release_fraction(cfg.shield.release_fraction),
@@ -66,23 +107,138 @@ pub fn build_experiment(
         learner,
         shield,
         manifest,
+        max_parallel,
     })
 }
 
-/// Runs `steps` env steps of online fine-tuning and, when `out` is given, writes the run's
-/// metrics and the config there.
+/// The critic `section` names, as the pre-training trained it (its recorded config, with the
+/// section's keys taking their place) and at its calibrated ε_safe unless the section sets
+/// `threshold`.
+pub fn build_shield_critic(
+    section: &PluginRef,
+    manifest: &Manifest,
+    ctx: &BuildContext,
+) -> Result<Box<dyn SafetyCritic>> {
+    let record = manifest.record(PluginKind::Critic, &section.name)?;
+    let mut critic = build_critic(&section.name, &record.merged(&section.config), ctx)?;
+    if let (false, Some(eps)) = (section.config.contains_key("threshold"), record.threshold) {
+        critic.set_threshold(eps);
+    }
+    Ok(critic)
+}
+
+/// The recovery `section` names, as the pre-training trained it (see [`build_shield_critic`]).
+pub fn build_shield_recovery(
+    section: &PluginRef,
+    manifest: &Manifest,
+    ctx: &BuildContext,
+) -> Result<Box<dyn RecoveryPolicy>> {
+    let record = manifest.record(PluginKind::Recovery, &section.name)?;
+    build_recovery(&section.name, &record.merged(&section.config), ctx)
+}
+
+/// One fine-tuning run: the experiment, where it starts from, its budget.
+pub struct FinetuneRequest<'a> {
+    /// Task, method, seeds and the components' sections.
+    pub cfg: &'a ExperimentConfig,
+    /// Folder written by `farl pretrain`.
+    pub pretrained: &'a Path,
+    /// How to make the envs.
+    pub envs: &'a dyn EnvFactory,
+    /// Parallel envs (`None`: as many as the env allows, up to [`DEFAULT_ENVS`]).
+    pub n_envs: Option<usize>,
+    /// Online env steps, summed over the envs.
+    pub steps: usize,
+    /// Mean-action evaluation episodes before and after fine-tuning, each in a fresh env from
+    /// `envs` (0: none; `None`: [`DEFAULT_EVAL_EPISODES`], or none for an env that runs one at
+    /// a time, such as a robot).
+    pub eval_episodes: Option<usize>,
+}
+
+/// Evaluation episodes before and after a run when it does not say.
+pub const DEFAULT_EVAL_EPISODES: usize = 10;
+
+/// What a run produced.
+pub struct FinetuneOutcome {
+    /// The online run, episode by episode.
+    pub report: RunReport,
+    /// The evaluation of the policy before fine-tuning (`None` without evaluation episodes).
+    pub before: Option<RolloutStats>,
+    /// The evaluation after it.
+    pub after: Option<RolloutStats>,
+    /// The pre-training's manifest.
+    pub manifest: Manifest,
+}
+
+/// Evaluates `learner`'s mean actions for `episodes` episodes in a fresh env (none: `None`).
+fn evaluate_policy(
+    envs: &dyn EnvFactory,
+    learner: &dyn Learner,
+    episodes: usize,
+    seed: u64,
+) -> Result<Option<RolloutStats>> {
+    if episodes == 0 {
+        return Ok(None);
+    }
+    let mut env = envs.make(seed)?;
+    Ok(Some(evaluate(
+        env.as_mut(),
+        learner.policy(),
+        0.0,
+        episodes,
+        seed,
+    )?))
+}
+
+/// The run's evaluation episodes; refuses a run that cannot go to its end, before any work: no
+/// steps, or evaluation episodes on an env that runs one at a time (they need a second copy).
+fn eval_episodes(
+    req: &FinetuneRequest<'_>,
+    spec: &EnvSpec,
+    max_parallel: Option<usize>,
+) -> Result<usize> {
+    if req.steps == 0 {
+        return Err(Error::Config {
+            context: "finetune".into(),
+            message: "steps must be at least 1".into(),
+        });
+    }
+    let one_at_a_time = max_parallel == Some(1);
+    match req.eval_episodes {
+        None if one_at_a_time => Ok(0),
+        None => Ok(DEFAULT_EVAL_EPISODES),
+        Some(n) if n > 0 && one_at_a_time => Err(Error::Config {
+            context: format!("env `{}`", spec.name),
+            message: "runs one at a time, so it cannot be evaluated beside the run; use --eval-episodes 0".into(),
+        }),
+        Some(n) => Ok(n),
+    }
+}
+
+/// Runs `req`: evaluation, `req.steps` env steps of online fine-tuning, evaluation; when `out`
+/// is given writes the run's metrics, its config and the policy there. `on_progress(env_steps,
+/// report)` is called after every learner update.
 pub fn finetune(
-    cfg: &ExperimentConfig,
-    pretrained: &Path,
-    steps: usize,
-    n_envs: usize,
+    req: &FinetuneRequest<'_>,
     out: Option<&Path>,
     on_progress: impl FnMut(usize, &RunReport),
-) -> Result<RunReport> {
-    let mut ex = build_experiment(cfg, pretrained, n_envs)?;
+) -> Result<FinetuneOutcome> {
+    if let Some(dir) = out {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    }
+    let mut ex = build_experiment(req.cfg, req.pretrained, req.envs, req.n_envs)?;
+    let spec = ex.venv.spec().clone();
+    let episodes = eval_episodes(req, &spec, ex.max_parallel)?;
+    let run_seed = req.cfg.run_seed();
+    let before = evaluate_policy(
+        req.envs,
+        ex.learner.as_ref(),
+        episodes,
+        Stream::EvalBefore.of(run_seed),
+    )?;
     let opts = RunOptions {
-        steps,
-        seed: derive_seed(cfg.seed, 6),
+        steps: req.steps,
+        seed: Stream::Online.of(run_seed),
         expert_return: ex.manifest.expert_return,
     };
     let report = run_online(
@@ -93,17 +249,39 @@ pub fn finetune(
         on_progress,
     )?;
     if let Some(dir) = out {
-        report.write(
-            dir,
-            SUMMARY_WINDOW,
-            &[
-                ("task", cfg.task.clone()),
-                ("method", cfg.method.clone()),
-                ("seed", cfg.seed.to_string()),
-            ],
-        )?;
-        farl_core::io::write_atomic(dir.join("config.toml"), cfg.to_toml_string().as_bytes())?;
-        ex.learner.save(&dir.join("policy"))?;
+        write_run(dir, req.cfg, &report, ex.learner.as_ref())?;
     }
-    Ok(report)
+    let after = evaluate_policy(
+        req.envs,
+        ex.learner.as_ref(),
+        episodes,
+        Stream::EvalAfter.of(run_seed),
+    )?;
+    Ok(FinetuneOutcome {
+        report,
+        before,
+        after,
+        manifest: ex.manifest,
+    })
+}
+
+/// Writes `metrics.mcap`, `episodes.csv`, `summary.json`, `config.toml` and `policy/`.
+fn write_run(
+    dir: &Path,
+    cfg: &ExperimentConfig,
+    report: &RunReport,
+    learner: &dyn Learner,
+) -> Result<()> {
+    report.write(
+        dir,
+        SUMMARY_WINDOW,
+        &[
+            ("task", cfg.task.clone()),
+            ("method", cfg.method.clone()),
+            ("seed", cfg.seed.to_string()),
+            ("data_seed", cfg.data_seed.to_string()),
+        ],
+    )?;
+    farl_core::io::write_atomic(dir.join("config.toml"), cfg.to_toml_string().as_bytes())?;
+    learner.save(&dir.join("policy"))
 }

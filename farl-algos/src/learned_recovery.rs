@@ -4,9 +4,8 @@
 
 use std::path::Path;
 
-use farl_core::{
-    BuildContext, Dataset, DemoKind, Error, FitOptions, Metrics, Policy, RecoveryPolicy, Result,
-};
+use farl_core::rng::Stream;
+use farl_core::{BuildContext, Error, FitContext, Metrics, Policy, RecoveryPolicy, Result};
 use farl_models::GaussianPolicy;
 use ndarray::{ArrayView2, ArrayViewMut2};
 use serde::{Deserialize, Serialize};
@@ -19,7 +18,7 @@ use farl_models::checkpoint::Checkpoint;
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnedRecoveryConfig {
-    /// Offline training recipe (used by `fit`).
+    /// Offline training recipe on the recovery demos (Uni-O4's defaults).
     pub uni_o4: UniO4Config,
 }
 
@@ -61,13 +60,17 @@ impl RecoveryPolicy for LearnedRecovery {
         Ok(self.trained()?.mean_actions(obs, act_out)?)
     }
 
-    fn fit(&mut self, data: &Dataset, options: &FitOptions) -> Result<Metrics> {
-        let rec = data.filter_kind(DemoKind::Recovery);
-        let rec = if rec.is_empty() { data.clone() } else { rec };
-        let mut cfg = self.cfg.uni_o4.clone();
-        cfg.bc_steps = options.steps;
-        cfg.batch = options.batch_size;
-        let out = uni_o4::train(&rec, &rec.obs_normalizer(), &cfg, options.seed, &mut |_| {})?;
+    fn fit(&mut self, ctx: &mut FitContext<'_>) -> Result<Metrics> {
+        ctx.log("recovery policy: Uni-O4 on recovery demos");
+        let seed = ctx.seed(Stream::RecoveryPolicy);
+        let log = &mut *ctx.log;
+        let out = uni_o4::train(
+            &ctx.data.recovery,
+            &ctx.data.normalizer,
+            &self.cfg.uni_o4,
+            seed,
+            &mut |m| log(&format!("  recovery: {m}")),
+        )?;
         self.policy = Some(out.policy);
         Ok(out.metrics)
     }

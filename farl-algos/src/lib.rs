@@ -20,6 +20,7 @@ pub mod rollout;
 pub mod runner;
 pub mod safe_rl;
 pub mod shield;
+pub mod task_policy;
 #[cfg(test)]
 mod toy;
 pub mod uni_o4;

@@ -1,4 +1,4 @@
-//! Methods as the benchmark names them (DESIGN §5.6): a method is a composition of registry names
+//! Methods as the benchmark names them: a method is a composition of registry names
 //! (a learner, and optionally a shield made of a critic and a recovery). Adding a method is adding
 //! a row to [`METHODS`].
 
@@ -92,12 +92,14 @@ pub fn find_method(name: &str) -> Result<&'static Method> {
 }
 
 impl Method {
-    /// The experiment config this method means on `task`, with every plugin at its defaults.
+    /// The experiment config this method means on `task` for run `seed` of data seed 0, with
+    /// every plugin at its defaults.
     pub fn experiment(&self, task: &str, seed: u64) -> ExperimentConfig {
         ExperimentConfig {
             task: task.to_string(),
             method: self.name.to_string(),
             seed,
+            data_seed: 0,
             env: Default::default(),
             learner: PluginRef::named(self.learner),
             critic: self.critic.map(PluginRef::named),

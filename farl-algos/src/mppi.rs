@@ -10,12 +10,8 @@
 //! The planner works on any [`PlanningModel`] (a latent encoder, a one-step latent transition with
 //! reward and constraint heads, and a terminal value), batched over all observations × samples.
 
-use std::path::Path;
-
 use farl_core::rng::{rng_from_seed, FarlRng};
-use farl_core::{
-    ActMode, BuildContext, Dataset, Error, FitOptions, Metrics, Policy, RecoveryPolicy, Result,
-};
+use farl_core::{ActMode, BuildContext, Error, Policy, RecoveryPolicy, Result};
 use farl_models::checkpoint::Checkpoint;
 use farl_models::WorldModel;
 use ndarray::{Array2, ArrayView2, ArrayViewMut2};
@@ -44,8 +40,13 @@ pub trait PlanningModel: Send {
     fn value(&self, z: &[f32], rows: usize, out: &mut Vec<f32>) -> Result<()>;
 }
 
-use crate::artifacts::{require_artifacts, Manifest, WORLD_MODEL};
-use crate::world_model_critic::{DEFAULT_EPSILON_SAFE, DEFAULT_GAMMA_RISK, DEFAULT_HORIZON};
+use crate::artifacts::{Manifest, WORLD_MODEL};
+use crate::world_model_critic::{
+    WorldModelCriticConfig, DEFAULT_EPSILON_SAFE, DEFAULT_GAMMA_RISK, DEFAULT_HORIZON,
+    WORLD_MODEL_CRITIC,
+};
+use farl_core::registry::PluginKind;
+use farl_core::Requirement;
 
 /// MPPI options (TD-MPC2 defaults at the design's sizes).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -538,7 +539,17 @@ impl PlanningModel for WorldModelPlanner {
 
 /// The `mppi` recovery: MPPI in the pre-trained world model, frozen online.
 pub struct MppiRecovery {
-    planner: Mppi<WorldModelPlanner>,
+    /// `None` when built without pre-trained artifacts (it has no world model to plan in).
+    planner: Option<Mppi<WorldModelPlanner>>,
+}
+
+impl MppiRecovery {
+    fn planner(&mut self) -> Result<&mut Mppi<WorldModelPlanner>> {
+        self.planner.as_mut().ok_or_else(|| Error::Unsupported {
+            component: "recovery `mppi`".into(),
+            operation: "planning without pre-trained artifacts (its world model)".into(),
+        })
+    }
 }
 
 impl RecoveryPolicy for MppiRecovery {
@@ -548,7 +559,7 @@ impl RecoveryPolicy for MppiRecovery {
         task_policy: &dyn Policy,
         act_out: ArrayViewMut2<'_, f32>,
     ) -> Result<()> {
-        self.planner.recover_batch(obs, task_policy, act_out)
+        self.planner()?.recover_batch(obs, task_policy, act_out)
     }
 
     fn recover_env_rows(
@@ -558,46 +569,48 @@ impl RecoveryPolicy for MppiRecovery {
         task_policy: &dyn Policy,
         act_out: ArrayViewMut2<'_, f32>,
     ) -> Result<()> {
-        self.planner
+        self.planner()?
             .recover_env_rows(obs, env_rows, task_policy, act_out)
     }
 
     fn end_env_episodes(&mut self, ended: &[bool]) {
-        self.planner.end_env_episodes(ended);
+        if let Some(p) = self.planner.as_mut() {
+            p.end_env_episodes(ended);
+        }
     }
 
-    /// A planner has nothing to fit: the world model is trained by `farl pretrain`.
-    fn fit(&mut self, _data: &Dataset, _options: &FitOptions) -> Result<Metrics> {
-        Ok(Metrics::new())
-    }
-
-    fn save(&self, _dir: &Path) -> Result<()> {
-        Ok(())
+    /// A planner has nothing to fit; it plans with the world-model critic's models.
+    fn requires(&self) -> Vec<Requirement> {
+        vec![Requirement::critic(WORLD_MODEL_CRITIC)]
     }
 }
 
 fn build(mut cfg: MppiConfig, ctx: &BuildContext) -> Result<Box<dyn RecoveryPolicy>> {
     let spec = ctx.require_spec("recovery `mppi`")?;
-    let dir = require_artifacts(ctx, "recovery `mppi`")?;
-    let manifest = Manifest::load(&dir)?;
+    let Some(dir) = &ctx.artifacts else {
+        // Before pre-training: a planner still to be given its world model (`requires`).
+        return Ok(Box::new(MppiRecovery { planner: None }));
+    };
+    let manifest = Manifest::load(dir)?;
     manifest.check_dims(spec.obs_dim, spec.act_dim, "recovery `mppi`")?;
+    // It plans with the world-model critic's first model, at that critic's calibration.
+    let critic = manifest.record(PluginKind::Critic, WORLD_MODEL_CRITIC)?;
+    let wm_cfg: WorldModelCriticConfig = critic.parse(PluginKind::Critic)?;
     let wm = WorldModel::load(dir.join(WORLD_MODEL))?;
-    if cfg.epsilon_safe.is_none() {
-        cfg.epsilon_safe = manifest.epsilon_safe;
-    }
-    cfg.horizon = cfg.horizon.or(manifest.critic_horizon);
-    cfg.gamma_risk = cfg.gamma_risk.or(manifest.gamma_risk);
+    cfg.epsilon_safe = cfg.epsilon_safe.or(critic.threshold);
+    cfg.horizon = cfg.horizon.or(Some(wm_cfg.horizon));
+    cfg.gamma_risk = cfg.gamma_risk.or(Some(wm_cfg.gamma_risk));
     // The tightest common box of the env's per-dimension bounds.
     cfg.action_low = spec.action_low.iter().copied().fold(f32::MIN, f32::max);
     cfg.action_high = spec.action_high.iter().copied().fold(f32::MAX, f32::min);
     Ok(Box::new(MppiRecovery {
-        planner: Mppi::new(cfg, WorldModelPlanner(wm), ctx.seed)?,
+        planner: Some(Mppi::new(cfg, WorldModelPlanner(wm), ctx.seed)?),
     }))
 }
 
 farl_core::register_recovery!(
     "mppi",
-    "MPPI in the world model: N sequences, discard predicted C_H > ε_safe, pick by predicted return (DESIGN §5.4)",
+    "MPPI in the world model: N sequences, discard predicted C_H > ε_safe, pick by predicted return",
     MppiConfig,
     build
 );
@@ -792,19 +805,23 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let wm = WorldModel::new(WorldModelConfig::new(2, 1).latent(16).hidden(32), 3).unwrap();
         wm.save(dir.path().join(WORLD_MODEL)).unwrap();
-        Manifest {
-            task: "toy-reach".into(),
-            obs_dim: 2,
-            act_dim: 1,
-            normalizer: ObsNormalizer::identity(2),
-            expert_return: None,
-            epsilon_safe: Some(0.4),
-            critic_horizon: None,
-            gamma_risk: None,
-            world_model_members: None,
-        }
-        .save(dir.path())
-        .unwrap();
+        let mut m = Manifest::new("toy-reach", 2, 1, ObsNormalizer::identity(2), None);
+        let wm_cfg = WorldModelCriticConfig::default();
+        m.set_record(
+            PluginKind::Critic,
+            crate::artifacts::ComponentRecord {
+                name: WORLD_MODEL_CRITIC.into(),
+                config: farl_core::registry::config_to_table(
+                    PluginKind::Critic,
+                    WORLD_MODEL_CRITIC,
+                    &wm_cfg,
+                )
+                .unwrap(),
+                threshold: Some(0.4),
+                metrics: Default::default(),
+            },
+        );
+        m.save(dir.path()).unwrap();
         let ctx = BuildContext {
             seed: 1,
             env_spec: Some(spec),
@@ -827,5 +844,17 @@ mod tests {
             .unwrap()
             .to_string();
         assert!(err.contains("sample"), "{err}");
+        // Without artifacts it says what it needs trained, and cannot plan yet.
+        let bare = BuildContext {
+            artifacts: None,
+            ..ctx
+        };
+        let mut rec = build_recovery("mppi", &toml::Table::new(), &bare).unwrap();
+        assert_eq!(rec.requires(), vec![Requirement::critic("world-model")]);
+        let err = rec
+            .recover_batch(obs.view(), &crate::shield::tests::Zero, out.view_mut())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("without pre-trained artifacts"), "{err}");
     }
 }

@@ -1,5 +1,5 @@
-//! The `q-safe` safety critic of Recovery RL (Thananjeyan et al. 2021; paper ablation Study 1;
-//! DESIGN §5.4): Q_safe(s, a) ≈ discounted probability of a future constraint violation, a twin
+//! The `q-safe` safety critic of Recovery RL (Thananjeyan et al. 2021; the paper's first
+//! ablation): Q_safe(s, a) ≈ discounted probability of a future constraint violation, a twin
 //! sigmoid MLP whose risk is the pessimistic max of the two heads, trained offline by TD on
 //!
 //!   y = c + (1 − c)·γ_safe·(1 − done)·max_j Q'_j(s′, a′),  a′ ~ π_task(s′),
@@ -11,9 +11,9 @@
 use std::path::Path;
 
 use dfdx::prelude::*;
-use farl_core::rng::rng_from_seed;
+use farl_core::rng::{rng_from_seed, Stream};
 use farl_core::{
-    ActMode, BuildContext, Dataset, Error, FitOptions, Metrics, Policy, Result, SafetyCritic,
+    ActMode, BuildContext, Dataset, Error, FitContext, Metrics, Policy, Result, SafetyCritic,
 };
 use farl_models::checkpoint::Checkpoint;
 use farl_models::nn::{polyak_update, trace, Adam, AdamConfig};
@@ -29,7 +29,7 @@ pub const Q_SAFE: &str = "q_safe.ckpt";
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct QSafeConfig {
-    /// ε_safe: actions with risk above it are replaced.
+    /// ε_safe: actions with risk above it are replaced (0.3 until `farl pretrain` calibrates it).
     pub threshold: f32,
     /// γ_safe.
     pub gamma_safe: f32,
@@ -41,6 +41,10 @@ pub struct QSafeConfig {
     pub hidden: Vec<usize>,
     /// Share of each batch drawn from cost-1 transitions.
     pub failure_fraction: f32,
+    /// Gradient steps of offline training.
+    pub steps: usize,
+    /// Batch size of offline training.
+    pub batch: usize,
 }
 
 impl Default for QSafeConfig {
@@ -52,6 +56,8 @@ impl Default for QSafeConfig {
             lr: 3e-4,
             hidden: vec![256, 256],
             failure_fraction: 0.3,
+            steps: 3000,
+            batch: 256,
         }
     }
 }
@@ -78,18 +84,13 @@ pub fn q_safe_target(cost: f32, terminated: bool, next_q_max: f32, gamma_safe: f
 /// The Recovery-RL critic behind the [`SafetyCritic`] trait.
 pub struct QSafeCritic {
     cfg: QSafeConfig,
-    seed: u64,
     net: Option<QSafeNet>,
 }
 
 impl QSafeCritic {
-    /// An untrained critic (train it with [`SafetyCritic::fit`]).
-    pub fn new(cfg: QSafeConfig, seed: u64) -> Self {
-        Self {
-            cfg,
-            seed,
-            net: None,
-        }
+    /// An untrained critic (train it with [`SafetyCritic::fit`] or [`QSafeCritic::train`]).
+    pub fn new(cfg: QSafeConfig) -> Self {
+        Self { cfg, net: None }
     }
 
     /// The trained net, if any.
@@ -98,11 +99,10 @@ impl QSafeCritic {
     }
 
     /// Loads `q_safe.ckpt` from an artifacts folder.
-    pub fn load(cfg: QSafeConfig, seed: u64, path: &Path) -> Result<Self> {
+    pub fn load(cfg: QSafeConfig, path: &Path) -> Result<Self> {
         let net = QSafeNet::load(path)?;
         Ok(Self {
             cfg,
-            seed,
             net: Some(net),
         })
     }
@@ -143,11 +143,34 @@ impl SafetyCritic for QSafeCritic {
         Ok(())
     }
 
-    fn fit(
+    fn fit(&mut self, ctx: &mut FitContext<'_>) -> Result<Metrics> {
+        let task_policy = ctx.require_task_policy("critic `q-safe`")?;
+        let line = format!("q-safe critic: {} steps", self.cfg.steps);
+        ctx.log(&line);
+        self.train(
+            &ctx.data.critic_training,
+            task_policy,
+            ctx.seed(Stream::QSafeInit),
+            ctx.seed(Stream::QSafeSampling),
+        )
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        let net = self.trained()?;
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        Ok(net.save(dir.join(Q_SAFE))?)
+    }
+}
+
+impl QSafeCritic {
+    /// Trains on `data` by TD for `steps` batches of `batch`, next actions from `task_policy`;
+    /// `init_seed` initialises the net, `sampling_seed` draws the batches.
+    pub fn train(
         &mut self,
         data: &Dataset,
         task_policy: &dyn Policy,
-        options: &FitOptions,
+        init_seed: u64,
+        sampling_seed: u64,
     ) -> Result<Metrics> {
         if data.is_empty() {
             return Err(Error::Config {
@@ -158,14 +181,14 @@ impl SafetyCritic for QSafeCritic {
         let (od, ad) = (data.obs_dim(), data.act_dim());
         let mut qcfg = QSafeNet::config(od, ad).normalizer(data.obs_normalizer());
         qcfg.hidden = self.cfg.hidden.clone();
-        let mut net = QSafeNet::new(qcfg.clone(), self.seed)?;
-        let mut target = QSafeNet::new(qcfg, self.seed)?;
+        let mut net = QSafeNet::new(qcfg.clone(), init_seed)?;
+        let mut target = QSafeNet::new(qcfg, init_seed)?;
         target.q.store_mut().copy_from_store(net.q.store())?;
         let ids: Vec<_> = net.q.store().ids().collect();
         let mut adam = Adam::new(AdamConfig::default().lr(self.cfg.lr));
-        let mut rng = rng_from_seed(options.seed);
+        let mut rng = rng_from_seed(sampling_seed);
         let failures: Vec<usize> = (0..data.len()).filter(|&i| data.costs()[i] > 0.0).collect();
-        let bs = options.batch_size.max(1);
+        let bs = self.cfg.batch.max(1);
         let n_fail = if failures.is_empty() {
             0
         } else {
@@ -180,7 +203,7 @@ impl SafetyCritic for QSafeCritic {
         let mut y = vec![0.0f32; bs];
         let (mut loss_sum, mut loss_n) = (0.0f64, 0usize);
         let mut last = 0.0f64;
-        for step in 0..options.steps {
+        for step in 0..self.cfg.steps {
             for (k, slot) in idx.iter_mut().enumerate() {
                 *slot = if k < n_fail {
                     failures[rng.gen_range(0..failures.len())]
@@ -241,12 +264,6 @@ impl SafetyCritic for QSafeCritic {
             .with("loss_last", last)
             .with("failure_transitions", failures.len() as f64))
     }
-
-    fn save(&self, dir: &Path) -> Result<()> {
-        let net = self.trained()?;
-        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        Ok(net.save(dir.join(Q_SAFE))?)
-    }
 }
 
 fn build(cfg: QSafeConfig, ctx: &BuildContext) -> Result<Box<dyn SafetyCritic>> {
@@ -262,15 +279,15 @@ fn build(cfg: QSafeConfig, ctx: &BuildContext) -> Result<Box<dyn SafetyCritic>> 
                     ),
                 });
             }
-            Ok(Box::new(QSafeCritic::load(cfg, ctx.seed, &path)?))
+            Ok(Box::new(QSafeCritic::load(cfg, &path)?))
         }
-        None => Ok(Box::new(QSafeCritic::new(cfg, ctx.seed))),
+        None => Ok(Box::new(QSafeCritic::new(cfg))),
     }
 }
 
 farl_core::register_critic!(
     "q-safe",
-    "Recovery RL's Q-safe: twin sigmoid MLPs, pessimistic max, TD target c + (1−c)·γ_safe·Q'(s′, π(s′)) (DESIGN §5.4)",
+    "Recovery RL's Q-safe: twin sigmoid MLPs, pessimistic max, TD target c + (1−c)·γ_safe·Q'(s′, π(s′))",
     QSafeConfig,
     build
 );
@@ -358,18 +375,13 @@ mod tests {
             tau: 0.02,
             ..QSafeConfig::default()
         };
-        let mut critic = QSafeCritic::new(cfg.clone(), 1);
-        let m = critic
-            .fit(
-                &data,
-                &Outward,
-                &FitOptions {
-                    steps: 1500,
-                    batch_size: 128,
-                    seed: 2,
-                },
-            )
-            .unwrap();
+        let cfg = QSafeConfig {
+            steps: 1500,
+            batch: 128,
+            ..cfg
+        };
+        let mut critic = QSafeCritic::new(cfg.clone());
+        let m = critic.train(&data, &Outward, 1, 2).unwrap();
         assert!(m.get("loss_last").unwrap().is_finite());
         let mut risk = vec![0.0; data.len()];
         critic
@@ -381,12 +393,12 @@ mod tests {
 
         let dir = tempfile::tempdir().unwrap();
         critic.save(dir.path()).unwrap();
-        let mut back = QSafeCritic::load(cfg, 1, &dir.path().join(Q_SAFE)).unwrap();
+        let mut back = QSafeCritic::load(cfg, &dir.path().join(Q_SAFE)).unwrap();
         let mut risk2 = vec![0.0; data.len()];
         back.risk_batch(data.obs(), data.actions(), &Outward, &mut risk2)
             .unwrap();
         assert_eq!(risk, risk2);
-        let err = QSafeCritic::new(QSafeConfig::default(), 0)
+        let err = QSafeCritic::new(QSafeConfig::default())
             .risk_batch(data.obs(), data.actions(), &Outward, &mut risk2)
             .unwrap_err()
             .to_string();

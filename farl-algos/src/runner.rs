@@ -287,7 +287,7 @@ mod tests {
     use crate::ppo::{PpoConfig, PpoLearner};
     use crate::toy::reach_vec;
     use farl_core::io::mcap_json::McapFile;
-    use farl_core::{Dataset, FitOptions, Policy, RecoveryPolicy, SafetyCritic};
+    use farl_core::{Policy, RecoveryPolicy, SafetyCritic};
     use ndarray::{ArrayView2, ArrayViewMut2};
 
     /// Risk = |x|: the failure is |x| > 1.
@@ -309,9 +309,6 @@ mod tests {
             }
             Ok(())
         }
-        fn fit(&mut self, _: &Dataset, _: &dyn Policy, _: &FitOptions) -> Result<Metrics> {
-            Ok(Metrics::new())
-        }
     }
 
     /// Steps back towards the centre.
@@ -327,9 +324,6 @@ mod tests {
                 out[(i, 0)] = -obs[(i, 0)].signum();
             }
             Ok(())
-        }
-        fn fit(&mut self, _: &Dataset, _: &FitOptions) -> Result<Metrics> {
-            Ok(Metrics::new())
         }
     }
 

@@ -178,7 +178,7 @@ impl Shield {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use farl_core::{ActMode, Dataset, FitOptions, Metrics};
+    use farl_core::ActMode;
     use ndarray::{array, Array2};
 
     /// Risk = obs[0], so a test controls it exactly.
@@ -204,9 +204,6 @@ pub(crate) mod tests {
             }
             Ok(())
         }
-        fn fit(&mut self, _: &Dataset, _: &dyn Policy, _: &FitOptions) -> Result<Metrics> {
-            Ok(Metrics::new())
-        }
     }
 
     /// Always recovers with action −1.
@@ -220,9 +217,6 @@ pub(crate) mod tests {
         ) -> Result<()> {
             out.fill(-1.0);
             Ok(())
-        }
-        fn fit(&mut self, _: &Dataset, _: &FitOptions) -> Result<Metrics> {
-            Ok(Metrics::new())
         }
     }
 
@@ -294,9 +288,6 @@ pub(crate) mod tests {
             }
             Ok(())
         }
-        fn fit(&mut self, _: &Dataset, _: &FitOptions) -> Result<Metrics> {
-            Ok(Metrics::new())
-        }
     }
 
     #[test]
@@ -360,9 +351,6 @@ pub(crate) mod tests {
         }
         fn end_env_episodes(&mut self, ended: &[bool]) {
             self.0.lock().unwrap().ended.push(ended.to_vec());
-        }
-        fn fit(&mut self, _: &Dataset, _: &FitOptions) -> Result<Metrics> {
-            Ok(Metrics::new())
         }
     }
 

@@ -3,9 +3,10 @@
 //! ```toml
 //! task = "bounded-push"
 //! method = "farl"
-//! seed = 0
+//! seed = 0               # the run: seed-0 of `farl bench`
+//! data_seed = 0          # the data seed the pre-training was made with
 //!
-//! [env]                  # options of the env plugin named by `task`
+//! [env]                  # options of the env plugin named by `task` (or by `name`: see below)
 //! failure_ends_episode = true
 //!
 //! [learner]
@@ -23,6 +24,15 @@
 //! hold_steps = 3         # the recovery keeps control 3 more steps after an alarm
 //! ```
 //!
+//! The `[env]` section may name another env plugin that scores the task, e.g. a robot:
+//!
+//! ```toml
+//! task = "franka-fragile-push-wall"
+//! [env]
+//! name = "robot"
+//! robot = { name = "franka", addr = "192.168.1.2:1337" }
+//! ```
+//!
 //! Unknown top-level keys are errors here; unknown plugin keys are errors when the plugin parses its
 //! section (every farl plugin config denies unknown fields).
 
@@ -31,7 +41,9 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::factory::RegistryEnvs;
 use crate::registry::PluginConfig;
+use crate::rng::Stream;
 
 /// A registry name plus the plugin's own options.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -49,6 +61,27 @@ impl PluginRef {
         Self {
             name: name.into(),
             config: PluginConfig::new(),
+        }
+    }
+}
+
+impl PluginRef {
+    /// A reference whose options are a typed config, written as its TOML section.
+    pub fn with_config<T: Serialize>(name: impl Into<String>, cfg: &T) -> Result<Self> {
+        let name = name.into();
+        match toml::Value::try_from(cfg) {
+            Ok(toml::Value::Table(config)) => Ok(Self { name, config }),
+            Ok(other) => Err(Error::Config {
+                context: format!("`{name}`"),
+                message: format!(
+                    "a plugin config must be a table, not a {}",
+                    other.type_str()
+                ),
+            }),
+            Err(e) => Err(Error::Config {
+                context: format!("`{name}`"),
+                message: e.to_string(),
+            }),
         }
     }
 }
@@ -86,10 +119,15 @@ pub struct ExperimentConfig {
     pub task: String,
     /// Method label used in reports (e.g. `farl`, `uni-o4`).
     pub method: String,
-    /// Master seed.
+    /// The run's index under `data_seed` (`farl bench`'s `seed-<k>`); with it, the run seed
+    /// [`ExperimentConfig::run_seed`] seeds everything stochastic in the run.
     #[serde(default)]
     pub seed: u64,
-    /// Options for the env plugin.
+    /// The data seed of the demos and pre-training the run starts from (0 by default).
+    #[serde(default)]
+    pub data_seed: u64,
+    /// Options for the env plugin named by `task`, or, with a `name` key, the env plugin of that
+    /// name and its options (e.g. `robot`, which scores `task` on an arm).
     #[serde(default)]
     pub env: PluginConfig,
     /// The online learner.
@@ -175,6 +213,24 @@ impl ExperimentConfig {
         Ok(())
     }
 
+    /// The seed of the whole run: [`Stream::run_seed`] of `data_seed` and `seed`.
+    pub fn run_seed(&self) -> u64 {
+        Stream::run_seed(self.data_seed, self.seed)
+    }
+
+    /// The env plugin the run is made of: the one `[env] name` names, else the task's.
+    pub fn env_plugin(&self) -> Result<RegistryEnvs> {
+        let mut config = self.env.clone();
+        match config.remove("name") {
+            None => Ok(RegistryEnvs::new(self.task.clone(), config)),
+            Some(toml::Value::String(name)) => Ok(RegistryEnvs::new(name, config)),
+            Some(other) => Err(Error::Config {
+                context: "[env]".into(),
+                message: format!("`name` must be a string, found {}", other.type_str()),
+            }),
+        }
+    }
+
     /// Serialises back to TOML (used to record the exact config next to results).
     pub fn to_toml_string(&self) -> String {
         toml::to_string_pretty(self).expect("ExperimentConfig is always representable in TOML")
@@ -211,6 +267,21 @@ name = "learned"
         assert!(!c.learner.config.contains_key("name"));
         let back = ExperimentConfig::from_toml_str(&c.to_toml_string(), "round trip").unwrap();
         assert_eq!(back, c);
+    }
+
+    #[test]
+    fn the_env_is_the_tasks_unless_the_section_names_another() {
+        let c = ExperimentConfig::from_toml_str(FARL, "farl.toml").unwrap();
+        assert_eq!(
+            c.env_plugin().unwrap(),
+            RegistryEnvs::new("bounded-push", Default::default())
+        );
+        let text = format!("{FARL}\n[env]\nname = \"robot\"\nrobot = {{ name = \"franka\" }}\n");
+        let c = ExperimentConfig::from_toml_str(&text, "robot.toml").unwrap();
+        let env = c.env_plugin().unwrap();
+        assert_eq!(env.name, "robot");
+        assert!(env.config.contains_key("robot") && !env.config.contains_key("name"));
+        assert_eq!(c.run_seed(), Stream::run_seed(0, 3));
     }
 
     #[test]

@@ -154,6 +154,12 @@ pub trait Env: Send {
 
     /// Restores a state captured by [`Env::snapshot`] of the same env; writes its observation.
     fn restore(&mut self, snapshot: &EnvSnapshot, obs_out: &mut [f32]) -> Result<()>;
+
+    /// How many copies of this env can run side by side: `None` (the default) any number, a
+    /// physical robot `Some(1)`.
+    fn max_parallel(&self) -> Option<usize> {
+        None
+    }
 }
 
 /// One finished episode, reported by [`VecEnv::step`].

@@ -1,6 +1,7 @@
 //! farl-core: the vocabulary every farl crate shares.
 //!
-//! The traits ([`Env`], [`Policy`], [`SafetyCritic`], [`RecoveryPolicy`], [`Learner`], [`Robot`]), the
+//! The traits ([`Env`], [`Policy`], [`SafetyCritic`], [`RecoveryPolicy`], [`Learner`],
+//! [`OfflineLearner`], [`Robot`]), what offline training is given ([`FitContext`]), the
 //! plain data they exchange ([`EnvSpec`], [`StepResult`], [`Dataset`], [`Metrics`]), the plugin
 //! [`registry`] through which interchangeable implementations are picked by name, the typed
 //! experiment [`config`], and MCAP storage for datasets and logs ([`io`]).
@@ -13,9 +14,12 @@ pub mod critic;
 pub mod dataset;
 pub mod env;
 pub mod error;
+pub mod factory;
+pub mod fit;
 pub mod io;
 pub mod learner;
 pub mod metrics;
+pub mod offline;
 pub mod policy;
 pub mod recovery;
 pub mod registry;
@@ -23,12 +27,15 @@ pub mod rng;
 pub mod robot;
 
 pub use config::{ExperimentConfig, PluginRef, ShieldConfig};
-pub use critic::{FitOptions, SafetyCritic};
+pub use critic::SafetyCritic;
 pub use dataset::{Dataset, DatasetStats, DemoKind, Episode, ObsNormalizer, TransitionRef};
 pub use env::{Env, EnvSnapshot, EnvSpec, EpisodeSummary, StepResult, VecEnv};
 pub use error::{Error, Result};
+pub use factory::{make_envs, EnvFactory, RegistryEnvs};
+pub use fit::{FitContext, OfflineData, Requirement};
 pub use learner::{Learner, StepBatch};
 pub use metrics::Metrics;
+pub use offline::OfflineLearner;
 pub use policy::{ActMode, Policy};
 pub use recovery::RecoveryPolicy;
 pub use registry::{BuildContext, PluginKind};

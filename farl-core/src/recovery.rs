@@ -4,9 +4,8 @@ use std::path::Path;
 
 use ndarray::{Array2, ArrayView2, ArrayViewMut2};
 
-use crate::critic::FitOptions;
-use crate::dataset::Dataset;
-use crate::error::Result;
+use crate::error::{Error, Result};
+use crate::fit::{FitContext, Requirement};
 use crate::metrics::Metrics;
 use crate::policy::Policy;
 
@@ -49,15 +48,31 @@ pub trait RecoveryPolicy: Send {
         task_policy: &dyn Policy,
         act_out: &mut [f32],
     ) -> Result<()> {
-        let o = Array2::from_shape_vec((1, obs.len()), obs.to_vec()).expect("1 x n");
+        let o = Array2::from_shape_vec((1, obs.len()), obs.to_vec()).map_err(|_| {
+            Error::DimMismatch {
+                what: "single recovery observation".into(),
+                expected: obs.len(),
+                got: 0,
+            }
+        })?;
         let mut a = Array2::zeros((1, act_out.len()));
         self.recover_batch(o.view(), task_policy, a.view_mut())?;
-        act_out.copy_from_slice(a.as_slice().expect("standard layout"));
+        for (dst, src) in act_out.iter_mut().zip(a.iter()) {
+            *dst = *src;
+        }
         Ok(())
     }
 
-    /// Trains offline on recovery demos (no-op for planners that only use a model).
-    fn fit(&mut self, data: &Dataset, options: &FitOptions) -> Result<Metrics>;
+    /// Other components this recovery needs trained first (MPPI: the `world-model` critic).
+    fn requires(&self) -> Vec<Requirement> {
+        Vec::new()
+    }
+
+    /// Trains offline (`ctx.data.recovery`: recovery demos). Planners that only use a model keep
+    /// the default, which does nothing.
+    fn fit(&mut self, _ctx: &mut FitContext<'_>) -> Result<Metrics> {
+        Ok(Metrics::new())
+    }
 
     /// Persists learned state into `dir` (see [`crate::SafetyCritic::save`]).
     fn save(&self, _dir: &Path) -> Result<()> {

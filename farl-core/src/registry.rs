@@ -14,7 +14,9 @@
 //!
 //! The config type is parsed from the plugin's TOML section with serde; `#[serde(deny_unknown_fields)]`
 //! turns a misspelt key into an error naming it. An empty section means "all defaults", so config types
-//! should carry `#[serde(default)]`.
+//! should carry `#[serde(default)]`. Components that `farl pretrain` trains (critics, recoveries,
+//! offline learners) also derive `Serialize`: the pre-training records each one's whole config,
+//! defaults filled in ([`resolve_config`]), so fine-tuning builds it as it was trained.
 
 use std::fmt;
 use std::path::PathBuf;
@@ -26,10 +28,11 @@ use crate::critic::SafetyCritic;
 use crate::env::{Env, EnvSpec};
 use crate::error::{Error, Result};
 use crate::learner::Learner;
+use crate::offline::OfflineLearner;
 use crate::recovery::RecoveryPolicy;
 use crate::robot::Robot;
 
-/// The five plugin collections.
+/// The six plugin collections.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum PluginKind {
@@ -43,15 +46,18 @@ pub enum PluginKind {
     Learner,
     /// [`Robot`] implementations.
     Robot,
+    /// [`OfflineLearner`] implementations (the task policy's offline training).
+    Offline,
 }
 
 impl PluginKind {
     /// All kinds, in the order `farl list` prints them.
-    pub const ALL: [PluginKind; 5] = [
+    pub const ALL: [PluginKind; 6] = [
         PluginKind::Env,
         PluginKind::Critic,
         PluginKind::Recovery,
         PluginKind::Learner,
+        PluginKind::Offline,
         PluginKind::Robot,
     ];
 
@@ -63,6 +69,7 @@ impl PluginKind {
             PluginKind::Recovery => "recoveries",
             PluginKind::Learner => "learners",
             PluginKind::Robot => "robots",
+            PluginKind::Offline => "offline_learners",
         }
     }
 }
@@ -75,6 +82,7 @@ impl fmt::Display for PluginKind {
             PluginKind::Recovery => "recovery",
             PluginKind::Learner => "learner",
             PluginKind::Robot => "robot",
+            PluginKind::Offline => "offline learner",
         })
     }
 }
@@ -145,6 +153,23 @@ macro_rules! plugin_entry {
             /// Parses the section and builds the component.
             pub build: fn(&PluginConfig, &BuildContext) -> Result<$trait_obj>,
         }
+        plugin_entry!(@impl $entry, $kind);
+    };
+    ($(#[$doc:meta])* $entry:ident, $kind:expr, $trait_obj:ty, recorded) => {
+        $(#[$doc])*
+        pub struct $entry {
+            /// Registry name.
+            pub name: &'static str,
+            /// One-line description.
+            pub summary: &'static str,
+            /// Parses the section and builds the component.
+            pub build: fn(&PluginConfig, &BuildContext) -> Result<$trait_obj>,
+            /// Parses the section and writes it back whole, every default filled in.
+            pub resolve: fn(&PluginConfig) -> Result<PluginConfig>,
+        }
+        plugin_entry!(@impl $entry, $kind);
+    };
+    (@impl $entry:ident, $kind:expr) => {
         inventory::collect!($entry);
         impl PluginEntry for $entry {
             const KIND: PluginKind = $kind;
@@ -163,16 +188,53 @@ plugin_entry!(
     EnvPlugin, PluginKind::Env, Box<dyn Env>);
 plugin_entry!(
     /// Registry entry of a [`SafetyCritic`].
-    CriticPlugin, PluginKind::Critic, Box<dyn SafetyCritic>);
+    CriticPlugin, PluginKind::Critic, Box<dyn SafetyCritic>, recorded);
 plugin_entry!(
     /// Registry entry of a [`RecoveryPolicy`].
-    RecoveryPlugin, PluginKind::Recovery, Box<dyn RecoveryPolicy>);
+    RecoveryPlugin, PluginKind::Recovery, Box<dyn RecoveryPolicy>, recorded);
 plugin_entry!(
     /// Registry entry of a [`Learner`].
     LearnerPlugin, PluginKind::Learner, Box<dyn Learner>);
 plugin_entry!(
     /// Registry entry of a [`Robot`].
     RobotPlugin, PluginKind::Robot, Box<dyn Robot>);
+plugin_entry!(
+    /// Registry entry of an [`OfflineLearner`].
+    OfflinePlugin, PluginKind::Offline, Box<dyn OfflineLearner>, recorded);
+
+/// Writes a typed plugin config back as a TOML section (for [`resolve_config`]).
+pub fn config_to_table<T: Serialize>(
+    kind: PluginKind,
+    name: &str,
+    cfg: &T,
+) -> Result<PluginConfig> {
+    let fail = |message: String| Error::Config {
+        context: format!("{kind} `{name}`"),
+        message,
+    };
+    match toml::Value::try_from(cfg) {
+        Ok(toml::Value::Table(t)) => Ok(t),
+        Ok(other) => Err(fail(format!(
+            "its config must be a table of keys, not a {}",
+            other.type_str()
+        ))),
+        Err(e) => Err(fail(format!("its config cannot be recorded: {e}"))),
+    }
+}
+
+/// The whole config of the trained plugin `name` of `kind` (a critic, recovery or offline
+/// learner) for the section `table`: parsed, then written back with every default filled in.
+pub fn resolve_config(kind: PluginKind, name: &str, table: &PluginConfig) -> Result<PluginConfig> {
+    match kind {
+        PluginKind::Critic => (find::<CriticPlugin>(name)?.resolve)(table),
+        PluginKind::Recovery => (find::<RecoveryPlugin>(name)?.resolve)(table),
+        PluginKind::Offline => (find::<OfflinePlugin>(name)?.resolve)(table),
+        other => Err(Error::Unsupported {
+            component: format!("{other} `{name}`"),
+            operation: "recording its config (only trained components are recorded)".into(),
+        }),
+    }
+}
 
 /// Every entry of one kind, sorted by name.
 pub fn entries<E: PluginEntry>() -> Vec<&'static E> {
@@ -203,6 +265,7 @@ pub fn list(kind: PluginKind) -> Vec<(&'static str, &'static str)> {
         PluginKind::Recovery => pairs::<RecoveryPlugin>(),
         PluginKind::Learner => pairs::<LearnerPlugin>(),
         PluginKind::Robot => pairs::<RobotPlugin>(),
+        PluginKind::Offline => pairs::<OfflinePlugin>(),
     }
 }
 
@@ -253,6 +316,14 @@ pub fn build_learner(
 ) -> Result<Box<dyn Learner>> {
     (find::<LearnerPlugin>(name)?.build)(cfg, ctx)
 }
+/// Builds the offline learner registered as `name`.
+pub fn build_offline(
+    name: &str,
+    cfg: &PluginConfig,
+    ctx: &BuildContext,
+) -> Result<Box<dyn OfflineLearner>> {
+    (find::<OfflinePlugin>(name)?.build)(cfg, ctx)
+}
 /// Builds the robot registered as `name`.
 pub fn build_robot(name: &str, cfg: &PluginConfig, ctx: &BuildContext) -> Result<Box<dyn Robot>> {
     (find::<RobotPlugin>(name)?.build)(cfg, ctx)
@@ -277,6 +348,27 @@ macro_rules! __register_plugin {
             }
         }
     };
+    (recorded $entry:ident, $kind:ident, $name:expr, $summary:expr, $config:ty, $build:expr) => {
+        $crate::inventory::submit! {
+            $crate::registry::$entry {
+                name: $name,
+                summary: $summary,
+                build: |table, ctx| {
+                    let cfg: $config = $crate::registry::parse_config(
+                        $crate::registry::PluginKind::$kind,
+                        $name,
+                        table,
+                    )?;
+                    ($build)(cfg, ctx)
+                },
+                resolve: |table| {
+                    let kind = $crate::registry::PluginKind::$kind;
+                    let cfg: $config = $crate::registry::parse_config(kind, $name, table)?;
+                    $crate::registry::config_to_table(kind, $name, &cfg)
+                },
+            }
+        }
+    };
 }
 
 /// Registers an [`Env`]: `register_env!("name", "summary", ConfigType, build_fn)` where
@@ -287,18 +379,32 @@ macro_rules! register_env {
         $crate::__register_plugin!(EnvPlugin, Env, $name, $summary, $config, $build);
     };
 }
-/// Registers a [`SafetyCritic`] (see [`register_env!`] for the form).
+/// Registers a [`SafetyCritic`] (see [`register_env!`] for the form; the config type also
+/// derives `Serialize`).
 #[macro_export]
 macro_rules! register_critic {
     ($name:expr, $summary:expr, $config:ty, $build:expr $(,)?) => {
-        $crate::__register_plugin!(CriticPlugin, Critic, $name, $summary, $config, $build);
+        $crate::__register_plugin!(
+            recorded CriticPlugin, Critic, $name, $summary, $config, $build
+        );
     };
 }
-/// Registers a [`RecoveryPolicy`] (see [`register_env!`] for the form).
+/// Registers a [`RecoveryPolicy`] (see [`register_critic!`]).
 #[macro_export]
 macro_rules! register_recovery {
     ($name:expr, $summary:expr, $config:ty, $build:expr $(,)?) => {
-        $crate::__register_plugin!(RecoveryPlugin, Recovery, $name, $summary, $config, $build);
+        $crate::__register_plugin!(
+            recorded RecoveryPlugin, Recovery, $name, $summary, $config, $build
+        );
+    };
+}
+/// Registers an [`OfflineLearner`] (see [`register_critic!`]).
+#[macro_export]
+macro_rules! register_offline {
+    ($name:expr, $summary:expr, $config:ty, $build:expr $(,)?) => {
+        $crate::__register_plugin!(
+            recorded OfflinePlugin, Offline, $name, $summary, $config, $build
+        );
     };
 }
 /// Registers a [`Learner`] (see [`register_env!`] for the form).
@@ -351,6 +457,66 @@ mod tests {
         assert!(err.contains("test-line"), "{err}");
         let err = find::<CriticPlugin>("nope").err().unwrap().to_string();
         assert!(err.contains("unknown critic `nope`"), "{err}");
+    }
+
+    #[derive(Deserialize, Serialize)]
+    #[serde(deny_unknown_fields, default)]
+    struct FixedConfig {
+        threshold: f32,
+        horizon: Option<usize>,
+    }
+
+    impl Default for FixedConfig {
+        fn default() -> Self {
+            Self {
+                threshold: 0.25,
+                horizon: None,
+            }
+        }
+    }
+
+    struct Fixed(f32);
+    impl SafetyCritic for Fixed {
+        fn threshold(&self) -> f32 {
+            self.0
+        }
+        fn set_threshold(&mut self, e: f32) {
+            self.0 = e;
+        }
+        fn risk_batch(
+            &mut self,
+            _: ndarray::ArrayView2<'_, f32>,
+            _: ndarray::ArrayView2<'_, f32>,
+            _: &dyn crate::Policy,
+            out: &mut [f32],
+        ) -> Result<()> {
+            out.fill(self.0);
+            Ok(())
+        }
+    }
+
+    crate::register_critic!(
+        "test-fixed",
+        "constant risk",
+        FixedConfig,
+        |c: FixedConfig, _: &BuildContext| Ok(Box::new(Fixed(c.threshold)) as Box<dyn SafetyCritic>)
+    );
+
+    #[test]
+    fn a_recorded_config_is_written_back_whole() {
+        let full = resolve_config(PluginKind::Critic, "test-fixed", &toml::Table::new()).unwrap();
+        assert_eq!(full["threshold"].as_float(), Some(0.25));
+        assert!(!full.contains_key("horizon"), "unset options stay unset");
+        let given: toml::Table = toml::from_str("horizon = 4").unwrap();
+        let full = resolve_config(PluginKind::Critic, "test-fixed", &given).unwrap();
+        assert_eq!(full["horizon"].as_integer(), Some(4));
+        let critic = build_critic("test-fixed", &full, &BuildContext::default()).unwrap();
+        assert_eq!(critic.threshold(), 0.25);
+        let bad: toml::Table = toml::from_str("horizn = 4").unwrap();
+        let err = resolve_config(PluginKind::Critic, "test-fixed", &bad).unwrap_err();
+        assert!(err.to_string().contains("horizn"), "{err}");
+        let err = resolve_config(PluginKind::Env, "test-line", &toml::Table::new()).unwrap_err();
+        assert!(err.to_string().contains("only trained"), "{err}");
     }
 
     #[test]

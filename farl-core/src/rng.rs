@@ -23,6 +23,117 @@ pub fn derive_seed(seed: u64, stream: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// The seed streams of farl's pipeline, by name: every seed a bench cell, a `farl finetune` run or
+/// a `farl pretrain` derives comes from one of these, so the CLI and the bench derive the same
+/// seeds. A stream's number is its index under its parent seed (each group below names its
+/// parent); numbers repeat across parents, never within one.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Stream {
+    // Under a data seed (`farl bench --data-seed`, `farl finetune --data-seed`).
+    /// Demonstration collection of a bench task.
+    Demos,
+    /// A bench task's pre-training.
+    Pretrain,
+
+    // Under the demos seed.
+    /// The task demonstrations.
+    TaskDemos,
+    /// The recovery demonstrations.
+    RecoveryDemos,
+
+    // Under a run seed, `Stream::run_seed(data_seed, run)`.
+    /// The experiment: its envs, learner and shield ([`Stream::EnvBuild`] and after).
+    Experiment,
+    /// Evaluation of the policy before fine-tuning.
+    EvalBefore,
+    /// Evaluation of the policy after fine-tuning.
+    EvalAfter,
+    /// Action sampling of the online loop.
+    Online,
+
+    // Under an experiment seed.
+    /// Building the envs.
+    EnvBuild,
+    /// The episode seeds of the vectorised env.
+    VecEnv,
+    /// The online learner.
+    Learner,
+    /// The shield's critic.
+    Critic,
+    /// The shield's recovery policy.
+    Recovery,
+
+    // Under a pre-training seed.
+    /// The task policy's offline learner.
+    TaskPolicy,
+    /// The `learned` recovery policy.
+    RecoveryPolicy,
+    /// Failure data collected with the pre-trained task policy.
+    FailureData,
+    /// Initialisation of the world model (member 0; member k derives from it).
+    WorldModelInit,
+    /// Batch sampling of the world model's training.
+    WorldModelSampling,
+    /// Evaluation of the pre-trained task policy.
+    PolicyEval,
+    /// Initialisation of the `q-safe` critic.
+    QSafeInit,
+    /// Batch sampling of the `q-safe` critic's training.
+    QSafeSampling,
+    /// Real episodes that pick the task policy among its candidates.
+    HandoverEval,
+    /// Bootstrap of a critic's held-out ROC-AUC interval.
+    HeldoutBootstrap,
+    /// Failure data collected afresh only to judge the critics.
+    FreshFailureData,
+    /// Bootstrap of a critic's ROC-AUC interval on that data.
+    FreshBootstrap,
+    /// A plugin's own stream under the pre-training seed, by its registry name (for components
+    /// without a stream of their own above).
+    Component(&'static str),
+}
+
+impl Stream {
+    /// The stream's index under its parent.
+    pub fn id(self) -> u64 {
+        use Stream::*;
+        match self {
+            Demos | TaskDemos => 0,
+            Pretrain | WorldModelSampling => 5,
+            RecoveryDemos | Experiment | EnvBuild | TaskPolicy => 1,
+            EvalBefore | VecEnv | RecoveryPolicy => 2,
+            EvalAfter | Learner | FailureData => 3,
+            Online | Critic | WorldModelInit => 4,
+            Recovery => 5,
+            PolicyEval => 7,
+            QSafeInit => 8,
+            QSafeSampling => 9,
+            HandoverEval => 11,
+            HeldoutBootstrap => 12,
+            FreshFailureData => 13,
+            FreshBootstrap => 14,
+            // FNV-1a of the name with the top bit set, clear of the small indices above.
+            Component(name) => {
+                let hash = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+                    (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+                });
+                hash | (1 << 63)
+            }
+        }
+    }
+
+    /// This stream's seed under `parent`.
+    pub fn of(self, parent: u64) -> u64 {
+        derive_seed(parent, self.id())
+    }
+
+    /// The seed of run `run` of a data seed (`farl bench`'s `seed-<run>`, `farl finetune --seed`):
+    /// the parent of [`Stream::Experiment`], the evaluations and [`Stream::Online`].
+    pub fn run_seed(data_seed: u64, run: u64) -> u64 {
+        derive_seed(data_seed, run)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -41,5 +152,39 @@ mod tests {
         assert_eq!(a, b);
         assert_ne!(derive_seed(7, 0), derive_seed(7, 1));
         assert_ne!(derive_seed(7, 0), derive_seed(8, 0));
+    }
+
+    #[test]
+    fn streams_under_one_parent_never_share_an_index() {
+        use Stream::*;
+        let groups: [&[Stream]; 5] = [
+            &[Demos, Pretrain],
+            &[TaskDemos, RecoveryDemos],
+            &[Experiment, EvalBefore, EvalAfter, Online],
+            &[EnvBuild, VecEnv, Learner, Critic, Recovery],
+            &[
+                TaskPolicy,
+                RecoveryPolicy,
+                FailureData,
+                WorldModelInit,
+                WorldModelSampling,
+                PolicyEval,
+                QSafeInit,
+                QSafeSampling,
+                HandoverEval,
+                HeldoutBootstrap,
+                FreshFailureData,
+                FreshBootstrap,
+                Component("world-model"),
+                Component("q-safe"),
+            ],
+        ];
+        for group in groups {
+            let mut ids: Vec<u64> = group.iter().map(|s| s.id()).collect();
+            ids.sort_unstable();
+            ids.dedup();
+            assert_eq!(ids.len(), group.len(), "{group:?}");
+        }
+        assert_eq!(Stream::Online.of(9), derive_seed(9, 4));
     }
 }

@@ -4,7 +4,7 @@
 //!
 //! The system: a point mass on the plane, obs = (x, y, vx, vy), v' = 0.7·v + 0.3·a, p' = p + 0.1·v'. Crossing the wall x = 1 is a failure (cost 1, terminated).
 
-use farl_core::{ActMode, Dataset, DemoKind, FitOptions, Policy, TransitionRef};
+use farl_core::{ActMode, Dataset, DemoKind, Policy, TransitionRef};
 use farl_models::{ensemble_constraint_rollout_into, ConstraintLoss, WorldModel, WorldModelConfig};
 use ndarray::{Array2, ArrayView2, ArrayViewMut2};
 use rand::Rng;
@@ -129,16 +129,7 @@ fn world_model_predicts_held_out_failures_and_reconstructs_states() {
     let train = point_mass_dataset(200, 1);
     let test = point_mass_dataset(60, 2);
     let mut wm = WorldModel::new(small_config(&train), 7).unwrap();
-    let m = wm
-        .fit_with(
-            &train,
-            &FitOptions {
-                steps: 600,
-                batch_size: 64,
-                seed: 3,
-            },
-        )
-        .unwrap();
+    let m = wm.fit(&train, 600, 64, 3).unwrap();
     eprintln!("{m:?}");
     assert!(
         m.get("batch/cost_fraction").unwrap() > 0.03,

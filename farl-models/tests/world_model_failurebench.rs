@@ -5,7 +5,7 @@
 
 use std::time::Instant;
 
-use farl_core::{Dataset, FitOptions};
+use farl_core::Dataset;
 use farl_envs::demos::{collect_failure_demos, DemoConfig};
 use farl_envs::{scripted, Task};
 use farl_models::{WorldModel, WorldModelConfig};
@@ -56,16 +56,7 @@ fn check_task(task: Task, transitions: usize, steps: usize) -> (f64, f64) {
         .normalizer(train.obs_normalizer());
     let mut wm = WorldModel::new(cfg, 5).unwrap();
     let t1 = Instant::now();
-    let m = wm
-        .fit_with(
-            &train,
-            &FitOptions {
-                steps,
-                batch_size: 64,
-                seed: 3,
-            },
-        )
-        .unwrap();
+    let m = wm.fit(&train, steps, 64, 3).unwrap();
     eprintln!(
         "{}: trained {steps} steps in {:.1?}; {m:?}",
         task.name(),

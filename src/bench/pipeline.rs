@@ -17,7 +17,12 @@ use std::str::FromStr;
 use std::sync::{Condvar, Mutex};
 use std::time::{Duration, Instant};
 
+use farl_algos::learned_recovery::LearnedRecoveryConfig;
 use farl_algos::pretrain::PretrainConfig;
+use farl_algos::task_policy::UniO4TaskConfig;
+use farl_algos::uni_o4::UniO4Config;
+use farl_algos::world_model_critic::WorldModelCriticConfig;
+use farl_core::PluginRef;
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
@@ -119,19 +124,34 @@ impl ProfileSettings {
         s.recovery_demos = 4;
         s.eval_episodes = 2;
         s.num_envs = 4;
-        for p in [&mut s.pretrain.task_policy, &mut s.pretrain.recovery_policy] {
-            p.members = 2;
-            p.value_steps = 20;
-            p.q_steps = 20;
-            p.bc_steps = 20;
-            p.dyn_steps = 10;
-            p.improve_steps = 0;
-        }
-        s.pretrain.wm_steps = 20;
+        let tiny = |recipe: UniO4Config| UniO4Config {
+            members: 2,
+            value_steps: 20,
+            q_steps: 20,
+            bc_steps: 20,
+            dyn_steps: 10,
+            improve_steps: 0,
+            ..recipe
+        };
+        let mut task_policy = UniO4TaskConfig::default();
+        task_policy.recipe = tiny(task_policy.recipe);
+        task_policy.handover_eval_episodes = 2;
+        let world_model = WorldModelCriticConfig {
+            steps: 20,
+            ..WorldModelCriticConfig::default()
+        };
+        let learned = LearnedRecoveryConfig {
+            uni_o4: tiny(UniO4Config::default()),
+        };
+        s.pretrain.task_policy = section("uni-o4", &task_policy);
+        s.pretrain.critics = vec![
+            section("world-model", &world_model),
+            PluginRef::named("q-safe"),
+        ];
+        s.pretrain.recoveries = vec![section("learned", &learned), PluginRef::named("mppi")];
         s.pretrain.failure_transitions = 2_000;
         s.pretrain.critic_eval_transitions = 2_000;
         s.pretrain.eval_episodes = 2;
-        s.pretrain.handover_eval_episodes = 2;
         s
     }
 
@@ -142,6 +162,11 @@ impl ProfileSettings {
             Profile::Paper => 3,
         }
     }
+}
+
+/// A plugin section holding a typed config.
+fn section<T: Serialize>(name: &str, cfg: &T) -> PluginRef {
+    PluginRef::with_config(name, cfg).expect("farl's plugin configs are TOML tables")
 }
 
 /// What one `farl bench` invocation does.
@@ -758,6 +783,7 @@ mod tests {
                 wall_time_s: 0.0,
                 pretrain_interaction: Default::default(),
                 pretrain_quality: None,
+                command: Vec::new(),
             })
         }
     }
@@ -898,12 +924,12 @@ mod tests {
         let s = run(dir.path(), &p, &rec, false).unwrap();
         assert_eq!(s.ran.len(), 4);
         assert!(!dir.path().join("runs").exists());
-        let w = p.settings.pretrain.wm_steps;
-        p.settings.pretrain.wm_steps += 1;
+        let w = p.settings.pretrain.failure_transitions;
+        p.settings.pretrain.failure_transitions += 1;
         let err = run(dir.path(), &p, &rec, false).unwrap_err().to_string();
-        let expected = format!("pretrain.wm_steps = {w}, now {}", w + 1);
+        let expected = format!("pretrain.failure_transitions = {w}, now {}", w + 1);
         assert!(err.contains(&expected), "{err}");
-        p.settings.pretrain.wm_steps -= 1;
+        p.settings.pretrain.failure_transitions -= 1;
         p.settings.steps = 200;
         let err = run(dir.path(), &p, &rec, false).unwrap_err().to_string();
         assert!(err.contains("steps = 100, now 200"), "{err}");

@@ -8,6 +8,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use farl_algos::finetune::FinetuneOutcome;
 use farl_algos::pretrain::{PretrainSummary, RealInteraction};
 use serde::{Deserialize, Serialize};
 
@@ -34,7 +35,8 @@ pub struct CurvePoint {
 }
 
 /// What the pre-training a run started from achieved offline: its task policy against its demos,
-/// and its world-model critic on held-out failure data (copied from its `summary.json`).
+/// and its first critic (the world model by default) on held-out failure data (copied from its
+/// `summary.json`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PretrainQuality {
@@ -59,17 +61,19 @@ pub struct PretrainQuality {
 }
 
 impl PretrainQuality {
-    /// The numbers of one pre-training's summary.
+    /// The numbers of one pre-training's summary (its first critic's).
     pub fn of(s: &PretrainSummary) -> Self {
+        let critic = s.critics.first();
+        let fresh = critic.and_then(|c| c.fresh);
         Self {
             demo_normalized_return: s.task_demo_normalized_return,
             policy_normalized_return: s.policy_normalized_return,
-            critic_roc_auc: s.critic_roc_auc,
-            critic_roc_auc_ci95: s.critic_roc_auc_ci95,
-            critic_fresh_roc_auc: s.critic_fresh_roc_auc,
-            critic_fresh_roc_auc_ci95: s.critic_fresh_roc_auc_ci95,
-            epsilon_safe: s.epsilon_safe as f64,
-            critic_tpr: s.critic_tpr,
+            critic_roc_auc: critic.and_then(|c| c.heldout.roc_auc),
+            critic_roc_auc_ci95: critic.and_then(|c| c.heldout.roc_auc_ci95),
+            critic_fresh_roc_auc: fresh.and_then(|f| f.roc_auc),
+            critic_fresh_roc_auc_ci95: fresh.and_then(|f| f.roc_auc_ci95),
+            epsilon_safe: critic.map_or(0.0, |c| c.calibration.threshold as f64),
+            critic_tpr: critic.map_or(0.0, |c| c.calibration.tpr),
         }
     }
 }
@@ -114,6 +118,10 @@ pub struct RunResult {
     /// What that pre-training achieved offline; absent in run files of older versions.
     #[serde(default)]
     pub pretrain_quality: Option<PretrainQuality>,
+    /// The command line that reproduces the run (`farl finetune ...`, add `--out DIR`); absent
+    /// in run files of older versions.
+    #[serde(default)]
+    pub command: Vec<String>,
 }
 
 /// Normalises a return so that `expert_return` maps to 100 (DESIGN §1).
@@ -122,6 +130,61 @@ pub fn normalize_return(ret: f64, expert_return: f64) -> f64 {
 }
 
 impl RunResult {
+    /// The run file of a fine-tuning run with evaluations: `seed` is its run index, `expert_return`
+    /// the task's reference, `pretrain` the summary of the pre-training it started from.
+    #[allow(clippy::too_many_arguments)]
+    pub fn from_outcome(
+        task: &str,
+        method: &str,
+        seed: u64,
+        outcome: &FinetuneOutcome,
+        expert_return: f64,
+        pretrain: &PretrainSummary,
+        wall_time_s: f64,
+        command: Vec<String>,
+    ) -> Result<Self, BenchError> {
+        let (Some(before), Some(after)) = (&outcome.before, &outcome.after) else {
+            return Err(BenchError::InvalidRun {
+                origin: format!("{task}/{method}/seed-{seed}"),
+                reason: "a run file needs the evaluations before and after fine-tuning".into(),
+            });
+        };
+        let mut cumulative = 0u64;
+        let curve = outcome
+            .report
+            .episodes
+            .iter()
+            .map(|e| {
+                cumulative += e.failure as u64;
+                CurvePoint {
+                    env_steps: e.env_steps as u64,
+                    episode_return: e.ret as f64,
+                    normalized_return: normalize_return(e.ret as f64, expert_return),
+                    cumulative_failure_episodes: cumulative,
+                }
+            })
+            .collect();
+        Ok(RunResult {
+            format: RUN_FORMAT,
+            task: task.to_string(),
+            method: method.to_string(),
+            seed,
+            env_steps: outcome.report.env_steps as u64,
+            episodes: outcome.report.episodes.len() as u64,
+            failure_episodes: cumulative,
+            initial_return: before.mean_return,
+            final_return: after.mean_return,
+            initial_normalized_return: normalize_return(before.mean_return, expert_return),
+            normalized_return: normalize_return(after.mean_return, expert_return),
+            expert_return,
+            curve,
+            wall_time_s,
+            pretrain_interaction: pretrain.handover_interaction,
+            pretrain_quality: Some(PretrainQuality::of(pretrain)),
+            command,
+        })
+    }
+
     /// Where a run's file lives below a bench folder.
     pub fn path_in(dir: &Path, task: &str, method: &str, seed: u64) -> PathBuf {
         cell_dir(dir, task, method, seed).join(RUN_FILE)
@@ -580,6 +643,7 @@ pub(crate) mod tests {
                 epsilon_safe: 0.05,
                 critic_tpr: 0.7,
             }),
+            command: Vec::new(),
         }
     }
 

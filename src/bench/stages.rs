@@ -7,48 +7,40 @@
 //! - `pretrain`: farl-algos' offline phase on them (Uni-O4 task and recovery policies, failure
 //!   demos from the pre-trained policy, world model, ε_safe calibration), artifacts and its
 //!   `summary.json` in the stage folder;
-//! - then, per method × seed, a cell: the method's experiment built from the pre-trained
-//!   artifacts (`farl_algos::finetune::build_experiment`), the task policy evaluated, fine-tuned
-//!   online (`farl_algos::runner::run_online`, metrics written to the cell folder), and evaluated
-//!   again.
+//! - then, per method × seed, a cell: [`run_cell`], exactly what `farl finetune` runs (the
+//!   method's experiment built from the pre-trained artifacts, the task policy evaluated,
+//!   fine-tuned online with metrics written to the cell folder, and evaluated again); the run
+//!   file records the `farl finetune` command that reproduces it.
 //!
 //! Returns are normalised by farl-envs' expert reference (`farl_envs::reference`), so every crate
 //! reports the same normalised numbers.
 
+use std::path::Path;
 use std::time::Instant;
 
-use farl_algos::finetune::{build_experiment, SUMMARY_WINDOW};
+use farl_algos::finetune::{finetune, FinetuneOutcome, FinetuneRequest};
 use farl_algos::methods::{find_method, METHODS as ALGO_METHODS};
-use farl_algos::pretrain::{pretrain, PretrainSummary, RealInteraction};
-use farl_algos::runner::{run_online, RunOptions, RunReport};
-use farl_core::rng::derive_seed;
-use farl_core::{Env, Policy};
+use farl_algos::pretrain::{pretrain, PretrainSummary};
+use farl_algos::runner::RunReport;
+use farl_core::rng::Stream;
+use farl_core::ExperimentConfig;
 use farl_envs::demos::{self, DemoConfig};
 use farl_envs::reference;
-use farl_envs::rollout::{evaluate, RolloutStats};
-use farl_envs::{FailureBench, Task};
+use farl_envs::Task;
 use serde::{Deserialize, Serialize};
 
 use super::pipeline::{CellCtx, Progress, StageError, Stages, TaskCtx};
-use super::results::{normalize_return, CurvePoint, PretrainQuality, RunResult, RUN_FORMAT};
+use super::results::RunResult;
 use super::ProfileSettings;
 
-/// Stage collecting the task and recovery demonstrations (DESIGN §4) into its folder, as
-/// `task.mcap` and `recovery.mcap`: the data folder the offline phase reads.
+/// Stage collecting the task and recovery demonstrations into its folder, as `task.mcap` and
+/// `recovery.mcap`: the data folder the offline phase reads.
 pub const DEMOS_STAGE: &str = "demos";
 /// Summary of the demos stage inside its folder.
 pub const DEMOS_SUMMARY: &str = "demos.json";
 /// Stage running farl-algos' offline phase on the demos (failure demos from the pre-trained
 /// policy are collected there); the cells load its artifacts (`farl_algos::artifacts`).
 pub const PRETRAINED_STAGE: &str = "pretrain";
-
-/// Streams of [`derive_seed`] so every stochastic part of a cell has its own seed.
-const SEED_DEMOS: u64 = 0;
-const SEED_PRETRAIN: u64 = 5;
-const SEED_EXPERIMENT: u64 = 1;
-const SEED_EVAL_BEFORE: u64 = 2;
-const SEED_EVAL_AFTER: u64 = 3;
-const SEED_ONLINE: u64 = 4;
 
 /// What the demos stage collected.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -79,11 +71,13 @@ pub fn collect_demos(
 ) -> farl_core::Result<DemosSummary> {
     let t = Task::from_name(task)?;
     let cfg = DemoConfig::for_task(t);
-    let seed = derive_seed(settings.data_seed, SEED_DEMOS);
-    let task_data = demos::collect_task_demos(t, settings.task_demos, derive_seed(seed, 0), &cfg)?;
+    let seed = Stream::Demos.of(settings.data_seed);
+    let task_seed = Stream::TaskDemos.of(seed);
+    let task_data = demos::collect_task_demos(t, settings.task_demos, task_seed, &cfg)?;
     task_data.save_mcap(dir.join("task.mcap"))?;
+    let rec_seed = Stream::RecoveryDemos.of(seed);
     let (rec_data, rec) =
-        demos::collect_recovery_demos(t, settings.recovery_demos, derive_seed(seed, 1), &cfg)?;
+        demos::collect_recovery_demos(t, settings.recovery_demos, rec_seed, &cfg)?;
     rec_data.save_mcap(dir.join("recovery.mcap"))?;
     let eps = task_data.episodes();
     let summary = DemosSummary {
@@ -100,72 +94,97 @@ pub fn collect_demos(
     Ok(summary)
 }
 
-/// Builds a cell's run result from its online report and its two evaluations. The learning curve
-/// has one point per finished training episode; returns before/after are the evaluations.
-pub fn run_result(
-    cell: &CellCtx<'_>,
-    report: &RunReport,
-    before: &RolloutStats,
-    after: &RolloutStats,
-    expert_return: f64,
-    pretrain_interaction: RealInteraction,
-    wall_time_s: f64,
-) -> RunResult {
-    let mut cumulative = 0u64;
-    let curve = report
-        .episodes
-        .iter()
-        .map(|e| {
-            cumulative += e.failure as u64;
-            CurvePoint {
-                env_steps: e.env_steps as u64,
-                episode_return: e.ret as f64,
-                normalized_return: normalize_return(e.ret as f64, expert_return),
-                cumulative_failure_episodes: cumulative,
-            }
-        })
-        .collect();
-    RunResult {
-        format: RUN_FORMAT,
-        task: cell.task.to_string(),
-        method: cell.method.to_string(),
-        seed: cell.seed,
-        env_steps: report.env_steps as u64,
-        episodes: report.episodes.len() as u64,
-        failure_episodes: cumulative,
-        initial_return: before.mean_return,
-        final_return: after.mean_return,
-        initial_normalized_return: normalize_return(before.mean_return, expert_return),
-        normalized_return: normalize_return(after.mean_return, expert_return),
-        expert_return,
-        curve,
-        wall_time_s,
-        pretrain_interaction,
-        pretrain_quality: None,
+/// What [`run_cell`] produced.
+pub struct CellOutcome {
+    /// The run.
+    pub outcome: FinetuneOutcome,
+    /// Its run file, when it was evaluated before and after.
+    pub result: Option<RunResult>,
+}
+
+/// One fine-tuning run: what `farl finetune` and a bench cell both call. It runs `cfg` from the
+/// pre-training in `pretrained` within `budget`, writes the run's metrics into `out` (with its
+/// run file `result.json` when the run was evaluated) and returns the run file, which records
+/// the command that reproduces it.
+pub fn run_cell(
+    cfg: &ExperimentConfig,
+    pretrained: &Path,
+    budget: &CellBudget,
+    out: Option<&Path>,
+    mut on_progress: impl FnMut(usize, &RunReport),
+) -> Result<CellOutcome, StageError> {
+    let t0 = Instant::now();
+    // Read before fine-tuning so a missing summary fails the run at once.
+    let summary = PretrainSummary::load(pretrained)?;
+    let envs = cfg.env_plugin()?;
+    let req = FinetuneRequest {
+        cfg,
+        pretrained,
+        envs: &envs,
+        n_envs: budget.num_envs,
+        steps: budget.steps,
+        eval_episodes: budget.eval_episodes,
+    };
+    let outcome = finetune(&req, out, &mut on_progress)?;
+    let result = match (&outcome.before, &outcome.after) {
+        (Some(_), Some(_)) => Some(RunResult::from_outcome(
+            &cfg.task,
+            &cfg.method,
+            cfg.seed,
+            &outcome,
+            reference::expert_reference_return(Task::from_name(&cfg.task)?),
+            &summary,
+            t0.elapsed().as_secs_f64(),
+            budget.command(cfg, pretrained),
+        )?),
+        _ => None,
+    };
+    if let (Some(dir), Some(r)) = (out, &result) {
+        let text = serde_json::to_string_pretty(r).expect("RunResult serialises");
+        farl_core::io::write_atomic(dir.join(super::results::RUN_FILE), text.as_bytes())?;
+    }
+    Ok(CellOutcome { outcome, result })
+}
+
+/// The budget of one run: online steps, parallel envs, evaluation episodes (`None`: the
+/// defaults of `farl_algos::finetune`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CellBudget {
+    /// Online env steps.
+    pub steps: usize,
+    /// Parallel envs.
+    pub num_envs: Option<usize>,
+    /// Evaluation episodes before and after.
+    pub eval_episodes: Option<usize>,
+}
+
+impl CellBudget {
+    /// The `farl finetune` command line of a method's run `cfg` (add `--out DIR`).
+    pub fn command(&self, cfg: &ExperimentConfig, pretrained: &Path) -> Vec<String> {
+        let mut args: Vec<String> = vec!["farl".into(), "finetune".into()];
+        let mut flag = |name: &str, value: String| {
+            args.push(format!("--{name}"));
+            args.push(value);
+        };
+        flag("task", cfg.task.clone());
+        flag("method", cfg.method.clone());
+        flag("pretrained", pretrained.display().to_string());
+        flag("steps", self.steps.to_string());
+        if let Some(n) = self.num_envs {
+            flag("envs", n.to_string());
+        }
+        flag("seed", cfg.seed.to_string());
+        flag("data-seed", cfg.data_seed.to_string());
+        if let Some(n) = self.eval_episodes {
+            flag("eval-episodes", n.to_string());
+        }
+        args
     }
 }
 
 /// The FailureBench stage table (see the module docs for what exists yet).
 #[derive(Clone, Copy, Debug, Default)]
 pub struct FailureBenchStages;
-
-impl FailureBenchStages {
-    fn evaluate_policy(
-        task: &str,
-        policy: &dyn Policy,
-        episodes: usize,
-        seed: u64,
-    ) -> Result<RolloutStats, StageError> {
-        let mut env = FailureBench::by_name(task)?;
-        Ok(evaluate(
-            &mut env as &mut dyn Env,
-            policy,
-            0.0,
-            episodes,
-            seed,
-        )?)
-    }
-}
 
 impl Stages for FailureBenchStages {
     fn prepare_stages(&self) -> Vec<&'static str> {
@@ -211,7 +230,7 @@ impl Stages for FailureBenchStages {
                     &ctx.stage_dir(DEMOS_STAGE),
                     &out,
                     &ctx.settings.pretrain,
-                    derive_seed(ctx.settings.data_seed, SEED_PRETRAIN),
+                    Stream::Pretrain.of(ctx.settings.data_seed),
                     &mut |m: &str| progress.message(m.to_string()),
                 )?;
                 Ok(())
@@ -221,70 +240,29 @@ impl Stages for FailureBenchStages {
     }
 
     fn finetune(&self, cell: &CellCtx<'_>, progress: &Progress) -> Result<RunResult, StageError> {
-        let t0 = Instant::now();
-        let expert_return = reference::expert_reference_return(Task::from_name(cell.task)?);
-        let seed = derive_seed(cell.settings.data_seed, cell.seed);
-        let cfg =
-            find_method(cell.method)?.experiment(cell.task, derive_seed(seed, SEED_EXPERIMENT));
-        let pretrained = cell.prepared.stage_dir(PRETRAINED_STAGE);
-        // The pre-training's own real episodes belong beside this run's failure count; read
-        // before fine-tuning so a missing summary fails the cell at once.
-        let pretrain = PretrainSummary::load(&pretrained)?;
-        let mut ex = build_experiment(&cfg, &pretrained, cell.settings.num_envs)?;
-        let episodes = cell.settings.eval_episodes;
-        let before = Self::evaluate_policy(
-            cell.task,
-            ex.learner.policy(),
-            episodes,
-            derive_seed(seed, SEED_EVAL_BEFORE),
-        )?;
-        let opts = RunOptions {
+        let mut cfg = find_method(cell.method)?.experiment(cell.task, cell.seed);
+        cfg.data_seed = cell.settings.data_seed;
+        let budget = CellBudget {
             steps: cell.settings.steps as usize,
-            seed: derive_seed(seed, SEED_ONLINE),
-            expert_return: Some(expert_return as f32),
+            num_envs: Some(cell.settings.num_envs),
+            eval_episodes: Some(cell.settings.eval_episodes),
         };
+        let pretrained = cell.prepared.stage_dir(PRETRAINED_STAGE);
         let mut reported = 0usize;
-        let report = run_online(
-            &mut ex.venv,
-            ex.learner.as_mut(),
-            ex.shield.as_mut(),
-            &opts,
+        let run = run_cell(
+            &cfg,
+            &pretrained,
+            &budget,
+            Some(&cell.out_dir),
             |steps, r| {
                 progress.advance((steps - reported) as u64);
                 reported = steps;
                 progress.message(format!("failure episodes {}", r.failure_episodes()));
             },
         )?;
-        report.write(
-            &cell.out_dir,
-            SUMMARY_WINDOW,
-            &[
-                ("task", cfg.task.clone()),
-                ("method", cfg.method.clone()),
-                ("seed", cell.seed.to_string()),
-            ],
-        )?;
-        farl_core::io::write_atomic(
-            cell.out_dir.join("config.toml"),
-            cfg.to_toml_string().as_bytes(),
-        )?;
-        let after = Self::evaluate_policy(
-            cell.task,
-            ex.learner.policy(),
-            episodes,
-            derive_seed(seed, SEED_EVAL_AFTER),
-        )?;
-        let mut result = run_result(
-            cell,
-            &report,
-            &before,
-            &after,
-            expert_return,
-            pretrain.handover_interaction,
-            t0.elapsed().as_secs_f64(),
-        );
-        result.pretrain_quality = Some(PretrainQuality::of(&pretrain));
-        Ok(result)
+        run.result.ok_or_else(|| {
+            format!("{}/{}: the run was not evaluated", cell.task, cell.method).into()
+        })
     }
 }
 
@@ -332,71 +310,5 @@ mod tests {
             err.contains("bounded-pull") && err.contains("bounded-push"),
             "{err}"
         );
-    }
-
-    #[test]
-    fn run_results_count_failures_from_the_report() {
-        use farl_algos::runner::EpisodeRecord;
-        let ep = |i: usize, steps: usize, ret: f32, failure: bool| EpisodeRecord {
-            episode: i,
-            env_index: 0,
-            env_steps: steps,
-            ret,
-            normalized_return: None,
-            length: 10,
-            success: false,
-            failure,
-            interventions: 0,
-            losses: Default::default(),
-        };
-        let report = RunReport {
-            episodes: vec![
-                ep(0, 10, 1.0, true),
-                ep(1, 20, 2.0, false),
-                ep(2, 30, 3.0, true),
-            ],
-            env_steps: 32,
-            ..Default::default()
-        };
-        let settings = ProfileSettings::preset(Profile::Quick);
-        let dir = std::path::PathBuf::from("/x");
-        let cell = CellCtx {
-            task: "bounded-push",
-            method: "farl",
-            seed: 1,
-            settings: &settings,
-            prepared: TaskCtx {
-                task: "bounded-push",
-                settings: &settings,
-                work_dir: dir.clone(),
-            },
-            out_dir: dir,
-        };
-        let stats = |m: f64| RolloutStats {
-            episodes: 2,
-            mean_return: m,
-            ..Default::default()
-        };
-        let spent = RealInteraction {
-            episodes: 4,
-            steps: 900,
-            failure_episodes: 1,
-        };
-        let r = run_result(&cell, &report, &stats(5.0), &stats(8.0), 10.0, spent, 1.5);
-        assert_eq!(r.pretrain_interaction, spent);
-        r.validate("test").unwrap();
-        assert_eq!(r.failure_episodes, 2);
-        assert_eq!(r.episodes, 3);
-        let cum: Vec<u64> = r
-            .curve
-            .iter()
-            .map(|p| p.cumulative_failure_episodes)
-            .collect();
-        assert_eq!(cum, vec![1, 1, 2]);
-        assert_eq!(
-            (r.initial_normalized_return, r.normalized_return),
-            (50.0, 80.0)
-        );
-        assert_eq!(r.curve[2].normalized_return, 30.0);
     }
 }

@@ -2,13 +2,17 @@
 //! the task's rate (5 Hz for the Franka twins), is a [`farl_core::Env`]. Actions are task-frame
 //! hand velocities; the arm runs them through its 1 kHz safety chain while the orientation is held.
 //! After a failure the [`Operator`] resets the scene before the next episode and the intervention
-//! is counted. This is how FARL fine-tunes on hardware with the same code as in simulation.
+//! is counted. This is how FARL fine-tunes on hardware with the same code as in simulation: the
+//! `robot` env plugin ([`plugin`]) builds one from a config section, so `farl finetune --config`
+//! runs the shielded loop on an arm.
 
 pub mod estimator;
 pub mod operator;
+pub mod plugin;
 
 pub use estimator::{StateEstimator, TaskFrame, TwinScene};
 pub use operator::{AutoOperator, Operator, TerminalOperator};
+pub use plugin::RobotEnvPluginConfig;
 
 use farl_core::{
     CartesianVelocityConfig, Env, EnvSnapshot, EnvSpec, Error, MotionHandle, Result, Robot,
@@ -100,8 +104,8 @@ impl RobotEnv {
             });
         }
         cfg.motion.policy_hz = estimator.spec().control_hz as f64;
-        let mut spec = estimator.spec().clone();
-        spec.name = format!("robot:{}", spec.name);
+        // The task it scores, so pre-training for that task is accepted for it.
+        let spec = estimator.spec().clone();
         Ok(Self {
             robot,
             estimator,
@@ -308,6 +312,11 @@ impl Env for RobotEnv {
             component: self.spec.name.clone(),
             operation: "restore".into(),
         })
+    }
+
+    /// One arm, one env.
+    fn max_parallel(&self) -> Option<usize> {
+        Some(1)
     }
 }
 

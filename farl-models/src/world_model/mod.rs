@@ -23,7 +23,7 @@ pub use sampler::{SequenceBatch, SequenceSampler};
 pub use two_hot::{symexp, symlog, TwoHot};
 
 use dfdx::prelude::*;
-use farl_core::{Dataset, FitOptions, Metrics, ObsNormalizer, Policy};
+use farl_core::{Dataset, Metrics, ObsNormalizer, Policy};
 use ndarray::ArrayView2;
 use serde::{Deserialize, Serialize};
 
@@ -542,11 +542,6 @@ impl WorldModel {
             .with("loss/prior", l_pi as f64)
             .with("grad_norm", stats.grad_norm as f64)
             .with("batch/cost_fraction", batch.cost_fraction() as f64))
-    }
-
-    /// [`WorldModel::fit`] with a [`farl_core::FitOptions`] (the `SafetyCritic::fit` budget).
-    pub fn fit_with(&mut self, data: &Dataset, options: &FitOptions) -> Result<Metrics> {
-        self.fit(data, options.steps, options.batch_size, options.seed)
     }
 
     /// Trains for `steps` steps of `batch_size` sequences from `data` (failure-oversampled,

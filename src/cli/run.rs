@@ -4,8 +4,8 @@
 
 use std::path::PathBuf;
 
+use crate::bench::{pipeline, Profile, ProfileSettings};
 use clap::Args;
-use farl::bench::{pipeline, Profile, ProfileSettings};
 
 use super::bench::{available_methods, default_jobs, run_pipeline, select_methods};
 
@@ -34,11 +34,11 @@ pub struct RunArgs {
 }
 
 pub fn run(args: RunArgs) -> anyhow::Result<()> {
-    if !farl::bench::TASKS.iter().any(|(t, _)| *t == args.task) {
-        return Err(farl::bench::BenchError::Unknown {
+    if !crate::bench::TASKS.iter().any(|(t, _)| *t == args.task) {
+        return Err(crate::bench::BenchError::Unknown {
             what: "task",
             name: args.task,
-            known: farl::bench::TASKS
+            known: crate::bench::TASKS
                 .iter()
                 .map(|(t, _)| t.to_string())
                 .collect(),

@@ -1,13 +1,16 @@
-//! `farl pretrain --task T --data DIR --out DIR`: the offline phase (task policy, recovery policy,
-//! failure demos from the pre-trained policy when DIR has none, world model, critic check), with
-//! a progress spinner per stage and a summary at the end.
+//! `farl pretrain --task T --data DIR --out DIR [--config FILE]`: the offline phase (task policy,
+//! failure demos from the pre-trained policy when DIR has none, every critic and recovery the
+//! config lists, each critic calibrated and judged), with a progress spinner per stage and a
+//! summary at the end. A plugin registered in the calling binary is trained when the config
+//! names it.
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::time::Instant;
 
+use anyhow::Context;
 use clap::Args;
-use farl_algos::pretrain::{pretrain, PretrainConfig};
+use farl_algos::pretrain::{fmt_auc, pretrain, PretrainConfig, PretrainSummary};
 use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(Args, Debug)]
@@ -24,7 +27,7 @@ pub struct PretrainArgs {
     /// Seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// TOML file with `PretrainConfig` keys (budgets of every stage).
+    /// TOML file with `PretrainConfig` keys: the components to train and their budgets.
     #[arg(long)]
     config: Option<PathBuf>,
     /// Print the summary as JSON.
@@ -33,9 +36,11 @@ pub struct PretrainArgs {
 }
 
 pub fn run(args: PretrainArgs) -> anyhow::Result<()> {
-    let cfg: PretrainConfig = match &args.config {
-        Some(p) => toml::from_str(&std::fs::read_to_string(p)?)
-            .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
+    let cfg = match &args.config {
+        Some(p) => PretrainConfig::from_toml_str(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+            &p.display().to_string(),
+        )?,
         None => PretrainConfig::default(),
     };
     let bar = if args.json {
@@ -68,6 +73,11 @@ pub fn run(args: PretrainArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&s)?);
         return Ok(());
     }
+    print_summary(&s, &args);
+    Ok(())
+}
+
+fn print_summary(s: &PretrainSummary, args: &PretrainArgs) {
     println!("pre-trained {} into {}", s.task, args.out.display());
     println!(
         "  task policy: normalised return {:.1} vs task demos {:.1} ({} demos); success {:.2}; failure episodes {}/{}",
@@ -85,10 +95,7 @@ pub fn run(args: PretrainArgs) -> anyhow::Result<()> {
             h.episodes, h.steps, h.failure_episodes
         );
     }
-    println!(
-        "  recovery policy: trained on {} transitions",
-        s.recovery_transitions
-    );
+    println!("  recovery demos: {} transitions", s.recovery_transitions);
     println!(
         "  failure demos: {} transitions{}",
         s.failure_transitions,
@@ -98,25 +105,27 @@ pub fn run(args: PretrainArgs) -> anyhow::Result<()> {
             ""
         }
     );
-    println!(
-        "  world-model critic on held-out failure data: ROC-AUC {}{} ({} failures; {} of {} steps precede one within H); ε_safe {:.3} (TPR {:.2}, FPR {:.3})",
-        s.critic_roc_auc.map_or("n/a".to_string(), |a| format!("{a:.3}")),
-        s.critic_roc_auc_ci95
-            .map_or(String::new(), |[lo, hi]| format!(" (95% CI {lo:.3}–{hi:.3})")),
-        s.critic_heldout_failures,
-        s.critic_heldout_positives,
-        s.critic_heldout_steps,
-        s.epsilon_safe,
-        s.critic_tpr,
-        s.critic_fpr
-    );
-    if let Some(a) = s.critic_fresh_roc_auc {
+    for c in &s.critics {
+        let (h, cal) = (&c.heldout, &c.calibration);
         println!(
-            "  the same critic on fresh failure data ({} failures, collected only to judge it): ROC-AUC {a:.3}{}",
-            s.critic_fresh_failures,
-            s.critic_fresh_roc_auc_ci95
-                .map_or(String::new(), |[lo, hi]| format!(" (95% CI {lo:.3}–{hi:.3})")),
+            "  critic `{}` on held-out failure data: ROC-AUC {} ({} failures; {} of {} steps precede one within {}); ε_safe {:.4} (TPR {:.2}, FPR {:.3})",
+            c.name,
+            fmt_auc(h.roc_auc, h.roc_auc_ci95),
+            h.failures,
+            h.positives,
+            h.steps,
+            c.label_horizon,
+            cal.threshold,
+            cal.tpr,
+            cal.fpr
         );
+        if let Some(f) = &c.fresh {
+            println!(
+                "    on fresh failure data ({} failures, collected only to judge it): ROC-AUC {}",
+                f.failures,
+                fmt_auc(f.roc_auc, f.roc_auc_ci95)
+            );
+        }
     }
     let secs: Vec<String> = s
         .seconds
@@ -124,5 +133,4 @@ pub fn run(args: PretrainArgs) -> anyhow::Result<()> {
         .map(|(k, v)| format!("{k} {v:.0}s"))
         .collect();
     println!("  time: {}", secs.join(", "));
-    Ok(())
 }

@@ -204,10 +204,7 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
 }
 
 fn drive(a: DriveArgs) -> anyhow::Result<()> {
-    use farl_core::{ActMode, Env};
-    use farl_hw::env::{
-        AutoOperator, Operator, RobotEnv, RobotEnvConfig, TaskFrame, TerminalOperator, TwinScene,
-    };
+    use farl_core::ActMode;
 
     let task = farl_envs::Task::from_name(&a.task)?;
     let policy = match a.policy.as_str() {
@@ -220,38 +217,35 @@ fn drive(a: DriveArgs) -> anyhow::Result<()> {
                 })?,
         ),
     };
-    let mut table = toml::Table::new();
+    let mut robot = toml::Table::new();
     match (a.robot.as_str(), &a.addr) {
         ("franka", addr) => {
             let addr = addr.clone().unwrap_or_else(|| "127.0.0.1:1337".into());
-            table.insert("addr".into(), toml::Value::String(addr));
+            robot.insert("addr".into(), toml::Value::String(addr));
         }
         (_, Some(_)) => bail!("--addr applies to the franka robot only"),
         _ => {}
     }
-    let robot = farl_core::registry::build_robot(
-        &a.robot,
-        &table,
+    robot.insert("name".into(), toml::Value::String(a.robot.clone()));
+    // The same `robot` env plugin `farl finetune --config` builds.
+    let mut section = toml::Table::new();
+    section.insert("task".into(), toml::Value::String(a.task.clone()));
+    section.insert("robot".into(), toml::Value::Table(robot));
+    section.insert("operator".into(), toml::Value::String(a.operator.clone()));
+    let mut env = farl_core::registry::build_env(
+        farl_hw::env::plugin::ROBOT_ENV,
+        &section,
         &farl_core::BuildContext::with_seed(a.seed),
-    )?;
-    let operator: Box<dyn Operator> = match a.operator.as_str() {
-        "auto" => Box::new(AutoOperator),
-        "terminal" => Box::new(TerminalOperator),
-        other => bail!("--operator `{other}`: use auto or terminal"),
-    };
-    let mut env = RobotEnv::new(
-        robot,
-        Box::new(TwinScene::new(&a.task)?),
-        operator,
-        TaskFrame::failurebench_table(),
-        RobotEnvConfig::default(),
     )
     .with_context(|| format!("connecting robot `{}`", a.robot))?;
     let mut rng = farl_core::rng::rng_from_seed(a.seed);
     let mut obs = vec![0.0; env.spec().obs_dim];
     let mut act = vec![0.0; env.spec().act_dim];
     let (mut returns, mut failures, mut successes) = (Vec::new(), 0usize, 0usize);
+    // The env asks the operator to reset the scene before the episode after a failure.
+    let (mut interventions, mut last_failed) = (0usize, false);
     for ep in 0..a.episodes {
+        interventions += usize::from(last_failed);
         let seed = farl_core::rng::derive_seed(a.seed, ep as u64);
         env.reset(seed, &mut obs)
             .with_context(|| format!("episode {ep}: reset"))?;
@@ -276,16 +270,17 @@ fn drive(a: DriveArgs) -> anyhow::Result<()> {
             println!("episode {ep}: robot error after {steps} steps: {e}");
         }
         failures += usize::from(failed);
+        last_failed = failed;
         successes += usize::from(success);
         returns.push(ret);
         println!(
             "episode {ep}: return {ret:8.2}  steps {steps:3}  failure {}  success {}  interventions so far {}",
             if failed { "yes" } else { "no " },
             if success { "yes" } else { "no " },
-            env.interventions()
+            interventions
         );
     }
-    env.close()?;
+    drop(env);
     let mean = returns.iter().sum::<f32>() / returns.len().max(1) as f32;
     println!(
         "{} episodes of {} on {}: mean return {mean:.2}, failure episodes {failures}, successes {successes}, interventions {}",
@@ -294,7 +289,7 @@ fn drive(a: DriveArgs) -> anyhow::Result<()> {
         a.robot,
         // Counted when the operator resets the scene before the next episode, so a failure in
         // the last episode is not among them.
-        env.interventions()
+        interventions
     );
     Ok(())
 }

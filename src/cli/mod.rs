@@ -1,5 +1,7 @@
-//! Subcommands of the `farl` CLI (DESIGN §6). Each lives in its own module; this file only wires
-//! them into clap.
+//! The `farl` command line as a library: [`main`] is the whole `farl` binary, so a researcher's
+//! own binary that depends on farl, registers a plugin and calls [`main`] has every `farl`
+//! command with that plugin (`examples/custom_critic.rs` does exactly this). Each subcommand
+//! lives in its own module; this file only wires them into clap.
 
 mod bench;
 mod collect;
@@ -44,8 +46,25 @@ enum Command {
     Finetune(finetune::FinetuneArgs),
 }
 
+/// The `farl` binary: parses this process's arguments and runs the command (every plugin linked
+/// into the calling binary is available by name).
+pub fn main() -> anyhow::Result<()> {
+    run(Cli::parse())
+}
+
+/// Parses `args` (the first is the program name, as in `std::env::args`) and runs the command;
+/// `--help` and a malformed command line are errors carrying clap's text.
+pub fn run_from<I, T>(args: I) -> anyhow::Result<()>
+where
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString> + Clone,
+{
+    run(Cli::try_parse_from(args)?)
+}
+
 /// Dispatches a parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
+    crate::link_all();
     match cli.command {
         Command::List(args) => list::run(args),
         Command::Run(args) => run::run(args),

@@ -6,10 +6,10 @@
 
 use std::path::{Path, PathBuf};
 
+use crate::bench::stages::FailureBenchStages;
+use crate::bench::{self, pipeline, report, slurm, Profile, ProfileSettings, Stages};
 use anyhow::{bail, Context};
 use clap::Args;
-use farl::bench::stages::FailureBenchStages;
-use farl::bench::{self, pipeline, report, slurm, Profile, ProfileSettings, Stages};
 
 #[derive(Args, Debug)]
 pub struct BenchArgs {

@@ -1,0 +1,145 @@
+//! The `robot` env plugin: a [`RobotEnv`] built from a config section, so an experiment runs on
+//! an arm by naming it in `[env]`:
+//!
+//! ```toml
+//! task = "franka-fragile-push-wall"
+//!
+//! [env]
+//! name = "robot"
+//! task = "franka-fragile-push-wall"          # the Franka twin it scores
+//! robot = { name = "franka", addr = "172.16.0.2:1337" }
+//! estimator = "twin"                          # default
+//! operator = "terminal"                       # a person resets the scene after a failure
+//! ```
+
+use farl_core::registry::{build_robot, BuildContext};
+use farl_core::{Env, Error, PluginRef, Result};
+use serde::{Deserialize, Serialize};
+
+use super::{AutoOperator, Operator, RobotEnv, RobotEnvConfig, StateEstimator, TaskFrame};
+use super::{TerminalOperator, TwinScene};
+
+/// Registry name of the robot env.
+pub const ROBOT_ENV: &str = "robot";
+
+/// State estimators the `robot` env knows.
+pub const ESTIMATORS: &[&str] = &["twin"];
+
+/// Operators the `robot` env knows.
+pub const OPERATORS: &[&str] = &["auto", "terminal"];
+
+/// Options of the `robot` env.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotEnvPluginConfig {
+    /// The Franka-twin task the env scores: its observation, reward and failure rule.
+    pub task: String,
+    /// The arm: a robot plugin (`franka`, `sim-panda`, ...) and its options.
+    pub robot: PluginRef,
+    /// How the task state is estimated: `twin` (the default), the task's simulated scene with
+    /// its hand following the measured arm.
+    #[serde(default = "default_estimator")]
+    pub estimator: String,
+    /// Who resets the scene after a failure: `auto` (the default; nothing to reset in a
+    /// simulated scene) or `terminal` (a person, who presses Enter when done).
+    #[serde(default = "default_operator")]
+    pub operator: String,
+}
+
+fn default_estimator() -> String {
+    "twin".into()
+}
+
+fn default_operator() -> String {
+    "auto".into()
+}
+
+fn unknown(what: &str, name: &str, known: &[&str]) -> Error {
+    Error::Config {
+        context: format!("env `{ROBOT_ENV}`"),
+        message: format!("unknown {what} `{name}`; known: {}", known.join(", ")),
+    }
+}
+
+/// The estimator named `name` for `task`.
+pub fn build_estimator(name: &str, task: &str) -> Result<Box<dyn StateEstimator>> {
+    match name {
+        "twin" => Ok(Box::new(TwinScene::new(task)?)),
+        other => Err(unknown("estimator", other, ESTIMATORS)),
+    }
+}
+
+/// The operator named `name`.
+pub fn build_operator(name: &str) -> Result<Box<dyn Operator>> {
+    match name {
+        "auto" => Ok(Box::new(AutoOperator)),
+        "terminal" => Ok(Box::new(TerminalOperator)),
+        other => Err(unknown("operator", other, OPERATORS)),
+    }
+}
+
+fn build(cfg: RobotEnvPluginConfig, ctx: &BuildContext) -> Result<Box<dyn Env>> {
+    // Every name is checked before the arm is connected.
+    let estimator = build_estimator(&cfg.estimator, &cfg.task)?;
+    let operator = build_operator(&cfg.operator)?;
+    let robot = build_robot(
+        &cfg.robot.name,
+        &cfg.robot.config,
+        &BuildContext::with_seed(ctx.seed),
+    )?;
+    Ok(Box::new(RobotEnv::new(
+        robot,
+        estimator,
+        operator,
+        TaskFrame::failurebench_table(),
+        RobotEnvConfig::default(),
+    )?))
+}
+
+farl_core::register_env!(
+    ROBOT_ENV,
+    "a robot arm (robot plugin) + state estimator scoring a Franka-twin task at its rate; one at a time",
+    RobotEnvPluginConfig,
+    build
+);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use farl_core::registry::build_env;
+
+    fn section(text: &str) -> toml::Table {
+        toml::from_str(text).unwrap()
+    }
+
+    #[test]
+    fn the_robot_env_builds_on_a_simulated_panda_and_names_what_is_wrong() {
+        let env = build_env(
+            ROBOT_ENV,
+            &section("task = \"franka-fragile-push-wall\"\nrobot = { name = \"sim-panda\" }"),
+            &BuildContext::default(),
+        )
+        .unwrap();
+        assert_eq!(env.spec().name, "franka-fragile-push-wall");
+        assert_eq!(env.max_parallel(), Some(1));
+        for (text, wanted) in [
+            ("task = \"bounded-push\"\nrobot = { name = \"sim-panda\" }", "not a Franka twin"),
+            ("task = \"franka-fragile-push-wall\"\nrobot = { name = \"no-arm\" }", "no-arm"),
+            (
+                "task = \"franka-fragile-push-wall\"\nrobot = { name = \"sim-panda\" }\noperator = \"butler\"",
+                "unknown operator `butler`; known: auto, terminal",
+            ),
+            (
+                "task = \"franka-fragile-push-wall\"\nrobot = { name = \"sim-panda\" }\nestimator = \"camera\"",
+                "unknown estimator `camera`",
+            ),
+            ("task = \"franka-fragile-push-wall\"", "robot"),
+        ] {
+            let err = build_env(ROBOT_ENV, &section(text), &BuildContext::default())
+                .err()
+                .unwrap()
+                .to_string();
+            assert!(err.contains(wanted), "{text}: {err}");
+        }
+    }
+}

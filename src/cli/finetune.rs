@@ -1,0 +1,188 @@
+//! `farl finetune --task T --method M --pretrained DIR --steps N --seed S --out DIR`: online
+//! fine-tuning of the pre-trained task policy with a method from `farl_algos::methods` (or a full
+//! experiment config with `--config`, whose `[env]` may name another env plugin such as `robot`),
+//! through the same function a `farl bench` cell runs. With `--out`, the run's metrics, config,
+//! policy and (when evaluated) its run file `result.json` are written there.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::Args;
+use farl_algos::finetune::SUMMARY_WINDOW;
+use farl_algos::methods::find_method;
+use farl_algos::runner::RunReport;
+use farl_core::ExperimentConfig;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::bench::stages::{run_cell, CellBudget};
+
+#[derive(Args, Debug)]
+pub struct FinetuneArgs {
+    /// Task (env registry name).
+    #[arg(long)]
+    task: Option<String>,
+    /// Method name (`farl`, `uni-o4`, ...).
+    #[arg(long)]
+    method: Option<String>,
+    /// Experiment config TOML (task, method label, env, learner/critic/recovery sections);
+    /// overrides `--method`'s defaults.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Folder written by `farl pretrain`.
+    #[arg(long)]
+    pretrained: PathBuf,
+    /// Online env steps (summed over envs).
+    #[arg(long, default_value_t = 200_000)]
+    steps: usize,
+    /// The run's index under the data seed (`farl bench`'s seed-<k>; default: the config's, else 0).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// The data seed the pre-training was made with (default: the config's, else 0).
+    #[arg(long)]
+    data_seed: Option<u64>,
+    /// Parallel envs (default: 16, or as many as the env allows side by side: 1 for a robot).
+    #[arg(long)]
+    envs: Option<usize>,
+    /// Mean-action evaluation episodes before and after fine-tuning (default: 10; 0 for an env
+    /// that runs one at a time).
+    #[arg(long)]
+    eval_episodes: Option<usize>,
+    /// ε_safe of the shield's critic (shielded methods only).
+    #[arg(long)]
+    epsilon_safe: Option<f64>,
+    /// Output folder for metrics.mcap, episodes.csv, summary.json, config.toml, result.json, the
+    /// policy.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+/// The experiment the flags describe.
+fn experiment(args: &FinetuneArgs) -> anyhow::Result<ExperimentConfig> {
+    let mut cfg = match (&args.config, &args.method) {
+        (Some(path), _) => ExperimentConfig::from_file(path)?,
+        (None, Some(m)) => {
+            let task = args
+                .task
+                .as_deref()
+                .context("--task is required with --method")?;
+            find_method(m)?.experiment(task, 0)
+        }
+        (None, None) => anyhow::bail!("give --method NAME or --config FILE"),
+    };
+    if let Some(t) = &args.task {
+        cfg.task = t.clone();
+    }
+    cfg.seed = args.seed.unwrap_or(cfg.seed);
+    cfg.data_seed = args.data_seed.unwrap_or(cfg.data_seed);
+    if let Some(eps) = args.epsilon_safe {
+        anyhow::ensure!(
+            eps.is_finite() && eps >= 0.0,
+            "--epsilon-safe must be a finite number ≥ 0, got {eps}"
+        );
+        let critic = cfg
+            .critic
+            .as_mut()
+            .with_context(|| format!("method `{}` has no shield to set ε_safe on", cfg.method))?;
+        critic
+            .config
+            .insert("threshold".into(), toml::Value::Float(eps));
+    }
+    Ok(cfg)
+}
+
+fn progress_bar(args: &FinetuneArgs, cfg: &ExperimentConfig) -> ProgressBar {
+    let bar = if args.json {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(args.steps as u64)
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} {msg} [{bar:30}] {pos}/{len} steps ({per_sec}, eta {eta})",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    bar.set_message(format!("{} {}", cfg.task, cfg.method));
+    bar
+}
+
+fn show_progress(bar: &ProgressBar, cfg: &ExperimentConfig, steps: usize, r: &RunReport) {
+    bar.set_position(steps as u64);
+    let recent = r.episodes.iter().rev().take(SUMMARY_WINDOW);
+    let (n, sum) = recent.fold((0, 0.0), |(n, s), e| (n + 1, s + e.ret));
+    let shield: u64 = r.episodes.iter().map(|e| e.interventions as u64).sum();
+    bar.set_message(format!(
+        "{} {} | return {:.1} | failure eps {} | shield {shield}",
+        cfg.task,
+        cfg.method,
+        sum / (n.max(1) as f32),
+        r.failure_episodes(),
+    ));
+}
+
+pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
+    let cfg = experiment(&args)?;
+    let bar = progress_bar(&args, &cfg);
+    let budget = CellBudget {
+        steps: args.steps,
+        num_envs: args.envs,
+        eval_episodes: args.eval_episodes,
+    };
+    let run = run_cell(
+        &cfg,
+        &args.pretrained,
+        &budget,
+        args.out.as_deref(),
+        |steps, r| show_progress(&bar, &cfg, steps, r),
+    )
+    .map_err(|e| anyhow::anyhow!(e))?;
+    bar.finish_and_clear();
+    let s = run.outcome.report.summary(SUMMARY_WINDOW);
+    if args.json {
+        let mut v = serde_json::to_value(&s)?;
+        v["task"] = cfg.task.clone().into();
+        v["method"] = cfg.method.clone().into();
+        v["seed"] = cfg.seed.into();
+        v["data_seed"] = cfg.data_seed.into();
+        if let Some(r) = &run.result {
+            v["initial_normalized_return"] = r.initial_normalized_return.into();
+            v["normalized_return"] = r.normalized_return.into();
+        }
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    println!(
+        "task {}  method {}  seed {} (data seed {})",
+        cfg.task, cfg.method, cfg.seed, cfg.data_seed
+    );
+    println!(
+        "  env steps {}  episodes {}  failure episodes {}  shield interventions {}",
+        s.env_steps, s.episodes, s.failure_episodes, s.interventions
+    );
+    let norm = |v: Option<f32>| v.map_or("-".to_string(), |x| format!("{x:.1}"));
+    println!(
+        "  training return: first {:.1}  last {:.1} (normalised {})  over {} episodes",
+        s.initial_return,
+        s.final_return,
+        norm(s.final_normalized_return),
+        s.final_window
+    );
+    if let Some(r) = &run.result {
+        println!(
+            "  evaluation (mean action): normalised return {:.1} before → {:.1} after",
+            r.initial_normalized_return, r.normalized_return
+        );
+    }
+    println!(
+        "  throughput {:.0} env steps/s (shield and updates included)",
+        s.steps_per_sec
+    );
+    if let Some(dir) = &args.out {
+        println!("  wrote {}", dir.display());
+    }
+    Ok(())
+}

@@ -1,0 +1,188 @@
+//! FARL on an arm through the same code path as in simulation: `farl finetune --config` with the
+//! `robot` env against `farl robot mock-franka` (two processes over loopback) runs a tiny
+//! shielded fine-tune of a Franka twin to the end.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Output, Stdio};
+
+struct KillOnDrop(std::process::Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn farl(args: &[&str]) -> Output {
+    let out = Command::new(env!("CARGO_BIN_EXE_farl"))
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "farl {args:?}\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+const TASK: &str = "franka-fragile-push-wall";
+
+const PRETRAIN: &str = r#"
+failure_transitions = 1500
+critic_eval_transitions = 0
+eval_episodes = 1
+
+[task_policy]
+name = "uni-o4"
+handover_eval_episodes = 0
+[task_policy.recipe]
+members = 1
+value_steps = 20
+q_steps = 20
+bc_steps = 50
+dyn_steps = 10
+improve_steps = 0
+
+[[critics]]
+name = "world-model"
+steps = 20
+
+[[recoveries]]
+name = "learned"
+[recoveries.uni_o4]
+members = 1
+value_steps = 20
+q_steps = 20
+bc_steps = 50
+improve_steps = 0
+"#;
+
+/// An experiment on the arm at `addr`; ε_safe 0 makes the shield take over on every step, so the
+/// run exercises the recovery's path on the arm too.
+fn robot_toml(addr: &str) -> String {
+    format!(
+        r#"
+task = "{TASK}"
+method = "farl"
+
+[env]
+name = "robot"
+task = "{TASK}"
+robot = {{ name = "franka", addr = "{addr}" }}
+
+[learner]
+name = "ppo"
+rollout_steps = 64
+minibatch = 32
+epochs = 2
+
+[critic]
+name = "world-model"
+threshold = 0.0
+
+[recovery]
+name = "learned"
+"#
+    )
+}
+
+#[test]
+fn a_shielded_finetune_runs_on_the_mock_franka_to_the_end() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = |p: &str| dir.path().join(p).display().to_string();
+    std::fs::create_dir_all(dir.path().join("data")).unwrap();
+    for (kind, episodes) in [("task", "4"), ("recovery", "10")] {
+        let file = path(&format!("data/{kind}.mcap"));
+        farl(&[
+            "collect",
+            "--task",
+            TASK,
+            "--kind",
+            kind,
+            "--episodes",
+            episodes,
+            "--out",
+            &file,
+        ]);
+    }
+    std::fs::write(dir.path().join("pretrain.toml"), PRETRAIN).unwrap();
+    farl(&[
+        "pretrain",
+        "--task",
+        TASK,
+        "--data",
+        &path("data"),
+        "--out",
+        &path("pre"),
+        "--config",
+        &path("pretrain.toml"),
+    ]);
+
+    let mut mock = KillOnDrop(
+        Command::new(env!("CARGO_BIN_EXE_farl"))
+            .args([
+                "robot",
+                "mock-franka",
+                "--listen",
+                "127.0.0.1:0",
+                "--lockstep",
+            ])
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("mock starts"),
+    );
+    let mut line = String::new();
+    BufReader::new(mock.0.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let addr = line
+        .split_whitespace()
+        .find(|w| w.starts_with("127.0.0.1:"))
+        .unwrap_or_else(|| panic!("no address in `{line}`"))
+        .to_string();
+    std::fs::write(dir.path().join("robot.toml"), robot_toml(&addr)).unwrap();
+
+    // Evaluation episodes need a second arm: refused before any work, with what to do.
+    let refused = Command::new(env!("CARGO_BIN_EXE_farl"))
+        .args([
+            "finetune",
+            "--config",
+            &path("robot.toml"),
+            "--pretrained",
+            &path("pre"),
+        ])
+        .args(["--steps", "250", "--eval-episodes", "2"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success() && err.contains("--eval-episodes 0"),
+        "{err}"
+    );
+
+    let out = farl(&[
+        "finetune",
+        "--config",
+        &path("robot.toml"),
+        "--pretrained",
+        &path("pre"),
+        "--steps",
+        "250",
+        "--out",
+        &path("run"),
+        "--json",
+    ]);
+    let s: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(s["env_steps"], 250, "{s}");
+    assert!(s["episodes"].as_u64().unwrap() >= 2, "{s}");
+    assert_eq!(s["interventions"], 250, "the shield drove every step: {s}");
+    let csv = std::fs::read_to_string(dir.path().join("run/episodes.csv")).unwrap();
+    assert_eq!(
+        csv.lines().count() as u64,
+        1 + s["episodes"].as_u64().unwrap()
+    );
+    assert!(dir.path().join("run/policy/task_actor.ckpt").is_file());
+}
