@@ -17,7 +17,7 @@ fn farl(args: &[&str]) {
 }
 
 const PRETRAIN: &str = r#"
-failure_transitions = 3000
+failure_transitions = 10000
 critic_eval_transitions = 0
 eval_episodes = 2
 

@@ -335,11 +335,7 @@ impl Run<'_> {
             let report =
                 self.judge_critic(&p.name, critic.as_mut(), data, fresh.as_ref(), policy)?;
             let mut record = self.manifest.record(PluginKind::Critic, &p.name)?.clone();
-            // TEMPORARY (refactor step): only the world model's threshold is applied online, as
-            // before; the next commit calibrates every critic.
-            if p.name == "world-model" {
-                record.threshold = Some(report.calibration.threshold);
-            }
+            record.threshold = Some(report.calibration.threshold);
             self.record(PluginKind::Critic, record)?;
             reports.push(report);
         }
