@@ -98,7 +98,8 @@ pub fn build_experiment(
                 build_shield_recovery(r, &manifest, &ctx(Stream::Recovery))?,
             )
             .with_hold_steps(cfg.shield.hold_steps)
-            .with_release_fraction(cfg.shield.release_fraction),
+            .with_release_fraction(cfg.shield.release_fraction)
+            .with_action_bounds(spec.action_low.clone(), spec.action_high.clone()),
         ),
         _ => None,
     };

@@ -1,5 +1,6 @@
-//! The FARL shield (paper §Online fine-tuning with recovery): each proposed task action is rated by
-//! a [`SafetyCritic`] (C_H, batched over the VecEnv); where C_H > ε_safe the executed action is the
+//! The FARL shield (paper §Online fine-tuning with recovery): each proposed task action, clipped
+//! into the env's action box as the env will execute it, is rated by a [`SafetyCritic`] (C_H,
+//! batched over the VecEnv); where C_H > ε_safe the executed action is the
 //! [`RecoveryPolicy`]'s instead, and stays the recovery's for `hold_steps` more steps
 //! ([`farl_core::ShieldConfig`]). Works with any critic and recovery, so the ablations (q-safe
 //! critic, MPPI recovery) use the same code.
@@ -13,6 +14,11 @@ pub struct Shield {
     recovery: Box<dyn RecoveryPolicy>,
     hold_steps: usize,
     release_fraction: f32,
+    /// The env's action box (per dimension low, high): proposals are rated as the env will
+    /// execute them, clipped into it.
+    action_bounds: Option<(Vec<f32>, Vec<f32>)>,
+    /// The proposals as the env executes them (clipped), the rows the critic rates.
+    rated: ndarray::Array2<f32>,
     /// Per row: steps the recovery keeps control after its last alarm.
     hold_left: Vec<usize>,
     /// Per row: the recovery had control on the last step.
@@ -34,6 +40,8 @@ impl Shield {
             recovery,
             hold_steps: 0,
             release_fraction: 1.0,
+            action_bounds: None,
+            rated: ndarray::Array2::zeros((0, 0)),
             hold_left: Vec::new(),
             engaged: Vec::new(),
             risk: Vec::new(),
@@ -57,6 +65,15 @@ impl Shield {
     /// hold, a take-over ends as soon as the critic sees the danger gone.
     pub fn with_release_fraction(mut self, fraction: f32) -> Self {
         self.release_fraction = fraction;
+        self
+    }
+
+    /// Rates each proposal clipped into `[low, high]` (per dimension), the action the env will
+    /// execute: the critic learned from executed, clipped actions, and a sampled proposal
+    /// beyond the box says nothing more than the box's edge. Without bounds (the default)
+    /// proposals are rated as they are.
+    pub fn with_action_bounds(mut self, low: Vec<f32>, high: Vec<f32>) -> Self {
+        self.action_bounds = Some((low, high));
         self
     }
 
@@ -126,8 +143,29 @@ impl Shield {
             self.engaged.clear();
             self.engaged.resize(n, false);
         }
+        let rated = match &self.action_bounds {
+            Some((low, high)) if low.len() == act_dim && high.len() == act_dim => {
+                if self.rated.dim() != (n, act_dim) {
+                    self.rated = ndarray::Array2::zeros((n, act_dim));
+                }
+                for (mut dst, src) in self.rated.rows_mut().into_iter().zip(proposed.rows()) {
+                    for (j, (d, &a)) in dst.iter_mut().zip(src.iter()).enumerate() {
+                        *d = a.clamp(low[j], high[j]);
+                    }
+                }
+                self.rated.view()
+            }
+            Some((low, _)) => {
+                return Err(Error::DimMismatch {
+                    what: "shield action bounds".into(),
+                    expected: act_dim,
+                    got: low.len(),
+                })
+            }
+            None => proposed,
+        };
         self.critic
-            .risk_batch(obs, proposed, task_policy, &mut self.risk)?;
+            .risk_batch(obs, rated, task_policy, &mut self.risk)?;
         let eps = self.critic.threshold();
         let mut replaced = 0;
         for (i, flag) in shielded.iter_mut().enumerate() {
@@ -238,6 +276,76 @@ pub(crate) mod tests {
             a.fill(0.0);
             Ok(())
         }
+    }
+
+    /// Risk = |a|: how hard the action pushes.
+    struct ActionRiskCritic;
+    impl SafetyCritic for ActionRiskCritic {
+        fn threshold(&self) -> f32 {
+            1.5
+        }
+        fn set_threshold(&mut self, _: f32) {}
+        fn risk_batch(
+            &mut self,
+            _obs: ArrayView2<'_, f32>,
+            a: ArrayView2<'_, f32>,
+            _p: &dyn Policy,
+            out: &mut [f32],
+        ) -> Result<()> {
+            for (a, r) in a.rows().into_iter().zip(out.iter_mut()) {
+                *r = a[0].abs();
+            }
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn proposals_are_rated_as_the_env_executes_them_clipped_into_its_box() {
+        let obs = array![[0.0f32], [0.0], [0.0]];
+        // 3.0 and −2.0 lie beyond the env's box [−1, 1]: the env executes ±1, risk 1 < 1.5.
+        let proposed = array![[3.0f32], [-2.0], [0.5]];
+        let run = |shield: &mut Shield| {
+            let mut exec = Array2::zeros((3, 1));
+            let mut flags = [false; 3];
+            shield
+                .filter(
+                    obs.view(),
+                    proposed.view(),
+                    &Zero,
+                    exec.view_mut(),
+                    &mut flags,
+                )
+                .unwrap();
+            (flags, shield.last_risk().to_vec(), exec)
+        };
+        let mut bounded = Shield::new(Box::new(ActionRiskCritic), Box::new(BackOff))
+            .with_action_bounds(vec![-1.0], vec![1.0]);
+        let (flags, risk, exec) = run(&mut bounded);
+        assert_eq!(flags, [false, false, false]);
+        assert_eq!(risk, [1.0, 1.0, 0.5]);
+        // What the learner sees as executed is still its own sample (the env clips it).
+        assert_eq!(exec, proposed);
+        let mut unbounded = Shield::new(Box::new(ActionRiskCritic), Box::new(BackOff));
+        let (flags, _, _) = run(&mut unbounded);
+        assert_eq!(
+            flags,
+            [true, true, false],
+            "rated unclipped, they look risky"
+        );
+        let mut wrong = Shield::new(Box::new(ActionRiskCritic), Box::new(BackOff))
+            .with_action_bounds(vec![-1.0, -1.0], vec![1.0, 1.0]);
+        let mut exec = Array2::zeros((3, 1));
+        let err = wrong
+            .filter(
+                obs.view(),
+                proposed.view(),
+                &Zero,
+                exec.view_mut(),
+                &mut [false; 3],
+            )
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("action bounds"), "{err}");
     }
 
     #[test]
