@@ -333,13 +333,38 @@ pub fn run(
 ) -> Result<Summary, BenchError> {
     check_plan(plan, stages)?;
     record_settings(dir, &plan.settings)?;
-    let prep_names = stages.prepare_stages();
+    let jobs = job_graph(plan, stages);
+    let scheduler = Scheduler::new(dir, plan, jobs, show_progress);
+    let workers = plan.jobs.max(1).min(scheduler.jobs.len().max(1));
+    std::thread::scope(|scope| {
+        for _ in 0..workers {
+            scope.spawn(|| scheduler.work(stages));
+        }
+    });
+    scheduler.total.finish_and_clear();
+    let (_, summary) = scheduler.shared.into_inner().expect("scheduler lock");
+    if let Some((stage, msg)) = summary.failed.first() {
+        let more = match summary.failed.len() {
+            1 => String::new(),
+            n => format!(" (and {} more failed jobs)", n - 1),
+        };
+        return Err(BenchError::Stage {
+            stage: stage.clone(),
+            source: format!("{msg}{more}").into(),
+        });
+    }
+    if plan.only == Only::All {
+        super::write_report(dir)?;
+    }
+    Ok(summary)
+}
 
-    // Job graph: each task's preparation chain, then its cells depending on the chain's end.
+/// The job graph: each task's preparation chain, then its cells depending on the chain's end.
+fn job_graph(plan: &Plan, stages: &dyn Stages) -> Vec<Job> {
     let mut jobs: Vec<Job> = Vec::new();
     for (ti, task) in plan.tasks.iter().enumerate() {
         let mut prev: Option<usize> = None;
-        for &stage in &prep_names {
+        for stage in stages.prepare_stages() {
             jobs.push(Job {
                 name: format!("{task}/{stage}"),
                 kind: JobKind::Prepare { task: ti, stage },
@@ -366,156 +391,159 @@ pub fn run(
             }
         }
     }
+    jobs
+}
 
-    let mp = if show_progress {
-        MultiProgress::new()
-    } else {
-        MultiProgress::with_draw_target(ProgressDrawTarget::hidden())
-    };
-    let total = mp.add(ProgressBar::new(jobs.iter().map(|j| j.cost).sum()));
-    total.set_style(
-        ProgressStyle::with_template(
-            "{prefix:.bold} [{elapsed_precise}] [{wide_bar:.cyan/blue}] {percent:>3}%  ETA {eta_precise}  {msg}",
-        )
-        .expect("valid template")
-        .progress_chars("=> "),
-    );
-    total.set_prefix("farl bench");
+/// The workers' shared view of a run: the jobs, their states, the progress display.
+struct Scheduler<'a> {
+    dir: &'a Path,
+    plan: &'a Plan,
+    jobs: Vec<Job>,
+    shared: Mutex<(Vec<State>, Summary)>,
+    wake: Condvar,
+    mp: MultiProgress,
+    total: ProgressBar,
+    started: Instant,
+    show_progress: bool,
+}
 
-    let mut states = vec![State::Pending; jobs.len()];
-    let mut summary = Summary::default();
-    for (i, job) in jobs.iter().enumerate() {
-        if is_finished(dir, plan, job) {
-            states[i] = State::Done;
-            total.inc(job.cost);
-            summary.skipped.push(job.name.clone());
-        }
-    }
-    total.set_message(format!(
-        "{} of {} jobs already done",
-        summary.skipped.len(),
-        jobs.len()
-    ));
-    if show_progress && !summary.skipped.is_empty() {
-        let _ = mp.println(format!(
-            "resuming {}: {} of {} jobs already finished",
-            dir.display(),
-            summary.skipped.len(),
-            jobs.len()
-        ));
-    }
-
-    let shared = Mutex::new((states, summary));
-    let wake = Condvar::new();
-    let started = Instant::now();
-    let workers = plan.jobs.max(1).min(jobs.len().max(1));
-    std::thread::scope(|scope| {
-        for _ in 0..workers {
-            scope.spawn(|| loop {
-                let next = {
-                    let mut guard = shared.lock().expect("scheduler lock");
-                    loop {
-                        let (states, summary) = &mut *guard;
-                        propagate_failures(&jobs, states, summary);
-                        let ready = (0..jobs.len()).find(|&i| {
-                            states[i] == State::Pending
-                                && jobs[i].deps.iter().all(|&d| states[d] == State::Done)
-                        });
-                        if let Some(i) = ready {
-                            states[i] = State::Running;
-                            break Some(i);
-                        }
-                        if !states.contains(&State::Running) {
-                            break None;
-                        }
-                        guard = wake.wait(guard).expect("scheduler lock");
-                    }
-                };
-                let Some(i) = next else {
-                    wake.notify_all();
-                    return;
-                };
-                let job = &jobs[i];
-                let bar = mp.add(ProgressBar::new(job.cost));
-                bar.set_style(
-                    ProgressStyle::with_template(
-                        "  {spinner} {prefix:<40} [{bar:25}] {percent:>3}% {msg}",
-                    )
-                    .expect("valid template")
-                    .progress_chars("=> "),
-                );
-                bar.set_prefix(job.name.clone());
-                bar.enable_steady_tick(Duration::from_millis(250));
-                let progress = Progress {
-                    bar: bar.clone(),
-                    total: total.clone(),
-                    done: Mutex::new(0),
-                    cost: job.cost,
-                };
-                let t0 = Instant::now();
-                let outcome = run_job(dir, plan, stages, job, &progress);
-                progress.finish();
-                bar.finish_and_clear();
-                mp.remove(&bar);
-                let secs = t0.elapsed().as_secs_f64();
-                let mut guard = shared.lock().expect("scheduler lock");
-                let (states, summary) = &mut *guard;
-                match outcome {
-                    Ok(()) => {
-                        states[i] = State::Done;
-                        summary.ran.push(job.name.clone());
-                    }
-                    Err(e) => {
-                        states[i] = State::Failed;
-                        summary.failed.push((job.name.clone(), error_chain(&e)));
-                    }
-                }
-                let finished = states.iter().filter(|s| **s == State::Done).count();
-                let line = format!(
-                    "[{finished}/{}] {} {} in {secs:.1}s (elapsed {:.0}s)",
-                    jobs.len(),
-                    if states[i] == State::Done {
-                        "finished"
-                    } else {
-                        "FAILED"
-                    },
-                    job.name,
-                    started.elapsed().as_secs_f64()
-                );
-                total.set_message(format!("{finished}/{} jobs", jobs.len()));
-                if show_progress {
-                    if mp.is_hidden() {
-                        eprintln!("{line}");
-                    } else {
-                        let _ = mp.println(line);
-                    }
-                }
-                drop(guard);
-                wake.notify_all();
-            });
-        }
-    });
-    total.finish_and_clear();
-    let (_, summary) = shared.into_inner().expect("scheduler lock");
-
-    if let Some((stage, msg)) = summary.failed.first() {
-        return Err(BenchError::Stage {
-            stage: stage.clone(),
-            source: format!(
-                "{msg}{}",
-                if summary.failed.len() > 1 {
-                    format!(" (and {} more failed jobs)", summary.failed.len() - 1)
-                } else {
-                    String::new()
-                }
+impl<'a> Scheduler<'a> {
+    /// The jobs of `plan` with those already finished in `dir` marked done.
+    fn new(dir: &'a Path, plan: &'a Plan, jobs: Vec<Job>, show_progress: bool) -> Self {
+        let mp = if show_progress {
+            MultiProgress::new()
+        } else {
+            MultiProgress::with_draw_target(ProgressDrawTarget::hidden())
+        };
+        let total = mp.add(ProgressBar::new(jobs.iter().map(|j| j.cost).sum()));
+        total.set_style(
+            ProgressStyle::with_template(
+                "{prefix:.bold} [{elapsed_precise}] [{wide_bar:.cyan/blue}] {percent:>3}%  ETA {eta_precise}  {msg}",
             )
-            .into(),
-        });
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        total.set_prefix("farl bench");
+        let mut states = vec![State::Pending; jobs.len()];
+        let mut summary = Summary::default();
+        for (i, job) in jobs.iter().enumerate() {
+            if is_finished(dir, plan, job) {
+                states[i] = State::Done;
+                total.inc(job.cost);
+                summary.skipped.push(job.name.clone());
+            }
+        }
+        let done = summary.skipped.len();
+        total.set_message(format!("{done} of {} jobs already done", jobs.len()));
+        if show_progress && done > 0 {
+            let _ = mp.println(format!(
+                "resuming {}: {done} of {} jobs already finished",
+                dir.display(),
+                jobs.len()
+            ));
+        }
+        Self {
+            dir,
+            plan,
+            jobs,
+            shared: Mutex::new((states, summary)),
+            wake: Condvar::new(),
+            mp,
+            total,
+            started: Instant::now(),
+            show_progress,
+        }
     }
-    if plan.only == Only::All {
-        super::write_report(dir)?;
+
+    /// One worker: takes the first job whose dependencies are done until none is left.
+    fn work(&self, stages: &dyn Stages) {
+        while let Some(i) = self.next_job() {
+            let t0 = Instant::now();
+            let outcome = self.run_with_bar(stages, &self.jobs[i]);
+            self.finish(i, outcome, t0.elapsed().as_secs_f64());
+        }
+        self.wake.notify_all();
     }
-    Ok(summary)
+
+    /// The next job ready to run (marked running), waiting while others may unblock one.
+    fn next_job(&self) -> Option<usize> {
+        let mut guard = self.shared.lock().expect("scheduler lock");
+        loop {
+            let (states, summary) = &mut *guard;
+            propagate_failures(&self.jobs, states, summary);
+            let ready = (0..self.jobs.len()).find(|&i| {
+                states[i] == State::Pending
+                    && self.jobs[i].deps.iter().all(|&d| states[d] == State::Done)
+            });
+            if let Some(i) = ready {
+                states[i] = State::Running;
+                return Some(i);
+            }
+            if !states.contains(&State::Running) {
+                return None;
+            }
+            guard = self.wake.wait(guard).expect("scheduler lock");
+        }
+    }
+
+    /// Runs `job` with a progress bar of its own.
+    fn run_with_bar(&self, stages: &dyn Stages, job: &Job) -> Result<(), BenchError> {
+        let bar = self.mp.add(ProgressBar::new(job.cost));
+        bar.set_style(
+            ProgressStyle::with_template("  {spinner} {prefix:<40} [{bar:25}] {percent:>3}% {msg}")
+                .expect("valid template")
+                .progress_chars("=> "),
+        );
+        bar.set_prefix(job.name.clone());
+        bar.enable_steady_tick(Duration::from_millis(250));
+        let progress = Progress {
+            bar: bar.clone(),
+            total: self.total.clone(),
+            done: Mutex::new(0),
+            cost: job.cost,
+        };
+        let outcome = run_job(self.dir, self.plan, stages, job, &progress);
+        progress.finish();
+        bar.finish_and_clear();
+        self.mp.remove(&bar);
+        outcome
+    }
+
+    /// Records job `i`'s outcome, prints its line and wakes the waiting workers.
+    fn finish(&self, i: usize, outcome: Result<(), BenchError>, secs: f64) {
+        let job = &self.jobs[i];
+        let mut guard = self.shared.lock().expect("scheduler lock");
+        let (states, summary) = &mut *guard;
+        let verb = match outcome {
+            Ok(()) => {
+                states[i] = State::Done;
+                summary.ran.push(job.name.clone());
+                "finished"
+            }
+            Err(e) => {
+                states[i] = State::Failed;
+                summary.failed.push((job.name.clone(), error_chain(&e)));
+                "FAILED"
+            }
+        };
+        let finished = states.iter().filter(|s| **s == State::Done).count();
+        let n = self.jobs.len();
+        let line = format!(
+            "[{finished}/{n}] {verb} {} in {secs:.1}s (elapsed {:.0}s)",
+            job.name,
+            self.started.elapsed().as_secs_f64()
+        );
+        self.total.set_message(format!("{finished}/{n} jobs"));
+        if self.show_progress {
+            if self.mp.is_hidden() {
+                eprintln!("{line}");
+            } else {
+                let _ = self.mp.println(line);
+            }
+        }
+        drop(guard);
+        self.wake.notify_all();
+    }
 }
 
 fn check_plan(plan: &Plan, stages: &dyn Stages) -> Result<(), BenchError> {

@@ -175,34 +175,8 @@ fn grouped_bars(
     let slots = (methods.len() * per_method).max(1) as f64;
     let bar_w = 0.8 / slots;
 
-    // (task index, method index, slot in the group, stats, is the light "before" bar)
-    let mut bars: Vec<(usize, usize, usize, Stats, bool)> = Vec::new();
-    for (ti, t) in tasks.iter().enumerate() {
-        for (mi, m) in methods.iter().enumerate() {
-            let Some(r) = res.get(t, m) else { continue };
-            if let Some(b) = before {
-                if let Some(s) = b(r) {
-                    bars.push((ti, mi, mi * 2, s, true));
-                }
-            }
-            if let Some(s) = after(r) {
-                bars.push((ti, mi, mi * per_method + per_method - 1, s, false));
-            }
-        }
-    }
-    let hi = bars
-        .iter()
-        .map(|b| b.3.mean + b.3.std)
-        .fold(0.0f64, f64::max);
-    let lo = bars
-        .iter()
-        .map(|b| b.3.mean - b.3.std)
-        .fold(0.0f64, f64::min);
-    let (lo, hi) = if hi - lo <= 0.0 {
-        (0.0, 1.0)
-    } else {
-        (lo * 1.1, hi * 1.15)
-    };
+    let bars = collect_bars(res, &tasks, &methods, &after, before);
+    let (lo, hi) = bar_range(&bars);
 
     let root = BitMapBackend::new(path, BAR_SIZE).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
@@ -230,10 +204,10 @@ fn grouped_bars(
     let x_of = |ti: usize, slot: usize| ti as f64 - 0.4 + bar_w * (slot as f64 + 0.5);
     for (mi, m) in methods.iter().enumerate() {
         let c = method_color(m);
-        let mine: Vec<_> = bars.iter().filter(|b| b.1 == mi).collect();
-        let rects = mine.iter().map(|&&(ti, _, slot, s, light)| {
-            let x = x_of(ti, slot);
-            let style = if light {
+        let mine: Vec<&Bar> = bars.iter().filter(|b| b.method == mi).collect();
+        let rects = mine.iter().map(|b| {
+            let (x, s) = (x_of(b.task, b.slot), b.stats);
+            let style = if b.light {
                 c.mix(0.35).filled()
             } else {
                 c.filled()
@@ -242,11 +216,11 @@ fn grouped_bars(
         });
         chart.draw_series(rects).map_err(|e| err(e.to_string()))?;
         // Error bars: a vertical line and two caps per bar.
-        for &&(ti, _, slot, s, _) in &mine {
+        for b in &mine {
+            let (x, s) = (x_of(b.task, b.slot), b.stats);
             if s.std <= 0.0 {
                 continue;
             }
-            let x = x_of(ti, slot);
             let cap = bar_w * 0.2;
             let (a, b) = (s.mean - s.std, s.mean + s.std);
             chart
@@ -258,20 +232,7 @@ fn grouped_bars(
                 .map_err(|e| err(e.to_string()))?;
         }
     }
-    for (mi, m) in methods.iter().enumerate() {
-        let y = 30 + 26 * mi as i32;
-        let c = method_color(m);
-        legend_area
-            .draw(&Rectangle::new([(10, y - 7), (26, y + 7)], c.filled()))
-            .map_err(|e| err(e.to_string()))?;
-        legend_area
-            .draw(&Text::new(
-                method_label(m).to_string(),
-                (34, y),
-                TextStyle::from((FONT, 16).into_font()).pos(Pos::new(HPos::Left, VPos::Center)),
-            ))
-            .map_err(|e| err(e.to_string()))?;
-    }
+    draw_legend(&legend_area, &methods, &err)?;
 
     // Task names under each group, placed in pixel space because the x axis is numeric.
     let label_style =
@@ -291,6 +252,90 @@ fn grouped_bars(
         .map_err(|e| err(e.to_string()))?;
     }
     root.present().map_err(|e| err(e.to_string()))?;
+    Ok(())
+}
+
+/// One bar of [`grouped_bars`].
+struct Bar {
+    /// Task index (the group).
+    task: usize,
+    /// Method index.
+    method: usize,
+    /// Slot in the group.
+    slot: usize,
+    stats: Stats,
+    /// The light "before" bar.
+    light: bool,
+}
+
+/// The bars of every task × method, a light "before" bar left of each "after" one with `before`.
+fn collect_bars(
+    res: &Results,
+    tasks: &[&str],
+    methods: &[&str],
+    after: &dyn Fn(&MethodResults) -> Option<Stats>,
+    before: Option<StatFn<'_>>,
+) -> Vec<Bar> {
+    let per_method = if before.is_some() { 2 } else { 1 };
+    let mut bars = Vec::new();
+    for (ti, t) in tasks.iter().enumerate() {
+        for (mi, m) in methods.iter().enumerate() {
+            let Some(r) = res.get(t, m) else { continue };
+            let mut bar = |slot, stats, light| {
+                bars.push(Bar {
+                    task: ti,
+                    method: mi,
+                    slot,
+                    stats,
+                    light,
+                })
+            };
+            if let Some(s) = before.and_then(|b| b(r)) {
+                bar(mi * 2, s, true);
+            }
+            if let Some(s) = after(r) {
+                bar(mi * per_method + per_method - 1, s, false);
+            }
+        }
+    }
+    bars
+}
+
+/// The y range that shows every bar with its error bar, with some headroom.
+fn bar_range(bars: &[Bar]) -> (f64, f64) {
+    let hi = bars
+        .iter()
+        .map(|b| b.stats.mean + b.stats.std)
+        .fold(0.0f64, f64::max);
+    let lo = bars
+        .iter()
+        .map(|b| b.stats.mean - b.stats.std)
+        .fold(0.0f64, f64::min);
+    if hi - lo <= 0.0 {
+        (0.0, 1.0)
+    } else {
+        (lo * 1.1, hi * 1.15)
+    }
+}
+
+/// A colour swatch and the label of each method, one per line.
+fn draw_legend(
+    area: &DrawingArea<BitMapBackend<'_>, Shift>,
+    methods: &[&str],
+    err: &dyn Fn(String) -> BenchError,
+) -> Result<(), BenchError> {
+    for (mi, m) in methods.iter().enumerate() {
+        let y = 30 + 26 * mi as i32;
+        let c = method_color(m);
+        area.draw(&Rectangle::new([(10, y - 7), (26, y + 7)], c.filled()))
+            .map_err(|e| err(e.to_string()))?;
+        area.draw(&Text::new(
+            method_label(m).to_string(),
+            (34, y),
+            TextStyle::from((FONT, 16).into_font()).pos(Pos::new(HPos::Left, VPos::Center)),
+        ))
+        .map_err(|e| err(e.to_string()))?;
+    }
     Ok(())
 }
 

@@ -232,6 +232,28 @@ pub struct WorldModel {
 /// TD-MPC2's log-std range for the policy prior.
 const PRIOR_LOG_STD: (f32, f32) = (-10.0, 2.0);
 
+/// The weighted loss terms of one train step: their sum with its tape, and each term's value.
+#[derive(Default)]
+struct LossSum {
+    total: Option<Tensor<Rank0, f32, Dev, Tp>>,
+    rew: f32,
+    val: f32,
+    cons: f32,
+    con: f32,
+    dec: f32,
+    pi: f32,
+}
+
+impl LossSum {
+    /// Adds one weighted term to the total.
+    fn push(&mut self, term: Tensor<Rank0, f32, Dev, Tp>) {
+        self.total = Some(match self.total.take() {
+            Some(acc) => acc + term,
+            None => term,
+        });
+    }
+}
+
 impl WorldModel {
     /// Builds a seeded world model.
     pub fn new(cfg: WorldModelConfig, seed: u64) -> Result<Self> {
@@ -419,97 +441,23 @@ impl WorldModel {
     /// One gradient step of the H-step loss on a batch; returns the loss terms.
     pub fn train_step(&mut self, batch: &SequenceBatch) -> Result<Metrics> {
         let c = self.cfg.clone();
-        check_dim("sequence horizon", c.horizon, batch.horizon)?;
-        check_dim("sequence obs width", c.obs_dim, batch.obs_dim)?;
-        check_dim("sequence action width", c.act_dim, batch.act_dim)?;
-        batch.validate()?;
-        let b = batch.batch;
-        let (h, ad) = (c.horizon, c.act_dim);
-        prepare_plain(
-            "sequence actions",
-            ArrayView2::from_shape((h * b, ad), &batch.actions).map_err(|_| ModelError::Dim {
-                what: "sequence actions".into(),
-                expected: h * b * ad,
-                got: batch.actions.len(),
-            })?,
-            ad,
-            &mut Vec::new(),
-        )?;
+        self.check_batch(batch)?;
+        let (b, h, ad) = (batch.batch, c.horizon, c.act_dim);
         let obs: Vec<Mat> = (0..=h)
             .map(|t| self.obs_mat(batch.obs_at(t), b))
             .collect::<Result<_>>()?;
         let acts: Vec<Mat> = (0..h)
             .map(|t| mat(self.dev(), b, ad, batch.actions_at(t).to_vec()))
             .collect();
-        // Targets without gradient: sg(h(s_{t+1})) and the TD target.
-        let next_z: Vec<Mat> = (1..=h)
-            .map(|t| self.encoder.forward(&self.store, obs[t].clone()))
-            .collect();
-        let td: Vec<Vec<f32>> = (0..h)
-            .map(|t| {
-                let a_next = self.prior_mean(&next_z[t]);
-                let qn = self.target_q(&next_z[t], &a_next);
-                (0..b)
-                    .map(|i| {
-                        let done = batch.terminated_at(t)[i];
-                        batch.rewards_at(t)[i] + if done { 0.0 } else { c.gamma * qn[i] }
-                    })
-                    .collect()
-            })
-            .collect();
-
+        let (next_z, td) = self.targets(batch, &obs);
         let mut z = self.encoder.forward(&self.store, trace(obs[0].clone()));
-        let (mut l_rew, mut l_val, mut l_cons, mut l_con, mut l_dec, mut l_pi) =
-            (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-        let mut total: Option<Tensor<Rank0, f32, Dev, Tp>> = None;
-        let mut add = |t: Tensor<Rank0, f32, Dev, Tp>| {
-            total = Some(match total.take() {
-                Some(acc) => acc + t,
-                None => t,
-            });
-        };
+        let mut sum = LossSum::default();
         for t in 0..h {
             let w = c.rho.powi(t as i32) / h as f32;
-            // S(z_t) ≈ s_t
-            let dec = self.decoder.forward(&self.store, z.with_empty_tape());
             let mask = batch.mask_at(t);
-            let dec_loss = self.masked_mean((dec - obs[t].clone()).square(), mask);
-            l_dec += dec_loss.array() * w;
-            add(dec_loss * (c.decoder_coef * w));
-            // π(sg(z_t)) ≈ a_t (likelihood of the demonstrated action)
-            let z_sg = trace(mat(self.dev(), b, c.latent, z.as_vec()));
-            let out = self.pi.forward(&self.store, z_sg);
-            let mean = slice_cols(out.with_empty_tape(), 0, ad);
-            let raw = slice_cols(out, ad, 2 * ad);
-            let (lo, hi) = PRIOR_LOG_STD;
-            let log_std = (raw.tanh() + 1.0) * (0.5 * (hi - lo)) + lo;
-            let pi_loss =
-                -self.masked_mean(TanhGaussian { mean, log_std }.log_prob(&acts[t]), mask);
-            l_pi += pi_loss.array() * w;
-            add(pi_loss * (c.prior_coef * w));
-
+            self.decoder_and_prior_losses(&z, &obs[t], &acts[t], mask, w, &mut sum);
             let za = concat_cols(z, acts[t].clone());
-            // R(z_t, a_t) ≈ r_t
-            let r_logits = self.reward.forward(&self.store, za.with_empty_tape());
-            let rl = self.two_hot_ce(r_logits, batch.rewards_at(t), mask);
-            l_rew += rl.array() * w;
-            add(rl * (c.reward_coef * w));
-            // Q_k(z_t, a_t) ≈ r_t + γ Q⁻(z'_{t+1}, π(z'_{t+1}))
-            for qk in &self.q {
-                let ql =
-                    self.two_hot_ce(qk.forward(&self.store, za.with_empty_tape()), &td[t], mask);
-                l_val += ql.array() * w / 2.0;
-                add(ql * (c.value_coef * w / 2.0));
-            }
-            // C(z_t, a_t) ≈ c_t
-            let logit = self.constraint.forward(&self.store, za.with_empty_tape());
-            let target = mat(self.dev(), b, 1, batch.costs_at(t).to_vec());
-            let cl = match c.constraint_loss {
-                ConstraintLoss::Mse => self.masked_mean((logit.sigmoid() - target).square(), mask),
-                ConstraintLoss::Bce => self.masked_mean(bce_with_logits(logit, target), mask),
-            };
-            l_con += cl.array() * w;
-            add(cl * (c.constraint_coef * w));
+            self.latent_head_losses(&za, batch, t, &td[t], w, &mut sum);
             // d(z_t, a_t) ≈ sg(h(s_{t+1}))
             // The recording tape of the whole rollout (encoder, dynamics) rides on z; it must end
             // up in the loss, so it moves into the consistency term and the next step continues
@@ -517,11 +465,116 @@ impl WorldModel {
             let z_next = self.dynamics.forward(&self.store, za);
             let z_keep = z_next.with_empty_tape();
             let cons = self.masked_mean((z_next - next_z[t].clone()).square(), mask);
-            l_cons += cons.array() * w;
-            add(cons * (c.consistency_coef * w));
+            sum.cons += cons.array() * w;
+            sum.push(cons * (c.consistency_coef * w));
             z = z_keep;
         }
-        let loss = total.expect("horizon ≥ 1");
+        self.step_on(sum, batch)
+    }
+
+    /// Refuses a batch of other sizes than the model's, or with malformed actions.
+    fn check_batch(&self, batch: &SequenceBatch) -> Result<()> {
+        let c = &self.cfg;
+        check_dim("sequence horizon", c.horizon, batch.horizon)?;
+        check_dim("sequence obs width", c.obs_dim, batch.obs_dim)?;
+        check_dim("sequence action width", c.act_dim, batch.act_dim)?;
+        batch.validate()?;
+        let (h, b, ad) = (c.horizon, batch.batch, c.act_dim);
+        let actions =
+            ArrayView2::from_shape((h * b, ad), &batch.actions).map_err(|_| ModelError::Dim {
+                what: "sequence actions".into(),
+                expected: h * b * ad,
+                got: batch.actions.len(),
+            })?;
+        prepare_plain("sequence actions", actions, ad, &mut Vec::new())?;
+        Ok(())
+    }
+
+    /// Targets without gradient: sg(h(s_{t+1})) and the TD target of each step.
+    fn targets(&self, batch: &SequenceBatch, obs: &[Mat]) -> (Vec<Mat>, Vec<Vec<f32>>) {
+        let (b, h, gamma) = (batch.batch, self.cfg.horizon, self.cfg.gamma);
+        let next_z: Vec<Mat> = (1..=h)
+            .map(|t| self.encoder.forward(&self.store, obs[t].clone()))
+            .collect();
+        let td = (0..h)
+            .map(|t| {
+                let a_next = self.prior_mean(&next_z[t]);
+                let qn = self.target_q(&next_z[t], &a_next);
+                (0..b)
+                    .map(|i| {
+                        let done = batch.terminated_at(t)[i];
+                        batch.rewards_at(t)[i] + if done { 0.0 } else { gamma * qn[i] }
+                    })
+                    .collect()
+            })
+            .collect();
+        (next_z, td)
+    }
+
+    /// S(z_t) ≈ s_t and π(sg(z_t)) ≈ a_t (the likelihood of the demonstrated action).
+    fn decoder_and_prior_losses(
+        &self,
+        z: &Mat<Tp>,
+        obs_t: &Mat,
+        act_t: &Mat,
+        mask: &[f32],
+        w: f32,
+        sum: &mut LossSum,
+    ) {
+        let c = &self.cfg;
+        let (b, ad) = (obs_t.shape().0, c.act_dim);
+        let dec = self.decoder.forward(&self.store, z.with_empty_tape());
+        let dec_loss = self.masked_mean((dec - obs_t.clone()).square(), mask);
+        sum.dec += dec_loss.array() * w;
+        sum.push(dec_loss * (c.decoder_coef * w));
+        let z_sg = trace(mat(self.dev(), b, c.latent, z.as_vec()));
+        let out = self.pi.forward(&self.store, z_sg);
+        let mean = slice_cols(out.with_empty_tape(), 0, ad);
+        let raw = slice_cols(out, ad, 2 * ad);
+        let (lo, hi) = PRIOR_LOG_STD;
+        let log_std = (raw.tanh() + 1.0) * (0.5 * (hi - lo)) + lo;
+        let pi_loss = -self.masked_mean(TanhGaussian { mean, log_std }.log_prob(act_t), mask);
+        sum.pi += pi_loss.array() * w;
+        sum.push(pi_loss * (c.prior_coef * w));
+    }
+
+    /// The heads on (z_t, a_t): R ≈ r_t, each Q_k ≈ r_t + γ Q⁻(z'_{t+1}, π(z'_{t+1})), C ≈ c_t.
+    fn latent_head_losses(
+        &self,
+        za: &Mat<Tp>,
+        batch: &SequenceBatch,
+        t: usize,
+        td: &[f32],
+        w: f32,
+        sum: &mut LossSum,
+    ) {
+        let c = &self.cfg;
+        let mask = batch.mask_at(t);
+        let r_logits = self.reward.forward(&self.store, za.with_empty_tape());
+        let rl = self.two_hot_ce(r_logits, batch.rewards_at(t), mask);
+        sum.rew += rl.array() * w;
+        sum.push(rl * (c.reward_coef * w));
+        for qk in &self.q {
+            let ql = self.two_hot_ce(qk.forward(&self.store, za.with_empty_tape()), td, mask);
+            sum.val += ql.array() * w / 2.0;
+            sum.push(ql * (c.value_coef * w / 2.0));
+        }
+        let logit = self.constraint.forward(&self.store, za.with_empty_tape());
+        let target = mat(self.dev(), batch.batch, 1, batch.costs_at(t).to_vec());
+        let cl = match c.constraint_loss {
+            ConstraintLoss::Mse => self.masked_mean((logit.sigmoid() - target).square(), mask),
+            ConstraintLoss::Bce => self.masked_mean(bce_with_logits(logit, target), mask),
+        };
+        sum.con += cl.array() * w;
+        sum.push(cl * (c.constraint_coef * w));
+    }
+
+    /// Steps the optimiser on the summed loss and reports its terms.
+    fn step_on(&mut self, sum: LossSum, batch: &SequenceBatch) -> Result<Metrics> {
+        let loss = sum.total.ok_or_else(|| ModelError::Data {
+            what: "world-model training".into(),
+            reason: "a horizon of 0 has no loss".into(),
+        })?;
         let value = loss.array();
         if !value.is_finite() {
             return Err(ModelError::Data {
@@ -531,15 +584,15 @@ impl WorldModel {
         }
         let mut grads = loss.backward();
         let stats = self.adam.step(&mut self.store, &mut grads);
-        self.sync_target(c.tau);
+        self.sync_target(self.cfg.tau);
         Ok(Metrics::new()
             .with("loss/total", value as f64)
-            .with("loss/reward", l_rew as f64)
-            .with("loss/value", l_val as f64)
-            .with("loss/consistency", l_cons as f64)
-            .with("loss/constraint", l_con as f64)
-            .with("loss/decoder", l_dec as f64)
-            .with("loss/prior", l_pi as f64)
+            .with("loss/reward", sum.rew as f64)
+            .with("loss/value", sum.val as f64)
+            .with("loss/consistency", sum.cons as f64)
+            .with("loss/constraint", sum.con as f64)
+            .with("loss/decoder", sum.dec as f64)
+            .with("loss/prior", sum.pi as f64)
             .with("grad_norm", stats.grad_norm as f64)
             .with("batch/cost_fraction", batch.cost_fraction() as f64))
     }
