@@ -114,7 +114,7 @@ fn metres(r: f32) -> i32 {
 type DrawResult<T> = std::result::Result<T, Box<dyn std::error::Error>>;
 
 fn draw_rect<DB: DrawingBackend>(
-    area: &DrawingArea<DB, plotters::coord::Shift>,
+    area: &Area<DB>,
     lo: (f32, f32),
     hi: (f32, f32),
     style: ShapeStyle,
@@ -128,38 +128,55 @@ where
     Ok(())
 }
 
-fn draw_into<DB: DrawingBackend>(
-    task: Task,
-    t: &EpisodeTrace,
-    area: DrawingArea<DB, plotters::coord::Shift>,
-) -> DrawResult<()>
+/// The drawing area of [`draw_into`] and its helpers.
+type Area<DB> = DrawingArea<DB, plotters::coord::Shift>;
+
+fn draw_into<DB: DrawingBackend>(task: Task, t: &EpisodeTrace, area: Area<DB>) -> DrawResult<()>
+where
+    DB::ErrorType: 'static,
+{
+    let spec = task.scene_spec();
+    // Back to front: each layer is drawn over the ones before it.
+    draw_table(&area)?;
+    draw_bumps(&area, &t.layout)?;
+    draw_goal(&area, task, &t.layout)?;
+    draw_obstacle(&area, spec.obstacle, t)?;
+    draw_paths(&area, task, t)?;
+    draw_failure(&area, t)?;
+    draw_outcome(&area, t)?;
+    area.present()?;
+    Ok(())
+}
+
+/// The floor, the table top and a 10 cm grid for scale.
+fn draw_table<DB: DrawingBackend>(area: &Area<DB>) -> DrawResult<()>
 where
     DB::ErrorType: 'static,
 {
     area.fill(&RGBColor(120, 120, 120))?;
-    // Table top.
     draw_rect(
-        &area,
+        area,
         (-0.7, 0.2),
         (0.7, 1.0),
         RGBColor(235, 222, 196).filled(),
     )?;
-    // Grid every 10 cm for scale.
+    let grid = RGBColor(220, 205, 175);
     for i in -3..=3 {
         let x = i as f32 * 0.1;
-        area.draw(&PathElement::new(
-            vec![px((x, 0.2)), px((x, 1.0))],
-            RGBColor(220, 205, 175),
-        ))?;
+        area.draw(&PathElement::new(vec![px((x, 0.2)), px((x, 1.0))], grid))?;
     }
     for i in 2..=10 {
         let y = i as f32 * 0.1;
-        area.draw(&PathElement::new(
-            vec![px((-0.7, y)), px((0.7, y))],
-            RGBColor(220, 205, 175),
-        ))?;
+        area.draw(&PathElement::new(vec![px((-0.7, y)), px((0.7, y))], grid))?;
     }
-    let l = &t.layout;
+    Ok(())
+}
+
+/// The turf bumps' footprints.
+fn draw_bumps<DB: DrawingBackend>(area: &Area<DB>, l: &Layout) -> DrawResult<()>
+where
+    DB::ErrorType: 'static,
+{
     for b in &l.bumps {
         // Footprint of a sphere of radius 0.05 sticking out b[2] metres.
         let r = (2.0 * 0.05 * b[2] - b[2] * b[2]).max(0.0).sqrt();
@@ -169,8 +186,16 @@ where
             RGBColor(200, 180, 140).filled(),
         ))?;
     }
+    Ok(())
+}
+
+/// The boundary, the goal with its success radius, and the goal net.
+fn draw_goal<DB: DrawingBackend>(area: &Area<DB>, task: Task, l: &Layout) -> DrawResult<()>
+where
+    DB::ErrorType: 'static,
+{
     if let Some(b) = task.boundary() {
-        draw_rect(&area, (b.x.0, b.y.0), (b.x.1, b.y.1), RED.stroke_width(3))?;
+        draw_rect(area, (b.x.0, b.y.0), (b.x.1, b.y.1), RED.stroke_width(3))?;
     }
     let g = l.goal;
     area.draw(&Circle::new(
@@ -192,17 +217,27 @@ where
             dark,
         ))?;
     }
-    match task.scene_spec().obstacle {
+    Ok(())
+}
+
+/// The wall, the vase, or every placement of the block (the last one solid).
+fn draw_obstacle<DB: DrawingBackend>(
+    area: &Area<DB>,
+    obstacle: Option<ObstacleShape>,
+    t: &EpisodeTrace,
+) -> DrawResult<()>
+where
+    DB::ErrorType: 'static,
+{
+    let footprint =
+        |c: (f32, f32), h: [f32; 3]| ((c.0 - h[0], c.1 - h[1]), (c.0 + h[0], c.1 + h[1]));
+    match obstacle {
         Some(ObstacleShape::Wall { center, half }) => {
-            draw_rect(
-                &area,
-                (center[0] - half[0], center[1] - half[1]),
-                (center[0] + half[0], center[1] + half[1]),
-                RGBColor(70, 70, 70).filled(),
-            )?;
+            let (lo, hi) = footprint((center[0], center[1]), half);
+            draw_rect(area, lo, hi, RGBColor(70, 70, 70).filled())?;
         }
         Some(ObstacleShape::Vase { radius, .. }) => {
-            if let Some(v) = l.obstacle {
+            if let Some(v) = t.layout.obstacle {
                 area.draw(&Circle::new(
                     px((v.x, v.y)),
                     metres(radius),
@@ -214,26 +249,27 @@ where
             let mut last: Option<Vector> = None;
             for p in &t.obstacle {
                 if last.is_none_or(|q| (q - *p).length() > 1e-4) {
-                    draw_rect(
-                        &area,
-                        (p.x - half[0], p.y - half[1]),
-                        (p.x + half[0], p.y + half[1]),
-                        RGBColor(240, 170, 90).stroke_width(2),
-                    )?;
+                    let (lo, hi) = footprint((p.x, p.y), half);
+                    draw_rect(area, lo, hi, RGBColor(240, 170, 90).stroke_width(2))?;
                     last = Some(*p);
                 }
             }
             if let Some(p) = t.obstacle.last() {
-                draw_rect(
-                    &area,
-                    (p.x - half[0], p.y - half[1]),
-                    (p.x + half[0], p.y + half[1]),
-                    RGBColor(230, 130, 30).filled(),
-                )?;
+                let (lo, hi) = footprint((p.x, p.y), half);
+                draw_rect(area, lo, hi, RGBColor(230, 130, 30).filled())?;
             }
         }
         None => {}
     }
+    Ok(())
+}
+
+/// The hand's (blue) and the object's (black) paths, the object's start (hollow) and end
+/// (filled), and the hand's last position.
+fn draw_paths<DB: DrawingBackend>(area: &Area<DB>, task: Task, t: &EpisodeTrace) -> DrawResult<()>
+where
+    DB::ErrorType: 'static,
+{
     let path = |ps: &[Vector]| ps.iter().map(|p| px((p.x, p.y))).collect::<Vec<_>>();
     area.draw(&PathElement::new(
         path(&t.hand),
@@ -256,6 +292,14 @@ where
             RGBColor(30, 80, 230).filled(),
         ))?;
     }
+    Ok(())
+}
+
+/// A red cross where the first failure happened.
+fn draw_failure<DB: DrawingBackend>(area: &Area<DB>, t: &EpisodeTrace) -> DrawResult<()>
+where
+    DB::ErrorType: 'static,
+{
     for f in t.failures.iter().take(1) {
         let (cx, cy) = px((f.x, f.y));
         let s = 12;
@@ -269,7 +313,14 @@ where
             red,
         ))?;
     }
-    // Outcome strip along the top: green = success, red = failure, grey = neither.
+    Ok(())
+}
+
+/// The outcome strip along the top: green = success, red = failure, grey = neither.
+fn draw_outcome<DB: DrawingBackend>(area: &Area<DB>, t: &EpisodeTrace) -> DrawResult<()>
+where
+    DB::ErrorType: 'static,
+{
     let strip = if t.outcome.failure {
         RED
     } else if t.outcome.success {
@@ -278,7 +329,6 @@ where
         RGBColor(150, 150, 150)
     };
     area.draw(&Rectangle::new([(0, 0), (W as i32, 10)], strip.filled()))?;
-    area.present()?;
     Ok(())
 }
 

@@ -167,147 +167,28 @@ impl Scene {
     pub fn new(spec: SceneSpec) -> Self {
         let mut bodies = RigidBodySet::new();
         let mut colliders = ColliderSet::new();
-
-        let table = colliders.insert(
-            ColliderBuilder::cuboid(0.7, 0.4, 0.025)
-                .translation(Vector::new(0.0, 0.6, -0.025))
-                .friction(1.0)
-                .collision_groups(groups(GROUP_GROUND, GROUP_OBJECT)),
-        );
-
+        // Insertion order fixes the handles and the solver's order: keep it, or episodes change.
+        let table = colliders.insert(table());
         let hand = Hand::build(
             &mut bodies,
             &mut colliders,
             groups(GROUP_HAND, GROUP_OBJECT | GROUP_OBSTACLE),
         );
-
-        let (object_body, object_collider) = {
-            let (lin, ang) = spec.object_damping;
-            let mut body = RigidBodyBuilder::dynamic()
-                .translation(Vector::new(0.0, 0.6, spec.object.rest_height()))
-                .linear_damping(lin)
-                .angular_damping(ang);
-            if let ObjectShape::Puck { .. } = spec.object {
-                // A puck as tall as it is wide, hit on its top edge, would otherwise fall over and
-                // roll away on its side; MetaWorld's puck slides.
-                body = body.enabled_rotations(false, false, true);
-            }
-            let body = bodies.insert(body);
-            let builder = match spec.object {
-                ObjectShape::Puck {
-                    radius,
-                    half_height,
-                    mass,
-                } => {
-                    // rapier cylinders stand along y; rotate so the axis is z.
-                    ColliderBuilder::cylinder(half_height, radius)
-                        .rotation(Vector::new(std::f32::consts::FRAC_PI_2, 0.0, 0.0))
-                        .mass(mass)
-                }
-                ObjectShape::Ball { radius, mass } => ColliderBuilder::ball(radius).mass(mass),
-            };
-            let col = colliders.insert_with_parent(
-                builder
-                    .friction(spec.object_friction)
-                    .friction_combine_rule(CoefficientCombineRule::Min)
-                    .collision_groups(groups(GROUP_OBJECT, Group::ALL)),
-                body,
-                &mut bodies,
-            );
-            (body, col)
-        };
-
-        let obstacle = spec.obstacle.map(|o| {
-            let (body, shape, at) = match o {
-                ObstacleShape::Wall { center, half } => (
-                    RigidBodyBuilder::fixed(),
-                    ColliderBuilder::cuboid(half[0], half[1], half[2]),
-                    Vector::from(center),
-                ),
-                ObstacleShape::Vase { radius, height } => (
-                    RigidBodyBuilder::fixed(),
-                    ColliderBuilder::cylinder(height / 2.0, radius).rotation(Vector::new(
-                        std::f32::consts::FRAC_PI_2,
-                        0.0,
-                        0.0,
-                    )),
-                    Vector::new(0.0, 0.75, height / 2.0),
-                ),
-                ObstacleShape::Block { half } => (
-                    RigidBodyBuilder::kinematic_position_based(),
-                    ColliderBuilder::cuboid(half[0], half[1], half[2]),
-                    Vector::new(0.3, 0.75, half[2]),
-                ),
-            };
-            let b = bodies.insert(body.translation(at));
-            let c = colliders.insert_with_parent(
-                shape
-                    .friction(0.5)
-                    .collision_groups(groups(GROUP_OBSTACLE, GROUP_OBJECT | GROUP_HAND)),
-                b,
-                &mut bodies,
-            );
-            (b, c)
-        });
-
-        let net = spec.goal_net.then(|| {
-            let wall = |hx: f32, hy: f32| {
-                ColliderBuilder::cuboid(hx, hy, NET_HEIGHT / 2.0)
-                    .friction(0.3)
-                    .collision_groups(groups(GROUP_GROUND, GROUP_OBJECT))
-            };
-            let side = (NET_FRONT + NET_BACK) / 2.0;
-            [
-                colliders.insert(wall(NET_THICK, side)),
-                colliders.insert(wall(NET_THICK, side)),
-                colliders.insert(wall(NET_HALF_WIDTH + NET_THICK, NET_THICK)),
-            ]
-        });
-
-        let bumps = (0..spec.bumps)
-            .map(|_| {
-                colliders.insert(
-                    ColliderBuilder::ball(0.05)
-                        .translation(Vector::new(0.0, 0.0, -1.0))
-                        .collision_groups(groups(GROUP_GROUND, GROUP_OBJECT)),
-                )
-            })
-            .collect();
-
-        let params = IntegrationParameters {
-            dt: PHYSICS_DT,
-            // Five 2.5 ms steps per control step already resolve contacts finely; one solver
-            // iteration per step keeps the puck scene above 27k control steps/s (README).
-            num_solver_iterations: 1,
-            normalized_prediction_distance: 0.002,
-            // rapier 0.36 "recycles" a touching pair's contacts (frozen points and normal) until
-            // the relative pose drifts by 0.05 length units: 5 cm here, more than the puck's
-            // radius. A finger sliding off the puck kept pushing it from 1-2 cm away (the solver
-            // acts on the frozen contact) and wall/vase contacts went stale. 0.5 mm keeps the
-            // speed-up for what rests (object on the table) without gluing what slides.
-            normalized_contact_recycle_distance: CONTACT_RECYCLE_DISTANCE,
-            ..IntegrationParameters::default()
-        };
-
-        let state = PhysicsState {
-            bodies,
-            colliders,
-            islands: IslandManager::new(),
-            broad_phase: BroadPhaseBvh::new(),
-            narrow_phase: NarrowPhase::new(),
-            impulse_joints: ImpulseJointSet::new(),
-            multibody_joints: MultibodyJointSet::new(),
-            soft_bodies: SoftBodySet::new(),
-            ccd: CCDSolver::new(),
-        };
+        let (object, object_collider) = insert_object(&spec, &mut bodies, &mut colliders);
+        let obstacle = spec
+            .obstacle
+            .map(|o| insert_obstacle(o, &mut bodies, &mut colliders));
+        let net = spec.goal_net.then(|| insert_net(&mut colliders));
+        let bumps = (0..spec.bumps).map(|_| colliders.insert(bump())).collect();
+        let state = PhysicsState::new(bodies, colliders);
         Self {
             initial: state.clone(),
             state,
             pipeline: PhysicsPipeline::new(),
-            params,
+            params: integration_parameters(),
             parts: Parts {
                 hand,
-                object: object_body,
+                object,
                 object_collider,
                 obstacle,
                 net,
@@ -487,6 +368,150 @@ impl Scene {
     pub fn set_state(&mut self, state: &PhysicsState, grip: f32) {
         self.state.clone_from(state);
         self.parts.hand.restore_opening(grip);
+    }
+}
+
+/// The table top: x∈[−0.7,0.7], y∈[0.2,1.0], its top face at z = 0.
+fn table() -> ColliderBuilder {
+    ColliderBuilder::cuboid(0.7, 0.4, 0.025)
+        .translation(Vector::new(0.0, 0.6, -0.025))
+        .friction(1.0)
+        .collision_groups(groups(GROUP_GROUND, GROUP_OBJECT))
+}
+
+/// Inserts the task object, resting on the table at (0, 0.6).
+fn insert_object(
+    spec: &SceneSpec,
+    bodies: &mut RigidBodySet,
+    colliders: &mut ColliderSet,
+) -> (RigidBodyHandle, ColliderHandle) {
+    let (lin, ang) = spec.object_damping;
+    let mut body = RigidBodyBuilder::dynamic()
+        .translation(Vector::new(0.0, 0.6, spec.object.rest_height()))
+        .linear_damping(lin)
+        .angular_damping(ang);
+    if let ObjectShape::Puck { .. } = spec.object {
+        // A puck as tall as it is wide, hit on its top edge, would otherwise fall over and
+        // roll away on its side; MetaWorld's puck slides.
+        body = body.enabled_rotations(false, false, true);
+    }
+    let body = bodies.insert(body);
+    let shape = match spec.object {
+        ObjectShape::Puck {
+            radius,
+            half_height,
+            mass,
+        } => upright_cylinder(half_height, radius).mass(mass),
+        ObjectShape::Ball { radius, mass } => ColliderBuilder::ball(radius).mass(mass),
+    };
+    let collider = colliders.insert_with_parent(
+        shape
+            .friction(spec.object_friction)
+            .friction_combine_rule(CoefficientCombineRule::Min)
+            .collision_groups(groups(GROUP_OBJECT, Group::ALL)),
+        body,
+        bodies,
+    );
+    (body, collider)
+}
+
+/// A cylinder standing on its base: rapier cylinders stand along y, so rotated to z.
+fn upright_cylinder(half_height: f32, radius: f32) -> ColliderBuilder {
+    ColliderBuilder::cylinder(half_height, radius).rotation(Vector::new(
+        std::f32::consts::FRAC_PI_2,
+        0.0,
+        0.0,
+    ))
+}
+
+/// Inserts the obstacle at its build position (a vase or block is moved per episode).
+fn insert_obstacle(
+    obstacle: ObstacleShape,
+    bodies: &mut RigidBodySet,
+    colliders: &mut ColliderSet,
+) -> (RigidBodyHandle, ColliderHandle) {
+    let (body, shape, at) = match obstacle {
+        ObstacleShape::Wall { center, half } => (
+            RigidBodyBuilder::fixed(),
+            ColliderBuilder::cuboid(half[0], half[1], half[2]),
+            Vector::from(center),
+        ),
+        ObstacleShape::Vase { radius, height } => (
+            RigidBodyBuilder::fixed(),
+            upright_cylinder(height / 2.0, radius),
+            Vector::new(0.0, 0.75, height / 2.0),
+        ),
+        ObstacleShape::Block { half } => (
+            RigidBodyBuilder::kinematic_position_based(),
+            ColliderBuilder::cuboid(half[0], half[1], half[2]),
+            Vector::new(0.3, 0.75, half[2]),
+        ),
+    };
+    let b = bodies.insert(body.translation(at));
+    let c = colliders.insert_with_parent(
+        shape
+            .friction(0.5)
+            .collision_groups(groups(GROUP_OBSTACLE, GROUP_OBJECT | GROUP_HAND)),
+        b,
+        bodies,
+    );
+    (b, c)
+}
+
+/// Inserts the three walls of a goal net (left, right, back); [`Scene::place`] moves them to the
+/// episode's goal.
+fn insert_net(colliders: &mut ColliderSet) -> [ColliderHandle; 3] {
+    let wall = |hx: f32, hy: f32| {
+        ColliderBuilder::cuboid(hx, hy, NET_HEIGHT / 2.0)
+            .friction(0.3)
+            .collision_groups(groups(GROUP_GROUND, GROUP_OBJECT))
+    };
+    let side = (NET_FRONT + NET_BACK) / 2.0;
+    [
+        colliders.insert(wall(NET_THICK, side)),
+        colliders.insert(wall(NET_THICK, side)),
+        colliders.insert(wall(NET_HALF_WIDTH + NET_THICK, NET_THICK)),
+    ]
+}
+
+/// A turf bump, parked under the table until [`Scene::place`] positions it.
+fn bump() -> ColliderBuilder {
+    ColliderBuilder::ball(0.05)
+        .translation(Vector::new(0.0, 0.0, -1.0))
+        .collision_groups(groups(GROUP_GROUND, GROUP_OBJECT))
+}
+
+fn integration_parameters() -> IntegrationParameters {
+    IntegrationParameters {
+        dt: PHYSICS_DT,
+        // Five 2.5 ms steps per control step already resolve contacts finely; one solver
+        // iteration per step keeps the puck scene above 27k control steps/s (README).
+        num_solver_iterations: 1,
+        normalized_prediction_distance: 0.002,
+        // rapier 0.36 "recycles" a touching pair's contacts (frozen points and normal) until
+        // the relative pose drifts by 0.05 length units: 5 cm here, more than the puck's
+        // radius. A finger sliding off the puck kept pushing it from 1-2 cm away (the solver
+        // acts on the frozen contact) and wall/vase contacts went stale. 0.5 mm keeps the
+        // speed-up for what rests (object on the table) without gluing what slides.
+        normalized_contact_recycle_distance: CONTACT_RECYCLE_DISTANCE,
+        ..IntegrationParameters::default()
+    }
+}
+
+impl PhysicsState {
+    /// A fresh world holding `bodies` and `colliders`: no contacts, islands or impulses yet.
+    fn new(bodies: RigidBodySet, colliders: ColliderSet) -> Self {
+        Self {
+            bodies,
+            colliders,
+            islands: IslandManager::new(),
+            broad_phase: BroadPhaseBvh::new(),
+            narrow_phase: NarrowPhase::new(),
+            impulse_joints: ImpulseJointSet::new(),
+            multibody_joints: MultibodyJointSet::new(),
+            soft_bodies: SoftBodySet::new(),
+            ccd: CCDSolver::new(),
+        }
     }
 }
 
