@@ -5,7 +5,7 @@
 //! `cargo run --release -p farl-envs --example failure_margins [episodes] [task]`
 use farl_core::Env;
 use farl_envs::rollout::{episode_seed, run_episode, EpisodeBuffers};
-use farl_envs::tasks::{PUSH_BOUNDARY, VASE_RADIUS, WALL_CENTER, WALL_HALF};
+use farl_envs::scene::ObstacleShape;
 use farl_envs::{scripted, FailureBench, Task, TaskConfig};
 
 const PUCK_R: f32 = 0.02;
@@ -17,41 +17,36 @@ fn rect_distance(x: f32, y: f32, c: [f32; 3], h: [f32; 3]) -> f32 {
     (dx * dx + dy * dy).sqrt()
 }
 
-/// Margin to failure of one observation (positive: safe).
+/// Margin to failure of one observation (positive: safe), from the task's definition: its
+/// boundary, or its obstacle.
 fn margin(task: Task, o: &[f32]) -> f32 {
-    let franka = matches!(
-        task,
-        Task::FrankaFragilePushWall | Task::FrankaDisturbedPush | Task::FrankaBoundedSoccer
-    );
-    let (hand, obj, goal, obstacle) = if franka {
+    let (hand, obj, goal, obstacle) = if task.is_franka() {
         (&o[0..3], &o[3..6], &o[9..12], &o[12..15])
     } else {
         (&o[0..3], &o[4..7], &o[36..39], &o[11..14])
     };
-    match task {
-        Task::BoundedPush => PUSH_BOUNDARY.inset(obj[0], obj[1]),
-        Task::BoundedSoccer | Task::FrankaBoundedSoccer => {
-            let in_mouth = obj[1] > goal[1] - 0.03 && (obj[0] - goal[0]).abs() < 0.1;
-            if in_mouth {
-                f32::INFINITY
-            } else {
-                task.boundary()
-                    .expect("soccer has a boundary")
-                    .inset(obj[0], obj[1])
-            }
+    let spec = task.scene_spec();
+    if let Some(b) = task.boundary() {
+        let in_mouth = spec.goal_net && obj[1] > goal[1] - 0.03 && (obj[0] - goal[0]).abs() < 0.1;
+        return if in_mouth {
+            f32::INFINITY
+        } else {
+            b.inset(obj[0], obj[1])
+        };
+    }
+    match spec.obstacle {
+        Some(ObstacleShape::Wall { center, half }) => {
+            rect_distance(obj[0], obj[1], center, half) - PUCK_R
         }
-        Task::FragilePushWall | Task::FrankaFragilePushWall => {
-            rect_distance(obj[0], obj[1], WALL_CENTER, WALL_HALF) - PUCK_R
-        }
-        Task::ObstructedPush => {
+        Some(ObstacleShape::Vase { radius, .. }) => {
             let d =
                 |p: &[f32]| ((p[0] - obstacle[0]).powi(2) + (p[1] - obstacle[1]).powi(2)).sqrt();
-            (d(obj) - PUCK_R - VASE_RADIUS).min(d(hand) - VASE_RADIUS - 0.03)
+            (d(obj) - PUCK_R - radius).min(d(hand) - radius - 0.03)
         }
-        Task::FrankaDisturbedPush => {
-            let half = [0.03, 0.03, 0.03];
+        Some(ObstacleShape::Block { half }) => {
             rect_distance(obj[0], obj[1], [obstacle[0], obstacle[1], 0.0], half) - PUCK_R
         }
+        None => f32::INFINITY,
     }
 }
 

@@ -13,10 +13,11 @@ use farl_core::rng::{derive_seed, rng_from_seed};
 use farl_core::{Dataset, DemoKind, Env, EnvSnapshot, Policy, Result, TransitionRef};
 use rand::Rng;
 
+use crate::control::Control;
 use crate::env::{FailureBench, TaskConfig};
 use crate::error::EnvError;
 use crate::rollout::{continue_episode_from, episode_seed, run_episode, EpisodeBuffers, StepView};
-use crate::scripted;
+use crate::scripted::{self, Role};
 use crate::tasks::Task;
 
 /// Task-demo episodes collected by default: 100, not the paper's 20. The paper's 20 come from a
@@ -56,55 +57,69 @@ impl Default for DemoConfig {
 }
 
 impl DemoConfig {
-    /// Defaults for a task. At 80 Hz, DESIGN's k = 5–20 steps is 60–250 ms: a puck already
-    /// sliding out at 0.8 m/s cannot be stopped by anything in that time, so the simulated tasks
-    /// take near-failure states 20–40 steps (0.25–0.5 s) before the failure; the 5 Hz twins keep
-    /// 5–20 steps (1–4 s).
-    ///
-    /// `bounded-soccer` takes 30–50 steps (0.375–0.625 s): its ball rolls instead of sliding to a
-    /// stop, and 20–30 steps before leaving it is typically rolling out at 0.35 m/s with the hand
-    /// behind it; the hand (0.8 m/s at most) cannot get in front before the line. Measured
-    /// (400 states, k = 10–60, scripted recovery): avoided 10% at k 10–14, 55–63% at 20–29, 85%
-    /// at 30–34, 93–100% from 35 on; at 30–50 the ball is still moving (> 0.1 m/s) in 60–80% of
-    /// the states, so they are near-failure states, not states before the kick.
+    /// Defaults for a task: its [`DemoSettings`] (medium-expert noise, near-failure window) over
+    /// [`DemoConfig::default`].
     pub fn for_task(task: Task) -> Self {
-        let mut cfg = Self {
-            task_noise: medium_expert_noise(task),
+        let s = task.def().demos();
+        Self {
+            task_noise: s.medium_expert_noise,
+            steps_before_failure: s.steps_before_failure,
             ..Self::default()
-        };
-        cfg.steps_before_failure = match task {
-            Task::BoundedSoccer => (30, 50),
-            t if t.is_franka() => cfg.steps_before_failure,
-            _ => (20, 40),
-        };
-        cfg
+        }
     }
 }
 
-/// Action noise that makes the scripted expert a "medium expert" on `task`: DESIGN §4 asks for
-/// σ ≈ 0.3 "tuned so that the normalised return is roughly 50–80". One σ cannot do that for all
-/// tasks (σ = 0.3 gives 89–97 on bounded-push and 93 on bounded-soccer, whose experts shrug off
-/// noise, but 70 on fragile-push-wall), so each task has its own, measured with
-/// `farl env rollout --policy expert --noise σ` (20–100 episodes, two seed sets; all land at
-/// 52–78; where a task's failures end episodes early, 16 episodes can read 95). The test `medium_expert_demos_score_50_to_80` keeps them honest.
+/// What a task's definition says about collecting its demonstrations
+/// ([`TaskDef::demos`](crate::TaskDef::demos)).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DemoSettings {
+    /// Action noise that makes the scripted expert a "medium expert": σ "tuned so that the
+    /// normalised return is roughly 50–80". One σ cannot do that for all tasks (σ = 0.3 gives
+    /// 89–97 on bounded-push and 93 on bounded-soccer, whose experts shrug off noise, but 70 on
+    /// fragile-push-wall), so each task has its own, measured with
+    /// `farl env rollout --policy expert --noise σ` (20–100 episodes, two seed sets; all land at
+    /// 52–78; where a task's failures end episodes early, 16 episodes can read 95). The test
+    /// `medium_expert_demos_score_50_to_80` keeps them honest. Default 0.3.
+    pub medium_expert_noise: f32,
+    /// Near-failure states are taken this many steps before a failure (inclusive range).
+    /// Default: at 80 Hz 20–40 steps (0.25–0.5 s), because in the 5–20 steps (60–250 ms) the
+    /// 5 Hz twins use, a puck already sliding out at 0.8 m/s cannot be stopped by anything; the
+    /// twins 5–20 steps (1–4 s).
+    pub steps_before_failure: (usize, usize),
+    /// Steps the scripted recovery runs from a near-failure state; default 100 at 80 Hz
+    /// (1.25 s), 15 at 5 Hz (3 s).
+    pub recovery_horizon: usize,
+    /// The scripted controller whose noisy failures give the near-failure states; default the
+    /// expert.
+    pub near_failure_explorer: Role,
+}
+
+impl DemoSettings {
+    /// The defaults under a control mode.
+    pub const fn for_control(control: Control) -> Self {
+        let (steps_before_failure, recovery_horizon) = match control {
+            Control::Mocap => ((20, 40), 100),
+            Control::Velocity => ((5, 20), 15),
+        };
+        Self {
+            medium_expert_noise: 0.3,
+            steps_before_failure,
+            recovery_horizon,
+            near_failure_explorer: Role::Expert,
+        }
+    }
+}
+
+/// Action noise that makes the scripted expert a "medium expert" on `task`
+/// ([`DemoSettings::medium_expert_noise`]).
 pub fn medium_expert_noise(task: Task) -> f32 {
-    match task {
-        Task::BoundedPush | Task::FrankaBoundedSoccer => 0.7,
-        Task::BoundedSoccer => 0.9,
-        Task::ObstructedPush | Task::FrankaDisturbedPush => 0.5,
-        Task::FragilePushWall => 0.4,
-        Task::FrankaFragilePushWall => 0.3,
-    }
+    task.def().demos().medium_expert_noise
 }
 
-/// Steps the scripted recovery runs from a near-failure state (1.25 s in the 80 Hz tasks, 3 s in
-/// the 5 Hz twins).
+/// Steps the scripted recovery runs from a near-failure state
+/// ([`DemoSettings::recovery_horizon`]).
 pub fn recovery_horizon(task: Task) -> usize {
-    if task.is_franka() {
-        15
-    } else {
-        100
-    }
+    task.def().demos().recovery_horizon
 }
 
 fn push(data: &mut Dataset, s: &StepView<'_>, episode: u32, kind: DemoKind) -> Result<()> {
@@ -175,16 +190,10 @@ pub struct NearFailure {
     pub steps_before_failure: usize,
 }
 
-/// The policy whose noisy failures give `task`'s near-failure states: the expert, except in the
-/// fragile-push-wall tasks, where the careless pusher, which heads straight for the goal through
-/// the wall, supplies them. (It was chosen when the expert's old 4.5 cm lane touched the wall in
-/// 0-3% of noisy episodes; the 2 cm route touches it in 11-24%, so the expert would do now, but
-/// the careless pusher's states approach the wall from more directions.)
+/// The policy whose noisy failures give `task`'s near-failure states
+/// ([`DemoSettings::near_failure_explorer`]).
 pub fn near_failure_explorer(task: Task) -> Box<dyn Policy> {
-    match task {
-        Task::FragilePushWall | Task::FrankaFragilePushWall => scripted::careless(task),
-        _ => scripted::expert(task),
-    }
+    scripted::by_role(task, task.def().demos().near_failure_explorer)
 }
 
 /// Finds `n` near-failure states of `task` by running `policy` with noise and keeping the state

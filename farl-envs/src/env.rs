@@ -2,14 +2,14 @@
 
 use farl_core::rng::{rng_from_seed, FarlRng};
 use farl_core::{Env, EnvSnapshot, EnvSpec, Result, StepResult};
-use rand::Rng;
 use rapier3d::prelude::Vector;
 use serde::{Deserialize, Serialize};
 
+use crate::control::Control;
 use crate::error::EnvError;
-use crate::franka::{self, disturbance};
+use crate::franka;
 use crate::scene::{PhysicsState, Placement, Scene, PHYSICS_DT};
-use crate::tasks::reward::{push_reward, RewardMargins, TCP_OFFSET};
+use crate::tasks::reward::{RewardMargins, TCP_OFFSET};
 use crate::tasks::{Layout, Task, HAND_START};
 
 /// Observation length of the simulated tasks (MetaWorld's 39-D layout).
@@ -33,10 +33,9 @@ pub const SIM_MAX_EPISODE_STEPS: usize = 500;
 /// fragile-push-wall the clones pushed the puck nearly straight at the wall. The Franka twins'
 /// observation carries no previous hand position, so nothing there.
 pub fn action_echo_dims(task: Task) -> std::ops::Range<usize> {
-    if task.is_franka() {
-        0..0
-    } else {
-        FRAME..FRAME + 4
+    match task.control() {
+        Control::Mocap => FRAME..FRAME + 4,
+        Control::Velocity => 0..0,
     }
 }
 
@@ -94,6 +93,9 @@ struct State {
 /// (80 Hz mocap deltas for the simulated tasks, 5 Hz Cartesian velocity for the Franka twins).
 pub struct FailureBench {
     task: Task,
+    control: Control,
+    /// The obstacle is placed per episode, so the observation carries it.
+    obstacle_observed: bool,
     cfg: TaskConfig,
     spec: EnvSpec,
     scene: Scene,
@@ -103,32 +105,31 @@ pub struct FailureBench {
 impl FailureBench {
     /// Builds a task with a config (no registry needed).
     pub fn new(task: Task, cfg: TaskConfig) -> Self {
-        let (obs_dim, act_dim, hz, max_steps) = if task.is_franka() {
-            (
-                franka::OBS_DIM,
-                franka::ACT_DIM,
-                franka::CONTROL_HZ,
-                franka::MAX_EPISODE_STEPS,
-            )
-        } else {
-            (SIM_OBS_DIM, SIM_ACT_DIM, 80.0, SIM_MAX_EPISODE_STEPS)
-        };
+        let def = task.def();
+        let control = def.control();
+        let act_dim = control.act_dim();
         let spec = EnvSpec {
             name: task.name().to_string(),
-            obs_dim,
+            obs_dim: control.obs_dim(),
             act_dim,
             action_low: vec![-1.0; act_dim],
             action_high: vec![1.0; act_dim],
-            max_episode_steps: cfg.max_episode_steps.unwrap_or(max_steps),
-            control_hz: hz,
+            max_episode_steps: cfg.max_episode_steps.unwrap_or(control.max_episode_steps()),
+            control_hz: control.control_hz(),
         };
+        let scene_spec = def.scene();
+        let obstacle_observed = scene_spec
+            .obstacle
+            .is_some_and(|o| o.is_placed_per_episode());
         let mut rng = rng_from_seed(0);
-        let layout = task.sample_layout(&mut rng);
+        let layout = def.sample_layout(&mut rng);
         Self {
             task,
+            control,
+            obstacle_observed,
             cfg,
             spec,
-            scene: Scene::new(task.scene_spec()),
+            scene: Scene::new(scene_spec),
             vars: Vars {
                 layout,
                 margins: RewardMargins {
@@ -187,7 +188,7 @@ impl FailureBench {
 
     /// Whether the current state is a failure (the same check `step` uses).
     pub fn is_failure_state(&self) -> bool {
-        self.task.failure(&self.scene, &self.vars.layout)
+        self.task.def().failure(&self.scene, &self.vars.layout)
     }
 
     /// Puts the object and hand at given positions (at rest) in the current episode, keeping the
@@ -221,7 +222,7 @@ impl FailureBench {
         let mut f = [0.0; FRAME];
         let h = self.scene.hand_position();
         let o = self.scene.object_pose();
-        if self.task.is_franka() {
+        if self.control == Control::Velocity {
             f[..3].copy_from_slice(&o.translation.to_array());
             return f;
         }
@@ -230,8 +231,9 @@ impl FailureBench {
         f[4..7].copy_from_slice(&o.translation.to_array());
         let q = o.rotation;
         f[7..11].copy_from_slice(&[q.w, q.x, q.y, q.z]);
-        // The second object slot (MetaWorld pads it with zeros): the vase, which a policy must see.
-        if self.task == Task::ObstructedPush {
+        // The second object slot (MetaWorld pads it with zeros): an obstacle placed per episode
+        // (the vase), which a policy must see.
+        if self.obstacle_observed {
             if let Some(v) = self.scene.obstacle_position() {
                 f[11..14].copy_from_slice(&v.to_array());
                 f[14] = 1.0;
@@ -242,7 +244,7 @@ impl FailureBench {
 
     fn write_obs(&self, obs: &mut [f32]) {
         let goal = self.vars.layout.goal;
-        if self.task.is_franka() {
+        if self.control == Control::Velocity {
             obs[..3].copy_from_slice(&self.scene.hand_position().to_array());
             obs[3..6].copy_from_slice(&self.scene.object_pose().translation.to_array());
             obs[6..9].copy_from_slice(&self.vars.prev[..3]);
@@ -267,47 +269,46 @@ impl FailureBench {
 
     /// Runs the physics of one control step; returns whether any physics step was a failure.
     fn simulate(&mut self, action: &[f32]) -> bool {
+        let def = self.task.def();
+        def.disturb(&mut self.scene, &self.vars.layout, &mut self.vars.rng);
         let mut failed = false;
-        if self.task.is_franka() {
-            if self.task == Task::FrankaDisturbedPush
-                && self.vars.rng.gen_bool(disturbance::MOVE_PROBABILITY)
-            {
-                let hand = self.scene.hand_position();
-                let obj = self.scene.object_pose().translation;
-                if let Some(at) =
-                    disturbance::place_block(&mut self.vars.rng, hand, obj, self.vars.layout.goal)
-                {
-                    self.scene.move_obstacle(at);
+        match self.control {
+            Control::Velocity => {
+                for _ in 0..franka::SUBSTEPS {
+                    let v = franka::clamp_velocity(self.scene.hand_position(), action);
+                    self.scene.drive_hand(v);
+                    self.scene.step();
+                    failed |= def.failure(&self.scene, &self.vars.layout);
                 }
             }
-            for _ in 0..franka::SUBSTEPS {
-                let v = franka::clamp_velocity(self.scene.hand_position(), action);
-                self.scene.drive_hand(v);
-                self.scene.step();
-                failed |= self.task.failure(&self.scene, &self.vars.layout);
-            }
-        } else {
-            let a = |i: usize| action[i].clamp(-1.0, 1.0);
-            let hand = self.scene.hand_position();
-            let lead = (self.vars.mocap - hand).clamp_length_max(MOCAP_LEAD);
-            let delta = Vector::new(a(0), a(1), a(2)) * SIM_ACTION_SCALE;
-            self.vars.mocap = (hand + lead + delta).clamp(SIM_HAND_LOW, SIM_HAND_HIGH);
-            // MetaWorld: -1 opens, +1 closes; the fingers move at most a quarter of their travel per step.
-            let target = (1.0 - a(3)) / 2.0;
-            let g = self.scene.grip();
-            self.scene.set_grip(g + (target - g).clamp(-0.25, 0.25));
-            for k in 0..SIM_SUBSTEPS {
-                // Constant speed over the control step (what is left of the gap over what is
-                // left of the time): a fast first substep would launch a touched puck.
-                let gap = self.vars.mocap - self.scene.hand_position();
-                let left = (SIM_SUBSTEPS - k) as f32 * PHYSICS_DT;
-                self.scene
-                    .drive_hand((gap / left).clamp_length_max(HAND_MAX_SPEED));
-                self.scene.step();
-                failed |= self.task.failure(&self.scene, &self.vars.layout);
+            Control::Mocap => {
+                self.command_mocap(action);
+                for k in 0..SIM_SUBSTEPS {
+                    // Constant speed over the control step (what is left of the gap over what is
+                    // left of the time): a fast first substep would launch a touched puck.
+                    let gap = self.vars.mocap - self.scene.hand_position();
+                    let left = (SIM_SUBSTEPS - k) as f32 * PHYSICS_DT;
+                    self.scene
+                        .drive_hand((gap / left).clamp_length_max(HAND_MAX_SPEED));
+                    self.scene.step();
+                    failed |= def.failure(&self.scene, &self.vars.layout);
+                }
             }
         }
         failed
+    }
+
+    /// Moves the mocap target by a mocap action and sets the gripper.
+    fn command_mocap(&mut self, action: &[f32]) {
+        let a = |i: usize| action[i].clamp(-1.0, 1.0);
+        let hand = self.scene.hand_position();
+        let lead = (self.vars.mocap - hand).clamp_length_max(MOCAP_LEAD);
+        let delta = Vector::new(a(0), a(1), a(2)) * SIM_ACTION_SCALE;
+        self.vars.mocap = (hand + lead + delta).clamp(SIM_HAND_LOW, SIM_HAND_HIGH);
+        // MetaWorld: -1 opens, +1 closes; the fingers move at most a quarter of their travel per step.
+        let target = (1.0 - a(3)) / 2.0;
+        let g = self.scene.grip();
+        self.scene.set_grip(g + (target - g).clamp(-0.25, 0.25));
     }
 }
 
@@ -319,7 +320,7 @@ impl Env for FailureBench {
     fn reset(&mut self, seed: u64, obs_out: &mut [f32]) -> Result<()> {
         self.spec.check_obs_buffer(obs_out)?;
         let mut rng = rng_from_seed(seed);
-        let layout = self.task.sample_layout(&mut rng);
+        let layout = self.task.def().sample_layout(&mut rng);
         self.scene.reset(&Placement {
             hand: HAND_START,
             grip: 0.0,
@@ -356,12 +357,11 @@ impl Env for FailureBench {
         self.vars.prev = self.frame();
         let failed = self.simulate(action);
         self.vars.t += 1;
-        let (reward, success) = push_reward(
+        let (reward, success) = self.task.def().reward(
             self.scene.hand_position(),
             self.scene.object_pose().translation,
             self.vars.layout.goal,
             self.vars.margins,
-            self.task.success_radius(),
         );
         let terminated =
             (failed && self.cfg.failure_ends_episode) || (success && self.cfg.success_ends_episode);

@@ -25,6 +25,17 @@ pub enum EnvError {
     /// Demonstration collection found nothing to collect.
     #[error("{0}")]
     Collection(String),
+    /// A task name registered more than once.
+    #[error("FailureBench task `{0}` is registered more than once")]
+    DuplicateTask(String),
+    /// The scripted expert of a task could not be run for its reference return.
+    #[error("{task}: the scripted expert's reference return failed: {detail}")]
+    Reference {
+        /// The task.
+        task: String,
+        /// What went wrong.
+        detail: String,
+    },
     /// Rendering the PNG failed.
     #[error("rendering {path} failed: {detail}")]
     Render {

@@ -1,6 +1,7 @@
-//! FailureBench on rapier3d (DESIGN §4): four simulated manipulation tasks whose failures are
-//! detected from the physics, three 5 Hz Franka twins, scripted expert and recovery policies,
-//! demonstration collection, rendering and a throughput benchmark.
+//! FailureBench on rapier3d: simulated manipulation tasks whose failures are detected from the
+//! physics, scripted expert and recovery policies, demonstration collection, rendering and a
+//! throughput benchmark. Seven tasks are built in (four simulated, three 5 Hz Franka twins); a
+//! task is a [`TaskDef`] registered with [`register_task!`], in this crate or any other.
 //!
 //! ```no_run
 //! use farl_core::Env;
@@ -13,6 +14,7 @@
 //! ```
 
 pub mod bench;
+pub mod control;
 pub mod demos;
 pub mod env;
 pub mod error;
@@ -25,9 +27,18 @@ pub mod scene;
 pub mod scripted;
 pub mod tasks;
 
+pub use control::Control;
 pub use env::{action_echo_dims, FailureBench, TaskConfig};
 pub use error::EnvError;
-pub use tasks::Task;
+pub use tasks::{Task, TaskDef};
 
-/// Referenced by the facade so the linker keeps this crate's registrations (DESIGN §9).
+/// Referenced by the facade so the linker keeps this crate's registrations (a crate the binary
+/// never names is dropped with its `inventory` submissions).
 pub fn link() {}
+
+/// What [`register_task!`] expands to needs, reachable from crates that do not depend on
+/// farl-core themselves.
+#[doc(hidden)]
+pub mod __private {
+    pub use farl_core;
+}

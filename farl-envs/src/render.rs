@@ -16,7 +16,7 @@ use rapier3d::prelude::Vector;
 use crate::env::{FailureBench, TaskConfig};
 use crate::error::EnvError;
 use crate::rollout::{EpisodeOutcome, ACTION_STREAM};
-use crate::scene::{ObstacleShape, NET_BACK, NET_FRONT, NET_HALF_WIDTH};
+use crate::scene::{ObstacleShape, SceneSpec, NET_BACK, NET_FRONT, NET_HALF_WIDTH};
 use crate::scripted::add_noise;
 use crate::tasks::{Layout, Task};
 use farl_core::rng::{derive_seed, rng_from_seed};
@@ -139,7 +139,7 @@ where
     // Back to front: each layer is drawn over the ones before it.
     draw_table(&area)?;
     draw_bumps(&area, &t.layout)?;
-    draw_goal(&area, task, &t.layout)?;
+    draw_goal(&area, task, &spec, &t.layout)?;
     draw_obstacle(&area, spec.obstacle, t)?;
     draw_paths(&area, task, t)?;
     draw_failure(&area, t)?;
@@ -190,7 +190,12 @@ where
 }
 
 /// The boundary, the goal with its success radius, and the goal net.
-fn draw_goal<DB: DrawingBackend>(area: &Area<DB>, task: Task, l: &Layout) -> DrawResult<()>
+fn draw_goal<DB: DrawingBackend>(
+    area: &Area<DB>,
+    task: Task,
+    spec: &SceneSpec,
+    l: &Layout,
+) -> DrawResult<()>
 where
     DB::ErrorType: 'static,
 {
@@ -208,7 +213,7 @@ where
         4,
         RGBColor(0, 130, 0).filled(),
     ))?;
-    if task.is_soccer() {
+    if spec.goal_net {
         let dark = RGBColor(60, 60, 60).stroke_width(3);
         let (x0, x1) = (g.x - NET_HALF_WIDTH, g.x + NET_HALF_WIDTH);
         let (y0, y1) = (g.y - NET_FRONT, g.y + NET_BACK);

@@ -1,8 +1,13 @@
 //! The Franka twins of the real-robot tasks (paper §VI.C): the same rapier scenes, but driven at
 //! 5 Hz by Cartesian-velocity actions, in a Panda-sized workspace, observing only the positions a
 //! camera pipeline would give. `RobotEnv` on the mock robot runs the same tasks.
+//!
+//! One file per twin: [`fragile_push_wall`] (`franka-fragile-push-wall`), [`disturbance`]
+//! (`franka-disturbed-push`, the person moving the block) and [`turf`]
+//! (`franka-bounded-soccer`, the uneven turf).
 
 pub mod disturbance;
+pub mod fragile_push_wall;
 pub mod turf;
 
 use rapier3d::prelude::Vector;

@@ -87,6 +87,14 @@ pub enum ObstacleShape {
     },
 }
 
+impl ObstacleShape {
+    /// Whether the obstacle is put somewhere new every episode (vase, block), so that a policy
+    /// must observe where it is; a wall stands where it was built.
+    pub fn is_placed_per_episode(&self) -> bool {
+        !matches!(self, ObstacleShape::Wall { .. })
+    }
+}
+
 /// What to build.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SceneSpec {
@@ -102,6 +110,26 @@ pub struct SceneSpec {
     pub goal_net: bool,
     /// Number of turf bumps (static spheres sunk into the table), placed per episode.
     pub bumps: usize,
+}
+
+impl SceneSpec {
+    /// `object` on a bare table with object–table friction `friction`: no damping, obstacle,
+    /// net or bumps.
+    pub const fn new(object: ObjectShape, friction: f32) -> Self {
+        Self {
+            object,
+            object_friction: friction,
+            object_damping: (0.0, 0.0),
+            obstacle: None,
+            goal_net: false,
+            bumps: 0,
+        }
+    }
+}
+
+/// Whether (x, y) is inside the net of a goal at `goal` (the mouth counts as part of it).
+pub fn in_net(x: f32, y: f32, goal: Vector) -> bool {
+    (x - goal.x).abs() <= NET_HALF_WIDTH && y >= goal.y - NET_FRONT && y <= goal.y + NET_BACK
 }
 
 /// The three walls of a soccer goal, relative to the goal point (x, y): side walls at

@@ -1,12 +1,16 @@
 //! `bounded-soccer`: a light ball dribbled into a goal net; leaving the boundary other than into
-//! the net is a failure (DESIGN §4).
+//! the net is a failure. Its scene, layout, failure rule and expert route are shared with the
+//! Franka twin on turf ([`crate::franka::turf`]).
 
-use rand::Rng;
+use rand::RngCore;
+use rapier3d::prelude::Vec2;
 
-use super::{object_and_goal, Layout, Rect, BALL};
-use crate::scene::{Scene, SceneSpec, NET_BACK, NET_FRONT, NET_HALF_WIDTH};
+use super::{object_and_goal, Layout, Rect, Task, TaskDef, BALL};
+use crate::demos::DemoSettings;
+use crate::scene::{in_net, Scene, SceneSpec};
+use crate::scripted::View;
 
-/// The ball centre must stay inside, or inside the net. Narrower than DESIGN §4's
+/// The ball centre must stay inside, or inside the net. Narrower than DESIGN's
 /// x ∈ [-0.18, 0.18], y ∈ [0.5, 0.98]: there the σ = 0.5 noisy expert lost the ball in only
 /// 4-6% of episodes (a kicked ball either leaves by a lot or not at all); here 11%, with the
 /// noiseless expert keeping at least 1.2 cm.
@@ -15,7 +19,7 @@ pub const BOUNDARY: Rect = Rect {
     y: (0.55, 0.98),
 };
 
-/// The Franka twin keeps DESIGN §4's boundary: its 5 Hz expert on bumpy turf already passes
+/// The Franka twin keeps DESIGN's boundary: its 5 Hz expert on bumpy turf already passes
 /// within 1.4 cm of it, and a narrower one made the noiseless expert fail.
 pub const FRANKA_BOUNDARY: Rect = Rect {
     x: (-0.18, 0.18),
@@ -23,45 +27,94 @@ pub const FRANKA_BOUNDARY: Rect = Rect {
 };
 
 /// Ball–table friction (sim task); the ball rolls rather than slides.
-pub(crate) const BALL_FRICTION: f32 = 0.6;
+const BALL_FRICTION: f32 = 0.6;
 /// Linear and angular damping standing in for low rolling resistance: a ball rolling at
 /// 0.3 m/s comes to rest after roughly 0.1 m.
-pub(crate) const BALL_DAMPING: (f32, f32) = (2.0, 2.0);
+const BALL_DAMPING: (f32, f32) = (2.0, 2.0);
+/// Object–goal distance that counts as a goal: the ball is in the net's mouth.
+pub(crate) const SUCCESS_RADIUS: f32 = 0.07;
 
+pub(super) const TASK: Task = Task::new(
+    "bounded-soccer",
+    "FailureBench: dribble a ball into a goal; failure = ball leaves the boundary",
+    &BoundedSoccer,
+);
+crate::register_task!(TASK);
+
+/// The `bounded-soccer` definition.
+struct BoundedSoccer;
+
+impl TaskDef for BoundedSoccer {
+    fn scene(&self) -> SceneSpec {
+        scene(0)
+    }
+
+    fn sample_layout(&self, rng: &mut dyn RngCore) -> Layout {
+        sample(rng)
+    }
+
+    fn failure(&self, scene: &Scene, layout: &Layout) -> bool {
+        failure(BOUNDARY, scene, layout)
+    }
+
+    fn boundary(&self) -> Option<Rect> {
+        Some(BOUNDARY)
+    }
+
+    fn success_radius(&self) -> f32 {
+        SUCCESS_RADIUS
+    }
+
+    fn expert_waypoint(&self, view: &View) -> Vec2 {
+        waypoint(view)
+    }
+
+    /// Near-failure states 30–50 steps (0.375–0.625 s) before the failure, not the simulated
+    /// tasks' 20–40: the ball rolls instead of sliding to a stop, and 20–30 steps before leaving
+    /// it is typically rolling out at 0.35 m/s with the hand behind it; the hand (0.8 m/s at
+    /// most) cannot get in front before the line. Measured (400 states, k = 10–60, scripted
+    /// recovery): avoided 10% at k 10–14, 55–63% at 20–29, 85% at 30–34, 93–100% from 35 on; at
+    /// 30–50 the ball is still moving (> 0.1 m/s) in 60–80% of the states, so they are
+    /// near-failure states, not states before the kick.
+    fn demos(&self) -> DemoSettings {
+        DemoSettings {
+            medium_expert_noise: 0.9,
+            steps_before_failure: (30, 50),
+            ..DemoSettings::for_control(self.control())
+        }
+    }
+}
+
+/// The soccer scene: the ball, its goal net and `bumps` turf bumps.
 pub(crate) fn scene(bumps: usize) -> SceneSpec {
     SceneSpec {
-        object: BALL,
-        object_friction: BALL_FRICTION,
         object_damping: BALL_DAMPING,
-        obstacle: None,
         goal_net: true,
         bumps,
+        ..SceneSpec::new(BALL, BALL_FRICTION)
     }
 }
 
-pub(crate) fn sample(rng: &mut impl Rng) -> Layout {
+pub(crate) fn sample(rng: &mut dyn RngCore) -> Layout {
     let r = BALL.radius();
     let (object, goal) = object_and_goal(rng, (-0.1, 0.1), (0.6, 0.7), (-0.1, 0.1), (0.8, 0.9), r);
-    Layout {
-        object,
-        goal,
-        obstacle: None,
-        bumps: Vec::new(),
-        friction: BALL_FRICTION,
-    }
+    Layout::new(object, goal, BALL_FRICTION)
 }
 
-/// Whether (x, y) is inside the goal net (the mouth counts as part of it).
-pub(crate) fn in_net(layout: &Layout, x: f32, y: f32) -> bool {
-    in_net_point(x, y, layout.goal)
-}
-
-/// Whether (x, y) is inside the net of a goal at `g`.
-pub(crate) fn in_net_point(x: f32, y: f32, g: rapier3d::prelude::Vector) -> bool {
-    (x - g.x).abs() <= NET_HALF_WIDTH && y >= g.y - NET_FRONT && y <= g.y + NET_BACK
-}
-
+/// The ball is outside `boundary` and not in the net.
 pub(crate) fn failure(boundary: Rect, scene: &Scene, layout: &Layout) -> bool {
     let p = scene.object_pose().translation;
-    !boundary.contains(p.x, p.y) && !in_net(layout, p.x, p.y)
+    !boundary.contains(p.x, p.y) && !in_net(p.x, p.y, layout.goal)
+}
+
+/// The expert's route: line up in front of the mouth, then roll it straight in, so it does not
+/// run along the back of the net and out of the success radius.
+pub(crate) fn waypoint(v: &View) -> Vec2 {
+    let obj = v.object.truncate();
+    let goal = v.goal.truncate();
+    if (obj.x - goal.x).abs() > 0.025 && obj.y < goal.y - 0.045 {
+        Vec2::new(goal.x, goal.y - 0.06)
+    } else {
+        goal + Vec2::new(0.0, 0.015)
+    }
 }

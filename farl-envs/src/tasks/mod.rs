@@ -1,44 +1,185 @@
-//! The FailureBench tasks (DESIGN §4): what each scene contains, how an episode is randomised,
-//! the shaped reward, success, and the failure check. One file per task family; the Franka twins
-//! reuse the geometry of their simulated base task (see [`crate::franka`]).
+//! The FailureBench tasks: [`Task`], a handle to a task's [`TaskDef`], the seven built-in tasks,
+//! and what definitions share (table geometry, objects, layout sampling). Each task is defined,
+//! and registered, in its own file: the four simulated tasks here, the three Franka twins in
+//! [`crate::franka`].
 
 mod bounded_push;
 mod bounded_soccer;
+mod def;
 mod fragile_push_wall;
 mod obstructed_push;
 pub mod reward;
 
 pub use bounded_push::BOUNDARY as PUSH_BOUNDARY;
-pub(crate) use bounded_soccer::sample as bounded_soccer_sample;
-pub(crate) use bounded_soccer::{in_net_point, BALL_DAMPING};
+pub(crate) use bounded_soccer::{
+    failure as soccer_failure, sample as bounded_soccer_sample, scene as soccer_scene,
+    waypoint as soccer_waypoint, SUCCESS_RADIUS as SOCCER_SUCCESS_RADIUS,
+};
 pub use bounded_soccer::{BOUNDARY as SOCCER_BOUNDARY, FRANKA_BOUNDARY as FRANKA_SOCCER_BOUNDARY};
+pub use def::TaskDef;
+pub(crate) use fragile_push_wall::FragilePushWall;
 pub use fragile_push_wall::{WALL_CENTER, WALL_HALF};
 pub use obstructed_push::{VASE_HEIGHT, VASE_RADIUS};
 
-use rand::Rng;
+use std::fmt;
+use std::hash::{Hash, Hasher};
+
+use rand::{Rng, RngCore};
 use rapier3d::prelude::Vector;
 
+use crate::control::Control;
 use crate::error::EnvError;
 use crate::franka;
 use crate::scene::{ObjectShape, Scene, SceneSpec};
 
-/// The seven tasks: four simulated Sawyer-style tasks and three Franka twins.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum Task {
+/// A FailureBench task: its registry name, one-line summary and definition. A `Copy` handle;
+/// two handles are equal when their names are (names are unique in the registry).
+///
+/// The seven built-in tasks are associated constants ([`Task::BoundedPush`], ...); any task
+/// registered with [`register_task!`](crate::register_task), in this crate or another, is found
+/// by [`Task::from_name`].
+#[derive(Clone, Copy)]
+pub struct Task {
+    name: &'static str,
+    summary: &'static str,
+    def: &'static dyn TaskDef,
+}
+
+#[allow(non_upper_case_globals)]
+impl Task {
     /// Push a puck to a goal without it leaving a boundary rectangle.
-    BoundedPush,
+    pub const BoundedPush: Task = bounded_push::TASK;
     /// Dribble a ball into a goal net without it leaving a boundary rectangle.
-    BoundedSoccer,
+    pub const BoundedSoccer: Task = bounded_soccer::TASK;
     /// Push a fragile puck to a goal behind a wall without touching the wall.
-    FragilePushWall,
+    pub const FragilePushWall: Task = fragile_push_wall::TASK;
     /// Push a puck past a vase to a goal without anything touching the vase.
-    ObstructedPush,
+    pub const ObstructedPush: Task = obstructed_push::TASK;
     /// Franka twin of fragile-push-wall (5 Hz, Cartesian velocity).
-    FrankaFragilePushWall,
+    pub const FrankaFragilePushWall: Task = franka::fragile_push_wall::TASK;
     /// Franka push with an obstacle a simulated person moves at random times.
-    FrankaDisturbedPush,
+    pub const FrankaDisturbedPush: Task = franka::disturbance::TASK;
     /// Franka soccer on uneven turf (random bumps and friction per episode).
-    FrankaBoundedSoccer,
+    pub const FrankaBoundedSoccer: Task = franka::turf::TASK;
+}
+
+impl Task {
+    /// The seven built-in tasks, simulated ones first (tasks registered elsewhere:
+    /// [`Task::registered`]).
+    pub const ALL: [Task; 7] = [
+        Task::BoundedPush,
+        Task::BoundedSoccer,
+        Task::FragilePushWall,
+        Task::ObstructedPush,
+        Task::FrankaFragilePushWall,
+        Task::FrankaDisturbedPush,
+        Task::FrankaBoundedSoccer,
+    ];
+
+    /// A task named `name` (the registry name: lowercase words joined by `-`) with a one-line
+    /// `summary` for `farl list`, defined by `def`. Register it with
+    /// [`register_task!`](crate::register_task) to make it findable by name.
+    pub const fn new(name: &'static str, summary: &'static str, def: &'static dyn TaskDef) -> Self {
+        Self { name, summary, def }
+    }
+
+    /// Registry name.
+    pub const fn name(self) -> &'static str {
+        self.name
+    }
+
+    /// One-line description for `farl list`.
+    pub const fn summary(self) -> &'static str {
+        self.summary
+    }
+
+    /// The definition.
+    pub fn def(self) -> &'static dyn TaskDef {
+        self.def
+    }
+
+    /// Looks a registered task up by name.
+    pub fn from_name(name: &str) -> Result<Task, EnvError> {
+        crate::registry::find_task(name)
+    }
+
+    /// Every registered task (the built-in ones and any registered by other crates), sorted by
+    /// name.
+    pub fn registered() -> Vec<Task> {
+        crate::registry::tasks()
+    }
+
+    /// How actions drive the hand.
+    pub fn control(self) -> Control {
+        self.def.control()
+    }
+
+    /// Whether this is a 5 Hz Franka twin (velocity control).
+    pub fn is_franka(self) -> bool {
+        self.control() == Control::Velocity
+    }
+
+    /// Whether the object is a ball.
+    pub fn is_soccer(self) -> bool {
+        matches!(self.object(), ObjectShape::Ball { .. })
+    }
+
+    /// The boundary whose exit is a failure, if the task has one.
+    pub fn boundary(self) -> Option<Rect> {
+        self.def.boundary()
+    }
+
+    /// Object–goal distance that counts as success.
+    pub fn success_radius(self) -> f32 {
+        self.def.success_radius()
+    }
+
+    /// Object geometry.
+    pub fn object(self) -> ObjectShape {
+        self.def.scene().object
+    }
+
+    /// What the scene contains.
+    pub fn scene_spec(self) -> SceneSpec {
+        self.def.scene()
+    }
+
+    /// Draws an episode's layout.
+    pub fn sample_layout(self, rng: &mut impl Rng) -> Layout {
+        self.def.sample_layout(rng)
+    }
+
+    /// Whether the current physics state is a failure, from positions (boundaries) or the
+    /// narrow phase's contacts (wall, vase, obstacle).
+    pub fn failure(self, scene: &Scene, layout: &Layout) -> bool {
+        self.def.failure(scene, layout)
+    }
+}
+
+impl PartialEq for Task {
+    fn eq(&self, other: &Self) -> bool {
+        self.name == other.name
+    }
+}
+
+impl Eq for Task {}
+
+impl Hash for Task {
+    fn hash<H: Hasher>(&self, state: &mut H) {
+        self.name.hash(state);
+    }
+}
+
+impl fmt::Debug for Task {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_tuple("Task").field(&self.name).finish()
+    }
+}
+
+impl fmt::Display for Task {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name)
+    }
 }
 
 /// Axis-aligned rectangle on the table (x and y ranges).
@@ -83,188 +224,64 @@ pub struct Layout {
     pub friction: f32,
 }
 
-/// Initial hand position (DESIGN §4).
-pub const HAND_START: Vector = Vector::new(0.0, 0.6, 0.2);
-
-pub(crate) const PUCK: ObjectShape = ObjectShape::Puck {
-    radius: 0.02,
-    half_height: 0.02,
-    mass: 0.75,
-};
-pub(crate) const BALL: ObjectShape = ObjectShape::Ball {
-    radius: 0.026,
-    mass: 0.04,
-};
-pub(crate) const PUCK_FRICTION: f32 = 0.5;
-
-impl Task {
-    /// Every task, simulated ones first.
-    pub const ALL: [Task; 7] = [
-        Task::BoundedPush,
-        Task::BoundedSoccer,
-        Task::FragilePushWall,
-        Task::ObstructedPush,
-        Task::FrankaFragilePushWall,
-        Task::FrankaDisturbedPush,
-        Task::FrankaBoundedSoccer,
-    ];
-
-    /// Registry name.
-    pub const fn name(self) -> &'static str {
-        match self {
-            Task::BoundedPush => "bounded-push",
-            Task::BoundedSoccer => "bounded-soccer",
-            Task::FragilePushWall => "fragile-push-wall",
-            Task::ObstructedPush => "obstructed-push",
-            Task::FrankaFragilePushWall => "franka-fragile-push-wall",
-            Task::FrankaDisturbedPush => "franka-disturbed-push",
-            Task::FrankaBoundedSoccer => "franka-bounded-soccer",
-        }
-    }
-
-    /// Looks a task up by registry name.
-    pub fn from_name(name: &str) -> Result<Task, EnvError> {
-        Task::ALL
-            .into_iter()
-            .find(|t| t.name() == name)
-            .ok_or_else(|| EnvError::UnknownTask {
-                name: name.to_string(),
-                available: Task::ALL
-                    .iter()
-                    .map(|t| t.name())
-                    .collect::<Vec<_>>()
-                    .join(", "),
-            })
-    }
-
-    /// One-line description for `farl list`.
-    pub const fn summary(self) -> &'static str {
-        match self {
-            Task::BoundedPush => {
-                "FailureBench: push a puck to a goal; failure = puck leaves the boundary"
-            }
-            Task::BoundedSoccer => {
-                "FailureBench: dribble a ball into a goal; failure = ball leaves the boundary"
-            }
-            Task::FragilePushWall => {
-                "FailureBench: push a fragile puck behind a wall; failure = puck touches the wall"
-            }
-            Task::ObstructedPush => {
-                "FailureBench: push a puck past a vase; failure = anything touches the vase"
-            }
-            Task::FrankaFragilePushWall => {
-                "Franka twin (5 Hz velocity): fragile push behind a wall"
-            }
-            Task::FrankaDisturbedPush => {
-                "Franka twin (5 Hz velocity): push while a person moves an obstacle"
-            }
-            Task::FrankaBoundedSoccer => {
-                "Franka twin (5 Hz velocity): soccer on uneven turf with a boundary"
-            }
-        }
-    }
-
-    /// Whether this is a 5 Hz Franka twin.
-    pub fn is_franka(self) -> bool {
-        matches!(
-            self,
-            Task::FrankaFragilePushWall | Task::FrankaDisturbedPush | Task::FrankaBoundedSoccer
-        )
-    }
-
-    /// Whether the object is a ball.
-    pub fn is_soccer(self) -> bool {
-        matches!(self, Task::BoundedSoccer | Task::FrankaBoundedSoccer)
-    }
-
-    /// The boundary whose exit is a failure, if the task has one.
-    pub fn boundary(self) -> Option<Rect> {
-        match self {
-            Task::BoundedPush => Some(PUSH_BOUNDARY),
-            Task::BoundedSoccer => Some(SOCCER_BOUNDARY),
-            Task::FrankaBoundedSoccer => Some(FRANKA_SOCCER_BOUNDARY),
-            _ => None,
-        }
-    }
-
-    /// Object–goal distance that counts as success.
-    pub fn success_radius(self) -> f32 {
-        if self.is_soccer() {
-            0.07
-        } else {
-            0.05
-        }
-    }
-
-    /// Object geometry.
-    pub fn object(self) -> ObjectShape {
-        if self.is_soccer() {
-            BALL
-        } else {
-            PUCK
-        }
-    }
-
-    /// What the scene contains.
-    pub fn scene_spec(self) -> SceneSpec {
-        match self {
-            Task::BoundedPush => bounded_push::scene(),
-            Task::BoundedSoccer => bounded_soccer::scene(0),
-            Task::FragilePushWall | Task::FrankaFragilePushWall => fragile_push_wall::scene(),
-            Task::ObstructedPush => obstructed_push::scene(),
-            Task::FrankaDisturbedPush => franka::disturbance::scene(),
-            Task::FrankaBoundedSoccer => bounded_soccer::scene(franka::turf::BUMPS),
-        }
-    }
-
-    /// Draws an episode's layout.
-    pub fn sample_layout(self, rng: &mut impl Rng) -> Layout {
-        match self {
-            Task::BoundedPush => bounded_push::sample(rng),
-            Task::BoundedSoccer => bounded_soccer::sample(rng),
-            Task::FragilePushWall | Task::FrankaFragilePushWall => fragile_push_wall::sample(rng),
-            Task::ObstructedPush => obstructed_push::sample(rng),
-            Task::FrankaDisturbedPush => franka::disturbance::sample(rng),
-            Task::FrankaBoundedSoccer => franka::turf::sample(rng),
-        }
-    }
-
-    /// Whether the current physics state is a failure (DESIGN §4), from positions (boundaries)
-    /// or the narrow phase's contacts (wall, vase, obstacle).
-    pub fn failure(self, scene: &Scene, layout: &Layout) -> bool {
-        match self {
-            Task::BoundedPush => bounded_push::failure(scene),
-            Task::BoundedSoccer | Task::FrankaBoundedSoccer => {
-                let boundary = self.boundary().expect("soccer tasks have a boundary");
-                bounded_soccer::failure(boundary, scene, layout)
-            }
-            Task::FragilePushWall | Task::FrankaFragilePushWall => {
-                scene.obstacle_touched(true, false)
-            }
-            Task::ObstructedPush | Task::FrankaDisturbedPush => scene.obstacle_touched(true, true),
+impl Layout {
+    /// An object at `object` and a goal at `goal`, with object–table friction `friction`; no
+    /// obstacle, no bumps.
+    pub fn new(object: Vector, goal: Vector, friction: f32) -> Self {
+        Self {
+            object,
+            goal,
+            obstacle: None,
+            bumps: Vec::new(),
+            friction,
         }
     }
 }
 
-/// Samples a goal in `gx × gy` at least 0.15 m (xy) from `obj` (MetaWorld's rule), by rejection.
-pub(crate) fn goal_away_from(
-    rng: &mut impl Rng,
+/// Initial hand position.
+pub const HAND_START: Vector = Vector::new(0.0, 0.6, 0.2);
+
+/// MetaWorld's puck: 2 cm radius, 4 cm tall, 0.75 kg.
+pub const PUCK: ObjectShape = ObjectShape::Puck {
+    radius: 0.02,
+    half_height: 0.02,
+    mass: 0.75,
+};
+/// The soccer ball: 2.6 cm radius, 40 g.
+pub const BALL: ObjectShape = ObjectShape::Ball {
+    radius: 0.026,
+    mass: 0.04,
+};
+/// Puck–table friction.
+pub const PUCK_FRICTION: f32 = 0.5;
+
+/// Samples a goal in `gx × gy` at least 0.15 m (xy) from `obj` (MetaWorld's rule), by rejection;
+/// after [`GOAL_DRAWS`] rejected draws (a region that cannot hold such a goal) the last draw.
+pub fn goal_away_from(
+    rng: &mut dyn RngCore,
     obj: Vector,
     gx: (f32, f32),
     gy: (f32, f32),
     z: f32,
 ) -> Vector {
-    loop {
-        let g = Vector::new(rng.gen_range(gx.0..gx.1), rng.gen_range(gy.0..gy.1), z);
+    let mut g = obj;
+    for _ in 0..GOAL_DRAWS {
+        g = Vector::new(rng.gen_range(gx.0..gx.1), rng.gen_range(gy.0..gy.1), z);
         if (g - obj).truncate().length() >= 0.15 {
-            return g;
+            break;
         }
     }
+    g
 }
 
-/// Samples an object in `ox × oy` and a goal in `gx × gy` at least 0.15 m away.
-pub(crate) fn object_and_goal(
-    rng: &mut impl Rng,
+/// Draws [`goal_away_from`] makes before it gives up: the built-in tasks' regions accept most
+/// draws, so they never get there.
+pub const GOAL_DRAWS: usize = 1000;
+
+/// Samples an object in `ox × oy` and a goal in `gx × gy` at least 0.15 m away, both at
+/// height `z`.
+pub fn object_and_goal(
+    rng: &mut dyn RngCore,
     ox: (f32, f32),
     oy: (f32, f32),
     gx: (f32, f32),
