@@ -10,8 +10,11 @@ use rapier3d::prelude::Vector;
 /// How far inside or outside an edge the test points lie (m).
 const D: f32 = 1e-3;
 
+/// A point on the table.
+type Point = (f32, f32);
+
 /// Points `D` inside and `D` outside the middle of each edge: (edge, inside, outside).
-fn edge_points(b: Rect) -> [(&'static str, (f32, f32), (f32, f32)); 4] {
+fn edge_points(b: Rect) -> [(&'static str, Point, Point); 4] {
     let (cx, cy) = b.center();
     [
         ("near x", (b.x.0 + D, cy), (b.x.0 - D, cy)),

@@ -67,7 +67,7 @@ fn a_task_registered_downstream_is_built_by_name() {
     let expert = scripted::by_name(LANE_PUSH, "expert").unwrap();
     let s = rollout::evaluate(env.as_mut(), expert.as_ref(), 0.0, 2, 0).unwrap();
     assert_eq!((s.episodes, s.failure_episodes), (2, 0));
-    assert!(s.mean_length == 50.0, "{s:?}");
+    assert_eq!(s.mean_length, 50.0, "{s:?}");
 }
 
 #[test]

@@ -35,9 +35,10 @@ use crate::scene::{ObjectShape, Scene, SceneSpec};
 /// A FailureBench task: its registry name, one-line summary and definition. A `Copy` handle;
 /// two handles are equal when their names are (names are unique in the registry).
 ///
-/// The seven built-in tasks are associated constants ([`Task::BoundedPush`], ...); any task
-/// registered with [`register_task!`](crate::register_task), in this crate or another, is found
-/// by [`Task::from_name`].
+/// The seven built-in tasks are associated constants ([`Task::BoundedPush`], ...): values to
+/// pass and compare with `==`, not `match` patterns (ask the definition instead, e.g.
+/// [`Task::boundary`]). Any task registered with [`register_task!`](crate::register_task), in
+/// this crate or another, is found by [`Task::from_name`].
 #[derive(Clone, Copy)]
 pub struct Task {
     name: &'static str,
@@ -290,4 +291,40 @@ pub fn object_and_goal(
 ) -> (Vector, Vector) {
     let obj = Vector::new(rng.gen_range(ox.0..ox.1), rng.gen_range(oy.0..oy.1), z);
     (obj, goal_away_from(rng, obj, gx, gy, z))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::HashSet;
+
+    #[test]
+    fn a_task_is_its_name() {
+        let names: HashSet<_> = Task::ALL.iter().map(|t| t.name()).collect();
+        assert_eq!(names.len(), Task::ALL.len(), "built-in names are unique");
+        let set: HashSet<Task> = Task::ALL.into_iter().collect();
+        assert_eq!(set.len(), Task::ALL.len());
+        // Another handle with the same name is the same task.
+        let again = Task::new("bounded-push", "", Task::BoundedSoccer.def());
+        assert_eq!(again, Task::BoundedPush);
+        assert!(set.contains(&again));
+        assert_ne!(Task::BoundedPush, Task::BoundedSoccer);
+        assert_eq!(format!("{:?}", Task::BoundedPush), "Task(\"bounded-push\")");
+        assert_eq!(
+            Task::FrankaBoundedSoccer.to_string(),
+            "franka-bounded-soccer"
+        );
+    }
+
+    #[test]
+    fn definitions_agree_with_the_task_families() {
+        for task in Task::ALL {
+            let franka = task.name().starts_with("franka-");
+            assert_eq!(task.is_franka(), franka, "{}", task.name());
+            let soccer = task.name().ends_with("soccer");
+            assert_eq!(task.is_soccer(), soccer, "{}", task.name());
+            assert_eq!(task.scene_spec().goal_net, soccer, "{}", task.name());
+            assert_eq!(task.boundary().is_some(), task.name().contains("bounded"));
+        }
+    }
 }
