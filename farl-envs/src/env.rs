@@ -305,7 +305,8 @@ impl FailureBench {
         let lead = (self.vars.mocap - hand).clamp_length_max(MOCAP_LEAD);
         let delta = Vector::new(a(0), a(1), a(2)) * SIM_ACTION_SCALE;
         self.vars.mocap = (hand + lead + delta).clamp(SIM_HAND_LOW, SIM_HAND_HIGH);
-        // MetaWorld: -1 opens, +1 closes; the fingers move at most a quarter of their travel per step.
+        // MetaWorld: -1 opens, +1 closes; the fingers move at most a quarter of their travel per
+        // step.
         let target = (1.0 - a(3)) / 2.0;
         let g = self.scene.grip();
         self.scene.set_grip(g + (target - g).clamp(-0.25, 0.25));

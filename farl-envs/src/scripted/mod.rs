@@ -9,8 +9,9 @@
 //!   edge back inwards; it ends with the object at rest in a safe place.
 //!
 //! Both are stateless functions of the observation, so they can be started from any restored
-//! snapshot. A task's definition may replace them ([`TaskDef::expert`](crate::TaskDef::expert),
-//! [`TaskDef::recovery`](crate::TaskDef::recovery)); [`expert`] and [`recovery`] return what the definition gives.
+//! snapshot. A task's definition may replace them
+//! ([`TaskDef::expert`](crate::TaskDef::expert), [`TaskDef::recovery`](crate::TaskDef::recovery));
+//! [`expert`] and [`recovery`] return what the definition gives.
 
 pub mod push;
 

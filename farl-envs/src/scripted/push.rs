@@ -27,7 +27,11 @@ pub struct View {
 }
 
 impl View {
-    /// Decodes a task's observation (`obs` must have the task's observation length).
+    /// Decodes a task's observation.
+    ///
+    /// # Panics
+    /// If `obs` is shorter than the task's observation (the scripted policies check the length
+    /// before they decode).
     pub fn decode(task: Task, obs: &[f32]) -> View {
         View::decode_as(task.control(), obstacle_observed(task), obs)
     }
