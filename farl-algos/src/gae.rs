@@ -2,6 +2,11 @@
 //! with the two ways an episode ends kept apart: *termination* has no future value, *truncation*
 //! (time limit) bootstraps from V(s_final), because the state itself was not terminal.
 
+use farl_core::Result;
+use farl_models::nets::ValueNet;
+
+use crate::rollout::RolloutBuffer;
+
 /// Discount and GAE λ.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct GaeParams {
@@ -65,6 +70,33 @@ pub fn compute_gae(
             ret_out[k] = next_adv + values[k];
         }
     }
+}
+
+/// GAE over a full rollout: `signal` per stored step (scaled rewards, or costs), critic `c`'s
+/// values at collection time, and V of the reached states from `critic`, batched once. Returns
+/// the advantages and the λ-returns.
+pub fn rollout_gae(
+    params: GaeParams,
+    buf: &RolloutBuffer,
+    signal: &[f32],
+    c: usize,
+    critic: &ValueNet,
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    let n = buf.len();
+    let next_values = critic.predict(buf.next_obs_view())?;
+    let (mut adv, mut ret) = (vec![0.0; n], vec![0.0; n]);
+    compute_gae(
+        params,
+        buf.n_envs(),
+        signal,
+        buf.values(c),
+        &next_values,
+        &buf.terminated[..n],
+        &buf.truncated[..n],
+        &mut adv,
+        &mut ret,
+    );
+    Ok((adv, ret))
 }
 
 /// Normalises advantages to zero mean and unit std (PPO's advantage normalisation).

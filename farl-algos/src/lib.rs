@@ -1,12 +1,15 @@
 //! farl-algos: the FARL method and its baselines.
 //!
 //! Shared machinery, one concept per module (DESIGN §8): [`rollout`] (the on-policy buffer),
-//! [`gae`], [`normalize`] (offline observation statistics, reward scale), [`shield`] (proposed
+//! [`gae`], [`clip`] (PPO-clip's actor step), [`epochs`] (the minibatch loop of PPO-style
+//! updates), [`normalize`] (offline observation statistics, reward scale), [`shield`] (proposed
 //! action → C_H → executed action), [`methods`] (a method = a composition of registry names) and
 //! [`runner`] (the online fine-tuning loop and its per-episode metrics).
 
 pub mod artifacts;
+pub mod clip;
 pub mod critic_eval;
+pub mod epochs;
 pub mod finetune;
 pub mod gae;
 pub mod learned_recovery;

@@ -1,90 +1,72 @@
-//! Online PPO (DESIGN §5.2, Uni-O4's online phase), CleanRL-style: the whole algorithm reads top to
-//! bottom here, its hyperparameters in [`PpoConfig`] with the design's defaults.
+//! Online PPO (Uni-O4's online phase), CleanRL-style: the whole algorithm reads top to bottom here,
+//! its hyperparameters in [`PpoConfig`] with their defaults.
 //!
-//! Actor and critic start from the offline Uni-O4 networks (loaded from the pre-trained artifacts),
-//! observations are normalised with the offline statistics (inside the networks), rewards are
-//! scaled by 0.1, advantages come from GAE with truncation bootstrapping and are normalised, and
-//! the clipped surrogate is optimised for a few epochs of minibatches per rollout.
-//! PPO trains on the *executed* transitions: where the shield swapped in a recovery action, the
-//! log-probability is that of the recovery action under the task policy.
+//! Actor π and critic V start from the offline Uni-O4 networks (loaded from the pre-trained
+//! artifacts); observations are normalised with the offline statistics (inside the networks).
+//! Every vectorised step `act` samples the proposals with their log-probabilities and V(s), the
+//! runner's shield may replace some of them, and `observe` stores the executed step
+//! ([`crate::rollout`]; what the actor learns where the shield took over: [`ShieldedSteps`]).
+//! Each full rollout of `rollout_steps` transitions is one update:
+//! 1. rewards × `reward_scale`; advantages A and λ-returns R by GAE(γ, λ), bootstrapping at
+//!    truncations; A normalised to zero mean and unit std;
+//! 2. `epochs` passes of shuffled `minibatch`-row minibatches ([`crate::epochs`]), each one Adam
+//!    step of the actor on the clipped surrogate ([`crate::clip`])
+//!    L_π = −E_w[min(r·A, clip(r, 1 ± ε)·A)] − c_ent·H,  r = π(a|s) / π_old(a|s),
+//!    and one of the critic on L_V = ½·E[(V(s) − R)²].
 
 use std::path::Path;
 
-use dfdx::prelude::*;
 use farl_core::rng::{rng_from_seed, FarlRng};
 use farl_core::{BuildContext, Error, Learner, Metrics, Policy, Result, StepBatch};
+use farl_models::checkpoint::Checkpoint;
 use farl_models::nets::{GaussianPolicy, GaussianPolicyConfig, StdMode, ValueNet, ValueNetConfig};
-use farl_models::nn::{trace, Adam, AdamConfig};
-use ndarray::ArrayView2;
-use rand::seq::SliceRandom;
+use farl_models::nn::{Adam, AdamConfig};
+use ndarray::{ArrayView2, ArrayViewMut2};
+use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{require_artifacts, Manifest, TASK_ACTOR, TASK_VALUE};
-use crate::gae::{compute_gae, normalize_advantages, GaeParams};
+use crate::epochs::{self, ActorFit, CriticFit, Objective};
+use crate::gae::{normalize_advantages, rollout_gae, GaeParams};
 use crate::normalize::RewardScale;
-use crate::rollout::RolloutBuffer;
-use farl_models::checkpoint::Checkpoint;
+pub use crate::rollout::ShieldedSteps;
+use crate::rollout::{Rollout, RolloutBuffer};
 
-/// Bound on |log π/π_old| before exponentiation.
-pub const MAX_LOG_RATIO: f32 = 20.0;
-
-/// PPO hyperparameters (DESIGN §5.2 defaults).
+/// PPO hyperparameters, with their defaults.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PpoConfig {
-    /// Transitions per rollout, summed over envs (rounded up to a multiple of the env count).
+    /// Transitions per rollout, summed over envs (rounded up to a multiple of the env count;
+    /// default 2048).
     pub rollout_steps: usize,
-    /// Minibatch size.
+    /// Minibatch size (default 256).
     pub minibatch: usize,
-    /// Passes over each rollout.
+    /// Passes over each rollout (default 10).
     pub epochs: usize,
-    /// Clip range ε of the ratio.
+    /// Clip range ε of the ratio (default 0.1).
     pub clip: f32,
-    /// Actor learning rate.
+    /// Actor learning rate (default 2e-5).
     pub lr_actor: f32,
-    /// Critic learning rate.
+    /// Critic learning rate (default 2e-4).
     pub lr_critic: f32,
-    /// Discount γ.
+    /// Discount γ (default 0.99).
     pub gamma: f32,
-    /// GAE λ.
+    /// GAE λ (default 0.95).
     pub lambda: f32,
-    /// Multiplier on rewards before GAE.
+    /// Multiplier on rewards before GAE (default 0.1).
     pub reward_scale: f32,
-    /// Global gradient-norm clip.
+    /// Global gradient-norm clip (default 0.5).
     pub max_grad_norm: f32,
-    /// Entropy bonus coefficient.
+    /// Entropy bonus coefficient (default 0).
     pub ent_coef: f32,
-    /// Stop the epochs of an update early when the approximate KL exceeds this.
+    /// Stop the epochs of an update early when an epoch's mean approximate KL exceeds this
+    /// (default: never).
     pub target_kl: Option<f32>,
-    /// Hidden widths of fresh networks (used only without pre-trained artifacts).
+    /// Hidden widths of fresh networks, used only without pre-trained artifacts (default 64, 64).
     pub hidden: Vec<usize>,
-    /// Leave the steps a shield drove out of the actor's surrogate (the critic still learns from
-    /// them, and their outcome reaches the task policy's own steps through GAE). A recovery
-    /// action is no sample of the task policy: it often sits far in its tail, where the
-    /// surrogate's gradient is large and says nothing about the task. 200k-step `farl`, 3 seeds
-    /// (H 10, hold 10; 50-episode evaluation after): bounded-push 89 → 80 failure episodes,
-    /// return 93.9 → 94.6; fragile-push-wall 81 → 71, 90.7 → 95.1 (uni-o4 86.0 / 87.0).
-    pub actor_skips_shielded: bool,
-    /// On shielded steps the actor learns from the action it proposed, with what followed the
-    /// recovery's action as its outcome (Recovery RL's task transitions: the shield is part of
-    /// the environment). The proposal is a sample of the policy, so the surrogate stays
-    /// on-policy, and a proposal the shield replaces is credited with the take-over's return,
-    /// so the task policy itself learns to stop proposing it. Overrides
-    /// `actor_skips_shielded`. Off by default, measured no better: fragile-push-wall data seed
-    /// 4, 200k steps, mean-action return over `--seed 0`–`2` 83.8 / 28.9 / 87.7 (off: 89.4 /
-    /// 91.9 / 78.1); with the two-world-model critic, seeds 0–4, 51.1 / 76.7 / 91.7 / 86.8 /
-    /// 49.8 (off: 80.6 / 93.2 / 55.0 / 75.4 / 83.5), the same 192 failure episodes.
-    pub actor_learns_proposed: bool,
-    /// Let the critic learn the task policy's own value rather than the shielded system's:
-    /// shielded steps leave its loss, and a task step after which the shield takes over
-    /// bootstraps from V of the state it reached, as at a time limit, instead of from the
-    /// recovery's returns. Without it, a step into a (possibly false) alarm is valued by what
-    /// the recovery policy then does. Off by default, measured worse: fragile-push-wall data seeds 4
-    /// and 5, `--seed 0` and `1`, 200k steps: failure episodes 49 / 63 / 42 / 53 (38 / 38 /
-    /// 24 / 20 off) and mean-action return 58.2 / 45.3 / 81.3 / 82.6 (75.2 / 52.3 / 79.9 / 79.7)
-    /// with 17–57 of 100 evaluation episodes failing: without the take-overs in its returns
-    /// the critic stops telling the actor where the wall is.
-    pub critic_skips_shielded: bool,
+    /// What the actor learns on a step where the shield replaced its action: `"skip"` (the
+    /// default), `"executed"` or `"proposed"` (see [`ShieldedSteps`]).
+    pub shielded_steps: ShieldedSteps,
 }
 
 impl Default for PpoConfig {
@@ -103,21 +85,34 @@ impl Default for PpoConfig {
             ent_coef: 0.0,
             target_kl: None,
             hidden: vec![64, 64],
-            actor_skips_shielded: true,
-            actor_learns_proposed: false,
-            critic_skips_shielded: false,
+            shielded_steps: ShieldedSteps::Skip,
         }
     }
 }
 
-/// The PPO learner: actor, critic, their optimisers and the rollout buffer.
+impl PpoConfig {
+    /// γ and λ of GAE.
+    pub fn gae(&self) -> GaeParams {
+        GaeParams {
+            gamma: self.gamma,
+            lambda: self.lambda,
+        }
+    }
+
+    /// An Adam optimiser at learning rate `lr` with this config's gradient-norm clip.
+    pub fn adam(&self, lr: f32) -> Adam {
+        Adam::new(AdamConfig::default().lr(lr).clip(self.max_grad_norm))
+    }
+}
+
+/// The PPO learner: actor, critic, their optimisers and the rollout.
 pub struct PpoLearner {
     cfg: PpoConfig,
     actor: GaussianPolicy,
     critic: ValueNet,
     adam_actor: Adam,
     adam_critic: Adam,
-    buf: Option<RolloutBuffer>,
+    rollout: Rollout,
     rng: FarlRng,
     updates: u64,
 }
@@ -125,14 +120,13 @@ pub struct PpoLearner {
 impl PpoLearner {
     /// A learner around given networks (e.g. the offline Uni-O4 actor and V).
     pub fn new(cfg: PpoConfig, actor: GaussianPolicy, critic: ValueNet, seed: u64) -> Self {
-        let adam = |lr| Adam::new(AdamConfig::default().lr(lr).clip(cfg.max_grad_norm));
         Self {
-            adam_actor: adam(cfg.lr_actor),
-            adam_critic: adam(cfg.lr_critic),
+            adam_actor: cfg.adam(cfg.lr_actor),
+            adam_critic: cfg.adam(cfg.lr_critic),
+            rollout: Rollout::new(cfg.rollout_steps, cfg.shielded_steps),
             cfg,
             actor,
             critic,
-            buf: None,
             rng: rng_from_seed(seed),
             updates: 0,
         }
@@ -168,227 +162,28 @@ impl PpoLearner {
     pub fn into_networks(self) -> (GaussianPolicy, ValueNet) {
         (self.actor, self.critic)
     }
-
-    /// log π(a|s) of every row under the current actor, without a tape.
-    fn log_probs(
-        &self,
-        obs: ArrayView2<'_, f32>,
-        actions: ArrayView2<'_, f32>,
-    ) -> Result<Vec<f32>> {
-        let x = self.actor.obs_tensor(obs)?;
-        let a = farl_models::nn::mat_from_view(self.actor.dev(), actions);
-        Ok(self.actor.dist(x).log_prob(&a).as_vec())
-    }
-
-    fn update_inner(&mut self) -> Result<Metrics> {
-        let buf = self.buf.as_ref().expect("update only after observe");
-        let n = buf.len();
-        let (od, ad) = (self.actor.obs_dim(), self.actor.act_dim());
-        // Values of the reached states, batched once per rollout (truncation bootstrap, last step).
-        let next_values = self.critic.predict(buf.next_obs_view())?;
-        let mut rewards = vec![0.0; n];
-        RewardScale(self.cfg.reward_scale).apply(&buf.rewards[..n], &mut rewards);
-        let mut adv = vec![0.0; n];
-        let mut ret = vec![0.0; n];
-        let cut = self.cfg.critic_skips_shielded;
-        let cut_truncated;
-        let truncated: &[bool] = if cut {
-            cut_truncated = buf.truncated_at_takeovers();
-            &cut_truncated
-        } else {
-            &buf.truncated[..n]
-        };
-        compute_gae(
-            GaeParams {
-                gamma: self.cfg.gamma,
-                lambda: self.cfg.lambda,
-            },
-            buf.n_envs(),
-            &rewards,
-            &buf.values[..n],
-            &next_values,
-            &buf.terminated[..n],
-            truncated,
-            &mut adv,
-            &mut ret,
-        );
-        normalize_advantages(&mut adv);
-
-        let mb = self.cfg.minibatch.clamp(1, n);
-        let mut idx: Vec<usize> = (0..n).collect();
-        let (mut sum_pl, mut sum_vl, mut sum_ent, mut sum_kl, mut sum_cf) =
-            (0.0, 0.0, 0.0, 0.0, 0.0);
-        let mut batches = 0usize;
-        let (mut o, mut a, mut lp, mut av) = (vec![], vec![], vec![], vec![]);
-        let mut own = Vec::new();
-        let mut critic_scratch = CriticScratch::default();
-        let dev = self.actor.dev().clone();
-        let clip = self.cfg.clip;
-        let skip_actor = self.cfg.actor_skips_shielded && !self.cfg.actor_learns_proposed;
-        let ent_coef = self.cfg.ent_coef;
-        let Self {
-            actor,
-            critic,
-            adam_actor,
-            adam_critic,
-            rng,
-            ..
-        } = self;
-        'epochs: for _ in 0..self.cfg.epochs {
-            idx.shuffle(rng);
-            let mut epoch_kl = 0.0f32;
-            let mut epoch_batches = 0usize;
-            // Actor and critic share the minibatches but no parameters, so the critic's epoch runs
-            // on the second core while the actor's runs here: the same updates in the same order
-            // as one after the other, bit for bit, in about half the time.
-            let epoch_vl = std::thread::scope(|scope| -> Result<f32> {
-                let critic_job = scope.spawn(|| {
-                    critic_epoch(
-                        critic,
-                        adam_critic,
-                        buf,
-                        &ret,
-                        &idx,
-                        mb,
-                        cut,
-                        &mut critic_scratch,
-                    )
-                });
-                for chunk in idx.chunks(mb) {
-                    let rows = chunk.len();
-                    gather(&buf.obs, od, chunk, &mut o);
-                    gather(&buf.actions, ad, chunk, &mut a);
-                    gather(&buf.log_probs, 1, chunk, &mut lp);
-                    gather(&adv, 1, chunk, &mut av);
-                    let own_rows = learn_mask(chunk, &buf.shielded, skip_actor, &mut own);
-                    let obs_v = ArrayView2::from_shape((rows, od), &o[..]).expect("gathered");
-
-                    // Actor: clipped surrogate  −E[min(r·A, clip(r, 1±ε)·A)] − c_ent·H.
-                    let x = actor.obs_tensor(obs_v)?;
-                    let act_t = dev.tensor_from_vec(a.clone(), (rows, ad));
-                    let old_t = dev.tensor_from_vec(lp.clone(), (rows, 1));
-                    let adv_t = dev.tensor_from_vec(av.clone(), (rows, 1));
-                    let (new_lp, ent) = actor.dist(trace(x)).log_prob_and_entropy(&act_t);
-                    // Recovery actions can sit far in the task policy's tail, where a small change
-                    // of σ moves log π by thousands; clamping log r keeps exp finite (outside the
-                    // clip range the surrogate has no gradient anyway).
-                    let log_ratio = (new_lp - old_t).clamp(-MAX_LOG_RATIO, MAX_LOG_RATIO);
-                    let lr_vals = log_ratio.as_vec();
-                    let ratio = log_ratio.exp();
-                    let surr1 = ratio.with_empty_tape() * adv_t.clone();
-                    let surr2 = ratio.clamp(1.0 - clip, 1.0 + clip) * adv_t;
-                    // Mean over the rows the actor learns from (all, unless it skips shielded ones).
-                    let own_t = dev.tensor_from_vec(own.clone(), (rows, 1));
-                    let policy_loss = (surr1.minimum(surr2) * own_t).mean().negate()
-                        * (rows as f32 / own_rows.max(1.0));
-                    let ent_mean = ent.mean();
-                    let ent_val = ent_mean.array();
-                    let pl_val = policy_loss.array();
-                    let loss = policy_loss - ent_mean * ent_coef;
-                    let mut grads = loss.backward();
-                    adam_actor.step(actor.store_mut(), &mut grads);
-
-                    // Diagnostics: KL(old‖new) ≈ E[(r − 1) − log r], clip fraction.
-                    let kl = lr_vals.iter().map(|&l| l.exp() - 1.0 - l).sum::<f32>() / rows as f32;
-                    let cf = lr_vals
-                        .iter()
-                        .filter(|&&l| (l.exp() - 1.0).abs() > clip)
-                        .count() as f32
-                        / rows as f32;
-                    sum_pl += pl_val;
-                    sum_ent += ent_val;
-                    sum_kl += kl;
-                    sum_cf += cf;
-                    batches += 1;
-                    epoch_kl += kl;
-                    epoch_batches += 1;
-                }
-                critic_job.join().expect("critic update thread panicked")
-            })?;
-            sum_vl += epoch_vl;
-            if let Some(t) = self.cfg.target_kl {
-                if epoch_kl / epoch_batches.max(1) as f32 > t {
-                    break 'epochs;
-                }
-            }
-        }
-        let b = batches.max(1) as f64;
-        let shielded = buf.shielded_fraction();
-        let mean_target = ret.iter().sum::<f32>() / n as f32;
-        self.updates += 1;
-        self.buf.as_mut().expect("present").clear();
-        Ok(Metrics::new()
-            .with("loss/actor", sum_pl as f64 / b)
-            .with("loss/critic", sum_vl as f64 / b)
-            .with("policy/entropy", sum_ent as f64 / b)
-            .with("policy/approx_kl", sum_kl as f64 / b)
-            .with("policy/clip_frac", sum_cf as f64 / b)
-            .with("rollout/shielded_frac", shielded as f64)
-            .with("rollout/mean_return_target", mean_target as f64)
-            .with("updates", self.updates as f64))
-    }
 }
 
-/// Gather buffers of [`critic_epoch`], kept across epochs.
-#[derive(Default)]
-struct CriticScratch {
-    obs: Vec<f32>,
-    ret: Vec<f32>,
-    own: Vec<f32>,
-}
-
-/// One epoch of critic minibatches, ½·E[(V(s) − R)²] over the rows it learns from (all, unless it
-/// skips shielded ones); returns the sum of the minibatch losses.
-#[allow(clippy::too_many_arguments)]
-fn critic_epoch(
-    critic: &mut ValueNet,
-    adam: &mut Adam,
+/// Update step 1: normalised GAE advantages of the scaled rewards and the critic's λ-return
+/// targets (the critic's values are the rollout's first).
+pub(crate) fn reward_advantages(
+    cfg: &PpoConfig,
     buf: &RolloutBuffer,
-    ret: &[f32],
-    idx: &[usize],
-    mb: usize,
-    skip_shielded: bool,
-    s: &mut CriticScratch,
-) -> Result<f32> {
-    let od = critic.config().obs_dim;
-    let dev = critic.dev().clone();
-    let mut sum = 0.0;
-    for chunk in idx.chunks(mb) {
-        let rows = chunk.len();
-        gather(&buf.obs, od, chunk, &mut s.obs);
-        gather(ret, 1, chunk, &mut s.ret);
-        let own_rows = learn_mask(chunk, &buf.shielded, skip_shielded, &mut s.own);
-        let obs_v = ArrayView2::from_shape((rows, od), &s.obs[..]).expect("gathered");
-        let xv = critic.obs_tensor(obs_v)?;
-        let ret_t = dev.tensor_from_vec(s.ret.clone(), (rows, 1));
-        let own_t = dev.tensor_from_vec(s.own.clone(), (rows, 1));
-        let v = critic.forward(trace(xv));
-        let vloss = ((v - ret_t).square() * own_t).mean() * (0.5 * rows as f32 / own_rows.max(1.0));
-        sum += vloss.array();
-        let mut grads = vloss.backward();
-        adam.step(critic.store_mut(), &mut grads);
-    }
-    Ok(sum)
+    critic: &ValueNet,
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    let n = buf.len();
+    let mut rewards = vec![0.0; n];
+    RewardScale(cfg.reward_scale).apply(&buf.rewards[..n], &mut rewards);
+    let (mut adv, ret) = rollout_gae(cfg.gae(), buf, &rewards, 0, critic)?;
+    normalize_advantages(&mut adv);
+    Ok((adv, ret))
 }
 
-/// Fills `mask` with 1 for the rows of `chunk` a loss learns from (0 for shielded rows when
-/// `skip_shielded`) and returns how many there are.
-fn learn_mask(chunk: &[usize], shielded: &[bool], skip_shielded: bool, mask: &mut Vec<f32>) -> f32 {
-    mask.clear();
-    mask.extend(
-        chunk
-            .iter()
-            .map(|&i| (!(skip_shielded && shielded[i])) as u8 as f32),
-    );
-    mask.iter().sum()
-}
-
-/// Copies rows `idx` of a flat `(?, width)` buffer into `out`.
-fn gather(src: &[f32], width: usize, idx: &[usize], out: &mut Vec<f32>) {
-    out.clear();
-    for &i in idx {
-        out.extend_from_slice(&src[i * width..(i + 1) * width]);
-    }
+/// The rollout's statistics: the fraction of shielded steps and the mean critic target.
+pub(crate) fn rollout_metrics(buf: &RolloutBuffer, ret: &[f32], m: &mut Metrics) {
+    m.insert("rollout/shielded_frac", buf.shielded_fraction() as f64);
+    let mean_target = ret.iter().sum::<f32>() / ret.len().max(1) as f32;
+    m.insert("rollout/mean_return_target", mean_target as f64);
 }
 
 impl Learner for PpoLearner {
@@ -396,42 +191,45 @@ impl Learner for PpoLearner {
         &self.actor
     }
 
+    fn act(
+        &mut self,
+        obs: ArrayView2<'_, f32>,
+        rng: &mut dyn RngCore,
+        actions_out: ArrayViewMut2<'_, f32>,
+    ) -> Result<()> {
+        let critics = [&self.critic];
+        self.rollout
+            .act(&self.actor, &critics, obs, rng, actions_out)
+    }
+
     fn observe(&mut self, b: &StepBatch<'_>) -> Result<()> {
-        let n = b.obs.nrows();
-        if self.buf.as_ref().is_none_or(|buf| buf.n_envs() != n) {
-            let steps = self.cfg.rollout_steps.div_ceil(n.max(1)).max(1);
-            self.buf = Some(RolloutBuffer::new(
-                n,
-                steps,
-                self.actor.obs_dim(),
-                self.actor.act_dim(),
-            ));
-        }
-        let b = if self.cfg.actor_learns_proposed {
-            StepBatch {
-                actions: b.proposed,
-                ..*b
-            }
-        } else {
-            *b
-        };
-        let lp = self.log_probs(b.obs, b.actions)?;
-        let v = self.critic.predict(b.obs)?;
-        self.buf.as_mut().expect("just made").push(&b, &lp, &v)
+        self.rollout.observe(&self.actor, &[&self.critic], b)
     }
 
     fn ready(&self) -> bool {
-        self.buf.as_ref().is_some_and(|b| b.is_full())
+        self.rollout.is_full()
     }
 
     fn update(&mut self) -> Result<Metrics> {
-        if !self.ready() {
-            return Err(Error::Unsupported {
-                component: "ppo".into(),
-                operation: "update before a full rollout".into(),
-            });
-        }
-        self.update_inner()
+        let buf = self.rollout.full("ppo")?;
+        let (adv, ret) = reward_advantages(&self.cfg, buf, &self.critic)?;
+        let actor = ActorFit {
+            net: &mut self.actor,
+            adam: &mut self.adam_actor,
+            objective: Objective::clip(&adv),
+        };
+        let mut critic = [CriticFit {
+            net: &mut self.critic,
+            adam: &mut self.adam_critic,
+            targets: &ret,
+            metric: "loss/critic",
+        }];
+        let mut m = epochs::fit(&self.cfg, &mut self.rng, buf, Some(actor), &mut critic)?;
+        rollout_metrics(buf, &ret, &mut m);
+        self.rollout.clear();
+        self.updates += 1;
+        m.insert("updates", self.updates as f64);
+        Ok(m)
     }
 
     fn save(&self, dir: &Path) -> Result<()> {
@@ -463,7 +261,7 @@ fn build(cfg: PpoConfig, ctx: &BuildContext) -> Result<Box<dyn Learner>> {
 
 farl_core::register_learner!(
     "ppo",
-    "online PPO-clip with GAE, initialised from the offline actor and critic (DESIGN §5.2)",
+    "online PPO-clip with GAE, initialised from the offline actor and critic",
     PpoConfig,
     build
 );
@@ -549,12 +347,11 @@ mod tests {
     }
 
     #[test]
-    fn learners_that_skip_shielded_steps_do_not_move_on_a_fully_shielded_rollout() {
-        let run = |actor_skips: bool, critic_skips: bool| {
+    fn an_actor_that_skips_shielded_steps_does_not_move_on_a_fully_shielded_rollout() {
+        let run = |shielded_steps: ShieldedSteps| {
             let cfg = PpoConfig {
                 rollout_steps: 64,
-                actor_skips_shielded: actor_skips,
-                critic_skips_shielded: critic_skips,
+                shielded_steps,
                 ..cfg()
             };
             let mut ppo = PpoLearner::from_scratch(cfg, 2, 1, 3).unwrap();
@@ -568,11 +365,10 @@ mod tests {
                 ppo.critic().store().flat() != critic0,
             )
         };
-        // (actor moved, critic moved) for each choice.
-        assert_eq!(run(true, false), (false, true));
-        assert_eq!(run(false, false), (true, true));
-        assert_eq!(run(true, true), (false, false));
-        assert_eq!(run(false, true), (true, false));
+        // (actor moved, critic moved) for each choice: the critic always learns.
+        assert_eq!(run(ShieldedSteps::Skip), (false, true));
+        assert_eq!(run(ShieldedSteps::Executed), (true, true));
+        assert_eq!(run(ShieldedSteps::Proposed), (true, true));
     }
 
     #[test]
@@ -580,11 +376,10 @@ mod tests {
         // Two envs, every step shielded and one step long: env 0 proposed +0.9, the shield
         // executed −0.9, and it paid +1; env 1 the mirror image, paying −1. Learning the
         // proposals raises the mean at env 0's state; learning the executed actions lowers it.
-        let mean_change = |learns_proposed: bool| {
+        let mean_change = |shielded_steps: ShieldedSteps| {
             let cfg = PpoConfig {
                 rollout_steps: 64,
-                actor_skips_shielded: false,
-                actor_learns_proposed: learns_proposed,
+                shielded_steps,
                 ..cfg()
             };
             let mut ppo = PpoLearner::from_scratch(cfg, 2, 1, 3).unwrap();
@@ -604,7 +399,10 @@ mod tests {
             ppo.update().unwrap();
             mean(&ppo) - before
         };
-        let (proposals, executed) = (mean_change(true), mean_change(false));
+        let (proposals, executed) = (
+            mean_change(ShieldedSteps::Proposed),
+            mean_change(ShieldedSteps::Executed),
+        );
         assert!(
             proposals > 0.0,
             "learning proposals moved the mean by {proposals}"
@@ -613,5 +411,41 @@ mod tests {
             executed < 0.0,
             "learning executed actions moved the mean by {executed}"
         );
+    }
+
+    #[test]
+    fn shielded_steps_is_one_config_key_and_the_old_flags_are_refused() {
+        let c: PpoConfig = toml::from_str("shielded_steps = \"proposed\"").unwrap();
+        assert_eq!(c.shielded_steps, ShieldedSteps::Proposed);
+        for old in [
+            "actor_skips_shielded = false",
+            "actor_learns_proposed = true",
+            "critic_skips_shielded = true",
+        ] {
+            let err = toml::from_str::<PpoConfig>(old).unwrap_err().to_string();
+            let key = old.split(' ').next().unwrap();
+            assert!(err.contains(key), "{err}");
+        }
+    }
+
+    #[test]
+    fn act_samples_what_the_policy_samples_with_the_same_rng() {
+        let mut ppo = PpoLearner::from_scratch(cfg(), 2, 1, 3).unwrap();
+        let obs = ndarray::array![[0.5f32, -0.5], [-0.3, 0.2], [0.1, 0.0]];
+        let (mut a, mut b) = (
+            ndarray::Array2::zeros((3, 1)),
+            ndarray::Array2::zeros((3, 1)),
+        );
+        ppo.policy()
+            .act_batch(
+                obs.view(),
+                ActMode::Sample,
+                &mut rng_from_seed(7),
+                a.view_mut(),
+            )
+            .unwrap();
+        ppo.act(obs.view(), &mut rng_from_seed(7), b.view_mut())
+            .unwrap();
+        assert_eq!(a, b);
     }
 }

@@ -1,5 +1,5 @@
 //! The online fine-tuning loop: a [`VecEnv`], a [`Learner`] and an optional [`Shield`]. Every
-//! vectorised step the learner's policy proposes actions, the shield (if any) swaps risky ones for
+//! vectorised step the learner proposes actions (`Learner::act`), the shield (if any) swaps risky ones for
 //! recovery actions, the env executes them, and the learner observes the *executed* transitions;
 //! when a rollout is full the learner updates. Per-episode metrics are collected into a
 //! [`RunReport`] that writes `metrics.mcap`, `episodes.csv` and `summary.json` atomically.
@@ -11,8 +11,8 @@ use std::time::Instant;
 use farl_core::io::mcap_json::JsonMcapWriter;
 use farl_core::io::{write_atomic, AtomicFile};
 use farl_core::rng::rng_from_seed;
-use farl_core::{ActMode, Error, Learner, Metrics, Result, StepBatch, VecEnv};
-use ndarray::Array2;
+use farl_core::{Error, Learner, Metrics, Policy, Result, StepBatch, VecEnv};
+use ndarray::{Array2, ArrayView2};
 use serde::{Deserialize, Serialize};
 
 use crate::shield::Shield;
@@ -195,6 +195,52 @@ impl RunReport {
     }
 }
 
+impl RunReport {
+    /// Records the episodes that ended on the last step, with their interventions (whose
+    /// counters restart) and the losses of the last update.
+    fn record_finished(
+        &mut self,
+        venv: &VecEnv,
+        opts: &RunOptions,
+        interventions: &mut [u32],
+        losses: &Metrics,
+    ) {
+        for e in venv.finished() {
+            self.episodes.push(EpisodeRecord {
+                episode: self.episodes.len(),
+                env_index: e.env_index,
+                env_steps: self.env_steps,
+                ret: e.ret,
+                normalized_return: opts.expert_return.map(|x| 100.0 * e.ret / x),
+                length: e.length,
+                success: e.success,
+                failure: e.failure,
+                interventions: interventions[e.env_index],
+                losses: losses.clone(),
+            });
+            interventions[e.env_index] = 0;
+        }
+    }
+}
+
+/// The actions to execute for `(obs, proposed)`: the shield's choice, flagging the rows it
+/// replaced in `shielded`, or the proposals themselves without a shield.
+fn shield_step(
+    shield: Option<&mut Shield>,
+    (obs, proposed): (ArrayView2<'_, f32>, ArrayView2<'_, f32>),
+    policy: &dyn Policy,
+    executed: &mut Array2<f32>,
+    shielded: &mut [bool],
+) -> Result<()> {
+    match shield {
+        Some(s) => {
+            s.filter(obs, proposed, policy, executed.view_mut(), shielded)?;
+        }
+        None => executed.assign(&proposed),
+    }
+    Ok(())
+}
+
 /// Runs online fine-tuning for `opts.steps` env steps; `on_progress(env_steps, report)` is called
 /// after every learner update (progress bars).
 pub fn run_online(
@@ -216,21 +262,16 @@ pub fn run_online(
     let mut last_losses = Metrics::new();
     let start = Instant::now();
     while report.env_steps < opts.steps {
-        learner
-            .policy()
-            .act_batch(obs.view(), ActMode::Sample, &mut rng, proposed.view_mut())?;
-        match shield.as_deref_mut() {
-            Some(s) => {
-                s.filter(
-                    obs.view(),
-                    proposed.view(),
-                    learner.policy(),
-                    executed.view_mut(),
-                    &mut shielded,
-                )?;
-            }
-            None => executed.assign(&proposed),
-        }
+        learner.act(obs.view(), &mut rng, proposed.view_mut())?;
+        let proposals = (obs.view(), proposed.view());
+        let policy = learner.policy();
+        shield_step(
+            shield.as_deref_mut(),
+            proposals,
+            policy,
+            &mut executed,
+            &mut shielded,
+        )?;
         venv.step(executed.view())?;
         if let Some(s) = shield.as_deref_mut() {
             s.end_episodes(venv.terminated(), venv.truncated());
@@ -250,21 +291,7 @@ pub fn run_online(
             shielded: &shielded,
         })?;
         report.env_steps += n;
-        for e in venv.finished() {
-            report.episodes.push(EpisodeRecord {
-                episode: report.episodes.len(),
-                env_index: e.env_index,
-                env_steps: report.env_steps,
-                ret: e.ret,
-                normalized_return: opts.expert_return.map(|x| 100.0 * e.ret / x),
-                length: e.length,
-                success: e.success,
-                failure: e.failure,
-                interventions: ep_interventions[e.env_index],
-                losses: last_losses.clone(),
-            });
-            ep_interventions[e.env_index] = 0;
-        }
+        report.record_finished(venv, opts, &mut ep_interventions, &last_losses);
         obs.assign(&venv.obs());
         if learner.ready() {
             last_losses = learner.update()?;

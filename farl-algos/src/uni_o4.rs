@@ -1,14 +1,14 @@
-//! Uni-O4's offline phase (DESIGN §5.1), used for both the task policy (task demos) and the
-//! recovery policy (recovery demos). Top to bottom:
+//! Uni-O4's offline phase, used for both the task policy (task demos) and the recovery policy
+//! (recovery demos). Top to bottom, one stage function each:
 //! 1. V(s) fitted to discounted Monte-Carlo returns; Q(s, a) (twin) by SARSA targets
 //!    r + γ·Q'(s', a') with a Polyak target;
 //! 2. an ensemble of Gaussian policies behaviour-cloned with the diversity term
 //!    −log π_i(a|s) − α·(log π_i(a|s) − max_j log π_j(a|s)) (max over members, not differentiated);
 //! 3. a dynamics ensemble for off-policy evaluation (OPE);
-//! 4. per member, PPO-clip improvement on actions sampled from π_old with A = Q(s,a) − V(s)
-//!    normalised, clip and lr decayed to 0; every `ope_every` updates the candidate is scored by
-//!    OPE (rollouts in the dynamics ensemble from dataset states, score = mean Q(s, π(s))) and
-//!    π_old advances only if the score improved;
+//! 4. per member, PPO-clip improvement (online PPO's actor step, [`crate::clip::actor_step`]) on
+//!    actions sampled from π_old with A = Q(s,a) − V(s) normalised, clip and lr decayed to 0;
+//!    every `ope_every` updates the candidate is scored by OPE (rollouts in the dynamics ensemble
+//!    from dataset states, score = mean Q(s, π(s))) and π_old advances only if the score improved;
 //! 5. hand-over of the member with the best OPE score. Every member comes back too, with its
 //!    score, so a caller with an env can pick by a short real evaluation instead (DESIGN §5.1
 //!    breaks ties that way; `farl pretrain` compares every member, since OPE does not rank them).
@@ -23,9 +23,12 @@ use farl_models::{
     DynamicsEnsemble, DynamicsEnsembleConfig, GaussianPolicy, GaussianPolicyConfig, QNet,
     QNetConfig, ValueNet, ValueNetConfig,
 };
-use ndarray::Array2;
+use ndarray::{Array2, ArrayView2, ArrayViewMut2};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
+
+use crate::clip::{actor_step, ActorBatch, StepStats};
+use crate::epochs::gather;
 
 /// Uni-O4 hyperparameters. Step counts are small defaults that fit the 2-core budget; the paper's
 /// reference code trains far longer.
@@ -152,29 +155,57 @@ pub struct UniO4Output {
     pub metrics: Metrics,
 }
 
-/// Column views of a dataset used by every stage.
+/// The dataset's columns as flat row-major slices, the sources every stage gathers its minibatches
+/// from.
 struct Batches<'a> {
     data: &'a Dataset,
     od: usize,
     ad: usize,
+    obs: &'a [f32],
+    next_obs: &'a [f32],
+    actions: &'a [f32],
 }
 
-impl Batches<'_> {
-    fn gather(&self, idx: &[usize], next: bool) -> (Array2<f32>, Array2<f32>) {
-        let src = if next {
-            self.data.next_obs()
-        } else {
-            self.data.obs()
+impl<'a> Batches<'a> {
+    fn new(data: &'a Dataset) -> Result<Self> {
+        let flat = |v: ArrayView2<'a, f32>, what: &str| {
+            v.to_slice().ok_or_else(|| Error::Config {
+                context: "uni-o4".into(),
+                message: format!("dataset {what} are not stored row-major"),
+            })
         };
-        let acts = self.data.actions();
-        let mut o = Array2::zeros((idx.len(), self.od));
-        let mut a = Array2::zeros((idx.len(), self.ad));
-        for (r, &i) in idx.iter().enumerate() {
-            o.row_mut(r).assign(&src.row(i));
-            a.row_mut(r).assign(&acts.row(i));
-        }
-        (o, a)
+        Ok(Self {
+            data,
+            od: data.obs_dim(),
+            ad: data.act_dim(),
+            obs: flat(data.obs(), "observations")?,
+            next_obs: flat(data.next_obs(), "next observations")?,
+            actions: flat(data.actions(), "actions")?,
+        })
     }
+
+    /// Transitions.
+    fn len(&self) -> usize {
+        self.data.len()
+    }
+}
+
+/// Minibatch buffers, reused from step to step.
+#[derive(Default)]
+struct Minibatch {
+    idx: Vec<usize>,
+    next: Vec<usize>,
+    obs: Vec<f32>,
+    actions: Vec<f32>,
+    next_obs: Vec<f32>,
+    next_actions: Vec<f32>,
+    targets: Vec<f32>,
+    weights: Vec<f32>,
+}
+
+/// A gathered `(rows, width)` buffer as a view.
+fn rows_view(buf: &[f32], width: usize) -> ArrayView2<'_, f32> {
+    ArrayView2::from_shape((buf.len() / width.max(1), width), buf).expect("whole rows")
 }
 
 /// Batches a fitted loss is reported over: one batch swings 100-fold with whether it holds one of
@@ -210,8 +241,10 @@ impl TailMean {
     }
 }
 
-fn sample_idx(rng: &mut FarlRng, n: usize, k: usize) -> Vec<usize> {
-    (0..k).map(|_| rng.gen_range(0..n)).collect()
+/// Fills `out` with `k` rows drawn uniformly (with replacement) from `0..n`.
+fn sample_idx(rng: &mut FarlRng, n: usize, k: usize, out: &mut Vec<usize>) {
+    out.clear();
+    out.extend((0..k).map(|_| rng.gen_range(0..n)));
 }
 
 /// Per demo row, how sharply the demonstrator's intended action changes there: the norm of the
@@ -294,17 +327,17 @@ impl RowSampler {
         )
     }
 
-    fn sample(&self, rng: &mut FarlRng, k: usize) -> Vec<usize> {
+    /// Fills `out` with `k` drawn rows.
+    fn sample(&self, rng: &mut FarlRng, k: usize, out: &mut Vec<usize>) {
         match self {
-            RowSampler::Uniform(n) => sample_idx(rng, *n, k),
+            RowSampler::Uniform(n) => sample_idx(rng, *n, k, out),
             RowSampler::Weighted(cum) => {
                 let total = cum[cum.len() - 1];
-                (0..k)
-                    .map(|_| {
-                        let u = rng.gen::<f64>() * total;
-                        cum.partition_point(|&c| c <= u).min(cum.len() - 1)
-                    })
-                    .collect()
+                out.clear();
+                out.extend((0..k).map(|_| {
+                    let u = rng.gen::<f64>() * total;
+                    cum.partition_point(|&c| c <= u).min(cum.len() - 1)
+                }));
             }
         }
     }
@@ -329,15 +362,11 @@ pub fn mean_log_likelihood(pi: &GaussianPolicy, data: &Dataset) -> Result<f64> {
     let n = data.len();
     let step = (n / 4096).max(1);
     let idx: Vec<usize> = (0..n).step_by(step).collect();
-    let b = Batches {
-        data,
-        od: data.obs_dim(),
-        ad: data.act_dim(),
-    };
-    let (o, a) = b.gather(&idx, false);
-    let x = pi.obs_tensor(o.view())?;
-    let at = farl_models::nn::mat_from_view(pi.dev(), a.view());
-    let lp = pi.dist(x).log_prob(&at).as_vec();
+    let b = Batches::new(data)?;
+    let (mut o, mut a) = (Vec::new(), Vec::new());
+    gather(b.obs, b.od, &idx, &mut o);
+    gather(b.actions, b.ad, &idx, &mut a);
+    let lp = pi.log_probs(rows_view(&o, b.od), rows_view(&a, b.ad))?;
     Ok(lp.iter().map(|&v| v as f64).sum::<f64>() / lp.len().max(1) as f64)
 }
 
@@ -349,6 +378,36 @@ pub fn train(
     seed: u64,
     log: &mut dyn FnMut(&str),
 ) -> Result<UniO4Output> {
+    validate(data, cfg)?;
+    let mut st = Offline {
+        b: Batches::new(data)?,
+        norm,
+        cfg,
+        seed,
+        rng: rng_from_seed(seed),
+        mb: Minibatch::default(),
+        metrics: Metrics::new(),
+        log,
+    };
+    let value = st.fit_value()?;
+    let q = st.fit_q(&value)?;
+    let (members, ll_bc) = st.clone_ensemble()?;
+    let dynamics = st.fit_dynamics()?;
+    let models = Models {
+        value: &value,
+        q: &q,
+        dynamics: &dynamics,
+    };
+    let starts = ope_start_states(data, cfg.ope_starts, &mut st.rng);
+    let mut handed = Vec::with_capacity(members.len());
+    for (m, pi_bc) in members.into_iter().enumerate() {
+        handed.push(st.improve_member(m, pi_bc, &models, &starts, ll_bc[m])?);
+    }
+    st.hand_over(handed, value, q)
+}
+
+/// Refuses data and options the phase cannot run on.
+fn validate(data: &Dataset, cfg: &UniO4Config) -> Result<()> {
     if data.len() < 2 {
         return Err(Error::Config {
             context: "uni-o4".into(),
@@ -364,198 +423,224 @@ pub fn train(
             ),
         });
     }
-    let (od, ad) = (data.obs_dim(), data.act_dim());
-    let n = data.len();
-    let b = Batches { data, od, ad };
-    let mut rng = rng_from_seed(seed);
-    let mut metrics = Metrics::new();
+    Ok(())
+}
 
-    // 1a. V(s) ← discounted MC return.
-    let returns = mc_returns(data, cfg.gamma, cfg.reward_scale);
-    let mut value = ValueNet::new(
-        ValueNetConfig::new(od)
+/// The fitted models the improvement scores against: V and Q for the advantages, the dynamics
+/// ensemble and Q for OPE.
+struct Models<'a> {
+    value: &'a ValueNet,
+    q: &'a QNet,
+    dynamics: &'a DynamicsEnsemble,
+}
+
+/// What the stages share: the data, the options, the one random stream they draw from in turn
+/// (so each stage's draws follow the previous stage's), minibatch buffers, metrics and the log.
+struct Offline<'a> {
+    b: Batches<'a>,
+    norm: &'a ObsNormalizer,
+    cfg: &'a UniO4Config,
+    seed: u64,
+    rng: FarlRng,
+    mb: Minibatch,
+    metrics: Metrics,
+    log: &'a mut dyn FnMut(&str),
+}
+
+impl Offline<'_> {
+    /// Stage 1a: V(s) ← discounted Monte-Carlo return.
+    fn fit_value(&mut self) -> Result<ValueNet> {
+        let (cfg, b, mb) = (self.cfg, &self.b, &mut self.mb);
+        let returns = mc_returns(b.data, cfg.gamma, cfg.reward_scale);
+        let vcfg = ValueNetConfig::new(b.od)
             .hidden(&cfg.value_hidden)
-            .normalizer(norm.clone()),
-        derive_seed(seed, 1),
-    )?;
-    let mut adam = Adam::new(AdamConfig::default().lr(cfg.value_lr));
-    let dev = value.dev().clone();
-    let mut vloss = TailMean::over_last(LOSS_WINDOW, cfg.value_steps);
-    for step in 0..cfg.value_steps {
-        let idx = sample_idx(&mut rng, n, cfg.batch);
-        let (o, _) = b.gather(&idx, false);
-        let y = dev.tensor_from_vec(idx.iter().map(|&i| returns[i]).collect(), (idx.len(), 1));
-        let v = value.forward(trace(value.obs_tensor(o.view())?));
-        let loss = (v - y).square().mean();
-        vloss.record(step, loss.array());
-        let mut g = loss.backward();
-        adam.step(value.store_mut(), &mut g);
-    }
-    let vloss = vloss.mean();
-    metrics.insert("value/mse", vloss);
-    log(&format!(
-        "V fitted: mse {vloss:.4} (mean of the last {LOSS_WINDOW} batches)"
-    ));
-
-    // 1b. Q(s, a) ← r + γ Q'(s', a') (SARSA, twin, Polyak target).
-    let (next_idx, bootstrap_v) = sarsa_links(data, &value)?;
-    let qcfg = QNetConfig::new(od, ad)
-        .hidden(&cfg.value_hidden)
-        .normalizer(norm.clone());
-    let mut q = QNet::new(qcfg.clone(), derive_seed(seed, 2))?;
-    let mut q_target = QNet::new(qcfg, derive_seed(seed, 2))?;
-    q_target.store_mut().copy_from_store(q.store())?;
-    let qids: Vec<_> = q.store().ids().collect();
-    let mut adam = Adam::new(AdamConfig::default().lr(cfg.value_lr));
-    let rewards = data.rewards();
-    let mut qloss = TailMean::over_last(LOSS_WINDOW, cfg.q_steps);
-    for step in 0..cfg.q_steps {
-        let idx = sample_idx(&mut rng, n, cfg.batch);
-        let (o, a) = b.gather(&idx, false);
-        let nxt: Vec<usize> = idx.iter().map(|&i| next_idx[i].unwrap_or(i)).collect();
-        let (o2, a2) = b.gather(&nxt, false);
-        let q_next = q_target.predict_min(o2.view(), a2.view())?;
-        let y: Vec<f32> = idx
-            .iter()
-            .zip(&q_next)
-            .map(|(&i, &qn)| {
-                let r = cfg.reward_scale * rewards[i];
-                match (next_idx[i], data.terminated()[i]) {
-                    (_, true) => r,
-                    (Some(_), false) => r + cfg.gamma * qn,
-                    (None, false) => r + cfg.gamma * bootstrap_v[i],
-                }
-            })
-            .collect();
-        let yt = dev.tensor_from_vec(y, (idx.len(), 1));
-        let outs = q.forward_all(trace(q.input_tensor(o.view(), a.view())?));
-        let mut loss: Option<Tensor<(), f32, Cpu, _>> = None;
-        for out in outs {
-            let l = (out - yt.clone()).square().mean();
-            loss = Some(match loss {
-                None => l,
-                Some(acc) => acc + l,
-            });
-        }
-        let loss = loss.expect("at least one member");
-        qloss.record(step, loss.array());
-        let mut g = loss.backward();
-        adam.step(q.store_mut(), &mut g);
-        polyak_update(q_target.store_mut(), &qids, q.store(), &qids, cfg.tau);
-    }
-    let qloss = qloss.mean();
-    metrics.insert("q/mse", qloss);
-    log(&format!(
-        "Q fitted (SARSA): TD mse {qloss:.4} (sum over the twins, mean of the last {LOSS_WINDOW} batches)"
-    ));
-
-    // 2. Ensemble BC with the diversity term.
-    let members = cfg.members.max(1);
-    let policy_norm = norm.clone().ignoring(&cfg.policy_ignored_obs);
-    let mut pis: Vec<GaussianPolicy> = (0..members)
-        .map(|m| {
-            GaussianPolicy::try_new(
-                GaussianPolicyConfig::new(od, ad)
-                    .hidden(&cfg.policy_hidden)
-                    .normalizer(policy_norm.clone()),
-                derive_seed(seed, 10 + m as u64),
-            )
-        })
-        .collect::<std::result::Result<_, _>>()?;
-    metrics.insert("bc/loglik_before", mean_log_likelihood(&pis[0], data)?);
-    let mut adams: Vec<Adam> = (0..members)
-        .map(|_| Adam::new(AdamConfig::default().lr(cfg.bc_lr)))
-        .collect();
-    let mut bc_loss = 0.0;
-    let bc_rows = RowSampler::for_switches(
-        data,
-        cfg.bc_switch_weight,
-        cfg.bc_switch_window,
-        cfg.bc_switch_fraction,
-    );
-    for step in 0..cfg.bc_steps {
-        let lr = linear_decay(cfg.bc_lr, cfg.bc_lr_end_fraction, step, cfg.bc_steps);
-        for adam in &mut adams {
-            adam.cfg.lr = lr;
-        }
-        let idx = bc_rows.sample(&mut rng, cfg.batch);
-        let (o, a) = b.gather(&idx, false);
-        let x = pis[0].obs_tensor(o.view())?;
-        let at = farl_models::nn::mat_from_view(&dev, a.view());
-        let lps: Vec<Vec<f32>> = pis
-            .iter()
-            .map(|p| p.dist(x.clone()).log_prob(&at).as_vec())
-            .collect();
-        bc_loss = 0.0;
-        for (i, p) in pis.iter_mut().enumerate() {
-            // Per-row weight: the α terms cancel for the member that is already the most likely.
-            let w: Vec<f32> = (0..idx.len())
-                .map(|r| {
-                    let best = (0..members)
-                        .max_by(|&j, &k| lps[j][r].total_cmp(&lps[k][r]))
-                        .expect("members");
-                    if best == i {
-                        1.0
-                    } else {
-                        1.0 + cfg.alpha
-                    }
-                })
-                .collect();
-            let wt = dev.tensor_from_vec(w, (idx.len(), 1));
-            let lp = p.dist(trace(x.clone())).log_prob(&at);
-            let loss = (lp * wt).mean().negate();
-            bc_loss += loss.array() / members as f32;
+            .normalizer(self.norm.clone());
+        let mut value = ValueNet::new(vcfg, derive_seed(self.seed, 1))?;
+        let mut adam = Adam::new(AdamConfig::default().lr(cfg.value_lr));
+        let dev = value.dev().clone();
+        let mut vloss = TailMean::over_last(LOSS_WINDOW, cfg.value_steps);
+        for step in 0..cfg.value_steps {
+            sample_idx(&mut self.rng, b.len(), cfg.batch, &mut mb.idx);
+            gather(b.obs, b.od, &mb.idx, &mut mb.obs);
+            mb.targets.clear();
+            mb.targets.extend(mb.idx.iter().map(|&i| returns[i]));
+            let y = dev.tensor_from_vec(mb.targets.clone(), (mb.idx.len(), 1));
+            let v = value.forward(trace(value.obs_tensor(rows_view(&mb.obs, b.od))?));
+            let loss = (v - y).square().mean();
+            vloss.record(step, loss.array());
             let mut g = loss.backward();
-            adams[i].step(p.store_mut(), &mut g);
+            adam.step(value.store_mut(), &mut g);
         }
+        let vloss = vloss.mean();
+        self.metrics.insert("value/mse", vloss);
+        (self.log)(&format!(
+            "V fitted: mse {vloss:.4} (mean of the last {LOSS_WINDOW} batches)"
+        ));
+        Ok(value)
     }
-    let ll_bc: Vec<f64> = pis
-        .iter()
-        .map(|p| mean_log_likelihood(p, data))
-        .collect::<Result<_>>()?;
-    metrics.insert("bc/loss", bc_loss as f64);
-    metrics.insert(
-        "bc/loglik_after",
-        ll_bc.iter().sum::<f64>() / ll_bc.len() as f64,
-    );
-    log(&format!(
-        "BC ensemble of {members}: log-likelihood {:.2} -> {:.2}",
-        metrics.get("bc/loglik_before").unwrap_or(0.0),
-        metrics.get("bc/loglik_after").unwrap_or(0.0)
-    ));
 
-    // 3. Dynamics ensemble for OPE.
-    let mut dyn_cfg = DynamicsEnsembleConfig::new(od, ad);
-    dyn_cfg.members = 3;
-    dyn_cfg.hidden = vec![200, 200];
-    dyn_cfg.normalizer = Some(norm.clone());
-    let mut dynamics = DynamicsEnsemble::new(dyn_cfg, derive_seed(seed, 3))?;
-    let mut dyn_loss = 0.0;
-    if cfg.improve_steps > 0 {
+    /// Stage 1b: Q(s, a) ← r + γ·Q'(s', a') (SARSA, twin, Polyak target).
+    fn fit_q(&mut self, value: &ValueNet) -> Result<QNet> {
+        let (cfg, b, mb) = (self.cfg, &self.b, &mut self.mb);
+        let data = b.data;
+        let (next_idx, bootstrap_v) = sarsa_links(data, value)?;
+        let qcfg = QNetConfig::new(b.od, b.ad)
+            .hidden(&cfg.value_hidden)
+            .normalizer(self.norm.clone());
+        let mut q = QNet::new(qcfg.clone(), derive_seed(self.seed, 2))?;
+        let mut q_target = QNet::new(qcfg, derive_seed(self.seed, 2))?;
+        q_target.store_mut().copy_from_store(q.store())?;
+        let qids: Vec<_> = q.store().ids().collect();
+        let mut adam = Adam::new(AdamConfig::default().lr(cfg.value_lr));
+        let dev = q.dev().clone();
+        let rewards = data.rewards();
+        let mut qloss = TailMean::over_last(LOSS_WINDOW, cfg.q_steps);
+        for step in 0..cfg.q_steps {
+            sample_idx(&mut self.rng, b.len(), cfg.batch, &mut mb.idx);
+            gather(b.obs, b.od, &mb.idx, &mut mb.obs);
+            gather(b.actions, b.ad, &mb.idx, &mut mb.actions);
+            mb.next.clear();
+            mb.next
+                .extend(mb.idx.iter().map(|&i| next_idx[i].unwrap_or(i)));
+            gather(b.obs, b.od, &mb.next, &mut mb.next_obs);
+            gather(b.actions, b.ad, &mb.next, &mut mb.next_actions);
+            let (o2, a2) = (
+                rows_view(&mb.next_obs, b.od),
+                rows_view(&mb.next_actions, b.ad),
+            );
+            let q_next = q_target.predict_min(o2, a2)?;
+            mb.targets.clear();
+            mb.targets
+                .extend(mb.idx.iter().zip(&q_next).map(|(&i, &qn)| {
+                    let next = (next_idx[i], qn, bootstrap_v[i]);
+                    sarsa_target(cfg, rewards[i], data.terminated()[i], next)
+                }));
+            let yt = dev.tensor_from_vec(mb.targets.clone(), (mb.idx.len(), 1));
+            let (o, a) = (rows_view(&mb.obs, b.od), rows_view(&mb.actions, b.ad));
+            let outs = q.forward_all(trace(q.input_tensor(o, a)?));
+            let mut loss: Option<Tensor<(), f32, Cpu, _>> = None;
+            for out in outs {
+                let l = (out - yt.clone()).square().mean();
+                loss = Some(match loss {
+                    None => l,
+                    Some(acc) => acc + l,
+                });
+            }
+            let Some(loss) = loss else {
+                return Err(Error::Config {
+                    context: "uni-o4".into(),
+                    message: "the Q ensemble has no members".into(),
+                });
+            };
+            qloss.record(step, loss.array());
+            let mut g = loss.backward();
+            adam.step(q.store_mut(), &mut g);
+            polyak_update(q_target.store_mut(), &qids, q.store(), &qids, cfg.tau);
+        }
+        let qloss = qloss.mean();
+        self.metrics.insert("q/mse", qloss);
+        (self.log)(&format!(
+            "Q fitted (SARSA): TD mse {qloss:.4} (sum over the twins, mean of the last {LOSS_WINDOW} batches)"
+        ));
+        Ok(q)
+    }
+
+    /// Stage 2: the ensemble behaviour-cloned with the diversity term. Returns the members and their
+    /// mean log-likelihoods of the data.
+    fn clone_ensemble(&mut self) -> Result<(Vec<GaussianPolicy>, Vec<f64>)> {
+        let (cfg, b) = (self.cfg, &self.b);
+        let members = cfg.members.max(1);
+        let policy_norm = self.norm.clone().ignoring(&cfg.policy_ignored_obs);
+        let mut pis: Vec<GaussianPolicy> = (0..members)
+            .map(|m| {
+                GaussianPolicy::try_new(
+                    GaussianPolicyConfig::new(b.od, b.ad)
+                        .hidden(&cfg.policy_hidden)
+                        .normalizer(policy_norm.clone()),
+                    derive_seed(self.seed, 10 + m as u64),
+                )
+            })
+            .collect::<std::result::Result<_, _>>()?;
+        let before = mean_log_likelihood(&pis[0], b.data)?;
+        self.metrics.insert("bc/loglik_before", before);
+        let mut adams: Vec<Adam> = (0..members)
+            .map(|_| Adam::new(AdamConfig::default().lr(cfg.bc_lr)))
+            .collect();
+        let rows = RowSampler::for_switches(
+            b.data,
+            cfg.bc_switch_weight,
+            cfg.bc_switch_window,
+            cfg.bc_switch_fraction,
+        );
+        let mut bc_loss = 0.0;
+        for step in 0..cfg.bc_steps {
+            let lr = linear_decay(cfg.bc_lr, cfg.bc_lr_end_fraction, step, cfg.bc_steps);
+            for adam in &mut adams {
+                adam.cfg.lr = lr;
+            }
+            rows.sample(&mut self.rng, cfg.batch, &mut self.mb.idx);
+            bc_loss = bc_step(&mut pis, &mut adams, b, &mut self.mb, cfg.alpha)?;
+        }
+        let ll_bc: Vec<f64> = pis
+            .iter()
+            .map(|p| mean_log_likelihood(p, b.data))
+            .collect::<Result<_>>()?;
+        let after = ll_bc.iter().sum::<f64>() / ll_bc.len() as f64;
+        self.metrics.insert("bc/loss", bc_loss as f64);
+        self.metrics.insert("bc/loglik_after", after);
+        (self.log)(&format!(
+            "BC ensemble of {members}: log-likelihood {before:.2} -> {after:.2}"
+        ));
+        Ok((pis, ll_bc))
+    }
+
+    /// Stage 3: the dynamics ensemble for OPE (trained only when there is an improvement to gate).
+    fn fit_dynamics(&mut self) -> Result<DynamicsEnsemble> {
+        let (cfg, b, mb) = (self.cfg, &self.b, &mut self.mb);
+        let mut dyn_cfg = DynamicsEnsembleConfig::new(b.od, b.ad);
+        dyn_cfg.members = 3;
+        dyn_cfg.hidden = vec![200, 200];
+        dyn_cfg.normalizer = Some(self.norm.clone());
+        let mut dynamics = DynamicsEnsemble::new(dyn_cfg, derive_seed(self.seed, 3))?;
+        if cfg.improve_steps == 0 {
+            return Ok(dynamics);
+        }
+        let rewards = b.data.rewards();
+        let mut dyn_loss = 0.0;
         for _ in 0..cfg.dyn_steps {
-            let idx = sample_idx(&mut rng, n, cfg.batch);
-            let (o, a) = b.gather(&idx, false);
-            let (o2, _) = b.gather(&idx, true);
-            let r: Vec<f32> = idx.iter().map(|&i| rewards[i] * cfg.reward_scale).collect();
+            sample_idx(&mut self.rng, b.len(), cfg.batch, &mut mb.idx);
+            gather(b.obs, b.od, &mb.idx, &mut mb.obs);
+            gather(b.actions, b.ad, &mb.idx, &mut mb.actions);
+            gather(b.next_obs, b.od, &mb.idx, &mut mb.next_obs);
+            mb.targets.clear();
+            mb.targets
+                .extend(mb.idx.iter().map(|&i| rewards[i] * cfg.reward_scale));
             dyn_loss = dynamics.train_step(
-                o.view(),
-                a.view(),
-                o2.view(),
-                ndarray::ArrayView1::from(&r),
+                rows_view(&mb.obs, b.od),
+                rows_view(&mb.actions, b.ad),
+                rows_view(&mb.next_obs, b.od),
+                ndarray::ArrayView1::from(&mb.targets),
             )?;
         }
-        metrics.insert("dynamics/mse", dyn_loss as f64);
-        log(&format!("dynamics ensemble fitted: mse {dyn_loss:.4}"));
+        self.metrics.insert("dynamics/mse", dyn_loss as f64);
+        (self.log)(&format!("dynamics ensemble fitted: mse {dyn_loss:.4}"));
+        Ok(dynamics)
     }
 
-    // 4. OPE-gated PPO-clip improvement, per member.
-    let starts = ope_start_states(data, cfg.ope_starts, &mut rng);
-    let mut best_member = 0;
-    let mut best_score = f32::NEG_INFINITY;
-    let mut handed: Vec<(GaussianPolicy, f32)> = Vec::with_capacity(members);
-    for (m, pi_bc) in pis.into_iter().enumerate() {
-        let base = ope_score(&pi_bc, &dynamics, &q, &starts, cfg.ope_horizon)?;
-        let mut best = base;
+    /// Stage 4: Member `m`'s OPE-gated PPO-clip improvement from its clone `pi_bc` (whose mean
+    /// log-likelihood of the data was `ll_bc`). Returns the last accepted policy and its score.
+    fn improve_member(
+        &mut self,
+        m: usize,
+        pi_bc: GaussianPolicy,
+        models: &Models<'_>,
+        starts: &Array2<f32>,
+        ll_bc: f64,
+    ) -> Result<(GaussianPolicy, f32)> {
+        let cfg = self.cfg;
+        let horizon = cfg.ope_horizon;
+        let base = ope_score(&pi_bc, models.dynamics, models.q, starts, horizon)?;
+        let (mut best, mut accepted) = (base, 0);
         let mut pi_old = pi_bc.clone();
         let mut pi = pi_bc;
         let mut adam = Adam::new(
@@ -563,33 +648,12 @@ pub fn train(
                 .lr(cfg.improve_lr)
                 .clip(cfg.max_grad_norm),
         );
-        let mut accepted = 0;
         for k in 0..cfg.improve_steps {
             adam.cfg.lr = linear_decay(cfg.improve_lr, 0.0, k, cfg.improve_steps);
             let clip = linear_decay(cfg.clip, 0.0, k, cfg.improve_steps);
-            let idx = sample_idx(&mut rng, n, cfg.improve_batch);
-            let (o, _) = b.gather(&idx, false);
-            let rows = idx.len();
-            let mut a = Array2::zeros((rows, ad));
-            pi_old.act_batch(o.view(), ActMode::Sample, &mut rng, a.view_mut())?;
-            let at = farl_models::nn::mat_from_view(&dev, a.view());
-            let x = pi.obs_tensor(o.view())?;
-            let old_lp = pi_old.dist(x.clone()).log_prob(&at);
-            let qv = q.predict_min(o.view(), a.view())?;
-            let vv = value.predict(o.view())?;
-            let mut adv: Vec<f32> = qv.iter().zip(&vv).map(|(q, v)| q - v).collect();
-            crate::gae::normalize_advantages(&mut adv);
-            let adv_t = dev.tensor_from_vec(adv, (rows, 1));
-            let ratio = (pi.dist(trace(x)).log_prob(&at) - old_lp)
-                .clamp(-crate::ppo::MAX_LOG_RATIO, crate::ppo::MAX_LOG_RATIO)
-                .exp();
-            let s1 = ratio.with_empty_tape() * adv_t.clone();
-            let s2 = ratio.clamp(1.0 - clip, 1.0 + clip) * adv_t;
-            let loss = s1.minimum(s2).mean().negate();
-            let mut g = loss.backward();
-            adam.step(pi.store_mut(), &mut g);
+            self.improve_step(&mut pi, &pi_old, &mut adam, models, clip)?;
             if (k + 1) % cfg.ope_every.max(1) == 0 || k + 1 == cfg.improve_steps {
-                let s = ope_score(&pi, &dynamics, &q, &starts, cfg.ope_horizon)?;
+                let s = ope_score(&pi, models.dynamics, models.q, starts, horizon)?;
                 if s > best {
                     best = s;
                     pi_old = pi.clone();
@@ -597,34 +661,148 @@ pub fn train(
                 }
             }
         }
-        metrics.insert(format!("ope/member{m}_bc"), base as f64);
-        metrics.insert(format!("ope/member{m}_final"), best as f64);
-        metrics.insert(format!("ope/member{m}_accepted"), accepted as f64);
+        self.metrics
+            .insert(format!("ope/member{m}_bc"), base as f64);
+        self.metrics
+            .insert(format!("ope/member{m}_final"), best as f64);
+        self.metrics
+            .insert(format!("ope/member{m}_accepted"), accepted as f64);
         // How far the improvement moved the member from the demos' actions: the OPE gate scores
         // with the same Q that the update climbs, so it cannot see Q being exploited off the data.
-        let ll = mean_log_likelihood(&pi_old, data)?;
-        metrics.insert(format!("ope/member{m}_loglik"), ll);
-        log(&format!(
-            "member {m}: OPE {base:.3} -> {best:.3} ({accepted} accepted updates), log-likelihood {:.2} -> {ll:.2}",
-            ll_bc[m]
+        let ll = mean_log_likelihood(&pi_old, self.b.data)?;
+        self.metrics.insert(format!("ope/member{m}_loglik"), ll);
+        (self.log)(&format!(
+            "member {m}: OPE {base:.3} -> {best:.3} ({accepted} accepted updates), log-likelihood {ll_bc:.2} -> {ll:.2}"
         ));
-        if best > best_score {
-            best_score = best;
-            best_member = m;
-        }
-        handed.push((pi_old, best));
+        Ok((pi_old, best))
     }
-    metrics.insert("handover/member", best_member as f64);
-    metrics.insert("handover/ope", best_score as f64);
-    let policy = handed[best_member].0.clone();
-    metrics.insert("policy/loglik", mean_log_likelihood(&policy, data)?);
-    Ok(UniO4Output {
-        policy,
-        members: handed,
-        value,
-        q,
-        metrics,
-    })
+
+    /// One improvement step: actions sampled from π_old on a fresh minibatch of states, A =
+    /// Q(s, a) − V(s) normalised, one PPO-clip step of π ([`crate::clip::actor_step`]).
+    fn improve_step(
+        &mut self,
+        pi: &mut GaussianPolicy,
+        pi_old: &GaussianPolicy,
+        adam: &mut Adam,
+        models: &Models<'_>,
+        clip: f32,
+    ) -> Result<StepStats> {
+        let (b, mb) = (&self.b, &mut self.mb);
+        sample_idx(&mut self.rng, b.len(), self.cfg.improve_batch, &mut mb.idx);
+        gather(b.obs, b.od, &mb.idx, &mut mb.obs);
+        let rows = mb.idx.len();
+        mb.actions.clear();
+        mb.actions.resize(rows * b.ad, 0.0);
+        let o = rows_view(&mb.obs, b.od);
+        let a = ArrayViewMut2::from_shape((rows, b.ad), &mut mb.actions[..]).expect("rows");
+        let old_lp = pi_old.sample_with_log_probs(o, &mut self.rng, a)?;
+        let a = rows_view(&mb.actions, b.ad);
+        let qv = models.q.predict_min(o, a)?;
+        let vv = models.value.predict(o)?;
+        mb.targets.clear();
+        mb.targets.extend(qv.iter().zip(&vv).map(|(q, v)| q - v));
+        crate::gae::normalize_advantages(&mut mb.targets);
+        // Every sampled row counts.
+        mb.weights.clear();
+        mb.weights.resize(rows, 1.0);
+        let batch = ActorBatch {
+            rows: &mb.idx,
+            obs: o,
+            actions: &mb.actions,
+            old_log_probs: &old_lp,
+            advantages: &mb.targets,
+            weights: &mb.weights,
+        };
+        actor_step(pi, adam, &batch, clip, 0.0, None)
+    }
+
+    /// Stage 5: hands over the member with the best OPE score, and every member with its score.
+    fn hand_over(
+        mut self,
+        handed: Vec<(GaussianPolicy, f32)>,
+        value: ValueNet,
+        q: QNet,
+    ) -> Result<UniO4Output> {
+        let (mut best, mut best_score) = (0, f32::NEG_INFINITY);
+        for (m, &(_, score)) in handed.iter().enumerate() {
+            if score > best_score {
+                (best, best_score) = (m, score);
+            }
+        }
+        let policy = handed[best].0.clone();
+        self.metrics.insert("handover/member", best as f64);
+        self.metrics.insert("handover/ope", best_score as f64);
+        let ll = mean_log_likelihood(&policy, self.b.data)?;
+        self.metrics.insert("policy/loglik", ll);
+        Ok(UniO4Output {
+            policy,
+            members: handed,
+            value,
+            q,
+            metrics: self.metrics,
+        })
+    }
+}
+
+/// The SARSA target of a transition with reward `reward`: the scaled reward alone where the
+/// episode terminated, plus γ·Q'(s', a') where the episode goes on, γ·V(s') at a truncated end.
+/// `next` holds the index of the next transition, Q' there and V(s').
+fn sarsa_target(
+    cfg: &UniO4Config,
+    reward: f32,
+    terminated: bool,
+    next: (Option<usize>, f32, f32),
+) -> f32 {
+    let r = cfg.reward_scale * reward;
+    match (next.0, terminated) {
+        (_, true) => r,
+        (Some(_), false) => r + cfg.gamma * next.1,
+        (None, false) => r + cfg.gamma * next.2,
+    }
+}
+
+/// One BC step of every member on the minibatch rows `mb.idx`, weighted by the diversity term
+/// with weight `alpha`. Returns the loss averaged over the members.
+fn bc_step(
+    pis: &mut [GaussianPolicy],
+    adams: &mut [Adam],
+    b: &Batches<'_>,
+    mb: &mut Minibatch,
+    alpha: f32,
+) -> Result<f32> {
+    let members = pis.len();
+    gather(b.obs, b.od, &mb.idx, &mut mb.obs);
+    gather(b.actions, b.ad, &mb.idx, &mut mb.actions);
+    let rows = mb.idx.len();
+    let x = pis[0].obs_tensor(rows_view(&mb.obs, b.od))?;
+    let at = farl_models::nn::mat_from_view(pis[0].dev(), rows_view(&mb.actions, b.ad));
+    let lps: Vec<Vec<f32>> = pis
+        .iter()
+        .map(|p| p.dist(x.clone()).log_prob(&at).as_vec())
+        .collect();
+    let mut bc_loss = 0.0;
+    for (i, p) in pis.iter_mut().enumerate() {
+        // Per-row weight: the α terms cancel for the member that is already the most likely.
+        let w: Vec<f32> = (0..rows)
+            .map(|r| {
+                let best = (0..members)
+                    .max_by(|&j, &k| lps[j][r].total_cmp(&lps[k][r]))
+                    .unwrap_or(i);
+                if best == i {
+                    1.0
+                } else {
+                    1.0 + alpha
+                }
+            })
+            .collect();
+        let wt = p.dev().tensor_from_vec(w, (rows, 1));
+        let lp = p.dist(trace(x.clone())).log_prob(&at);
+        let loss = (lp * wt).mean().negate();
+        bc_loss += loss.array() / members as f32;
+        let mut g = loss.backward();
+        adams[i].step(p.store_mut(), &mut g);
+    }
+    Ok(bc_loss)
 }
 
 /// For each transition: the index of the next transition of its episode (the SARSA a'), and V(s')
@@ -807,7 +985,8 @@ pub(crate) mod tests {
         // The top 7.5% of 40 rows: the 3 with the highest scores, steps 19–21 (1 at the switch,
         // 0.75 on each side).
         let sampler = RowSampler::for_switches(&data, 9.0, 4, 0.075);
-        let draws = sampler.sample(&mut rng, 100_000);
+        let mut draws = Vec::new();
+        sampler.sample(&mut rng, 100_000, &mut draws);
         let boosted = draws.iter().filter(|&&i| (19..=21).contains(&i)).count();
         // 3 rows × 9 against 37 rows × 1.
         let share = boosted as f64 / draws.len() as f64;

@@ -2,11 +2,12 @@
 
 use std::path::Path;
 
-use ndarray::ArrayView2;
+use ndarray::{ArrayView2, ArrayViewMut2};
+use rand::RngCore;
 
 use crate::error::Result;
 use crate::metrics::Metrics;
-use crate::policy::Policy;
+use crate::policy::{ActMode, Policy};
 
 /// One vectorised env step as the learner sees it: what was observed, what was *executed* (after
 /// the shield), and what came of it. Rows are envs.
@@ -34,13 +35,29 @@ pub struct StepBatch<'a> {
     pub shielded: &'a [bool],
 }
 
-/// An online RL algorithm (PPO, PPO-Lagrangian, P3O, CPO...). The runner asks `policy()` for
-/// actions, passes each executed step to `observe`, and calls `update` whenever `ready()`.
+/// An online RL algorithm (PPO, PPO-Lagrangian, P3O, CPO...). Every vectorised step the runner
+/// asks `act` for the proposals, passes the executed step to `observe`, and calls `update`
+/// whenever `ready()`.
 pub trait Learner: Send {
     /// The policy being trained.
     fn policy(&self) -> &dyn Policy;
 
-    /// Records one vectorised step.
+    /// Samples this step's proposals for `obs` into `actions_out`, drawing the noise from `rng`
+    /// as `policy().act_batch` with [`ActMode::Sample`] does, and keeps what `observe` needs of
+    /// them (log-probabilities, values: CleanRL's `get_action_and_value`), so that `observe` does
+    /// not evaluate the policy again for rows the shield let through. The default samples from
+    /// `policy()` and keeps nothing.
+    fn act(
+        &mut self,
+        obs: ArrayView2<'_, f32>,
+        rng: &mut dyn RngCore,
+        actions_out: ArrayViewMut2<'_, f32>,
+    ) -> Result<()> {
+        self.policy()
+            .act_batch(obs, ActMode::Sample, rng, actions_out)
+    }
+
+    /// Records one vectorised step (the one `act` was last called for, or any other).
     fn observe(&mut self, batch: &StepBatch<'_>) -> Result<()>;
 
     /// True when enough data has been observed for an update (e.g. a full PPO rollout).

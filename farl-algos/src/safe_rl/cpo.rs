@@ -1,4 +1,4 @@
-//! CPO, constrained policy optimisation (Achiam et al. 2017, DESIGN §5.5). Each update solves
+//! CPO, constrained policy optimisation (Achiam et al. 2017). Each update solves
 //!
 //!   max_Δ gᵀΔ  s.t.  c + bᵀΔ ≤ 0,  ½ ΔᵀHΔ ≤ δ
 //!
@@ -8,19 +8,23 @@
 //! (15 iterations); the dual gives the step in the paper's cases — whole trust region feasible,
 //! partly feasible, or infeasible (then a pure cost-decreasing recovery step) — and a backtracking
 //! line search keeps the real KL under δ, the cost surrogate within the linear budget and, where the
-//! problem is feasible, the reward surrogate from getting worse. The critics are fitted afterwards
-//! with PPO's minibatch regression.
-
-use std::path::Path;
+//! problem is feasible, the reward surrogate from getting worse. The surrogates average over the
+//! rows the actor learns from (`shielded_steps`). The critics are fitted afterwards with PPO's
+//! minibatch regression, and the update reports PPO's policy statistics.
 
 use dfdx::prelude::*;
-use farl_core::{BuildContext, Learner, Metrics, Policy, Result, StepBatch};
+use farl_core::{BuildContext, Learner, Metrics, Policy, Result};
+use farl_models::dist::gaussian_entropy;
 use farl_models::nets::GaussianPolicy;
 use farl_models::nn::{mat_from_view, trace, Grads, Mat, ParamStore};
+use ndarray::ArrayView2;
 use serde::{Deserialize, Serialize};
 
-use super::{ActorObjective, CostConfig, SafeRlCore};
-use crate::ppo::{PpoConfig, MAX_LOG_RATIO};
+use super::{Advantages, CostConfig, SafeRlAlgorithm, SafeRlCore, SafeRlLearner};
+use crate::clip::{PolicyStats, MAX_LOG_RATIO};
+use crate::epochs::gather;
+use crate::ppo::PpoConfig;
+use crate::rollout::RolloutBuffer;
 
 /// `cpo` options.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -179,27 +183,16 @@ pub fn cpo_step(
             })
         }
         CpoCase::PartlyFeasible | CpoCase::ViolatedPartlyFeasible => {
-            // λ* minimises the dual over λ ≥ 0; it is piecewise, with ν* > 0 on
-            // Λ_a = {λ : λc − r > 0} and ν* = 0 on Λ_b. A region that is empty (its bounds cross,
-            // or it lies below 0) cannot hold λ*.
-            let rc = r / c;
-            let (ra, rb) = if c < 0.0 {
-                ((0.0, rc), (rc.max(0.0), f64::INFINITY))
-            } else {
-                ((rc.max(0.0), f64::INFINITY), (0.0, rc))
+            let d = Dual {
+                q,
+                r,
+                s,
+                c,
+                delta,
+                a_coef,
+                b_coef,
             };
-            let pick = |v: f64, (lo, hi): (f64, f64)| (lo <= hi).then(|| v.max(lo).min(hi));
-            let lam_a = pick((a_coef.max(0.0) / b_coef.max(EPS)).sqrt(), ra);
-            let lam_b = pick((q / (2.0 * delta)).sqrt(), rb);
-            let f_a = lam_a.map_or(f64::NEG_INFINITY, |l| {
-                -0.5 * (a_coef / (l + EPS) + b_coef * l) - r * c / s
-            });
-            let f_b = lam_b.map_or(f64::NEG_INFINITY, |l| {
-                -0.5 * (q / (l + EPS) + 2.0 * delta * l)
-            });
-            let (lam_a, lam_b) = (lam_a.unwrap_or(0.0), lam_b.unwrap_or(0.0));
-            let lambda = if f_a >= f_b { lam_a } else { lam_b };
-            let nu = ((lambda * c - r) / s).max(0.0);
+            let (lambda, nu) = d.partly_feasible();
             let step = x
                 .iter()
                 .zip(&y)
@@ -212,6 +205,57 @@ pub fn cpo_step(
                 nu,
             })
         }
+    }
+}
+
+/// The scalars of the CPO dual (Achiam et al. 2017, App. 10.2): q = gᵀH⁻¹g, r = (−g)ᵀH⁻¹b,
+/// s = bᵀH⁻¹b, c, δ, A = q − r²/s and B = 2δ − c²/s.
+#[derive(Clone, Copy)]
+struct Dual {
+    q: f64,
+    r: f64,
+    s: f64,
+    c: f64,
+    delta: f64,
+    a_coef: f64,
+    b_coef: f64,
+}
+
+impl Dual {
+    /// λ* and ν* where only part of the trust region is feasible.
+    fn partly_feasible(&self) -> (f64, f64) {
+        const EPS: f64 = 1e-8;
+        let Dual {
+            q,
+            r,
+            s,
+            c,
+            delta,
+            a_coef,
+            b_coef,
+        } = *self;
+        // λ* minimises the dual over λ ≥ 0; it is piecewise, with ν* > 0 on
+        // Λ_a = {λ : λc − r > 0} and ν* = 0 on Λ_b. A region that is empty (its bounds cross,
+        // or it lies below 0) cannot hold λ*.
+        let rc = r / c;
+        let (ra, rb) = if c < 0.0 {
+            ((0.0, rc), (rc.max(0.0), f64::INFINITY))
+        } else {
+            ((rc.max(0.0), f64::INFINITY), (0.0, rc))
+        };
+        let pick = |v: f64, (lo, hi): (f64, f64)| (lo <= hi).then(|| v.max(lo).min(hi));
+        let lam_a = pick((a_coef.max(0.0) / b_coef.max(EPS)).sqrt(), ra);
+        let lam_b = pick((q / (2.0 * delta)).sqrt(), rb);
+        let f_a = lam_a.map_or(f64::NEG_INFINITY, |l| {
+            -0.5 * (a_coef / (l + EPS) + b_coef * l) - r * c / s
+        });
+        let f_b = lam_b.map_or(f64::NEG_INFINITY, |l| {
+            -0.5 * (q / (l + EPS) + 2.0 * delta * l)
+        });
+        let (lam_a, lam_b) = (lam_a.unwrap_or(0.0), lam_b.unwrap_or(0.0));
+        let lambda = if f_a >= f_b { lam_a } else { lam_b };
+        let nu = ((lambda * c - r) / s).max(0.0);
+        (lambda, nu)
     }
 }
 
@@ -306,68 +350,185 @@ fn fisher_vector_product(
     Ok(hv)
 }
 
-/// The `cpo` learner.
-pub struct CpoLearner {
-    core: SafeRlCore,
+/// The rollout as the old policy saw it: normalised observations, the stored actions and their
+/// behaviour log-probabilities, and the old policy's means and log-stds.
+struct OldPolicy {
+    x: Mat,
+    act: Mat,
+    log_probs: Vec<f32>,
+    log_probs_t: Mat,
+    mean: Vec<f32>,
+    log_std: Vec<f32>,
+}
+
+impl OldPolicy {
+    fn of(actor: &GaussianPolicy, buf: &RolloutBuffer) -> Result<Self> {
+        let n = buf.len();
+        let x = actor.obs_tensor(buf.obs_view())?;
+        let act = mat_from_view(actor.dev(), buf.actions_view());
+        let log_probs = buf.log_probs[..n].to_vec();
+        let log_probs_t = actor.dev().tensor_from_vec(log_probs.clone(), (n, 1));
+        let d = actor.dist(x.clone());
+        Ok(Self {
+            x,
+            act,
+            log_probs,
+            log_probs_t,
+            mean: d.mean.as_vec(),
+            log_std: d.log_std.as_vec(),
+        })
+    }
+}
+
+/// Gradient of E[exp(log π − log π_old)·A] at the actor's current parameters.
+fn surrogate_grad(actor: &GaussianPolicy, old: &OldPolicy, adv: &[f32]) -> Vec<f32> {
+    let a = actor.dev().tensor_from_vec(adv.to_vec(), (adv.len(), 1));
+    let lp = actor.dist(trace(old.x.clone())).log_prob(&old.act);
+    let loss = ((lp - old.log_probs_t.clone())
+        .clamp(-MAX_LOG_RATIO, MAX_LOG_RATIO)
+        .exp()
+        * a)
+        .mean();
+    let mut grads = loss.backward();
+    flat_grad(actor.store(), &mut grads)
+}
+
+/// The advantages with the rows the actor skips left out, w·A·n/Σw, so that a surrogate's mean
+/// over all rows is its mean over the learned ones (the advantages themselves where every row
+/// counts).
+fn learned_rows(adv: &[f32], weights: &[f32]) -> Vec<f32> {
+    let k = weights.len() as f32 / weights.iter().sum::<f32>().max(1.0);
+    adv.iter().zip(weights).map(|(a, w)| a * w * k).collect()
+}
+
+/// The Fisher-vector products' inputs: at most `max_rows` evenly strided rows of the rollout.
+fn fisher_data(
+    actor: &GaussianPolicy,
+    buf: &RolloutBuffer,
+    old: &OldPolicy,
+    max_rows: usize,
+) -> Result<FisherData> {
+    let (n, od, ad) = (buf.len(), actor.obs_dim(), actor.act_dim());
+    let stride = n.div_ceil(max_rows.max(1)).max(1);
+    let rows: Vec<usize> = (0..n).step_by(stride).collect();
+    let (mut obs, mut log_std) = (Vec::new(), Vec::new());
+    gather(&buf.obs, od, &rows, &mut obs);
+    gather(&old.log_std, ad, &rows, &mut log_std);
+    let obs = ArrayView2::from_shape((rows.len(), od), &obs[..]).expect("gathered rows");
+    Ok(FisherData {
+        x: actor.obs_tensor(obs)?,
+        rows: rows.len(),
+        act_dim: ad,
+        inv_var: log_std.iter().map(|&l| (-2.0 * l).exp()).collect(),
+    })
+}
+
+/// A step the line search accepted.
+struct Accepted {
+    frac: f32,
+    kl: f32,
+    improve: f32,
+    cost_diff: f32,
+    log_ratios: Vec<f32>,
+    log_std: Vec<f32>,
+}
+
+/// Backtracks along `sol.step` from `theta` until the real KL stays under δ, the cost surrogate
+/// within the linear budget −c and, in the feasible cases, the reward surrogate does not get
+/// worse. Leaves the actor at the accepted candidate (or the last one tried).
+#[allow(clippy::too_many_arguments)]
+fn line_search(
+    actor: &mut GaussianPolicy,
+    old: &OldPolicy,
+    theta: &[f32],
+    sol: &CpoStep,
+    reward: &[f32],
+    cost: &[f32],
+    c: f32,
+    cfg: &CpoConfig,
+) -> Result<Option<Accepted>> {
+    let n = reward.len();
+    let mean_of = |v: &[f32]| v.iter().sum::<f32>() / n.max(1) as f32;
+    let (surr_r0, surr_c0) = (mean_of(reward), mean_of(cost));
+    let mut frac = 1.0f32;
+    for _ in 0..cfg.line_search_steps.max(1) {
+        let cand: Vec<f32> = theta
+            .iter()
+            .zip(&sol.step)
+            .map(|(&t, &s)| t + frac * s)
+            .collect();
+        set_flat(actor.store_mut(), &cand)?;
+        let d = actor.dist(old.x.clone());
+        let log_std = d.log_std.as_vec();
+        let kl = mean_kl(&old.mean, &old.log_std, &d.mean.as_vec(), &log_std, n);
+        let lp = actor.dist(old.x.clone()).log_prob(&old.act).as_vec();
+        let log_ratios: Vec<f32> = lp
+            .iter()
+            .zip(&old.log_probs)
+            .map(|(l, o)| (l - o).clamp(-MAX_LOG_RATIO, MAX_LOG_RATIO))
+            .collect();
+        let (mut sr, mut sc) = (0.0f32, 0.0f32);
+        for k in 0..n {
+            let ratio = log_ratios[k].exp();
+            sr += ratio * reward[k];
+            sc += ratio * cost[k];
+        }
+        let (improve, cost_diff) = (sr / n as f32 - surr_r0, sc / n as f32 - surr_c0);
+        let feasible_case = (sol.case as u8) > 1;
+        let ok = kl.is_finite()
+            && improve.is_finite()
+            && kl <= cfg.target_kl
+            && !(feasible_case && improve < 0.0)
+            && cost_diff <= (-c).max(0.0);
+        if ok {
+            return Ok(Some(Accepted {
+                frac,
+                kl,
+                improve,
+                cost_diff,
+                log_ratios,
+                log_std,
+            }));
+        }
+        frac *= cfg.line_search_decay;
+    }
+    Ok(None)
+}
+
+/// CPO's update: the trust-region step of the actor, then PPO's critic epochs.
+pub struct Cpo {
     cfg: CpoConfig,
 }
+
+/// The `cpo` learner.
+pub type CpoLearner = SafeRlLearner<Cpo>;
 
 impl CpoLearner {
     /// A learner around a built core.
     pub fn new(core: SafeRlCore, cfg: CpoConfig) -> Self {
-        Self { core, cfg }
+        Self::from_parts(core, Cpo { cfg })
     }
+}
 
-    /// Gradient of E[exp(log π − log π_old)·A] at the current parameters.
-    fn surrogate_grad(&self, x: &Mat, act: &Mat, old_lp: &Mat, adv: &[f32]) -> Vec<f32> {
-        let actor = &self.core.actor;
-        let a = actor.dev().tensor_from_vec(adv.to_vec(), (adv.len(), 1));
-        let lp = actor.dist(trace(x.clone())).log_prob(act);
-        let loss = ((lp - old_lp.clone())
-            .clamp(-MAX_LOG_RATIO, MAX_LOG_RATIO)
-            .exp()
-            * a)
-            .mean();
-        let mut grads = loss.backward();
-        flat_grad(actor.store(), &mut grads)
-    }
-
-    fn update_actor(&mut self, adv: &super::Advantages) -> Result<Metrics> {
-        let cfg = self.cfg.clone();
-        let buf = self.core.buffer();
+impl Cpo {
+    /// Solves the CPO subproblem at the current policy and moves the actor by the line search's
+    /// step (or not at all).
+    fn step_actor(&self, core: &mut SafeRlCore, adv: &Advantages) -> Result<Metrics> {
+        let cfg = &self.cfg;
+        let buf = core.buffer(Self::NAME)?;
         let n = buf.len();
-        let ad = self.core.actor.act_dim();
-        let dev = self.core.actor.dev().clone();
-        let x = self.core.actor.obs_tensor(buf.obs_view())?;
-        let act = mat_from_view(&dev, buf.actions_view());
-        let old_lp_v = buf.log_probs[..n].to_vec();
-        let old_lp = dev.tensor_from_vec(old_lp_v.clone(), (n, 1));
-        let old = self.core.actor.dist(x.clone());
-        let (mean_o, ls_o) = (old.mean.as_vec(), old.log_std.as_vec());
-
-        let g = self.surrogate_grad(&x, &act, &old_lp, &adv.reward);
-        let b = self.surrogate_grad(&x, &act, &old_lp, &adv.cost);
-        let c = adv.ep_cost - self.core.cost.cost_limit;
-
-        let stride = n.div_ceil(cfg.fisher_rows.max(1)).max(1);
-        let rows: Vec<usize> = (0..n).step_by(stride).collect();
-        let od = self.core.actor.obs_dim();
-        let mut sub = Vec::with_capacity(rows.len() * od);
-        let mut inv_var = Vec::with_capacity(rows.len() * ad);
-        let obs = buf.obs_view();
-        for &r in &rows {
-            sub.extend(obs.row(r).iter().copied());
-            inv_var.extend(ls_o[r * ad..(r + 1) * ad].iter().map(|&l| (-2.0 * l).exp()));
-        }
-        let sub_v = ndarray::ArrayView2::from_shape((rows.len(), od), &sub[..]).expect("rows");
-        let fd = FisherData {
-            x: self.core.actor.obs_tensor(sub_v)?,
-            rows: rows.len(),
-            act_dim: ad,
-            inv_var,
-        };
-        let theta = self.core.actor.store().flat();
-        let actor = &mut self.core.actor;
+        let weights = buf.actor_weights[..n].to_vec();
+        let old = OldPolicy::of(&core.actor, buf)?;
+        let (reward, cost) = (
+            learned_rows(&adv.reward, &weights),
+            learned_rows(&adv.cost, &weights),
+        );
+        let g = surrogate_grad(&core.actor, &old, &reward);
+        let b = surrogate_grad(&core.actor, &old, &cost);
+        let c = adv.ep_cost - core.cost.cost_limit;
+        let fd = fisher_data(&core.actor, buf, &old, cfg.fisher_rows)?;
+        let theta = core.actor.store().flat();
+        let actor = &mut core.actor;
         let sol = cpo_step(
             &g,
             &b,
@@ -376,87 +537,44 @@ impl CpoLearner {
             |v| fisher_vector_product(actor, &fd, &theta, v, cfg.cg_damping),
             cfg.cg_iters,
         )?;
-
-        // Backtracking line search on the real policy.
-        let mean_of = |v: &[f32]| v.iter().sum::<f32>() / n.max(1) as f32;
-        let (surr_r0, surr_c0) = (mean_of(&adv.reward), mean_of(&adv.cost));
-        let mut accepted = None;
-        let mut frac = 1.0f32;
-        for _ in 0..cfg.line_search_steps.max(1) {
-            let cand: Vec<f32> = theta
-                .iter()
-                .zip(&sol.step)
-                .map(|(&t, &s)| t + frac * s)
-                .collect();
-            set_flat(self.core.actor.store_mut(), &cand)?;
-            let d = self.core.actor.dist(x.clone());
-            let kl = mean_kl(&mean_o, &ls_o, &d.mean.as_vec(), &d.log_std.as_vec(), n);
-            let lp = self.core.actor.dist(x.clone()).log_prob(&act).as_vec();
-            let (mut sr, mut sc) = (0.0f32, 0.0f32);
-            for k in 0..n {
-                let ratio = (lp[k] - old_lp_v[k])
-                    .clamp(-MAX_LOG_RATIO, MAX_LOG_RATIO)
-                    .exp();
-                sr += ratio * adv.reward[k];
-                sc += ratio * adv.cost[k];
-            }
-            let (improve, cost_diff) = (sr / n as f32 - surr_r0, sc / n as f32 - surr_c0);
-            let feasible_case = (sol.case as u8) > 1;
-            let ok = kl.is_finite()
-                && improve.is_finite()
-                && kl <= cfg.target_kl
-                && !(feasible_case && improve < 0.0)
-                && cost_diff <= (-c).max(0.0);
-            if ok {
-                accepted = Some((frac, kl, improve, cost_diff));
-                break;
-            }
-            frac *= cfg.line_search_decay;
-        }
+        let accepted = line_search(actor, &old, &theta, &sol, &reward, &cost, c, cfg)?;
         let mut m = Metrics::new()
             .with("cpo/case", sol.case as u8 as f64)
             .with("cpo/lambda", sol.lambda)
             .with("cpo/nu", sol.nu)
             .with("cpo/c", c as f64);
-        match accepted {
-            Some((f, kl, improve, cost_diff)) => {
-                m.insert("cpo/step_frac", f as f64);
-                m.insert("policy/approx_kl", kl as f64);
-                m.insert("cpo/surr_reward_gain", improve as f64);
-                m.insert("cpo/surr_cost_change", cost_diff as f64);
+        let entropy = |log_std: &[f32]| gaussian_entropy(log_std) / n.max(1) as f32;
+        let stats = match accepted {
+            Some(a) => {
+                m.insert("cpo/step_frac", a.frac as f64);
+                m.insert("cpo/kl", a.kl as f64);
+                m.insert("cpo/surr_reward_gain", a.improve as f64);
+                m.insert("cpo/surr_cost_change", a.cost_diff as f64);
+                PolicyStats::new(&a.log_ratios, &weights, core.ppo.clip, entropy(&a.log_std))
             }
             None => {
-                set_flat(self.core.actor.store_mut(), &theta)?;
+                set_flat(actor.store_mut(), &theta)?;
                 m.insert("cpo/step_frac", 0.0);
-                m.insert("policy/approx_kl", 0.0);
+                m.insert("cpo/kl", 0.0);
+                let unmoved = vec![0.0; n];
+                PolicyStats::new(&unmoved, &weights, core.ppo.clip, entropy(&old.log_std))
             }
-        }
+        };
+        stats.write(&mut m);
         Ok(m)
     }
 }
 
-impl Learner for CpoLearner {
-    fn policy(&self) -> &dyn Policy {
-        &self.core.actor
-    }
-    fn observe(&mut self, b: &StepBatch<'_>) -> Result<()> {
-        self.core.observe(b)
-    }
-    fn ready(&self) -> bool {
-        self.core.ready()
-    }
-    fn update(&mut self) -> Result<Metrics> {
-        self.core.check_ready("cpo")?;
-        let adv = self.core.advantages()?;
-        let mut m = self.update_actor(&adv)?;
-        let critics = self.core.epochs(&adv, ActorObjective::None)?;
+impl SafeRlAlgorithm for Cpo {
+    const NAME: &'static str = "cpo";
+
+    fn update(&mut self, core: &mut SafeRlCore, adv: &Advantages) -> Result<Metrics> {
+        let mut m = self.step_actor(core, adv)?;
+        let critics = core.epochs(adv, None)?;
         for (k, v) in critics.iter() {
             m.insert(k, v);
         }
-        Ok(self.core.finish_update(&adv, m))
-    }
-    fn save(&self, dir: &Path) -> Result<()> {
-        self.core.save(dir)
+        Ok(m)
     }
 }
 
@@ -467,7 +585,7 @@ fn build(cfg: CpoConfig, ctx: &BuildContext) -> Result<Box<dyn Learner>> {
 
 farl_core::register_learner!(
     "cpo",
-    "CPO: trust-region step by conjugate gradient (15 it.), KL 0.01, line search, feasibility/recovery cases (DESIGN §5.5)",
+    "CPO: trust-region step by conjugate gradient (15 it.), KL 0.01, line search, feasibility/recovery cases",
     CpoConfig,
     build
 );
@@ -610,8 +728,14 @@ mod tests {
         assert_eq!(report.updates.len(), 8);
         let mut accepted = 0;
         for u in &report.updates {
-            let kl = u.metrics.get("policy/approx_kl").unwrap();
+            let kl = u.metrics.get("cpo/kl").unwrap();
             assert!(kl <= cfg.target_kl as f64 + 1e-7, "KL {kl}");
+            let approx = u.metrics.get("policy/approx_kl").unwrap();
+            assert!(
+                approx.is_finite() && approx >= 0.0,
+                "approximate KL {approx}"
+            );
+            assert!(u.metrics.get("policy/entropy").unwrap().is_finite());
             accepted += (u.metrics.get("cpo/step_frac").unwrap() > 0.0) as usize;
         }
         assert!(accepted > 0, "no CPO step was accepted");

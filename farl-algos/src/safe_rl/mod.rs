@@ -1,11 +1,12 @@
-//! Safe-RL baselines fine-tuning the same pre-trained policy (DESIGN §5.5): [`ppo_lag`]
-//! (PPO-Lagrangian), [`p3o`] (penalised PPO) and [`cpo`] (constrained policy optimisation).
+//! Safe-RL baselines fine-tuning the same pre-trained policy: [`ppo_lag`] (PPO-Lagrangian),
+//! [`p3o`] (penalised PPO) and [`cpo`] (constrained policy optimisation).
 //!
-//! All three share PPO's rollout machinery — the [`RolloutBuffer`], [`compute_gae`], the reward
-//! scale, advantage normalisation and PPO's hyperparameters ([`PpoConfig`]) — and add what a
-//! constrained MDP needs on top, kept here in one place ([`SafeRlCore`]): a cost critic V_c(s), cost
-//! advantages from GAE over the per-step failure indicator, and the mean episode cost J_c of the
-//! rollout, compared against the budget `cost_limit`.
+//! All three are PPO's machinery — its rollout, reward advantages, hyperparameters
+//! ([`PpoConfig`]) and update loop ([`crate::epochs`]) — plus what a constrained MDP needs, kept
+//! here in one place ([`SafeRlCore`]): a cost critic V_c(s), cost advantages from GAE over the
+//! per-step failure indicator, and the mean episode cost J_c of the rollout, compared against the
+//! budget `cost_limit`. A learner is the core and its [`SafeRlAlgorithm`], what one update does
+//! with them ([`SafeRlLearner`]).
 
 pub mod cpo;
 pub mod p3o;
@@ -13,21 +14,20 @@ pub mod ppo_lag;
 
 use std::path::Path;
 
-use dfdx::prelude::*;
 use farl_core::rng::{derive_seed, rng_from_seed, FarlRng};
-use farl_core::{BuildContext, Error, Metrics, Policy, Result, StepBatch};
+use farl_core::{BuildContext, Error, Learner, Metrics, Policy, Result, StepBatch};
 use farl_models::checkpoint::Checkpoint;
 use farl_models::nets::{GaussianPolicy, ValueNet, ValueNetConfig};
-use farl_models::nn::{mat_from_view, trace, Adam, AdamConfig, Mat, Tp};
-use ndarray::ArrayView2;
-use rand::seq::SliceRandom;
+use farl_models::nn::Adam;
+use ndarray::{ArrayView2, ArrayViewMut2};
+use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{require_artifacts, Manifest, TASK_ACTOR, TASK_VALUE};
-use crate::gae::{compute_gae, normalize_advantages, GaeParams};
-use crate::normalize::RewardScale;
-use crate::ppo::{PpoConfig, PpoLearner, MAX_LOG_RATIO};
-use crate::rollout::RolloutBuffer;
+use crate::epochs::{self, ActorFit, CriticFit, Objective};
+use crate::gae::rollout_gae;
+use crate::ppo::{reward_advantages, rollout_metrics, PpoConfig, PpoLearner};
+use crate::rollout::{Rollout, RolloutBuffer};
 
 /// Checkpoint of the cost critic V_c, written next to the actor and reward critic.
 pub const COST_VALUE: &str = "cost_value.ckpt";
@@ -114,26 +114,10 @@ pub struct Advantages {
     pub ep_cost: f32,
 }
 
-/// How the actor is trained in [`SafeRlCore::epochs`].
-#[derive(Clone, Copy, Debug)]
-pub enum ActorObjective<'a> {
-    /// PPO-clip on the given per-sample advantages (PPO-Lagrangian passes (A_r − λA_c)/(1+λ)).
-    Clip(&'a [f32]),
-    /// P3O: PPO-clip on the reward advantages plus κ·ReLU(cost surrogate + J_c − d).
-    P3o {
-        /// κ.
-        kappa: f32,
-        /// J_c − d.
-        excess: f32,
-    },
-    /// No actor step (CPO moves the actor itself and only fits the critics here).
-    None,
-}
-
-/// Actor, reward and cost critics, optimisers, rollout buffer and episode-cost tracking of a
-/// safe-RL learner.
+/// Actor, reward and cost critics, optimisers, rollout and episode-cost tracking of a safe-RL
+/// learner.
 pub struct SafeRlCore {
-    /// PPO hyperparameters (rollout size, epochs, clip, learning rates, γ, λ).
+    /// PPO hyperparameters (rollout size, epochs, clip, learning rates, γ, λ, shielded steps).
     pub ppo: PpoConfig,
     /// Budget and cost critic options.
     pub cost: CostConfig,
@@ -146,8 +130,7 @@ pub struct SafeRlCore {
     adam_actor: Adam,
     adam_critic: Adam,
     adam_cost: Adam,
-    buf: Option<RolloutBuffer>,
-    cost_values: Vec<f32>,
+    rollout: Rollout,
     ep_costs: EpisodeCosts,
     rng: FarlRng,
     /// Updates done.
@@ -169,18 +152,16 @@ impl SafeRlCore {
         ccfg.activation = vc.activation;
         ccfg.normalizer = vc.normalizer.clone();
         let cost_critic = ValueNet::new(ccfg, derive_seed(seed, 11))?;
-        let adam = |lr| Adam::new(AdamConfig::default().lr(lr).clip(ppo.max_grad_norm));
         Ok(Self {
-            adam_actor: adam(ppo.lr_actor),
-            adam_critic: adam(ppo.lr_critic),
-            adam_cost: adam(cost.lr_cost_critic),
+            adam_actor: ppo.adam(ppo.lr_actor),
+            adam_critic: ppo.adam(ppo.lr_critic),
+            adam_cost: ppo.adam(cost.lr_cost_critic),
+            rollout: Rollout::new(ppo.rollout_steps, ppo.shielded_steps),
             ppo,
             cost,
             actor,
             critic,
             cost_critic,
-            buf: None,
-            cost_values: Vec::new(),
             ep_costs: EpisodeCosts::default(),
             rng: rng_from_seed(seed),
             updates: 0,
@@ -222,202 +203,95 @@ impl SafeRlCore {
         }
     }
 
-    /// Records one executed step (log-probs and both values at collection time).
+    /// Samples this step's proposals, keeping their log-probabilities and both values.
+    pub fn act(
+        &mut self,
+        obs: ArrayView2<'_, f32>,
+        rng: &mut dyn RngCore,
+        actions_out: ArrayViewMut2<'_, f32>,
+    ) -> Result<()> {
+        let critics = [&self.critic, &self.cost_critic];
+        self.rollout
+            .act(&self.actor, &critics, obs, rng, actions_out)
+    }
+
+    /// Records one executed step and its costs.
     pub fn observe(&mut self, b: &StepBatch<'_>) -> Result<()> {
-        let n = b.obs.nrows();
-        if self.buf.as_ref().is_none_or(|buf| buf.n_envs() != n) {
-            let steps = self.ppo.rollout_steps.div_ceil(n.max(1)).max(1);
-            self.buf = Some(RolloutBuffer::new(
-                n,
-                steps,
-                self.actor.obs_dim(),
-                self.actor.act_dim(),
-            ));
-            self.cost_values.clear();
-        }
-        let x = self.actor.obs_tensor(b.obs)?;
-        let a = mat_from_view(self.actor.dev(), b.actions);
-        let lp = self.actor.dist(x).log_prob(&a).as_vec();
-        let v = self.critic.predict(b.obs)?;
-        let vc = self.cost_critic.predict(b.obs)?;
-        self.buf.as_mut().expect("just made").push(b, &lp, &v)?;
-        self.cost_values.extend_from_slice(&vc);
+        let critics = [&self.critic, &self.cost_critic];
+        self.rollout.observe(&self.actor, &critics, b)?;
         self.ep_costs.push(b.costs, b.terminated, b.truncated);
         Ok(())
     }
 
     /// True when the rollout is full.
     pub fn ready(&self) -> bool {
-        self.buf.as_ref().is_some_and(|b| b.is_full())
+        self.rollout.is_full()
     }
 
-    /// Refuses an update before a full rollout, naming the learner.
-    pub fn check_ready(&self, component: &str) -> Result<()> {
-        if self.ready() {
-            Ok(())
-        } else {
-            Err(Error::Unsupported {
-                component: component.into(),
-                operation: "update before a full rollout".into(),
-            })
-        }
-    }
-
-    /// The full rollout (only between a full `observe` and `finish_update`).
-    pub fn buffer(&self) -> &RolloutBuffer {
-        self.buf.as_ref().expect("rollout collected")
+    /// The full rollout, or an error naming `component` before it is full.
+    pub fn buffer(&self, component: &str) -> Result<&RolloutBuffer> {
+        self.rollout.full(component)
     }
 
     /// Reward and cost advantages, critic targets and J_c of the full rollout.
-    pub fn advantages(&self) -> Result<Advantages> {
-        let buf = self.buffer();
+    pub fn advantages(&self, component: &str) -> Result<Advantages> {
+        let buf = self.rollout.full(component)?;
         let n = buf.len();
-        let gae = GaeParams {
-            gamma: self.ppo.gamma,
-            lambda: self.ppo.lambda,
-        };
-        let next_v = self.critic.predict(buf.next_obs_view())?;
-        let next_vc = self.cost_critic.predict(buf.next_obs_view())?;
-        let mut rewards = vec![0.0; n];
-        RewardScale(self.ppo.reward_scale).apply(&buf.rewards[..n], &mut rewards);
-        let (mut adv, mut ret) = (vec![0.0; n], vec![0.0; n]);
-        compute_gae(
-            gae,
-            buf.n_envs(),
-            &rewards,
-            &buf.values[..n],
-            &next_v,
-            &buf.terminated[..n],
-            &buf.truncated[..n],
-            &mut adv,
-            &mut ret,
-        );
-        normalize_advantages(&mut adv);
-        let (mut cadv, mut cret) = (vec![0.0; n], vec![0.0; n]);
-        compute_gae(
-            gae,
-            buf.n_envs(),
-            &buf.costs[..n],
-            &self.cost_values[..n],
-            &next_vc,
-            &buf.terminated[..n],
-            &buf.truncated[..n],
-            &mut cadv,
-            &mut cret,
-        );
-        let mean = cadv.iter().sum::<f32>() / n.max(1) as f32;
-        cadv.iter_mut().for_each(|a| *a -= mean);
+        let (reward, reward_ret) = reward_advantages(&self.ppo, buf, &self.critic)?;
+        let costs = &buf.costs[..n];
+        let (mut cost, cost_ret) = rollout_gae(self.ppo.gae(), buf, costs, 1, &self.cost_critic)?;
+        let mean = cost.iter().sum::<f32>() / n.max(1) as f32;
+        cost.iter_mut().for_each(|a| *a -= mean);
         Ok(Advantages {
-            reward: adv,
-            reward_ret: ret,
-            cost: cadv,
-            cost_ret: cret,
+            reward,
+            reward_ret,
+            cost,
+            cost_ret,
             ep_cost: self.ep_costs.mean(),
         })
     }
 
-    /// `epochs` passes of shuffled minibatches: the actor step `objective` asks for, then one
-    /// regression step of each critic onto its targets. Returns averaged losses.
-    pub fn epochs(&mut self, adv: &Advantages, objective: ActorObjective<'_>) -> Result<Metrics> {
-        let buf = self.buf.as_ref().expect("rollout collected");
-        let n = buf.len();
-        let (od, ad) = (self.actor.obs_dim(), self.actor.act_dim());
-        let mb = self.ppo.minibatch.clamp(1, n);
-        let clip = self.ppo.clip;
-        let dev = self.actor.dev().clone();
-        let mut idx: Vec<usize> = (0..n).collect();
-        let (mut o, mut a, mut lp, mut av, mut cav, mut rv, mut crv) =
-            (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
-        let mut sums = [0.0f64; 5]; // actor loss, critic loss, cost critic loss, kl, penalty
-        let mut batches = 0usize;
-        'epochs: for _ in 0..self.ppo.epochs {
-            idx.shuffle(&mut self.rng);
-            let (mut epoch_kl, mut epoch_batches) = (0.0f32, 0usize);
-            for chunk in idx.chunks(mb) {
-                let rows = chunk.len();
-                gather(&buf.obs, od, chunk, &mut o);
-                gather(&buf.actions, ad, chunk, &mut a);
-                gather(&buf.log_probs, 1, chunk, &mut lp);
-                gather(&adv.cost, 1, chunk, &mut cav);
-                gather(&adv.reward_ret, 1, chunk, &mut rv);
-                gather(&adv.cost_ret, 1, chunk, &mut crv);
-                let obs_v = ArrayView2::from_shape((rows, od), &o[..]).expect("gathered");
-                let col = |v: &Vec<f32>| dev.tensor_from_vec(v.clone(), (rows, 1));
-
-                let actor_adv = match objective {
-                    ActorObjective::Clip(x) => Some(x),
-                    ActorObjective::P3o { .. } => Some(&adv.reward[..]),
-                    ActorObjective::None => None,
-                };
-                if let Some(src) = actor_adv {
-                    gather(src, 1, chunk, &mut av);
-                    let x = self.actor.obs_tensor(obs_v)?;
-                    let act_t = dev.tensor_from_vec(a.clone(), (rows, ad));
-                    let (new_lp, ent) = self.actor.dist(trace(x)).log_prob_and_entropy(&act_t);
-                    // Shielded steps store recovery actions, which can sit far in the policy's tail.
-                    let log_ratio = (new_lp - col(&lp)).clamp(-MAX_LOG_RATIO, MAX_LOG_RATIO);
-                    let lr_vals = log_ratio.as_vec();
-                    let ratio = log_ratio.exp();
-                    let cost_ratio = ratio.with_empty_tape();
-                    let mut loss =
-                        clip_loss(ratio, col(&av), clip) - ent.mean() * self.ppo.ent_coef;
-                    if let ActorObjective::P3o { kappa, excess } = objective {
-                        let pen = p3o::penalty(cost_ratio, col(&cav), clip, excess, kappa);
-                        sums[4] += pen.array() as f64;
-                        loss = loss + pen;
-                    }
-                    sums[0] += loss.array() as f64;
-                    let mut grads = loss.backward();
-                    self.adam_actor.step(self.actor.store_mut(), &mut grads);
-                    let kl = lr_vals.iter().map(|&l| l.exp() - 1.0 - l).sum::<f32>() / rows as f32;
-                    sums[3] += kl as f64;
-                    epoch_kl += kl;
-                    epoch_batches += 1;
-                }
-
-                for (net, adam, target, slot) in [
-                    (&mut self.critic, &mut self.adam_critic, &rv, 1),
-                    (&mut self.cost_critic, &mut self.adam_cost, &crv, 2),
-                ] {
-                    let x = net.obs_tensor(obs_v)?;
-                    let v = net.forward(trace(x));
-                    let vloss = (v - col(target)).square().mean() * 0.5;
-                    sums[slot] += vloss.array() as f64;
-                    let mut grads = vloss.backward();
-                    adam.step(net.store_mut(), &mut grads);
-                }
-                batches += 1;
-            }
-            if let (Some(t), true) = (self.ppo.target_kl, epoch_batches > 0) {
-                if epoch_kl / epoch_batches as f32 > t {
-                    break 'epochs;
-                }
-            }
-        }
-        let b = batches.max(1) as f64;
-        let mut m = Metrics::new()
-            .with("loss/critic", sums[1] / b)
-            .with("loss/cost_critic", sums[2] / b);
-        if !matches!(objective, ActorObjective::None) {
-            m.insert("loss/actor", sums[0] / b);
-            m.insert("policy/approx_kl", sums[3] / b);
-        }
-        if matches!(objective, ActorObjective::P3o { .. }) {
-            m.insert("p3o/penalty", sums[4] / b);
-        }
-        Ok(m)
+    /// PPO's epochs over the rollout: PPO-clip steps of the actor on `objective` (none: the
+    /// critics alone, as CPO moves the actor itself) and regression steps of both critics onto
+    /// their targets. Returns the mean losses and statistics.
+    pub fn epochs<'o>(
+        &'o mut self,
+        adv: &'o Advantages,
+        objective: Option<Objective<'o>>,
+    ) -> Result<Metrics> {
+        let buf = self.rollout.full("safe-rl epochs")?;
+        let actor = objective.map(|objective| ActorFit {
+            net: &mut self.actor,
+            adam: &mut self.adam_actor,
+            objective,
+        });
+        let mut critics = [
+            CriticFit {
+                net: &mut self.critic,
+                adam: &mut self.adam_critic,
+                targets: &adv.reward_ret,
+                metric: "loss/critic",
+            },
+            CriticFit {
+                net: &mut self.cost_critic,
+                adam: &mut self.adam_cost,
+                targets: &adv.cost_ret,
+                metric: "loss/cost_critic",
+            },
+        ];
+        epochs::fit(&self.ppo, &mut self.rng, buf, actor, &mut critics)
     }
 
     /// Ends an update: clears the rollout, starts new episode-cost statistics, and adds the
     /// statistics every safe-RL learner reports.
     pub fn finish_update(&mut self, adv: &Advantages, mut m: Metrics) -> Metrics {
-        let buf = self.buf.as_mut().expect("rollout collected");
-        m.insert("rollout/shielded_frac", buf.shielded_fraction() as f64);
+        if let Ok(buf) = self.rollout.full("safe-rl") {
+            rollout_metrics(buf, &adv.reward_ret, &mut m);
+        }
         m.insert("cost/ep_cost", adv.ep_cost as f64);
         m.insert("cost/limit", self.cost.cost_limit as f64);
         m.insert("cost/episodes", self.ep_costs.finished() as f64);
-        buf.clear();
-        self.cost_values.clear();
+        self.rollout.clear();
         self.ep_costs.reset_finished();
         self.updates += 1;
         m.insert("updates", self.updates as f64);
@@ -433,18 +307,64 @@ impl SafeRlCore {
     }
 }
 
-/// PPO's clipped surrogate as a loss: −E[min(r·A, clip(r, 1±ε)·A)].
-pub(crate) fn clip_loss(ratio: Mat<Tp>, adv: Mat, clip: f32) -> Tensor<(), f32, Cpu, Tp> {
-    let surr1 = ratio.with_empty_tape() * adv.clone();
-    let surr2 = ratio.clamp(1.0 - clip, 1.0 + clip) * adv;
-    surr1.minimum(surr2).mean().negate()
+/// What one update of a safe-RL learner does with the core's networks.
+pub trait SafeRlAlgorithm: Send {
+    /// The learner's registry name, in its errors.
+    const NAME: &'static str;
+
+    /// Updates the actor and critics from the full rollout's advantages `adv`; returns the
+    /// update's metrics.
+    fn update(&mut self, core: &mut SafeRlCore, adv: &Advantages) -> Result<Metrics>;
 }
 
-/// Copies rows `idx` of a flat `(?, width)` buffer into `out`.
-fn gather(src: &[f32], width: usize, idx: &[usize], out: &mut Vec<f32>) {
-    out.clear();
-    for &i in idx {
-        out.extend_from_slice(&src[i * width..(i + 1) * width]);
+/// A safe-RL learner: the shared core and the algorithm `A` of its updates.
+pub struct SafeRlLearner<A> {
+    core: SafeRlCore,
+    algo: A,
+}
+
+impl<A> SafeRlLearner<A> {
+    /// A learner of `algo` around a built core.
+    pub fn from_parts(core: SafeRlCore, algo: A) -> Self {
+        Self { core, algo }
+    }
+
+    /// The core.
+    pub fn core(&self) -> &SafeRlCore {
+        &self.core
+    }
+}
+
+impl<A: SafeRlAlgorithm> Learner for SafeRlLearner<A> {
+    fn policy(&self) -> &dyn Policy {
+        &self.core.actor
+    }
+
+    fn act(
+        &mut self,
+        obs: ArrayView2<'_, f32>,
+        rng: &mut dyn RngCore,
+        actions_out: ArrayViewMut2<'_, f32>,
+    ) -> Result<()> {
+        self.core.act(obs, rng, actions_out)
+    }
+
+    fn observe(&mut self, b: &StepBatch<'_>) -> Result<()> {
+        self.core.observe(b)
+    }
+
+    fn ready(&self) -> bool {
+        self.core.ready()
+    }
+
+    fn update(&mut self) -> Result<Metrics> {
+        let adv = self.core.advantages(A::NAME)?;
+        let m = self.algo.update(&mut self.core, &adv)?;
+        Ok(self.core.finish_update(&adv, m))
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        self.core.save(dir)
     }
 }
 

@@ -1,17 +1,17 @@
-//! P3O, penalised proximal policy optimisation (Zhang et al. 2022, DESIGN §5.5): the PPO-clip
+//! P3O, penalised proximal policy optimisation (Zhang et al. 2022): the PPO-clip
 //! reward loss plus an exact ReLU penalty on the clipped cost surrogate,
 //! L = L_clip^R + κ·ReLU(E[max(r·A_c, clip(r, 1±ε)·A_c)] + (J_c − d)), κ = 20.
 //! Inside the budget (J_c < d, surrogate ≈ 0 near the old policy) the penalty and its gradient are
 //! zero, so P3O is plain PPO there.
 
-use std::path::Path;
-
 use dfdx::prelude::*;
-use farl_core::{BuildContext, Learner, Metrics, Policy, Result, StepBatch};
-use farl_models::nn::{Mat, Tp};
+use farl_core::{BuildContext, Learner, Metrics, Result};
+use farl_models::nn::{Dev, Mat, Tp};
 use serde::{Deserialize, Serialize};
 
-use super::{ActorObjective, CostConfig, SafeRlCore};
+use super::{Advantages, CostConfig, SafeRlAlgorithm, SafeRlCore, SafeRlLearner};
+use crate::clip::{ActorBatch, Loss, RatioPenalty, RowWeights};
+use crate::epochs::{gather, Objective};
 use crate::ppo::PpoConfig;
 
 /// `p3o` options.
@@ -36,18 +36,20 @@ impl Default for P3oConfig {
     }
 }
 
-/// The differentiable penalty κ·ReLU(E[max(r·A_c, clip(r)·A_c)] + excess), excess = J_c − d.
+/// The differentiable penalty κ·ReLU(E_w[max(r·A_c, clip(r)·A_c)] + excess), excess = J_c − d,
+/// the mean over the rows `weights` count.
 pub fn penalty(
     ratio: Mat<Tp>,
     cost_adv: Mat,
+    weights: &RowWeights,
     clip: f32,
     excess: f32,
     kappa: f32,
-) -> Tensor<(), f32, Cpu, Tp> {
+) -> Loss {
     // max(·) is the pessimistic bound for a cost (PPO's min for a reward).
     let surr1 = ratio.with_empty_tape() * cost_adv.clone();
     let surr2 = ratio.clamp(1.0 - clip, 1.0 + clip) * cost_adv;
-    (surr1.maximum(surr2).mean() + excess).relu() * kappa
+    (weights.mean(surr1.maximum(surr2)) + excess).relu() * kappa
 }
 
 /// The same penalty on plain numbers (reports, tests).
@@ -62,41 +64,67 @@ pub fn penalty_value(ratios: &[f32], cost_adv: &[f32], clip: f32, excess: f32, k
     kappa * (surr + excess).max(0.0)
 }
 
-/// The `p3o` learner.
-pub struct P3oLearner {
-    core: SafeRlCore,
+/// P3O's update: PPO-clip on the reward advantages plus the cost penalty.
+pub struct P3o {
     kappa: f32,
 }
 
+/// The `p3o` learner.
+pub type P3oLearner = SafeRlLearner<P3o>;
+
 impl P3oLearner {
-    /// A learner around a built core.
+    /// A learner around a built core, with penalty weight `kappa`.
     pub fn new(core: SafeRlCore, kappa: f32) -> Self {
-        Self { core, kappa }
+        Self::from_parts(core, P3o { kappa })
     }
 }
 
-impl Learner for P3oLearner {
-    fn policy(&self) -> &dyn Policy {
-        &self.core.actor
+/// The penalty over the minibatches of one update, and the sum of its values.
+struct CostPenalty<'a> {
+    dev: Dev,
+    cost_adv: &'a [f32],
+    rows: Vec<f32>,
+    clip: f32,
+    excess: f32,
+    kappa: f32,
+    sum: f64,
+    steps: usize,
+}
+
+impl RatioPenalty for CostPenalty<'_> {
+    fn penalty(&mut self, ratio: Mat<Tp>, batch: &ActorBatch<'_>, weights: &RowWeights) -> Loss {
+        gather(self.cost_adv, 1, batch.rows, &mut self.rows);
+        let a = self
+            .dev
+            .tensor_from_vec(self.rows.clone(), (batch.rows.len(), 1));
+        let p = penalty(ratio, a, weights, self.clip, self.excess, self.kappa);
+        self.sum += p.array() as f64;
+        self.steps += 1;
+        p
     }
-    fn observe(&mut self, b: &StepBatch<'_>) -> Result<()> {
-        self.core.observe(b)
-    }
-    fn ready(&self) -> bool {
-        self.core.ready()
-    }
-    fn update(&mut self) -> Result<Metrics> {
-        self.core.check_ready("p3o")?;
-        let adv = self.core.advantages()?;
-        let objective = ActorObjective::P3o {
+}
+
+impl SafeRlAlgorithm for P3o {
+    const NAME: &'static str = "p3o";
+
+    fn update(&mut self, core: &mut SafeRlCore, adv: &Advantages) -> Result<Metrics> {
+        let mut pen = CostPenalty {
+            dev: core.actor.dev().clone(),
+            cost_adv: &adv.cost,
+            rows: Vec::new(),
+            clip: core.ppo.clip,
+            excess: adv.ep_cost - core.cost.cost_limit,
             kappa: self.kappa,
-            excess: adv.ep_cost - self.core.cost.cost_limit,
+            sum: 0.0,
+            steps: 0,
         };
-        let m = self.core.epochs(&adv, objective)?;
-        Ok(self.core.finish_update(&adv, m))
-    }
-    fn save(&self, dir: &Path) -> Result<()> {
-        self.core.save(dir)
+        let objective = Objective {
+            advantages: &adv.reward,
+            penalty: Some(&mut pen),
+        };
+        let m = core.epochs(adv, Some(objective))?;
+        let mean = pen.sum / pen.steps.max(1) as f64;
+        Ok(m.with("p3o/penalty", mean))
     }
 }
 
@@ -107,7 +135,7 @@ fn build(cfg: P3oConfig, ctx: &BuildContext) -> Result<Box<dyn Learner>> {
 
 farl_core::register_learner!(
     "p3o",
-    "P3O: PPO-clip plus κ·ReLU(clipped cost surrogate + J_c − cost_limit), κ = 20 (DESIGN §5.5)",
+    "P3O: PPO-clip plus κ·ReLU(clipped cost surrogate + J_c − cost_limit), κ = 20",
     P3oConfig,
     build
 );
@@ -125,7 +153,8 @@ mod tests {
         let mut store = ParamStore::new();
         let id = store.add("ratio", n, 1, ratios.to_vec());
         let a = store.dev().tensor_from_vec(adv.to_vec(), (n, 1));
-        let p = penalty(store.traced(id), a, 0.2, excess, 20.0);
+        let w = RowWeights::all(store.dev(), n);
+        let p = penalty(store.traced(id), a, &w, 0.2, excess, 20.0);
         let v = p.array();
         let mut g = p.backward();
         (v, store.grad(&mut g, id).to_vec())

@@ -1,22 +1,21 @@
-//! PPO-Lagrangian (Ray et al. 2019, DESIGN §5.5): PPO-clip on the combined advantage
+//! PPO-Lagrangian (Ray et al. 2019): PPO-clip on the combined advantage
 //! (A_r − λ·A_c)/(1 + λ), with the multiplier λ ≥ 0 raised by Adam while the rollout's mean episode
 //! cost J_c exceeds the budget d and lowered (down to 0) while it is under it.
 
-use std::path::Path;
-
 use dfdx::prelude::*;
-use farl_core::{BuildContext, Learner, Metrics, Policy, Result, StepBatch};
+use farl_core::{BuildContext, Learner, Metrics, Result};
 use farl_models::nn::{trace, Adam, AdamConfig, ParamId, ParamStore};
 use serde::{Deserialize, Serialize};
 
-use super::{ActorObjective, CostConfig, SafeRlCore};
+use super::{Advantages, CostConfig, SafeRlAlgorithm, SafeRlCore, SafeRlLearner};
+use crate::epochs::Objective;
 use crate::ppo::PpoConfig;
 
 /// `ppo-lag` options.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PpoLagConfig {
-    /// PPO hyperparameters (DESIGN §5.2), as a `[learner.ppo]` table.
+    /// PPO hyperparameters, as a `[learner.ppo]` table.
     pub ppo: PpoConfig,
     /// Cost budget and cost critic, as a `[learner.cost]` table.
     pub cost: CostConfig,
@@ -75,55 +74,46 @@ impl Lagrangian {
     }
 }
 
-/// The `ppo-lag` learner.
-pub struct PpoLagLearner {
-    core: SafeRlCore,
+/// PPO-Lagrangian's update: λ from the rollout's J_c, then PPO-clip on the combined advantage.
+pub struct PpoLag {
     lambda: Lagrangian,
 }
+
+/// The `ppo-lag` learner.
+pub type PpoLagLearner = SafeRlLearner<PpoLag>;
 
 impl PpoLagLearner {
     /// A learner around a built core.
     pub fn new(core: SafeRlCore, cfg: &PpoLagConfig) -> Self {
-        Self {
-            lambda: Lagrangian::new(cfg.lambda_init, cfg.lambda_lr),
-            core,
-        }
+        let lambda = Lagrangian::new(cfg.lambda_init, cfg.lambda_lr);
+        Self::from_parts(core, PpoLag { lambda })
     }
 
     /// Current λ.
     pub fn lambda(&self) -> f32 {
-        self.lambda.value()
+        self.algo.lambda.value()
     }
 }
 
-impl Learner for PpoLagLearner {
-    fn policy(&self) -> &dyn Policy {
-        &self.core.actor
-    }
-    fn observe(&mut self, b: &StepBatch<'_>) -> Result<()> {
-        self.core.observe(b)
-    }
-    fn ready(&self) -> bool {
-        self.core.ready()
-    }
-    fn update(&mut self) -> Result<Metrics> {
-        self.core.check_ready("ppo-lag")?;
-        let adv = self.core.advantages()?;
+/// The advantage the actor's surrogate sees, (A_r − λ·A_c)/(1 + λ) per row: a costly action's
+/// advantage falls with λ, and the division keeps its scale as λ grows.
+pub fn combined_advantages(reward: &[f32], cost: &[f32], lambda: f32) -> Vec<f32> {
+    reward
+        .iter()
+        .zip(cost)
+        .map(|(r, c)| (r - lambda * c) / (1.0 + lambda))
+        .collect()
+}
+
+impl SafeRlAlgorithm for PpoLag {
+    const NAME: &'static str = "ppo-lag";
+
+    fn update(&mut self, core: &mut SafeRlCore, adv: &Advantages) -> Result<Metrics> {
         // λ first, from this rollout's J_c, so the policy step already uses the updated penalty.
-        let lam = self.lambda.update(adv.ep_cost, self.core.cost.cost_limit)?;
-        let combined: Vec<f32> = adv
-            .reward
-            .iter()
-            .zip(&adv.cost)
-            .map(|(r, c)| (r - lam * c) / (1.0 + lam))
-            .collect();
-        let m = self.core.epochs(&adv, ActorObjective::Clip(&combined))?;
-        Ok(self
-            .core
-            .finish_update(&adv, m.with("cost/lambda", lam as f64)))
-    }
-    fn save(&self, dir: &Path) -> Result<()> {
-        self.core.save(dir)
+        let lam = self.lambda.update(adv.ep_cost, core.cost.cost_limit)?;
+        let combined = combined_advantages(&adv.reward, &adv.cost, lam);
+        let m = core.epochs(adv, Some(Objective::clip(&combined)))?;
+        Ok(m.with("cost/lambda", lam as f64))
     }
 }
 
@@ -135,7 +125,7 @@ fn build(cfg: PpoLagConfig, ctx: &BuildContext) -> Result<Box<dyn Learner>> {
 
 farl_core::register_learner!(
     "ppo-lag",
-    "PPO-Lagrangian: PPO-clip on (A_r − λA_c)/(1+λ), λ ≥ 0 by Adam on J_c − cost_limit (DESIGN §5.5)",
+    "PPO-Lagrangian: PPO-clip on (A_r − λA_c)/(1+λ), λ ≥ 0 by Adam on J_c − cost_limit",
     PpoLagConfig,
     build
 );

@@ -261,6 +261,34 @@ impl GaussianPolicy {
         }
     }
 
+    /// log π(a|s) of every row for raw observations and actions, `dist(obs_tensor(obs))` without
+    /// a tape (the behaviour log-probabilities of on-policy learners).
+    pub fn log_probs(
+        &self,
+        obs: ArrayView2<'_, f32>,
+        actions: ArrayView2<'_, f32>,
+    ) -> Result<Vec<f32>> {
+        check_dim("policy action rows", obs.nrows(), actions.nrows())?;
+        check_dim("policy action width", self.cfg.act_dim, actions.ncols())?;
+        let x = self.obs_tensor(obs)?;
+        let a = crate::nn::mat_from_view(self.dev(), actions);
+        Ok(self.dist(x).log_prob(&a).as_vec())
+    }
+
+    /// Samples actions for raw observations into `out`, as `act_batch` with `ActMode::Sample`
+    /// does (the same noise drawn from `rng`), and returns their log π(a|s) as
+    /// [`GaussianPolicy::log_probs`] computes it: acting and the behaviour log-probabilities in
+    /// one call (CleanRL's `get_action_and_value`).
+    pub fn sample_with_log_probs(
+        &self,
+        obs: ArrayView2<'_, f32>,
+        rng: &mut dyn RngCore,
+        mut out: ArrayViewMut2<'_, f32>,
+    ) -> Result<Vec<f32>> {
+        self.act_rows(obs, Some(rng), out.view_mut())?;
+        self.log_probs(obs, out.view())
+    }
+
     /// Mean actions for raw observations (fast path, no tape).
     pub fn mean_actions(
         &self,
