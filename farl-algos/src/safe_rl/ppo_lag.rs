@@ -135,6 +135,7 @@ mod tests {
     use super::*;
     use crate::runner::{run_online, RunOptions};
     use crate::toy::reach_vec;
+    use farl_core::{ActMode, StepBatch};
 
     #[test]
     fn multiplier_rises_over_budget_and_returns_to_zero_under_it() {
@@ -202,5 +203,74 @@ mod tests {
         assert!(fails > 0 && ep_cost > 0.0, "toy task should fail sometimes");
         assert!(lam > 0.0, "λ stayed at {lam} with {fails} failure episodes");
         assert!(ups[0].metrics.get("loss/cost_critic").unwrap().is_finite());
+    }
+
+    #[test]
+    fn with_a_fixed_multiplier_a_costly_actions_advantage_falls() {
+        // The same reward advantage; the second action cost more than the first.
+        let reward = [0.5f32, 0.5];
+        let cost = [-0.25f32, 0.75];
+        let lam = 0.5;
+        assert_eq!(combined_advantages(&reward, &cost, 0.0), reward.to_vec());
+        let with = combined_advantages(&reward, &cost, lam);
+        assert!(
+            with[1] < with[0],
+            "costly action not ranked below: {with:?}"
+        );
+        // Below what λ's rescaling alone would leave it at.
+        assert!(with[1] < reward[1] / (1.0 + lam), "{with:?}");
+    }
+
+    #[test]
+    fn with_a_fixed_multiplier_the_actor_moves_away_from_the_costly_action() {
+        // Two envs in the same state, every step a one-step episode with the same reward: env 0's
+        // action +0.9 costs 1, env 1's −0.9 costs nothing, so only λ·A_c tells them apart.
+        let ppo = PpoConfig {
+            rollout_steps: 64,
+            minibatch: 64,
+            epochs: 4,
+            lr_actor: 1e-3,
+            ..PpoConfig::default()
+        };
+        let cfg = PpoLagConfig {
+            ppo: ppo.clone(),
+            cost: CostConfig::default(),
+            lambda_lr: 0.0,
+            lambda_init: 1.0,
+        };
+        let core = SafeRlCore::from_scratch(ppo, cfg.cost.clone(), 2, 1, 3).unwrap();
+        let mut l = PpoLagLearner::new(core, &cfg);
+        let obs = ndarray::array![[0.2f32, -0.1], [0.2, -0.1]];
+        let actions = ndarray::array![[0.9f32], [-0.9]];
+        let mean = |l: &PpoLagLearner| {
+            let mut out = ndarray::Array2::zeros((2, 1));
+            let mut rng = farl_core::rng::rng_from_seed(0);
+            l.policy()
+                .act_batch(obs.view(), ActMode::Mean, &mut rng, out.view_mut())
+                .unwrap();
+            out[(0, 0)]
+        };
+        let before = mean(&l);
+        while !l.ready() {
+            l.observe(&StepBatch {
+                obs: obs.view(),
+                actions: actions.view(),
+                proposed: actions.view(),
+                rewards: &[1.0, 1.0],
+                costs: &[1.0, 0.0],
+                terminated: &[true, true],
+                truncated: &[false, false],
+                next_obs: obs.view(),
+                shielded: &[false, false],
+            })
+            .unwrap();
+        }
+        let m = l.update().unwrap();
+        assert_eq!(m.get("cost/lambda"), Some(1.0));
+        let after = mean(&l);
+        assert!(
+            after < before,
+            "mean action {before} → {after}: towards the costly +0.9"
+        );
     }
 }
