@@ -18,7 +18,7 @@
 use dfdx::prelude::*;
 use farl_core::rng::{derive_seed, rng_from_seed, FarlRng};
 use farl_core::{ActMode, Dataset, Error, Metrics, ObsNormalizer, Policy, Result};
-use farl_models::nn::{polyak_update, trace, Adam, AdamConfig};
+use farl_models::nn::{polyak_update, trace, Adam, AdamConfig, Mat, Tp};
 use farl_models::{
     DynamicsEnsemble, DynamicsEnsembleConfig, GaussianPolicy, GaussianPolicyConfig, QNet,
     QNetConfig, ValueNet, ValueNetConfig,
@@ -27,7 +27,7 @@ use ndarray::{Array2, ArrayView2, ArrayViewMut2};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::clip::{actor_step, ActorBatch, StepStats};
+use crate::clip::{actor_step, ActorBatch, Loss, StepStats};
 use crate::epochs::gather;
 
 /// Uni-O4 hyperparameters. Step counts are small defaults that fit the 2-core budget; the paper's
@@ -761,8 +761,17 @@ fn sarsa_target(
     }
 }
 
-/// One BC step of every member on the minibatch rows `mb.idx`, weighted by the diversity term
-/// with weight `alpha`. Returns the loss averaged over the members.
+/// A member's BC loss with the diversity term over a minibatch, the Uni-O4 reference's
+/// −(1 + α)·E[log π_i(a|s)] + α·E[max_j log π_j(a|s)]: `lp` is log π_i per row (on the tape),
+/// `max_lp` the maximum over the members per row, a constant (the max is not differentiated), so
+/// every row of every member carries the weight 1 + α.
+fn diversity_bc_loss(lp: Mat<Tp>, max_lp: &[f32], alpha: f32) -> Loss {
+    let max_term = alpha * max_lp.iter().sum::<f32>() / max_lp.len().max(1) as f32;
+    lp.mean() * -(1.0 + alpha) + max_term
+}
+
+/// One BC step of every member on the minibatch rows `mb.idx`, each on its
+/// [`diversity_bc_loss`] with weight `alpha`. Returns the loss averaged over the members.
 fn bc_step(
     pis: &mut [GaussianPolicy],
     adams: &mut [Adam],
@@ -780,27 +789,17 @@ fn bc_step(
         .iter()
         .map(|p| p.dist(x.clone()).log_prob(&at).as_vec())
         .collect();
+    // max_j log π_j(a|s) per row, at the members' parameters before this step.
+    let max_lp: Vec<f32> = (0..rows)
+        .map(|r| lps.iter().map(|lp| lp[r]).fold(f32::NEG_INFINITY, f32::max))
+        .collect();
     let mut bc_loss = 0.0;
-    for (i, p) in pis.iter_mut().enumerate() {
-        // Per-row weight: the α terms cancel for the member that is already the most likely.
-        let w: Vec<f32> = (0..rows)
-            .map(|r| {
-                let best = (0..members)
-                    .max_by(|&j, &k| lps[j][r].total_cmp(&lps[k][r]))
-                    .unwrap_or(i);
-                if best == i {
-                    1.0
-                } else {
-                    1.0 + alpha
-                }
-            })
-            .collect();
-        let wt = p.dev().tensor_from_vec(w, (rows, 1));
+    for (p, adam) in pis.iter_mut().zip(adams.iter_mut()) {
         let lp = p.dist(trace(x.clone())).log_prob(&at);
-        let loss = (lp * wt).mean().negate();
+        let loss = diversity_bc_loss(lp, &max_lp, alpha);
         bc_loss += loss.array() / members as f32;
         let mut g = loss.backward();
-        adams[i].step(p.store_mut(), &mut g);
+        adam.step(p.store_mut(), &mut g);
     }
     Ok(bc_loss)
 }
@@ -1009,6 +1008,27 @@ pub(crate) mod tests {
             .err()
             .expect("refused");
         assert!(err.to_string().contains("bc_switch_weight"), "{err}");
+    }
+
+    #[test]
+    fn bc_weighs_every_row_of_every_member_by_one_plus_alpha_and_reports_the_max_term() {
+        // A member's log-probabilities on two rows: on row 0 it is the most likely member (its
+        // log-prob is the max), on row 1 another member is.
+        let mut store = farl_models::nn::ParamStore::new();
+        let id = store.add("log_prob", 2, 1, vec![-0.5, -2.0]);
+        let max_lp = [-0.5f32, -1.0];
+        let alpha = 0.1;
+        let loss = diversity_bc_loss(store.traced(id), &max_lp, alpha);
+        let value = loss.array();
+        let mut g = loss.backward();
+        let grad = store.grad(&mut g, id).to_vec();
+        // The same weight 1 + α on both rows, the one where the member is the most likely too.
+        for gr in &grad {
+            assert!((gr + (1.0 + alpha) / 2.0).abs() < 1e-6, "gradient {grad:?}");
+        }
+        // −(1 + α)·mean(log π_i) + α·mean(max_j log π_j).
+        let expect = -(1.0 + alpha) * (-1.25) + alpha * (-0.75);
+        assert!((value - expect).abs() < 1e-6, "loss {value}");
     }
 
     #[test]
