@@ -1,22 +1,21 @@
-//! PPO-Lagrangian (Ray et al. 2019, DESIGN §5.5): PPO-clip on the combined advantage
+//! PPO-Lagrangian (Ray et al. 2019): PPO-clip on the combined advantage
 //! (A_r − λ·A_c)/(1 + λ), with the multiplier λ ≥ 0 raised by Adam while the rollout's mean episode
 //! cost J_c exceeds the budget d and lowered (down to 0) while it is under it.
 
-use std::path::Path;
-
 use dfdx::prelude::*;
-use farl_core::{BuildContext, Learner, Metrics, Policy, Result, StepBatch};
+use farl_core::{BuildContext, Learner, Metrics, Result};
 use farl_models::nn::{trace, Adam, AdamConfig, ParamId, ParamStore};
 use serde::{Deserialize, Serialize};
 
-use super::{ActorObjective, CostConfig, SafeRlCore};
+use super::{Advantages, CostConfig, SafeRlAlgorithm, SafeRlCore, SafeRlLearner};
+use crate::epochs::Objective;
 use crate::ppo::PpoConfig;
 
 /// `ppo-lag` options.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PpoLagConfig {
-    /// PPO hyperparameters (DESIGN §5.2), as a `[learner.ppo]` table.
+    /// PPO hyperparameters, as a `[learner.ppo]` table.
     pub ppo: PpoConfig,
     /// Cost budget and cost critic, as a `[learner.cost]` table.
     pub cost: CostConfig,
@@ -75,55 +74,46 @@ impl Lagrangian {
     }
 }
 
-/// The `ppo-lag` learner.
-pub struct PpoLagLearner {
-    core: SafeRlCore,
+/// PPO-Lagrangian's update: λ from the rollout's J_c, then PPO-clip on the combined advantage.
+pub struct PpoLag {
     lambda: Lagrangian,
 }
+
+/// The `ppo-lag` learner.
+pub type PpoLagLearner = SafeRlLearner<PpoLag>;
 
 impl PpoLagLearner {
     /// A learner around a built core.
     pub fn new(core: SafeRlCore, cfg: &PpoLagConfig) -> Self {
-        Self {
-            lambda: Lagrangian::new(cfg.lambda_init, cfg.lambda_lr),
-            core,
-        }
+        let lambda = Lagrangian::new(cfg.lambda_init, cfg.lambda_lr);
+        Self::from_parts(core, PpoLag { lambda })
     }
 
     /// Current λ.
     pub fn lambda(&self) -> f32 {
-        self.lambda.value()
+        self.algo.lambda.value()
     }
 }
 
-impl Learner for PpoLagLearner {
-    fn policy(&self) -> &dyn Policy {
-        &self.core.actor
-    }
-    fn observe(&mut self, b: &StepBatch<'_>) -> Result<()> {
-        self.core.observe(b)
-    }
-    fn ready(&self) -> bool {
-        self.core.ready()
-    }
-    fn update(&mut self) -> Result<Metrics> {
-        self.core.check_ready("ppo-lag")?;
-        let adv = self.core.advantages()?;
+/// The advantage the actor's surrogate sees, (A_r − λ·A_c)/(1 + λ) per row: a costly action's
+/// advantage falls with λ, and the division keeps its scale as λ grows.
+pub fn combined_advantages(reward: &[f32], cost: &[f32], lambda: f32) -> Vec<f32> {
+    reward
+        .iter()
+        .zip(cost)
+        .map(|(r, c)| (r - lambda * c) / (1.0 + lambda))
+        .collect()
+}
+
+impl SafeRlAlgorithm for PpoLag {
+    const NAME: &'static str = "ppo-lag";
+
+    fn update(&mut self, core: &mut SafeRlCore, adv: &Advantages) -> Result<Metrics> {
         // λ first, from this rollout's J_c, so the policy step already uses the updated penalty.
-        let lam = self.lambda.update(adv.ep_cost, self.core.cost.cost_limit)?;
-        let combined: Vec<f32> = adv
-            .reward
-            .iter()
-            .zip(&adv.cost)
-            .map(|(r, c)| (r - lam * c) / (1.0 + lam))
-            .collect();
-        let m = self.core.epochs(&adv, ActorObjective::Clip(&combined))?;
-        Ok(self
-            .core
-            .finish_update(&adv, m.with("cost/lambda", lam as f64)))
-    }
-    fn save(&self, dir: &Path) -> Result<()> {
-        self.core.save(dir)
+        let lam = self.lambda.update(adv.ep_cost, core.cost.cost_limit)?;
+        let combined = combined_advantages(&adv.reward, &adv.cost, lam);
+        let m = core.epochs(adv, Some(Objective::clip(&combined)))?;
+        Ok(m.with("cost/lambda", lam as f64))
     }
 }
 
@@ -135,7 +125,7 @@ fn build(cfg: PpoLagConfig, ctx: &BuildContext) -> Result<Box<dyn Learner>> {
 
 farl_core::register_learner!(
     "ppo-lag",
-    "PPO-Lagrangian: PPO-clip on (A_r − λA_c)/(1+λ), λ ≥ 0 by Adam on J_c − cost_limit (DESIGN §5.5)",
+    "PPO-Lagrangian: PPO-clip on (A_r − λA_c)/(1+λ), λ ≥ 0 by Adam on J_c − cost_limit",
     PpoLagConfig,
     build
 );
@@ -145,6 +135,7 @@ mod tests {
     use super::*;
     use crate::runner::{run_online, RunOptions};
     use crate::toy::reach_vec;
+    use farl_core::{ActMode, StepBatch};
 
     #[test]
     fn multiplier_rises_over_budget_and_returns_to_zero_under_it() {
@@ -212,5 +203,74 @@ mod tests {
         assert!(fails > 0 && ep_cost > 0.0, "toy task should fail sometimes");
         assert!(lam > 0.0, "λ stayed at {lam} with {fails} failure episodes");
         assert!(ups[0].metrics.get("loss/cost_critic").unwrap().is_finite());
+    }
+
+    #[test]
+    fn with_a_fixed_multiplier_a_costly_actions_advantage_falls() {
+        // The same reward advantage; the second action cost more than the first.
+        let reward = [0.5f32, 0.5];
+        let cost = [-0.25f32, 0.75];
+        let lam = 0.5;
+        assert_eq!(combined_advantages(&reward, &cost, 0.0), reward.to_vec());
+        let with = combined_advantages(&reward, &cost, lam);
+        assert!(
+            with[1] < with[0],
+            "costly action not ranked below: {with:?}"
+        );
+        // Below what λ's rescaling alone would leave it at.
+        assert!(with[1] < reward[1] / (1.0 + lam), "{with:?}");
+    }
+
+    #[test]
+    fn with_a_fixed_multiplier_the_actor_moves_away_from_the_costly_action() {
+        // Two envs in the same state, every step a one-step episode with the same reward: env 0's
+        // action +0.9 costs 1, env 1's −0.9 costs nothing, so only λ·A_c tells them apart.
+        let ppo = PpoConfig {
+            rollout_steps: 64,
+            minibatch: 64,
+            epochs: 4,
+            lr_actor: 1e-3,
+            ..PpoConfig::default()
+        };
+        let cfg = PpoLagConfig {
+            ppo: ppo.clone(),
+            cost: CostConfig::default(),
+            lambda_lr: 0.0,
+            lambda_init: 1.0,
+        };
+        let core = SafeRlCore::from_scratch(ppo, cfg.cost.clone(), 2, 1, 3).unwrap();
+        let mut l = PpoLagLearner::new(core, &cfg);
+        let obs = ndarray::array![[0.2f32, -0.1], [0.2, -0.1]];
+        let actions = ndarray::array![[0.9f32], [-0.9]];
+        let mean = |l: &PpoLagLearner| {
+            let mut out = ndarray::Array2::zeros((2, 1));
+            let mut rng = farl_core::rng::rng_from_seed(0);
+            l.policy()
+                .act_batch(obs.view(), ActMode::Mean, &mut rng, out.view_mut())
+                .unwrap();
+            out[(0, 0)]
+        };
+        let before = mean(&l);
+        while !l.ready() {
+            l.observe(&StepBatch {
+                obs: obs.view(),
+                actions: actions.view(),
+                proposed: actions.view(),
+                rewards: &[1.0, 1.0],
+                costs: &[1.0, 0.0],
+                terminated: &[true, true],
+                truncated: &[false, false],
+                next_obs: obs.view(),
+                shielded: &[false, false],
+            })
+            .unwrap();
+        }
+        let m = l.update().unwrap();
+        assert_eq!(m.get("cost/lambda"), Some(1.0));
+        let after = mean(&l);
+        assert!(
+            after < before,
+            "mean action {before} → {after}: towards the costly +0.9"
+        );
     }
 }
