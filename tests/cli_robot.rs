@@ -1,42 +1,13 @@
 //! `farl robot mock-franka` + `farl robot drive`: ten expert episodes of a Franka twin against the
-//! mock, as separate processes talking over loopback (the acceptance run).
+//! mock, as separate processes talking over loopback.
 
-use std::io::{BufRead, BufReader};
-use std::process::{Command, Stdio};
+mod common;
 
-struct KillOnDrop(std::process::Child);
-
-impl Drop for KillOnDrop {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
+use std::process::Command;
 
 #[test]
 fn drive_completes_ten_expert_episodes_against_the_mock() {
-    let mut mock = KillOnDrop(
-        Command::new(env!("CARGO_BIN_EXE_farl"))
-            .args([
-                "robot",
-                "mock-franka",
-                "--listen",
-                "127.0.0.1:0",
-                "--lockstep",
-            ])
-            .stdout(Stdio::piped())
-            .spawn()
-            .expect("mock starts"),
-    );
-    let mut line = String::new();
-    BufReader::new(mock.0.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let addr = line
-        .split_whitespace()
-        .find(|w| w.starts_with("127.0.0.1:"))
-        .unwrap_or_else(|| panic!("no address in `{line}`"))
-        .to_string();
+    let (_mock, addr) = common::mock_franka();
     let out = Command::new(env!("CARGO_BIN_EXE_farl"))
         .args([
             "robot",

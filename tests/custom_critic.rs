@@ -3,6 +3,8 @@
 //! names it, recorded in the manifest, and shields a `farl finetune` run, all through the
 //! library's CLI function with no edit to any farl crate.
 
+mod common;
+
 #[path = "../examples/custom_critic.rs"]
 #[allow(dead_code)]
 mod custom_critic;
@@ -15,36 +17,6 @@ fn farl(args: &[&str]) {
     argv.extend_from_slice(args);
     farl::cli::run_from(argv.clone()).unwrap_or_else(|e| panic!("{argv:?}: {e:#}"));
 }
-
-const PRETRAIN: &str = r#"
-failure_transitions = 10000
-critic_eval_transitions = 0
-eval_episodes = 2
-
-[task_policy]
-name = "uni-o4"
-handover_eval_episodes = 0
-[task_policy.recipe]
-members = 2
-value_steps = 50
-q_steps = 50
-bc_steps = 100
-dyn_steps = 10
-improve_steps = 0
-
-[[critics]]
-name = "logistic"
-steps = 300
-
-[[recoveries]]
-name = "learned"
-[recoveries.uni_o4]
-members = 1
-value_steps = 20
-q_steps = 20
-bc_steps = 100
-improve_steps = 0
-"#;
 
 const EXPERIMENT: &str = r#"
 task = "bounded-push"
@@ -81,7 +53,8 @@ fn a_downstream_critic_is_pretrained_calibrated_and_shields_finetuning() {
     };
     collect("task", "6");
     collect("recovery", "20");
-    std::fs::write(dir.path().join("pretrain.toml"), PRETRAIN).unwrap();
+    let pretrain = common::tiny_pretrain(10000, "[[critics]]\nname = \"logistic\"\nsteps = 300");
+    std::fs::write(dir.path().join("pretrain.toml"), pretrain).unwrap();
     std::fs::write(dir.path().join("farl.toml"), EXPERIMENT).unwrap();
     farl(&[
         "pretrain",

@@ -2,17 +2,9 @@
 //! `robot` env against `farl robot mock-franka` (two processes over loopback) runs a tiny
 //! shielded fine-tune of a Franka twin to the end.
 
-use std::io::{BufRead, BufReader};
-use std::process::{Command, Output, Stdio};
+mod common;
 
-struct KillOnDrop(std::process::Child);
-
-impl Drop for KillOnDrop {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
+use std::process::{Command, Output};
 
 fn farl(args: &[&str]) -> Output {
     let out = Command::new(env!("CARGO_BIN_EXE_farl"))
@@ -29,36 +21,6 @@ fn farl(args: &[&str]) -> Output {
 }
 
 const TASK: &str = "franka-fragile-push-wall";
-
-const PRETRAIN: &str = r#"
-failure_transitions = 1500
-critic_eval_transitions = 0
-eval_episodes = 1
-
-[task_policy]
-name = "uni-o4"
-handover_eval_episodes = 0
-[task_policy.recipe]
-members = 1
-value_steps = 20
-q_steps = 20
-bc_steps = 50
-dyn_steps = 10
-improve_steps = 0
-
-[[critics]]
-name = "world-model"
-steps = 20
-
-[[recoveries]]
-name = "learned"
-[recoveries.uni_o4]
-members = 1
-value_steps = 20
-q_steps = 20
-bc_steps = 50
-improve_steps = 0
-"#;
 
 /// An experiment on the arm at `addr`; ε_safe 0 makes the shield take over on every step, so the
 /// run exercises the recovery's path on the arm too.
@@ -108,7 +70,8 @@ fn a_shielded_finetune_runs_on_the_mock_franka_to_the_end() {
             &file,
         ]);
     }
-    std::fs::write(dir.path().join("pretrain.toml"), PRETRAIN).unwrap();
+    let pretrain = common::tiny_pretrain(1500, "[[critics]]\nname = \"world-model\"\nsteps = 20");
+    std::fs::write(dir.path().join("pretrain.toml"), pretrain).unwrap();
     farl(&[
         "pretrain",
         "--task",
@@ -121,28 +84,7 @@ fn a_shielded_finetune_runs_on_the_mock_franka_to_the_end() {
         &path("pretrain.toml"),
     ]);
 
-    let mut mock = KillOnDrop(
-        Command::new(env!("CARGO_BIN_EXE_farl"))
-            .args([
-                "robot",
-                "mock-franka",
-                "--listen",
-                "127.0.0.1:0",
-                "--lockstep",
-            ])
-            .stdout(Stdio::piped())
-            .spawn()
-            .expect("mock starts"),
-    );
-    let mut line = String::new();
-    BufReader::new(mock.0.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let addr = line
-        .split_whitespace()
-        .find(|w| w.starts_with("127.0.0.1:"))
-        .unwrap_or_else(|| panic!("no address in `{line}`"))
-        .to_string();
+    let (_mock, addr) = common::mock_franka();
     std::fs::write(dir.path().join("robot.toml"), robot_toml(&addr)).unwrap();
 
     // Evaluation episodes need a second arm: refused before any work, with what to do.

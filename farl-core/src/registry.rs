@@ -331,20 +331,25 @@ pub fn build_robot(name: &str, cfg: &PluginConfig, ctx: &BuildContext) -> Result
 
 #[doc(hidden)]
 #[macro_export]
+macro_rules! __plugin_build {
+    ($kind:ident, $name:expr, $config:ty, $build:expr) => {
+        |table, ctx| {
+            let cfg: $config =
+                $crate::registry::parse_config($crate::registry::PluginKind::$kind, $name, table)?;
+            ($build)(cfg, ctx)
+        }
+    };
+}
+
+#[doc(hidden)]
+#[macro_export]
 macro_rules! __register_plugin {
     ($entry:ident, $kind:ident, $name:expr, $summary:expr, $config:ty, $build:expr) => {
         $crate::inventory::submit! {
             $crate::registry::$entry {
                 name: $name,
                 summary: $summary,
-                build: |table, ctx| {
-                    let cfg: $config = $crate::registry::parse_config(
-                        $crate::registry::PluginKind::$kind,
-                        $name,
-                        table,
-                    )?;
-                    ($build)(cfg, ctx)
-                },
+                build: $crate::__plugin_build!($kind, $name, $config, $build),
             }
         }
     };
@@ -353,14 +358,7 @@ macro_rules! __register_plugin {
             $crate::registry::$entry {
                 name: $name,
                 summary: $summary,
-                build: |table, ctx| {
-                    let cfg: $config = $crate::registry::parse_config(
-                        $crate::registry::PluginKind::$kind,
-                        $name,
-                        table,
-                    )?;
-                    ($build)(cfg, ctx)
-                },
+                build: $crate::__plugin_build!($kind, $name, $config, $build),
                 resolve: |table| {
                     let kind = $crate::registry::PluginKind::$kind;
                     let cfg: $config = $crate::registry::parse_config(kind, $name, table)?;
