@@ -140,21 +140,38 @@ pub fn plan(cfg: &PretrainConfig, spec: &EnvSpec, log: &mut dyn FnMut(&str)) -> 
     })
 }
 
-/// Indices ordered so each comes after those it requires, otherwise in listed order; `Err(i)`
-/// names a component on a cycle.
+/// Indices in listed order, each preceded by what it requires (depth first); `Err(i)` names a
+/// component on a cycle.
 fn dependency_order(requires: &[Vec<usize>]) -> std::result::Result<Vec<usize>, usize> {
-    let n = requires.len();
-    let mut order = Vec::with_capacity(n);
-    let mut placed = vec![false; n];
-    while order.len() < n {
-        let next = (0..n).find(|&i| !placed[i] && requires[i].iter().all(|&d| placed[d]));
-        match next {
-            Some(i) => {
-                placed[i] = true;
-                order.push(i);
-            }
-            None => return Err((0..n).find(|&i| !placed[i]).unwrap_or(0)),
+    #[derive(Clone, Copy, PartialEq)]
+    enum Mark {
+        New,
+        Visiting,
+        Placed,
+    }
+    fn visit(
+        i: usize,
+        requires: &[Vec<usize>],
+        marks: &mut [Mark],
+        order: &mut Vec<usize>,
+    ) -> std::result::Result<(), usize> {
+        match marks[i] {
+            Mark::Placed => return Ok(()),
+            Mark::Visiting => return Err(i),
+            Mark::New => {}
         }
+        marks[i] = Mark::Visiting;
+        for &d in &requires[i] {
+            visit(d, requires, marks, order)?;
+        }
+        marks[i] = Mark::Placed;
+        order.push(i);
+        Ok(())
+    }
+    let mut marks = vec![Mark::New; requires.len()];
+    let mut order = Vec::with_capacity(requires.len());
+    for i in 0..requires.len() {
+        visit(i, requires, &mut marks, &mut order)?;
     }
     Ok(order)
 }
@@ -248,6 +265,72 @@ fn registry_name(p: &Planned) -> Result<&'static str> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn toy_spec() -> EnvSpec {
+        use farl_core::Env;
+        crate::toy::Reach::new().spec().clone()
+    }
+
+    #[test]
+    fn what_a_component_requires_is_planned_before_it() {
+        let cfg = PretrainConfig {
+            critics: vec![],
+            recoveries: vec![PluginRef::named("mppi"), PluginRef::named("learned")],
+            ..PretrainConfig::default()
+        };
+        let mut lines = Vec::new();
+        let plan = plan(&cfg, &toy_spec(), &mut |l| lines.push(l.to_string())).unwrap();
+        let order: Vec<(PluginKind, &str)> = plan
+            .components
+            .iter()
+            .map(|p| (p.kind, p.name.as_str()))
+            .collect();
+        assert_eq!(
+            order,
+            [
+                (PluginKind::Critic, "world-model"),
+                (PluginKind::Recovery, "mppi"),
+                (PluginKind::Recovery, "learned"),
+            ]
+        );
+        assert!(
+            lines
+                .iter()
+                .any(|l| l.contains("requires critic `world-model`")),
+            "{lines:?}"
+        );
+        // Every section comes back whole, defaults filled in.
+        assert_eq!(plan.components[0].config["horizon"].as_integer(), Some(10));
+        assert_eq!(plan.task_policy.name, "uni-o4");
+    }
+
+    #[test]
+    fn a_typo_or_an_unknown_name_is_refused_before_any_work() {
+        let mut bad = PluginRef::named("world-model");
+        bad.config.insert("stepz".into(), toml::Value::Integer(3));
+        let cfg = PretrainConfig {
+            critics: vec![bad],
+            ..PretrainConfig::default()
+        };
+        let err = plan(&cfg, &toy_spec(), &mut |_| {})
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("world-model") && err.contains("stepz"),
+            "{err}"
+        );
+        let cfg = PretrainConfig {
+            critics: vec![PluginRef::named("oracle")],
+            ..PretrainConfig::default()
+        };
+        let err = plan(&cfg, &toy_spec(), &mut |_| {})
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("unknown critic `oracle`") && err.contains("q-safe"),
+            "{err}"
+        );
+    }
 
     #[test]
     fn requirements_come_first_and_cycles_are_named() {
