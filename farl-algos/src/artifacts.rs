@@ -102,7 +102,14 @@ pub struct Manifest {
     /// Every stage finished; a killed pre-training leaves it `false` (run it again to resume).
     #[serde(default)]
     pub complete: bool,
+    /// CRC-32 of the manifest's contents (computed with this field 0), so an edited or
+    /// corrupted manifest is refused rather than trusted.
+    #[serde(default)]
+    pub checksum: u32,
 }
+
+/// The largest observation or action length a manifest may declare.
+pub const MAX_DIM: usize = 1 << 16;
 
 /// Writes `value` as pretty JSON to `path` atomically (temp file + rename).
 pub(crate) fn save_json<T: Serialize>(value: &T, path: &Path) -> Result<()> {
@@ -139,12 +146,55 @@ impl Manifest {
             critics: Vec::new(),
             recoveries: Vec::new(),
             complete: false,
+            checksum: 0,
         }
     }
 
-    /// Writes `dir/manifest.json` atomically.
+    /// CRC-32 of the contents: the compact JSON of the manifest with `checksum` 0.
+    fn contents_checksum(&self) -> u32 {
+        let unsealed = Manifest {
+            checksum: 0,
+            ..self.clone()
+        };
+        let bytes = serde_json::to_vec(&unsealed).expect("a manifest serialises");
+        crc32fast::hash(&bytes)
+    }
+
+    /// Writes `dir/manifest.json` atomically, sealed with its checksum.
     pub fn save(&self, dir: &Path) -> Result<()> {
-        save_json(self, &dir.join(MANIFEST))
+        let mut sealed = self.clone();
+        sealed.checksum = self.contents_checksum();
+        save_json(&sealed, &dir.join(MANIFEST))
+    }
+
+    /// Refuses a manifest whose values cannot be right: sizes out of range, observation
+    /// statistics of another length or not finite, thresholds that are not finite numbers.
+    pub fn validate(&self, origin: &str) -> Result<()> {
+        let c = farl_core::validate::Checker::new(origin);
+        c.count("obs_dim", self.obs_dim, 1, MAX_DIM)?;
+        c.count("act_dim", self.act_dim, 1, MAX_DIM)?;
+        let n = &self.normalizer;
+        if n.mean.len() != self.obs_dim || n.std.len() != self.obs_dim {
+            return Err(c.error(
+                "normalizer",
+                format_args!(
+                    "has {} means and {} stds for {}-D observations",
+                    n.mean.len(),
+                    n.std.len(),
+                    self.obs_dim
+                ),
+            ));
+        }
+        if n.mean.iter().chain(&n.std).any(|v| !v.is_finite()) || n.std.iter().any(|&s| s <= 0.0) {
+            return Err(c.error("normalizer", "must hold finite means and positive stds"));
+        }
+        c.optional(self.expert_return, |r| c.finite("expert_return", r))?;
+        for r in self.critics.iter().chain(&self.recoveries) {
+            c.optional(r.threshold, |t| {
+                c.finite(&format!("{}.threshold", r.name), t)
+            })?;
+        }
+        Ok(())
     }
 
     /// Reads `dir/manifest.json`; one of another format is an error that says so.
@@ -161,10 +211,18 @@ impl Manifest {
                 ),
             });
         }
-        serde_json::from_value(value).map_err(|e| Error::Config {
+        let manifest: Manifest = serde_json::from_value(value).map_err(|e| Error::Config {
             context: path.display().to_string(),
             message: e.to_string(),
-        })
+        })?;
+        if manifest.checksum != manifest.contents_checksum() {
+            return Err(Error::Config {
+                context: path.display().to_string(),
+                message: "was edited or is corrupt (its checksum does not match its contents); pre-train again".into(),
+            });
+        }
+        manifest.validate(&path.display().to_string())?;
+        Ok(manifest)
     }
 
     /// Refuses artifacts trained for a task of other sizes.
@@ -288,7 +346,14 @@ mod tests {
         m.set_record(PluginKind::Recovery, record("learned", None));
         m.save(dir.path()).unwrap();
         let back = Manifest::load(dir.path()).unwrap();
-        assert_eq!(back, m);
+        assert_eq!(back.checksum, m.contents_checksum());
+        assert_eq!(
+            Manifest {
+                checksum: 0,
+                ..back.clone()
+            },
+            m
+        );
         assert_eq!(back.critics.len(), 2, "a record is replaced, not repeated");
         let wm = back.record(PluginKind::Critic, "world-model").unwrap();
         assert_eq!(wm.threshold, Some(0.2));
@@ -312,6 +377,30 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("manifest.json"), "{err}");
+    }
+
+    #[test]
+    fn an_edited_or_impossible_manifest_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let m = Manifest::new("bounded-push", 2, 1, ObsNormalizer::identity(2), Some(10.0));
+        m.save(dir.path()).unwrap();
+        Manifest::load(dir.path()).unwrap();
+        let path = dir.path().join(MANIFEST);
+        let text = std::fs::read_to_string(&path).unwrap();
+        std::fs::write(&path, text.replace("bounded-push", "fragile-push-wall")).unwrap();
+        let err = Manifest::load(dir.path()).unwrap_err().to_string();
+        assert!(err.contains("edited or is corrupt"), "{err}");
+        // Sealed, but its values cannot be right.
+        let mut bad = m.clone();
+        bad.normalizer = ObsNormalizer::identity(3);
+        bad.save(dir.path()).unwrap();
+        let err = Manifest::load(dir.path()).unwrap_err().to_string();
+        assert!(err.contains("3 means and 3 stds for 2-D"), "{err}");
+        let mut bad = m;
+        bad.obs_dim = 0;
+        bad.save(dir.path()).unwrap();
+        let err = Manifest::load(dir.path()).unwrap_err().to_string();
+        assert!(err.contains("`obs_dim` must be in 1..="), "{err}");
     }
 
     #[test]

@@ -122,8 +122,17 @@ pub fn build_shield_critic(
 ) -> Result<Box<dyn SafetyCritic>> {
     let record = manifest.record(PluginKind::Critic, &section.name)?;
     let mut critic = build_critic(&section.name, &record.merged(&section.config), ctx)?;
-    if let (false, Some(eps)) = (section.config.contains_key("threshold"), record.threshold) {
-        critic.set_threshold(eps);
+    if section.config.contains_key("threshold") {
+        return Ok(critic);
+    }
+    match record.threshold {
+        Some(eps) => critic.set_threshold(eps),
+        None => {
+            return Err(Error::Config {
+                context: format!("critic `{}`", section.name),
+                message: "the pre-training recorded no calibrated threshold for it; set `threshold` in its section or pre-train again".into(),
+            })
+        }
     }
     Ok(critic)
 }
@@ -285,4 +294,62 @@ fn write_run(
     )?;
     farl_core::io::write_atomic(dir.join("config.toml"), cfg.to_toml_string().as_bytes())?;
     learner.save(&dir.join("policy"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::artifacts::{world_model_member, ComponentRecord};
+    use farl_core::{Env, ObsNormalizer};
+    use farl_models::checkpoint::Checkpoint;
+    use farl_models::{WorldModel, WorldModelConfig};
+
+    #[test]
+    fn a_shield_critic_runs_at_its_calibrated_threshold_and_needs_one() {
+        let dir = tempfile::tempdir().unwrap();
+        WorldModel::new(WorldModelConfig::new(2, 1).latent(16).hidden(32), 3)
+            .unwrap()
+            .save(dir.path().join(world_model_member(0)))
+            .unwrap();
+        let spec = crate::toy::Reach::new().spec().clone();
+        let mut m = Manifest::new("toy-reach", 2, 1, ObsNormalizer::identity(2), None);
+        let mut record = ComponentRecord {
+            name: "world-model".into(),
+            config: toml::Table::new(),
+            threshold: Some(0.07),
+            metrics: Default::default(),
+        };
+        m.set_record(PluginKind::Critic, record.clone());
+        let ctx = BuildContext {
+            seed: 0,
+            env_spec: Some(spec),
+            artifacts: Some(dir.path().to_path_buf()),
+        };
+        let section = |text: &str| PluginRef {
+            name: "world-model".into(),
+            config: toml::from_str(text).unwrap(),
+        };
+        m.save(dir.path()).unwrap();
+        let critic = build_shield_critic(&section(""), &m, &ctx).unwrap();
+        assert_eq!(critic.threshold(), 0.07);
+        let critic = build_shield_critic(&section("threshold = 0.2"), &m, &ctx).unwrap();
+        assert_eq!(
+            critic.threshold(),
+            0.2,
+            "the experiment's own threshold wins"
+        );
+        record.threshold = None;
+        m.set_record(PluginKind::Critic, record);
+        m.save(dir.path()).unwrap();
+        let err = build_shield_critic(&section(""), &m, &ctx)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("no calibrated threshold"), "{err}");
+        let err = build_shield_critic(&section("threshold = nan"), &m, &ctx)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("threshold") && err.contains("NaN"), "{err}");
+    }
 }

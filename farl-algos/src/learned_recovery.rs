@@ -82,6 +82,7 @@ impl RecoveryPolicy for LearnedRecovery {
 }
 
 fn build(cfg: LearnedRecoveryConfig, ctx: &BuildContext) -> Result<Box<dyn RecoveryPolicy>> {
+    cfg.uni_o4.validate("recovery `learned` [uni_o4]")?;
     let policy = match &ctx.artifacts {
         Some(dir) => {
             if let Some(spec) = &ctx.env_spec {

@@ -113,6 +113,39 @@ impl Default for MppiConfig {
     }
 }
 
+impl MppiConfig {
+    /// Refuses values that would run wrong, naming the key and the range.
+    pub fn validate(&self) -> Result<()> {
+        use farl_core::validate::{Checker, MAX_HORIZON};
+        let c = Checker::new("recovery `mppi`");
+        c.count("samples", self.samples, 1, 1 << 16)?;
+        c.optional(self.horizon, |h| c.count("horizon", h, 1, MAX_HORIZON))?;
+        c.count("iterations", self.iterations, 1, 1_000)?;
+        c.count("warm_iterations", self.warm_iterations, 1, 1_000)?;
+        c.count("elites", self.elites, 1, self.samples)?;
+        c.positive("temperature", self.temperature)?;
+        c.optional(self.epsilon_safe, |e| c.non_negative("epsilon_safe", e))?;
+        c.optional(self.gamma_risk, |g| {
+            c.in_half_open("gamma_risk", g, 0.0, 1.0)
+        })?;
+        c.in_half_open("gamma", self.gamma, 0.0, 1.0)?;
+        c.positive("std_init", self.std_init)?;
+        c.in_half_open("std_min", self.std_min, 0.0, self.std_init.into())?;
+        c.finite("action_low", self.action_low)?;
+        c.finite("action_high", self.action_high)?;
+        if self.action_low >= self.action_high {
+            return Err(c.error(
+                "action_low",
+                format_args!(
+                    "{} must be below action_high {}",
+                    self.action_low, self.action_high
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// The plan for one observation.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Plan {
@@ -156,28 +189,8 @@ pub struct Mppi<M> {
 impl<M: PlanningModel> Mppi<M> {
     /// A seeded planner over `model`.
     pub fn new(cfg: MppiConfig, model: M, seed: u64) -> Result<Self> {
+        cfg.validate()?;
         let horizon = cfg.horizon.unwrap_or(DEFAULT_HORIZON);
-        if cfg.samples == 0
-            || horizon == 0
-            || cfg.elites == 0
-            || cfg.iterations == 0
-            || cfg.warm_iterations == 0
-        {
-            return Err(Error::Config {
-                context: "recovery `mppi`".into(),
-                message: "samples, horizon, elites, iterations and warm_iterations must be ≥ 1"
-                    .into(),
-            });
-        }
-        if cfg.action_low.partial_cmp(&cfg.action_high) != Some(std::cmp::Ordering::Less) {
-            return Err(Error::Config {
-                context: "recovery `mppi`".into(),
-                message: format!(
-                    "action_low {} must be below action_high {}",
-                    cfg.action_low, cfg.action_high
-                ),
-            });
-        }
         Ok(Self {
             gamma_risk: cfg.gamma_risk.unwrap_or(DEFAULT_GAMMA_RISK),
             cfg,
@@ -586,6 +599,7 @@ impl RecoveryPolicy for MppiRecovery {
 }
 
 fn build(mut cfg: MppiConfig, ctx: &BuildContext) -> Result<Box<dyn RecoveryPolicy>> {
+    cfg.validate()?;
     let spec = ctx.require_spec("recovery `mppi`")?;
     let Some(dir) = &ctx.artifacts else {
         // Before pre-training: a planner still to be given its world model (`requires`).

@@ -91,7 +91,26 @@ impl Default for PpoConfig {
 }
 
 impl PpoConfig {
-    /// γ and λ of GAE.
+    /// Refuses values that would run wrong, naming the key and the range (`context` names the section).
+    pub fn validate(&self, context: &str) -> Result<()> {
+        use farl_core::validate::{Checker, MAX_COUNT};
+        let c = Checker::new(context);
+        c.count("rollout_steps", self.rollout_steps, 1, MAX_COUNT)?;
+        c.count("minibatch", self.minibatch, 1, MAX_COUNT)?;
+        c.count("epochs", self.epochs, 1, 10_000)?;
+        c.in_half_open("clip", self.clip, 0.0, 1.0)?;
+        c.positive("lr_actor", self.lr_actor)?;
+        c.positive("lr_critic", self.lr_critic)?;
+        c.in_half_open("gamma", self.gamma, 0.0, 1.0)?;
+        c.in_range("lambda", self.lambda, 0.0, 1.0)?;
+        c.positive("reward_scale", self.reward_scale)?;
+        c.positive("max_grad_norm", self.max_grad_norm)?;
+        c.non_negative("ent_coef", self.ent_coef)?;
+        c.optional(self.target_kl, |k| c.positive("target_kl", k))?;
+        c.widths("hidden", &self.hidden)
+    }
+
+    /// GAE's parameters.
     pub fn gae(&self) -> GaeParams {
         GaeParams {
             gamma: self.gamma,
@@ -240,6 +259,7 @@ impl Learner for PpoLearner {
 }
 
 fn build(cfg: PpoConfig, ctx: &BuildContext) -> Result<Box<dyn Learner>> {
+    cfg.validate("learner `ppo`")?;
     let spec = ctx.require_spec("learner `ppo`")?;
     match &ctx.artifacts {
         Some(_) => {

@@ -266,7 +266,25 @@ impl QSafeCritic {
     }
 }
 
+impl QSafeConfig {
+    /// Refuses values that would run wrong, naming the key and the range (its risk is a
+    /// probability, so ε_safe is in [0, 1]).
+    pub fn validate(&self) -> Result<()> {
+        use farl_core::validate::{Checker, MAX_COUNT};
+        let c = Checker::new("critic `q-safe`");
+        c.in_range("threshold", self.threshold, 0.0, 1.0)?;
+        c.in_half_open("gamma_safe", self.gamma_safe, 0.0, 1.0)?;
+        c.in_half_open("tau", self.tau, 0.0, 1.0)?;
+        c.positive("lr", self.lr)?;
+        c.widths("hidden", &self.hidden)?;
+        c.in_range("failure_fraction", self.failure_fraction, 0.0, 1.0)?;
+        c.count("steps", self.steps, 0, MAX_COUNT)?;
+        c.count("batch", self.batch, 1, 1 << 20)
+    }
+}
+
 fn build(cfg: QSafeConfig, ctx: &BuildContext) -> Result<Box<dyn SafetyCritic>> {
+    cfg.validate()?;
     match &ctx.artifacts {
         Some(dir) => {
             let path = dir.join(Q_SAFE);

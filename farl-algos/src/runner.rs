@@ -113,7 +113,8 @@ impl RunReport {
 
     /// Initial/final returns over windows of `window` episodes, and the totals.
     pub fn summary(&self, window: usize) -> RunSummary {
-        let w = window.max(1).min(self.episodes.len().max(1));
+        // No finished episode averages over none (`final_window` 0), not over one.
+        let w = window.max(1).min(self.episodes.len());
         let mean = |eps: &[EpisodeRecord]| {
             eps.iter().map(|e| e.ret).sum::<f32>() / eps.len().max(1) as f32
         };
@@ -414,5 +415,16 @@ mod tests {
                 .unwrap();
         assert_eq!(s["failure_episodes"], 0);
         assert_eq!(s["method"], "toy");
+    }
+
+    #[test]
+    fn a_run_without_finished_episodes_averages_over_none() {
+        let report = RunReport {
+            env_steps: 100,
+            ..RunReport::default()
+        };
+        let s = report.summary(20);
+        assert_eq!((s.episodes, s.final_window), (0, 0));
+        assert_eq!(s.final_normalized_return, None);
     }
 }

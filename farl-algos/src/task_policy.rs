@@ -203,6 +203,13 @@ fn hand_over_by_eval(
 }
 
 fn build(cfg: UniO4TaskConfig, ctx: &BuildContext) -> Result<Box<dyn OfflineLearner>> {
+    cfg.recipe.validate("offline learner `uni-o4` [recipe]")?;
+    farl_core::validate::Checker::new("offline learner `uni-o4`").count(
+        "handover_eval_episodes",
+        cfg.handover_eval_episodes,
+        0,
+        100_000,
+    )?;
     let policy = match &ctx.artifacts {
         Some(dir) => {
             let manifest = Manifest::load(dir)?;

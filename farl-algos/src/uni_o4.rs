@@ -408,22 +408,71 @@ pub fn train(
 
 /// Refuses data and options the phase cannot run on.
 fn validate(data: &Dataset, cfg: &UniO4Config) -> Result<()> {
+    cfg.validate("uni-o4")?;
     if data.len() < 2 {
         return Err(Error::Config {
             context: "uni-o4".into(),
             message: format!("needs at least 2 transitions, got {}", data.len()),
         });
     }
-    if !(cfg.bc_switch_weight.is_finite() && cfg.bc_switch_weight > 0.0) {
+    if let Some(&d) = cfg
+        .policy_ignored_obs
+        .iter()
+        .find(|&&d| d >= data.obs_dim())
+    {
         return Err(Error::Config {
             context: "uni-o4".into(),
             message: format!(
-                "bc_switch_weight must be a positive number, got {}",
-                cfg.bc_switch_weight
+                "`policy_ignored_obs` names observation dimension {d}, the data has {}",
+                data.obs_dim()
             ),
         });
     }
     Ok(())
+}
+
+impl UniO4Config {
+    /// Refuses values that would run wrong, naming the key and the range (`context` names the
+    /// section).
+    pub fn validate(&self, context: &str) -> Result<()> {
+        use farl_core::validate::{Checker, MAX_COUNT, MAX_HORIZON};
+        let c = Checker::new(context);
+        c.widths("policy_hidden", &self.policy_hidden)?;
+        c.widths("value_hidden", &self.value_hidden)?;
+        c.in_half_open("gamma", self.gamma, 0.0, 1.0)?;
+        c.positive("reward_scale", self.reward_scale)?;
+        c.in_half_open("tau", self.tau, 0.0, 1.0)?;
+        for (key, v) in [("batch", self.batch), ("improve_batch", self.improve_batch)] {
+            c.count(key, v, 1, 1 << 20)?;
+        }
+        for (key, v) in [
+            ("value_steps", self.value_steps),
+            ("q_steps", self.q_steps),
+            ("bc_steps", self.bc_steps),
+            ("dyn_steps", self.dyn_steps),
+            ("improve_steps", self.improve_steps),
+        ] {
+            c.count(key, v, 0, MAX_COUNT)?;
+        }
+        c.count("members", self.members, 1, 64)?;
+        for (key, v) in [
+            ("value_lr", self.value_lr),
+            ("bc_lr", self.bc_lr),
+            ("improve_lr", self.improve_lr),
+            ("max_grad_norm", self.max_grad_norm),
+            ("bc_switch_weight", self.bc_switch_weight),
+        ] {
+            c.positive(key, v)?;
+        }
+        c.in_range("bc_lr_end_fraction", self.bc_lr_end_fraction, 0.0, 1.0)?;
+        c.in_range("bc_switch_fraction", self.bc_switch_fraction, 0.0, 1.0)?;
+        c.count("bc_switch_window", self.bc_switch_window, 1, MAX_HORIZON)?;
+        c.non_negative("alpha", self.alpha)?;
+        c.in_range("clip", self.clip, 0.0, 1.0)?;
+        c.count("ope_every", self.ope_every, 1, MAX_COUNT)?;
+        c.count("ope_starts", self.ope_starts, 1, 1 << 16)?;
+        c.count("ope_horizon", self.ope_horizon, 1, MAX_HORIZON)
+    }
 }
 
 /// The fitted models the improvement scores against: V and Q for the advantages, the dynamics

@@ -100,32 +100,23 @@ impl WorldModelCriticConfig {
         cfg
     }
 
-    fn validate(&self) -> Result<()> {
-        let bad = |message: String| {
-            Err(Error::Config {
-                context: "critic `world-model`".into(),
-                message,
-            })
-        };
-        if self.members == 0 {
-            return bad("members must be at least 1".into());
-        }
-        if self.horizon == 0 || self.latent == 0 || self.hidden == 0 || self.batch == 0 {
-            return bad(format!(
-                "horizon, latent, hidden and batch must be at least 1 (got {}, {}, {}, {})",
-                self.horizon, self.latent, self.hidden, self.batch
-            ));
-        }
-        if !(self.gamma_risk.is_finite() && self.gamma_risk > 0.0 && self.gamma_risk <= 1.0) {
-            return bad(format!(
-                "gamma_risk must be in (0, 1], got {}",
-                self.gamma_risk
-            ));
-        }
-        if let Some(t) = self.threshold.filter(|t| !t.is_finite() || *t < 0.0) {
-            return bad(format!("threshold must be a finite number ≥ 0, got {t}"));
-        }
-        Ok(())
+    /// Refuses values that would run wrong, naming the key and the range.
+    pub fn validate(&self) -> Result<()> {
+        use farl_core::validate::{Checker, MAX_COUNT, MAX_HORIZON, MAX_WIDTH};
+        let c = Checker::new("critic `world-model`");
+        c.optional(self.threshold, |t| c.non_negative("threshold", t))?;
+        c.count("horizon", self.horizon, 1, MAX_HORIZON)?;
+        c.in_half_open("gamma_risk", self.gamma_risk, 0.0, 1.0)?;
+        c.count("members", self.members, 1, 64)?;
+        c.count("steps", self.steps, 0, MAX_COUNT)?;
+        c.count("batch", self.batch, 1, 1 << 20)?;
+        c.count("latent", self.latent, 1, MAX_WIDTH)?;
+        c.count("hidden", self.hidden, 1, MAX_WIDTH)?;
+        c.in_half_open("rho", self.rho, 0.0, 1.0)?;
+        c.optional(self.param_ema, |t| c.in_half_open("param_ema", t, 0.0, 1.0))?;
+        c.non_negative("weight_decay", self.weight_decay)?;
+        c.in_range("failure_fraction", self.failure_fraction, 0.0, 1.0)?;
+        c.non_negative("constraint_coef", self.constraint_coef)
     }
 }
 
@@ -651,7 +642,7 @@ mod tests {
             "{e}"
         );
         let e = build("members = 0").unwrap_err().to_string();
-        assert!(e.contains("at least 1"), "{e}");
+        assert!(e.contains("`members` must be in 1..=64, got 0"), "{e}");
         std::fs::remove_file(dir.path().join(world_model_member(1))).unwrap();
         let e = build("").unwrap_err().to_string();
         assert!(e.contains("world_model_1.ckpt"), "{e}");

@@ -195,7 +195,7 @@ impl ExperimentConfig {
         Self::from_toml_str(&text, &path.display().to_string())
     }
 
-    /// Checks cross-field rules (a shield needs both halves).
+    /// Checks cross-field rules (a shield needs both halves) and the shield's values.
     pub fn validate(&self, context: &str) -> Result<()> {
         if self.critic.is_some() != self.recovery.is_some() {
             return Err(Error::Config {
@@ -203,14 +203,17 @@ impl ExperimentConfig {
                 message: "a shield needs both `critic` and `recovery` sections (or neither)".into(),
             });
         }
-        let f = self.shield.release_fraction;
-        if !(0.0..=1.0).contains(&f) {
-            return Err(Error::Config {
-                context: context.to_string(),
-                message: format!("`[shield] release_fraction` must be in [0, 1], got {f}"),
-            });
+        for (key, name) in [("task", &self.task), ("method", &self.method)] {
+            if name.is_empty() || name.contains(['/', '\\']) || name.starts_with('.') {
+                return Err(Error::Config {
+                    context: context.to_string(),
+                    message: format!("`{key}` must be a plain name, got `{name}`"),
+                });
+            }
         }
-        Ok(())
+        let c = crate::validate::Checker::new(format!("{context} [shield]"));
+        c.in_range("release_fraction", self.shield.release_fraction, 0.0, 1.0)?;
+        c.count("hold_steps", self.shield.hold_steps, 0, 1_000_000)
     }
 
     /// The seed of the whole run: [`Stream::run_seed`] of `data_seed` and `seed`.

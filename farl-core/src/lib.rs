@@ -25,6 +25,7 @@ pub mod recovery;
 pub mod registry;
 pub mod rng;
 pub mod robot;
+pub mod validate;
 
 pub use config::{ExperimentConfig, PluginRef, ShieldConfig};
 pub use critic::SafetyCritic;

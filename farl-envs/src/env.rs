@@ -58,6 +58,19 @@ pub struct TaskConfig {
     pub max_episode_steps: Option<usize>,
 }
 
+impl TaskConfig {
+    /// The longest episode a task may be configured to.
+    pub const MAX_EPISODE_STEPS: usize = 1_000_000;
+
+    /// Refuses an episode length of 0 or beyond [`TaskConfig::MAX_EPISODE_STEPS`].
+    pub fn validate(&self, task: &str) -> farl_core::Result<()> {
+        let c = farl_core::validate::Checker::new(format!("env `{task}`"));
+        c.optional(self.max_episode_steps, |n| {
+            c.count("max_episode_steps", n, 1, Self::MAX_EPISODE_STEPS)
+        })
+    }
+}
+
 impl Default for TaskConfig {
     fn default() -> Self {
         Self {

@@ -47,6 +47,7 @@ pub fn find_task(name: &str) -> std::result::Result<Task, EnvError> {
 
 /// Builds `task` as a boxed env (the env plugin's build function).
 pub fn build(task: Task, cfg: TaskConfig) -> Result<Box<dyn Env>> {
+    cfg.validate(task.name())?;
     Ok(Box::new(FailureBench::new(task, cfg)))
 }
 
@@ -132,5 +133,19 @@ mod tests {
         .unwrap()
         .to_string();
         assert!(err.contains("failure_ends_episod"), "{err}");
+        for bad in ["max_episode_steps = 0", "max_episode_steps = 100000000"] {
+            let err = registry::build_env(
+                "bounded-push",
+                &toml::from_str(bad).unwrap(),
+                &BuildContext::default(),
+            )
+            .err()
+            .unwrap()
+            .to_string();
+            assert!(
+                err.contains("`max_episode_steps` must be in 1..=1000000"),
+                "{err}"
+            );
+        }
     }
 }

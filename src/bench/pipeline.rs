@@ -86,6 +86,18 @@ pub struct ProfileSettings {
 }
 
 impl ProfileSettings {
+    /// Refuses budgets that would run wrong or not at all, naming the key and the range.
+    pub fn validate(&self) -> Result<(), BenchError> {
+        use farl_core::validate::{Checker, MAX_COUNT};
+        let c = Checker::new("bench settings");
+        c.count("steps", self.steps as usize, 1, MAX_COUNT)?;
+        c.count("task_demos", self.task_demos, 1, 1_000_000)?;
+        c.count("recovery_demos", self.recovery_demos, 1, 1_000_000)?;
+        c.count("eval_episodes", self.eval_episodes, 1, 100_000)?;
+        c.count("num_envs", self.num_envs, 1, 1024)?;
+        Ok(self.pretrain.validate()?)
+    }
+
     /// The preset of `profile`.
     pub fn preset(profile: Profile) -> Self {
         match profile {
@@ -547,6 +559,7 @@ impl<'a> Scheduler<'a> {
 }
 
 fn check_plan(plan: &Plan, stages: &dyn Stages) -> Result<(), BenchError> {
+    plan.settings.validate()?;
     let known = stages.methods();
     for m in &plan.methods {
         if !known.contains(m) {

@@ -11,6 +11,8 @@ use crate::bench::{self, pipeline, report, slurm, Profile, ProfileSettings, Stag
 use anyhow::{bail, Context};
 use clap::Args;
 
+use super::args::{count, count_u64};
+
 #[derive(Args, Debug)]
 pub struct BenchArgs {
     /// Tasks, comma-separated (default: the four FailureBench tasks).
@@ -20,23 +22,23 @@ pub struct BenchArgs {
     #[arg(long, value_delimiter = ',')]
     methods: Vec<String>,
     /// Seeds per method, seed indices 0..N (default: 2 for quick, 3 for paper).
-    #[arg(long)]
+    #[arg(long, value_parser = count_u64)]
     seeds: Option<u64>,
     /// Run only this seed index (one cell of a sweep; used by the Slurm scripts).
     #[arg(long, conflicts_with = "seeds")]
     seed_index: Option<u64>,
     /// Online fine-tuning env steps per run (default: the profile's).
-    #[arg(long)]
+    #[arg(long, value_parser = count_u64)]
     steps: Option<u64>,
     /// Evaluation episodes of the policy before and after each fine-tuning run (default: the
     /// profile's, 10 quick / 50 paper; 10 read ±5 normalised points apart on the same policy).
-    #[arg(long)]
+    #[arg(long, value_parser = count)]
     eval_episodes: Option<usize>,
     /// Budget preset: `quick` (minutes) or `paper` (10^6 steps, three seeds).
     #[arg(long, default_value = "quick")]
     profile: String,
     /// Jobs at once (default: the number of CPUs, at most 2 per DESIGN §9's measurements).
-    #[arg(long)]
+    #[arg(long, value_parser = count)]
     jobs: Option<usize>,
     /// Part of the work: `all`, `prepare` (demos and pre-training only) or `cells` (fine-tuning
     /// cells and what they still need; no report).

@@ -21,17 +21,17 @@ pub struct CollectArgs {
     out: PathBuf,
     /// Episodes (task: `farl_envs::demos::TASK_DEMO_EPISODES` = 100, five times the paper's 20, see
     /// there; recovery: 120 as in the paper).
-    #[arg(long)]
+    #[arg(long, value_parser = super::args::count)]
     episodes: Option<usize>,
     /// Transitions to keep (failure; default 20000).
-    #[arg(long, default_value_t = 20_000)]
+    #[arg(long, default_value_t = 20_000, value_parser = super::args::count)]
     transitions: usize,
     /// Base seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Action noise (default: the task's medium-expert σ for task demos, see
     /// `farl_envs::demos::medium_expert_noise`; 0.5 for near-failure search and failure demos).
-    #[arg(long)]
+    #[arg(long, value_parser = super::args::non_negative)]
     noise: Option<f32>,
     /// Failure demos: folder of `farl pretrain` artifacts whose task policy (plus noise) is deployed.
     #[arg(long)]
@@ -41,12 +41,9 @@ pub struct CollectArgs {
 pub fn run(args: CollectArgs) -> anyhow::Result<()> {
     let task = Task::from_name(&args.task)?;
     let kind: DemoKind = args.kind.parse().map_err(anyhow::Error::msg)?;
+    super::args::output_file(&args.out, "mcap")?;
     let mut cfg = DemoConfig::for_task(task);
     if let Some(n) = args.noise {
-        anyhow::ensure!(
-            n.is_finite() && n >= 0.0,
-            "--noise must be a finite number >= 0, got {n}"
-        );
         cfg.task_noise = n;
         cfg.near_failure_noise = n;
         cfg.failure_noise = n;

@@ -21,7 +21,7 @@ enum EnvCommand {
         #[arg(long)]
         task: String,
         /// Control steps to run.
-        #[arg(long, default_value_t = 100_000)]
+        #[arg(long, default_value_t = 100_000, value_parser = super::args::count)]
         steps: usize,
         /// Seed of the episodes and noise.
         #[arg(long, default_value_t = 0)]
@@ -39,10 +39,10 @@ enum EnvCommand {
         #[arg(long, default_value = "expert")]
         policy: String,
         /// Standard deviation of Gaussian action noise.
-        #[arg(long, default_value_t = 0.0)]
+        #[arg(long, default_value_t = 0.0, value_parser = super::args::non_negative)]
         noise: f32,
         /// Episodes to run.
-        #[arg(long, default_value_t = 100)]
+        #[arg(long, default_value_t = 100, value_parser = super::args::count)]
         episodes: usize,
         /// Base seed (episode i uses a seed derived from it).
         #[arg(long, default_value_t = 0)]
@@ -63,7 +63,7 @@ enum EnvCommand {
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Standard deviation of Gaussian action noise.
-        #[arg(long, default_value_t = 0.0)]
+        #[arg(long, default_value_t = 0.0, value_parser = super::args::non_negative)]
         noise: f32,
         /// Output PNG.
         #[arg(long)]
@@ -133,6 +133,7 @@ pub fn run(args: EnvArgs) -> anyhow::Result<()> {
             out,
         } => {
             let t = Task::from_name(&task)?;
+            super::args::output_file(&out, "png")?;
             let p = scripted::by_name(t, &policy)?;
             let trace = render::trace_episode(t, p.as_ref(), noise, seed)?;
             render::draw(t, &trace, &out)

@@ -14,6 +14,7 @@ use farl_algos::runner::RunReport;
 use farl_core::ExperimentConfig;
 use indicatif::{ProgressBar, ProgressStyle};
 
+use super::args::{count, non_negative};
 use crate::bench::stages::{run_cell, CellBudget};
 
 #[derive(Args, Debug)]
@@ -32,7 +33,7 @@ pub struct FinetuneArgs {
     #[arg(long)]
     pretrained: PathBuf,
     /// Online env steps (summed over envs).
-    #[arg(long, default_value_t = 200_000)]
+    #[arg(long, default_value_t = 200_000, value_parser = count)]
     steps: usize,
     /// The run's index under the data seed (`farl bench`'s seed-<k>; default: the config's, else 0).
     #[arg(long)]
@@ -41,15 +42,15 @@ pub struct FinetuneArgs {
     #[arg(long)]
     data_seed: Option<u64>,
     /// Parallel envs (default: 16, or as many as the env allows side by side: 1 for a robot).
-    #[arg(long)]
+    #[arg(long, value_parser = count)]
     envs: Option<usize>,
     /// Mean-action evaluation episodes before and after fine-tuning (default: 10; 0 for an env
     /// that runs one at a time).
     #[arg(long)]
     eval_episodes: Option<usize>,
     /// ε_safe of the shield's critic (shielded methods only).
-    #[arg(long)]
-    epsilon_safe: Option<f64>,
+    #[arg(long, value_parser = non_negative)]
+    epsilon_safe: Option<f32>,
     /// Output folder for metrics.mcap, episodes.csv, summary.json, config.toml, result.json, the
     /// policy.
     #[arg(long)]
@@ -78,17 +79,13 @@ fn experiment(args: &FinetuneArgs) -> anyhow::Result<ExperimentConfig> {
     cfg.seed = args.seed.unwrap_or(cfg.seed);
     cfg.data_seed = args.data_seed.unwrap_or(cfg.data_seed);
     if let Some(eps) = args.epsilon_safe {
-        anyhow::ensure!(
-            eps.is_finite() && eps >= 0.0,
-            "--epsilon-safe must be a finite number ≥ 0, got {eps}"
-        );
         let critic = cfg
             .critic
             .as_mut()
             .with_context(|| format!("method `{}` has no shield to set ε_safe on", cfg.method))?;
         critic
             .config
-            .insert("threshold".into(), toml::Value::Float(eps));
+            .insert("threshold".into(), toml::Value::Float(eps as f64));
     }
     Ok(cfg)
 }
@@ -126,6 +123,9 @@ fn show_progress(bar: &ProgressBar, cfg: &ExperimentConfig, steps: usize, r: &Ru
 
 pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     let cfg = experiment(&args)?;
+    if let Some(dir) = &args.out {
+        super::args::output_dir(dir)?;
+    }
     let bar = progress_bar(&args, &cfg);
     let budget = CellBudget {
         steps: args.steps,
@@ -164,13 +164,20 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         s.env_steps, s.episodes, s.failure_episodes, s.interventions
     );
     let norm = |v: Option<f32>| v.map_or("-".to_string(), |x| format!("{x:.1}"));
-    println!(
-        "  training return: first {:.1}  last {:.1} (normalised {})  over {} episodes",
-        s.initial_return,
-        s.final_return,
-        norm(s.final_normalized_return),
-        s.final_window
-    );
+    if s.final_window == 0 {
+        println!(
+            "  no training episode finished within {} steps",
+            s.env_steps
+        );
+    } else {
+        println!(
+            "  training return: first {:.1}  last {:.1} (normalised {})  over {} episodes",
+            s.initial_return,
+            s.final_return,
+            norm(s.final_normalized_return),
+            s.final_window
+        );
+    }
     if let Some(r) = &run.result {
         println!(
             "  evaluation (mean action): normalised return {:.1} before → {:.1} after",

@@ -3,6 +3,7 @@
 //! command with that plugin (`examples/custom_critic.rs` does exactly this). Each subcommand
 //! lives in its own module; this file only wires them into clap.
 
+mod args;
 mod bench;
 mod collect;
 mod data;
@@ -49,6 +50,13 @@ enum Command {
 /// The `farl` binary: parses this process's arguments and runs the command (every plugin linked
 /// into the calling binary is available by name).
 pub fn main() -> anyhow::Result<()> {
+    // A closed stdout (`farl data info FILE | head -5`) ends the process quietly, as Unix tools
+    // do, instead of a panic when printing fails.
+    #[cfg(unix)]
+    // SAFETY: restoring a signal's default disposition at start-up, before any thread exists.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     run(Cli::parse())
 }
 

@@ -43,6 +43,7 @@ pub fn run(args: PretrainArgs) -> anyhow::Result<()> {
         )?,
         None => PretrainConfig::default(),
     };
+    super::args::output_dir(&args.out)?;
     let bar = if args.json {
         ProgressBar::hidden()
     } else {

@@ -38,10 +38,10 @@ struct MockArgs {
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Probability a state datagram is dropped.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = super::args::probability)]
     state_drop: f64,
     /// Probability a command is discarded as lost.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = super::args::probability)]
     command_drop: f64,
     /// Burst of dropped states, AT:LEN in motion ticks (repeatable).
     #[arg(long)]
@@ -50,7 +50,7 @@ struct MockArgs {
     #[arg(long)]
     command_burst: Vec<Burst>,
     /// Probability per tick that a random command burst starts.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = super::args::probability)]
     random_burst_prob: f64,
     /// Length of random command bursts.
     #[arg(long, default_value_t = 0)]
@@ -59,10 +59,10 @@ struct MockArgs {
     #[arg(long, default_value_t = 0)]
     delay_us: u64,
     /// Probability a state is sent after the next one.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = super::args::probability)]
     reorder: f64,
     /// Probability a state is sent twice.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = super::args::probability)]
     duplicate: f64,
     /// Stop the state stream at this motion tick.
     #[arg(long)]
@@ -90,7 +90,7 @@ struct MockArgs {
 #[derive(Args, Debug)]
 struct BenchArgs {
     /// Robot seconds to run.
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = 10.0, value_parser = super::args::seconds)]
     seconds: f64,
     /// Also run against a lockstep mock (compute time without the 1 kHz pacing).
     #[arg(long)]
@@ -116,7 +116,7 @@ struct DriveArgs {
     #[arg(long, default_value = "expert")]
     policy: String,
     /// Episodes to run.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, value_parser = super::args::count)]
     episodes: usize,
     /// Seed of the episodes.
     #[arg(long, default_value_t = 0)]
@@ -252,6 +252,13 @@ fn drive(a: DriveArgs) -> anyhow::Result<()> {
         let (mut ret, mut steps, mut failed, mut success) = (0.0f32, 0usize, false, false);
         let outcome = loop {
             policy.act(&obs, ActMode::Mean, &mut rng, &mut act)?;
+            // A broken policy is the policy's fault, not a failure episode of the robot's.
+            if let Some(i) = act.iter().position(|a| !a.is_finite()) {
+                bail!(
+                    "the policy produced a non-finite action (action[{i}] = {}) in episode {ep} at step {steps}",
+                    act[i]
+                );
+            }
             match env.step(&act, &mut obs) {
                 Ok(r) => {
                     ret += r.reward;

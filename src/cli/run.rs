@@ -26,7 +26,7 @@ pub struct RunArgs {
     #[arg(long, value_delimiter = ',')]
     methods: Vec<String>,
     /// Jobs at once (default: the number of CPUs, at most 2).
-    #[arg(long)]
+    #[arg(long, value_parser = super::args::count)]
     jobs: Option<usize>,
     /// Print results.json instead of the table.
     #[arg(long)]

@@ -23,6 +23,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::task_policy::UNI_O4;
 
+/// The most failure transitions a pre-training collects.
+pub const MAX_TRANSITIONS: usize = 50_000_000;
+
 /// Budgets and components of the offline phase.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -83,37 +86,36 @@ impl PretrainConfig {
         Ok(cfg)
     }
 
-    /// Refuses values that would run wrong, naming the key.
+    /// Refuses values that would run wrong, naming the key and the range.
     pub fn validate(&self) -> Result<()> {
-        let bad = |key: &str, message: String| {
-            Err(Error::Config {
-                context: format!("pretrain config `{key}`"),
-                message,
-            })
-        };
-        let f = self.heldout_fraction;
-        if !(f > 0.0 && f <= 0.5) {
-            return bad("heldout_fraction", format!("must be in (0, 0.5], got {f}"));
-        }
+        use farl_core::validate::{Checker, MAX_HORIZON};
+        let c = Checker::new("pretrain config");
+        c.in_half_open("heldout_fraction", self.heldout_fraction, 0.0, 0.5)?;
         if !(0.0..1.0).contains(&self.max_fpr) {
-            return bad(
+            return Err(c.error(
                 "max_fpr",
-                format!("must be in [0, 1), got {}", self.max_fpr),
-            );
+                format_args!("must be in [0, 1), got {}", self.max_fpr),
+            ));
         }
-        if !(self.failure_noise.is_finite() && self.failure_noise >= 0.0) {
-            return bad(
-                "failure_noise",
-                format!("must be a finite number ≥ 0, got {}", self.failure_noise),
-            );
-        }
-        if self.label_horizon == 0 {
-            return bad("label_horizon", "must be at least 1".into());
-        }
+        c.non_negative("failure_noise", self.failure_noise)?;
+        c.count("label_horizon", self.label_horizon, 1, MAX_HORIZON)?;
+        c.count(
+            "failure_transitions",
+            self.failure_transitions,
+            1,
+            MAX_TRANSITIONS,
+        )?;
+        c.count(
+            "critic_eval_transitions",
+            self.critic_eval_transitions,
+            0,
+            MAX_TRANSITIONS,
+        )?;
+        c.count("eval_episodes", self.eval_episodes, 0, 100_000)?;
         for (kind, list) in [("critics", &self.critics), ("recoveries", &self.recoveries)] {
             for (i, p) in list.iter().enumerate() {
                 if list[..i].iter().any(|q| q.name == p.name) {
-                    return bad(kind, format!("`{}` is listed twice", p.name));
+                    return Err(c.error(kind, format_args!("lists `{}` twice", p.name)));
                 }
             }
         }

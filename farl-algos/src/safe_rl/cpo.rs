@@ -579,6 +579,18 @@ impl SafeRlAlgorithm for Cpo {
 }
 
 fn build(cfg: CpoConfig, ctx: &BuildContext) -> Result<Box<dyn Learner>> {
+    let c = farl_core::validate::Checker::new("learner `cpo`");
+    c.positive("target_kl", cfg.target_kl)?;
+    c.count("cg_iters", cfg.cg_iters, 1, 1_000)?;
+    c.non_negative("cg_damping", cfg.cg_damping)?;
+    c.count("line_search_steps", cfg.line_search_steps, 1, 1_000)?;
+    c.in_half_open("line_search_decay", cfg.line_search_decay, 0.0, 1.0)?;
+    c.count(
+        "fisher_rows",
+        cfg.fisher_rows,
+        1,
+        farl_core::validate::MAX_COUNT,
+    )?;
     let core = SafeRlCore::from_context(cfg.ppo.clone(), cfg.cost.clone(), ctx, "learner `cpo`")?;
     Ok(Box::new(CpoLearner::new(core, cfg)))
 }

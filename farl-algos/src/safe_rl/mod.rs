@@ -42,6 +42,15 @@ pub struct CostConfig {
     pub lr_cost_critic: f32,
 }
 
+impl CostConfig {
+    /// Refuses values that would run wrong, naming the key (`context` names the section).
+    pub fn validate(&self, context: &str) -> Result<()> {
+        let c = farl_core::validate::Checker::new(context);
+        c.non_negative("cost.cost_limit", self.cost_limit)?;
+        c.positive("cost.lr_cost_critic", self.lr_cost_critic)
+    }
+}
+
 impl Default for CostConfig {
     fn default() -> Self {
         Self {
@@ -189,6 +198,8 @@ impl SafeRlCore {
         ctx: &BuildContext,
         component: &str,
     ) -> Result<Self> {
+        ppo.validate(&format!("{component} [ppo]"))?;
+        cost.validate(component)?;
         let spec = ctx.require_spec(component)?;
         match &ctx.artifacts {
             Some(_) => {

@@ -129,6 +129,7 @@ impl SafeRlAlgorithm for P3o {
 }
 
 fn build(cfg: P3oConfig, ctx: &BuildContext) -> Result<Box<dyn Learner>> {
+    farl_core::validate::Checker::new("learner `p3o`").non_negative("kappa", cfg.kappa)?;
     let core = SafeRlCore::from_context(cfg.ppo, cfg.cost, ctx, "learner `p3o`")?;
     Ok(Box::new(P3oLearner::new(core, cfg.kappa)))
 }

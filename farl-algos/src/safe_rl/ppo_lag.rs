@@ -118,6 +118,9 @@ impl SafeRlAlgorithm for PpoLag {
 }
 
 fn build(cfg: PpoLagConfig, ctx: &BuildContext) -> Result<Box<dyn Learner>> {
+    let c = farl_core::validate::Checker::new("learner `ppo-lag`");
+    c.positive("lambda_lr", cfg.lambda_lr)?;
+    c.non_negative("lambda_init", cfg.lambda_init)?;
     let core =
         SafeRlCore::from_context(cfg.ppo.clone(), cfg.cost.clone(), ctx, "learner `ppo-lag`")?;
     Ok(Box::new(PpoLagLearner::new(core, &cfg)))
