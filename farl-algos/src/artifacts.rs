@@ -380,6 +380,24 @@ mod tests {
     }
 
     #[test]
+    fn a_manifest_of_arbitrary_floats_reads_back_sealed() {
+        // A float that does not parse back to its own bits would break the seal of a
+        // manifest that nobody edited: every metric and config value must round-trip.
+        let dir = tempfile::tempdir().unwrap();
+        let mut m = Manifest::new("t", 2, 1, ObsNormalizer::identity(2), Some(10.0));
+        let mut x = 0.123_456_789_f64;
+        let mut rec = record("world-model", Some(0.4));
+        for k in 0..2000 {
+            x = (x * 1.618_033_988_749_895 + 0.314_159).fract() * 10f64.powi(k % 9 - 4);
+            rec.config.insert(format!("v{k}"), toml::Value::Float(x));
+            rec.metrics = rec.metrics.with(format!("m{k}"), x);
+        }
+        m.set_record(PluginKind::Critic, rec);
+        m.save(dir.path()).unwrap();
+        assert_eq!(Manifest::load(dir.path()).unwrap().critics, m.critics);
+    }
+
+    #[test]
     fn an_edited_or_impossible_manifest_is_refused() {
         let dir = tempfile::tempdir().unwrap();
         let m = Manifest::new("bounded-push", 2, 1, ObsNormalizer::identity(2), Some(10.0));

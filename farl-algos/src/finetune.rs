@@ -121,18 +121,20 @@ pub fn build_shield_critic(
     ctx: &BuildContext,
 ) -> Result<Box<dyn SafetyCritic>> {
     let record = manifest.record(PluginKind::Critic, &section.name)?;
-    let mut critic = build_critic(&section.name, &record.merged(&section.config), ctx)?;
-    if section.config.contains_key("threshold") {
-        return Ok(critic);
-    }
-    match record.threshold {
-        Some(eps) => critic.set_threshold(eps),
-        None => {
+    // Checked before the critic is built, so a missing threshold is the error, not a load.
+    let threshold = match (section.config.contains_key("threshold"), record.threshold) {
+        (true, _) => None,
+        (false, Some(eps)) => Some(eps),
+        (false, None) => {
             return Err(Error::Config {
                 context: format!("critic `{}`", section.name),
                 message: "the pre-training recorded no calibrated threshold for it; set `threshold` in its section or pre-train again".into(),
             })
         }
+    };
+    let mut critic = build_critic(&section.name, &record.merged(&section.config), ctx)?;
+    if let Some(eps) = threshold {
+        critic.set_threshold(eps);
     }
     Ok(critic)
 }

@@ -20,7 +20,7 @@ use std::time::Instant;
 
 use farl_algos::finetune::{finetune, FinetuneOutcome, FinetuneRequest};
 use farl_algos::methods::{find_method, METHODS as ALGO_METHODS};
-use farl_algos::pretrain::{pretrain, PretrainSummary};
+use farl_algos::pretrain::{pretrain, PretrainSummary, PRETRAIN_SUMMARY};
 use farl_algos::runner::RunReport;
 use farl_core::rng::Stream;
 use farl_core::ExperimentConfig;
@@ -114,8 +114,14 @@ pub fn run_cell(
     mut on_progress: impl FnMut(usize, &RunReport),
 ) -> Result<CellOutcome, StageError> {
     let t0 = Instant::now();
-    // Read before fine-tuning so a missing summary fails the run at once.
-    let summary = PretrainSummary::load(pretrained)?;
+    // The pre-training's task first: a mismatch is the error to report, whatever else is wrong.
+    farl_algos::artifacts::Manifest::load(pretrained)?.check_task(&cfg.task, pretrained)?;
+    // Read before fine-tuning so a malformed summary fails the run at once; without one (a
+    // folder written by hand) the run has no run file.
+    let summary = match pretrained.join(PRETRAIN_SUMMARY).exists() {
+        true => Some(PretrainSummary::load(pretrained)?),
+        false => None,
+    };
     let envs = cfg.env_plugin()?;
     let req = FinetuneRequest {
         cfg,
@@ -126,14 +132,14 @@ pub fn run_cell(
         eval_episodes: budget.eval_episodes,
     };
     let outcome = finetune(&req, out, &mut on_progress)?;
-    let result = match (&outcome.before, &outcome.after) {
-        (Some(_), Some(_)) => Some(RunResult::from_outcome(
+    let result = match (&outcome.before, &outcome.after, &summary) {
+        (Some(_), Some(_), Some(summary)) => Some(RunResult::from_outcome(
             &cfg.task,
             &cfg.method,
             cfg.seed,
             &outcome,
             reference::expert_reference_return(Task::from_name(&cfg.task)?),
-            &summary,
+            summary,
             t0.elapsed().as_secs_f64(),
             budget.command(cfg, pretrained),
         )?),
