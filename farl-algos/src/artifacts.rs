@@ -108,8 +108,7 @@ pub struct Manifest {
     pub checksum: u32,
 }
 
-/// The largest observation or action length a manifest may declare.
-pub const MAX_DIM: usize = 1 << 16;
+pub use farl_core::validate::MAX_DIM;
 
 /// Writes `value` as pretty JSON to `path` atomically (temp file + rename).
 pub(crate) fn save_json<T: Serialize>(value: &T, path: &Path) -> Result<()> {

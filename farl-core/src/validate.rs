@@ -16,6 +16,8 @@
 
 use crate::error::{Error, Result};
 
+/// The longest observation or action a dataset, manifest or network may declare.
+pub const MAX_DIM: usize = 1 << 16;
 /// The largest layer width a config accepts.
 pub const MAX_WIDTH: usize = 16_384;
 /// The most layers a config accepts.

@@ -84,7 +84,12 @@ pub trait Checkpoint: Sized {
                 format!("config does not parse as {}: {e}", Self::KIND),
             )
         })?;
-        let mut net = Self::from_checkpoint_config(cfg)?;
+        // The stored config may describe any network; it is built only within the values
+        // the file holds, so a crafted one cannot make the process allocate without bound.
+        let mut net = crate::nn::params::with_scalar_budget(values.len(), || {
+            Self::from_checkpoint_config(cfg)
+        })
+        .map_err(|e| ckpt_err(path, format!("config does not build a network: {e}")))?;
         fill(&mut net, path, &header, &values)?;
         Ok(net)
     }
@@ -127,11 +132,13 @@ fn read_checked<N: Checkpoint>(path: &Path) -> Result<(Header, Vec<f32>)> {
             "checksum mismatch: the file is corrupted or truncated",
         ));
     }
-    let hlen = u64::from_le_bytes(body[12..20].try_into().expect("8 bytes")) as usize;
-    if 20 + hlen > body.len() {
-        return Err(ckpt_err(path, "header length exceeds the file"));
-    }
-    let header: Header = serde_json::from_slice(&body[20..20 + hlen])
+    let hlen = u64::from_le_bytes(body[12..20].try_into().expect("8 bytes"));
+    let header_end = usize::try_from(hlen)
+        .ok()
+        .and_then(|h| h.checked_add(20))
+        .filter(|&end| end <= body.len())
+        .ok_or_else(|| ckpt_err(path, format!("header length {hlen} exceeds the file")))?;
+    let header: Header = serde_json::from_slice(&body[20..header_end])
         .map_err(|e| ckpt_err(path, format!("header: {e}")))?;
     if header.kind != N::KIND {
         return Err(ckpt_err(
@@ -139,15 +146,20 @@ fn read_checked<N: Checkpoint>(path: &Path) -> Result<(Header, Vec<f32>)> {
             format!("holds a `{}`, expected a `{}`", header.kind, N::KIND),
         ));
     }
-    let data = &body[20 + hlen..];
-    let expected: usize = header.stores.iter().flatten().map(|(_, r, c)| r * c).sum();
-    if data.len() != expected * 4 {
+    let data = &body[header_end..];
+    let expected = header
+        .stores
+        .iter()
+        .flatten()
+        .try_fold(0usize, |n, (_, r, c)| r.checked_mul(*c)?.checked_add(n))
+        .and_then(|n| n.checked_mul(4));
+    if expected != Some(data.len()) {
+        let described = expected.map_or("more than fit in memory".into(), |b| b.to_string());
         return Err(ckpt_err(
             path,
             format!(
-                "{} value bytes, the header describes {}",
-                data.len(),
-                expected * 4
+                "{} value bytes, the header describes {described}",
+                data.len()
             ),
         ));
     }

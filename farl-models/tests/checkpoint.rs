@@ -134,3 +134,69 @@ fn corrupt_truncated_foreign_and_mismatched_files_are_refused() {
         .to_string();
     assert!(e.contains("missing.ckpt"), "{e}");
 }
+
+fn refusal<N>(r: farl_models::Result<N>) -> String {
+    match r {
+        Ok(_) => panic!("a crafted checkpoint was accepted"),
+        Err(e) => e.to_string(),
+    }
+}
+
+/// A checkpoint of `header` JSON and `values`, sealed with a correct CRC (as a crafted file
+/// would be).
+fn crafted(path: &std::path::Path, header_len: u64, header: &[u8], values: &[f32]) {
+    let mut bytes = b"FARLCKPT".to_vec();
+    bytes.extend_from_slice(&1u32.to_le_bytes());
+    bytes.extend_from_slice(&header_len.to_le_bytes());
+    bytes.extend_from_slice(header);
+    for v in values {
+        bytes.extend_from_slice(&v.to_le_bytes());
+    }
+    let crc = crc32fast::hash(&bytes);
+    bytes.extend_from_slice(&crc.to_le_bytes());
+    std::fs::write(path, bytes).unwrap();
+}
+
+#[test]
+fn crafted_checkpoints_with_valid_checksums_are_refused_without_allocating() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("x.ckpt");
+    let pi = GaussianPolicy::new(GaussianPolicyConfig::new(3, 1).hidden(&[4]), 0);
+    pi.save(&p).unwrap();
+    let real = std::fs::read(&p).unwrap();
+    let hlen = u64::from_le_bytes(real[12..20].try_into().unwrap()) as usize;
+    let mut header: serde_json::Value = serde_json::from_slice(&real[20..20 + hlen]).unwrap();
+    let n_values = (real.len() - 24 - hlen) / 4;
+    let zeros = vec![0.0; n_values];
+    let text = |h: &serde_json::Value| serde_json::to_vec(h).unwrap();
+
+    // A header length that overflows or points past the end.
+    for len in [u64::MAX, u64::MAX - 19, 1 << 40] {
+        crafted(&p, len, &text(&header), &zeros);
+        let err = refusal(GaussianPolicy::load(&p));
+        assert!(err.contains("exceeds the file"), "{len}: {err}");
+    }
+    // Shapes whose product overflows.
+    let mut big = header.clone();
+    big["stores"][0][0][1] = serde_json::json!(u64::MAX / 2);
+    big["stores"][0][0][2] = serde_json::json!(4);
+    crafted(&p, text(&big).len() as u64, &text(&big), &zeros);
+    let err = refusal(GaussianPolicy::load(&p));
+    assert!(err.contains("value bytes"), "{err}");
+    // A config describing a network far larger than the file's values (or one whose sizes
+    // overflow): refused before its layers are allocated.
+    for hidden in [
+        serde_json::json!([60000, 60000, 60000]),
+        serde_json::json!([u64::MAX]),
+    ] {
+        header["config"]["hidden"] = hidden.clone();
+        crafted(&p, text(&header).len() as u64, &text(&header), &zeros);
+        let err = refusal(GaussianPolicy::load(&p));
+        assert!(err.contains("does not build a network"), "{hidden}: {err}");
+    }
+    header["config"]["obs_dim"] = serde_json::json!(u64::MAX);
+    header["config"]["hidden"] = serde_json::json!([4]);
+    crafted(&p, text(&header).len() as u64, &text(&header), &zeros);
+    let err = refusal(GaussianPolicy::load(&p));
+    assert!(err.contains("obs_dim"), "{err}");
+}

@@ -198,6 +198,19 @@ impl Dataset {
                 .map_err(|_| corrupt(format!("metadata `{k}` is not a number")))
         };
         let (obs_dim, act_dim, expected) = (num("obs_dim")?, num("act_dim")?, num("transitions")?);
+        // Sizes are bounded before anything is built from them: a crafted file's absurd
+        // `obs_dim` must be an error, not an allocation that aborts a later consumer.
+        for (key, value, max) in [
+            ("obs_dim", obs_dim, crate::validate::MAX_DIM),
+            ("act_dim", act_dim, crate::validate::MAX_DIM),
+            ("transitions", expected, crate::validate::MAX_COUNT),
+        ] {
+            if value > max || (value == 0 && key != "transitions") {
+                return Err(corrupt(format!(
+                    "metadata `{key}` is {value}, outside 1..={max}"
+                )));
+            }
+        }
         let mut d = Dataset::new(field("task")?.clone(), obs_dim, act_dim);
         let mut index = 0usize;
         file.for_each_message(|m| {
@@ -305,6 +318,66 @@ mod tests {
                     || msg.contains("truncated")
                     || msg.contains("not a farl dataset"),
                 "flip at {pos}: {msg}"
+            );
+        }
+    }
+
+    /// `src` written again by the MCAP crate's own writer with `compression`, as another tool
+    /// would write it, with `meta` replacing the farl metadata record.
+    fn rewritten(
+        src: &Path,
+        dst: &Path,
+        compression: Option<mcap::Compression>,
+        meta: impl FnOnce(&mut BTreeMap<String, String>),
+    ) {
+        let file = McapFile::open(src).unwrap();
+        let mut metadata = file.metadata(DATASET_PROFILE).unwrap().unwrap();
+        meta(&mut metadata);
+        let bytes = std::fs::read(src).unwrap();
+        let out = std::io::BufWriter::new(std::fs::File::create(dst).unwrap());
+        let mut w = mcap::WriteOptions::new()
+            .profile(DATASET_PROFILE)
+            .compression(compression)
+            .create(out)
+            .unwrap();
+        for m in mcap::MessageStream::new(&bytes).unwrap() {
+            w.write(&m.unwrap()).unwrap();
+        }
+        w.write_metadata(&mcap::records::Metadata {
+            name: DATASET_PROFILE.into(),
+            metadata,
+        })
+        .unwrap();
+        w.finish().unwrap();
+    }
+
+    #[test]
+    fn zstd_and_uncompressed_files_of_another_writer_load() {
+        let (dir, p, d) = saved(5);
+        for compression in [Some(mcap::Compression::Zstd), None] {
+            let other = dir.path().join("other.mcap");
+            rewritten(&p, &other, compression, |_| {});
+            assert_eq!(Dataset::load_mcap(&other).unwrap(), d, "{compression:?}");
+        }
+    }
+
+    #[test]
+    fn absurd_sizes_in_valid_metadata_are_refused() {
+        let (dir, p, _) = saved(3);
+        let other = dir.path().join("crafted.mcap");
+        for (key, value) in [
+            ("obs_dim", "8000000000000000000"),
+            ("obs_dim", "0"),
+            ("act_dim", "70000"),
+            ("transitions", "18446744073709551615"),
+        ] {
+            rewritten(&p, &other, Some(mcap::Compression::Lz4), |m| {
+                m.insert(key.into(), value.into());
+            });
+            let err = Dataset::load_mcap(&other).unwrap_err().to_string();
+            assert!(
+                err.contains(&format!("`{key}` is {value}, outside")),
+                "{key}={value}: {err}"
             );
         }
     }

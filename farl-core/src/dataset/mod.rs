@@ -91,6 +91,14 @@ pub enum DatasetError {
         /// What is wrong with it.
         detail: String,
     },
+    /// A valid MCAP file using a feature farl does not read (e.g. another chunk compression).
+    #[error("{} uses what farl does not support: {detail}", path.display())]
+    Unsupported {
+        /// The file.
+        path: PathBuf,
+        /// What is unsupported.
+        detail: String,
+    },
     /// The MCAP writer failed.
     #[error("writing {} failed: {detail}", path.display())]
     Write {

@@ -162,6 +162,11 @@ pub struct McapFile {
 
 const MAGIC: &[u8] = b"\x89MCAP0\r\n";
 
+/// The largest decompressed chunk a file may declare (farl writes chunks of about 1 MiB).
+pub const MAX_CHUNK_BYTES: u64 = 1 << 30;
+/// The most a chunk may declare to inflate by when decompressed.
+pub const MAX_INFLATION: u64 = 1024;
+
 impl McapFile {
     /// Reads a file and checks that it is a complete MCAP file: a foreign file and a truncated file
     /// are different, clearly named errors.
@@ -183,7 +188,44 @@ impl McapFile {
         }
         let file = Self { path, bytes };
         file.verify_crcs()?;
+        file.check_chunks()?;
         Ok(file)
+    }
+
+    /// Checks every chunk's compression and declared size before any is decompressed: a chunk
+    /// of another compression is named as unsupported, and one that claims to inflate past
+    /// [`MAX_CHUNK_BYTES`] or [`MAX_INFLATION`] times its size is refused rather than allocated.
+    fn check_chunks(&self) -> Result<()> {
+        let records =
+            mcap::read::LinearReader::new(&self.bytes).map_err(|e| self.corrupt(e.to_string()))?;
+        for record in records {
+            let record = record.map_err(|e| self.corrupt(e.to_string()))?;
+            let mcap::records::Record::Chunk { header, data } = record else {
+                continue;
+            };
+            if !["", "lz4", "zstd"].contains(&header.compression.as_str()) {
+                return Err(DatasetError::Unsupported {
+                    path: self.path.clone(),
+                    detail: format!(
+                        "chunk compression `{}` (farl reads lz4, zstd and uncompressed chunks)",
+                        header.compression
+                    ),
+                }
+                .into());
+            }
+            let bound = (data.len() as u64)
+                .saturating_mul(MAX_INFLATION)
+                .saturating_add(4096)
+                .min(MAX_CHUNK_BYTES);
+            if header.uncompressed_size > bound {
+                return Err(self.corrupt(format!(
+                    "a chunk of {} bytes claims to hold {} bytes",
+                    data.len(),
+                    header.uncompressed_size
+                )));
+            }
+        }
+        Ok(())
     }
 
     /// Checks the data-section and summary-section CRCs before anything is decoded, so that a

@@ -62,7 +62,12 @@ pub struct DynamicsEnsemble {
 impl DynamicsEnsemble {
     /// Builds a seeded ensemble.
     pub fn new(cfg: DynamicsEnsembleConfig, seed: u64) -> Result<Self> {
-        if cfg.members == 0 || cfg.hidden.is_empty() || cfg.obs_dim == 0 || cfg.act_dim == 0 {
+        let max = crate::nn::params::MAX_LAYER_WIDTH;
+        if cfg.members == 0
+            || cfg.hidden.is_empty()
+            || !(1..=max).contains(&cfg.obs_dim)
+            || !(1..=max).contains(&cfg.act_dim)
+        {
             return Err(ModelError::Config(
                 "dynamics ensemble needs members, hidden layers and sizes".into(),
             ));
@@ -79,7 +84,7 @@ impl DynamicsEnsemble {
                 b.out(cfg.obs_dim + 1, Activation::Identity)
                     .init(Init::default())
                     .out_gain(1.0)
-                    .build(&mut store, &format!("dyn{i}"), &mut rng),
+                    .build(&mut store, &format!("dyn{i}"), &mut rng)?,
             );
         }
         let member_params = members.iter().map(|m| m.params()).collect();

@@ -82,10 +82,11 @@ impl GaussianPolicyConfig {
     }
 
     fn validate(&self) -> Result<()> {
-        if self.obs_dim == 0 || self.act_dim == 0 {
-            return Err(ModelError::Config(
-                "policy needs obs_dim and act_dim > 0".into(),
-            ));
+        let max = crate::nn::params::MAX_LAYER_WIDTH;
+        if !(1..=max).contains(&self.obs_dim) || !(1..=max).contains(&self.act_dim) {
+            return Err(ModelError::Config(format!(
+                "policy needs obs_dim and act_dim in 1..={max}"
+            )));
         }
         if self.log_std_min >= self.log_std_max {
             return Err(ModelError::Config(
@@ -162,12 +163,12 @@ impl GaussianPolicy {
                 "policy needs at least one hidden layer".into(),
             ));
         }
-        let trunk = b.build(&mut store, "pi.trunk", &mut rng);
+        let trunk = b.build(&mut store, "pi.trunk", &mut rng)?;
         let width = trunk.out_dim();
         let mean = Mlp::builder(width)
             .out(cfg.act_dim, Activation::Tanh)
             .init(Init::Orthogonal { gain: 0.01 })
-            .build(&mut store, "pi.mean", &mut rng);
+            .build(&mut store, "pi.mean", &mut rng)?;
         let log_std = match cfg.std_mode {
             StdMode::Parameter => LogStd::Param(store.add(
                 "pi.log_std",
@@ -179,7 +180,7 @@ impl GaussianPolicy {
                 let head = Mlp::builder(width)
                     .out(cfg.act_dim, Activation::Identity)
                     .init(Init::Orthogonal { gain: 0.01 })
-                    .build(&mut store, "pi.log_std", &mut rng);
+                    .build(&mut store, "pi.log_std", &mut rng)?;
                 let b = head.layers[0].b;
                 store
                     .set_values(b, &vec![cfg.init_log_std; cfg.act_dim])

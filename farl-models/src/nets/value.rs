@@ -68,10 +68,10 @@ fn build_mlp(
     for &h in hidden {
         b = b.hidden(h, act);
     }
-    Ok(b.out(out, out_act)
+    b.out(out, out_act)
         .init(Init::default())
         .out_gain(1.0)
-        .build(store, name, rng))
+        .build(store, name, rng)
 }
 
 fn check_norm(n: &Option<ObsNormalizer>, dim: usize) -> Result<()> {
@@ -246,10 +246,11 @@ pub struct QNet {
 impl QNet {
     /// Builds a seeded Q network.
     pub fn new(cfg: QNetConfig, seed: u64) -> Result<Self> {
-        if cfg.members == 0 || cfg.act_dim == 0 {
-            return Err(ModelError::Config(
-                "Q net needs members ≥ 1 and act_dim ≥ 1".into(),
-            ));
+        let max = crate::nn::params::MAX_LAYER_WIDTH;
+        if cfg.members == 0 || !(1..=max).contains(&cfg.act_dim) || cfg.obs_dim > max {
+            return Err(ModelError::Config(format!(
+                "Q net needs members ≥ 1 and obs_dim, act_dim in 1..={max}"
+            )));
         }
         check_norm(&cfg.normalizer, cfg.obs_dim)?;
         let mut rng = farl_core::rng::rng_from_seed(seed);

@@ -7,8 +7,9 @@ use serde::{Deserialize, Serialize};
 
 use super::activation::Activation;
 use super::ops::{bias_act, layer_norm_act, matmul_w, simnorm};
-use super::params::{ParamId, ParamStore};
+use super::params::{claim_scalars, ParamId, ParamStore, MAX_LAYER_WIDTH};
 use super::{Dev, Mat};
+use crate::error::{ModelError, Result};
 
 /// LayerNorm's ε.
 pub const LN_EPS: f32 = 1e-5;
@@ -293,13 +294,33 @@ impl MlpBuilder {
         self
     }
 
-    /// Creates the parameters in `store` under `name.{i}`, seeded by `rng`.
-    pub fn build(self, store: &mut ParamStore, name: &str, rng: &mut impl Rng) -> Mlp {
-        assert!(
-            !self.layers.is_empty(),
-            "MLP `{name}` needs at least one layer"
-        );
-        assert!(self.in_dim > 0, "MLP `{name}` needs inputs");
+    /// Creates the parameters in `store` under `name.{i}`, seeded by `rng`. A builder without
+    /// layers, a width of 0 or above [`MAX_LAYER_WIDTH`], a SimNorm group that does not divide
+    /// the output, or layers past this thread's [`with_scalar_budget`](super::params::with_scalar_budget)
+    /// are errors, checked before anything is allocated.
+    pub fn build(self, store: &mut ParamStore, name: &str, rng: &mut impl Rng) -> Result<Mlp> {
+        let bad = |m: String| Err(ModelError::Config(format!("MLP `{name}`: {m}")));
+        if self.layers.is_empty() {
+            return bad("needs at least one layer".into());
+        }
+        let widths = std::iter::once(self.in_dim).chain(self.layers.iter().map(|l| l.out));
+        if let Some(w) = widths.clone().find(|w| !(1..=MAX_LAYER_WIDTH).contains(w)) {
+            return bad(format!("width {w} is outside 1..={MAX_LAYER_WIDTH}"));
+        }
+        let out_dim = self.layers.last().map_or(self.in_dim, |l| l.out);
+        if let Some(g) = self
+            .simnorm
+            .filter(|&g| g == 0 || !out_dim.is_multiple_of(g))
+        {
+            return bad(format!("SimNorm group {g} does not divide {out_dim}"));
+        }
+        // Widths are bounded, so these products cannot overflow.
+        let scalars: usize = widths
+            .clone()
+            .zip(self.layers.iter())
+            .map(|(i, l)| i * l.out + l.out * if l.layer_norm { 3 } else { 1 })
+            .sum();
+        claim_scalars(name, scalars)?;
         let mut in_dim = self.in_dim;
         let n = self.layers.len();
         let mut layers = Vec::with_capacity(n);
@@ -320,15 +341,9 @@ impl MlpBuilder {
             ));
             in_dim = spec.out;
         }
-        if let Some(g) = self.simnorm {
-            assert!(
-                in_dim.is_multiple_of(g),
-                "MLP `{name}`: SimNorm group {g} does not divide {in_dim}"
-            );
-        }
-        Mlp {
+        Ok(Mlp {
             layers,
             simnorm: self.simnorm,
-        }
+        })
     }
 }

@@ -16,6 +16,43 @@ fn next_version() -> u64 {
     NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
 }
 
+/// The widest layer input or output an MLP may have (any observation fits).
+pub const MAX_LAYER_WIDTH: usize = farl_core::validate::MAX_DIM;
+
+thread_local! {
+    /// Parameter values this thread may still create (`None`: no limit); see [`with_scalar_budget`].
+    static SCALAR_BUDGET: std::cell::Cell<Option<usize>> = const { std::cell::Cell::new(None) };
+}
+
+/// Runs `build` allowing the MLP layers it creates on this thread at most `scalars` parameter
+/// values in all: a layer past the budget is an error before its memory is allocated. Checkpoint
+/// loading builds a network from its stored config this way, so a crafted config that describes
+/// a network larger than the file's values is refused rather than aborting the process.
+pub fn with_scalar_budget<R>(scalars: usize, build: impl FnOnce() -> R) -> R {
+    struct Restore(Option<usize>);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            SCALAR_BUDGET.set(self.0);
+        }
+    }
+    let _restore = Restore(SCALAR_BUDGET.replace(Some(scalars)));
+    build()
+}
+
+/// Takes `n` values from this thread's budget, or says the network is larger than allowed.
+pub(crate) fn claim_scalars(what: &str, n: usize) -> Result<()> {
+    match SCALAR_BUDGET.get() {
+        None => Ok(()),
+        Some(left) if n <= left => {
+            SCALAR_BUDGET.set(Some(left - n));
+            Ok(())
+        }
+        Some(left) => Err(ModelError::Config(format!(
+            "`{what}` needs {n} parameter values, only {left} are allowed (the network is larger than its checkpoint)"
+        ))),
+    }
+}
+
 /// Ordered, named `(rows, cols)` parameter tensors of one network.
 #[derive(Clone, Debug)]
 pub struct ParamStore {

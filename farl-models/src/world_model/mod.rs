@@ -176,8 +176,15 @@ impl WorldModelConfig {
 
     fn validate(&self) -> Result<()> {
         let bad = |m: &str| Err(ModelError::Config(format!("world model: {m}")));
-        if self.obs_dim == 0 || self.act_dim == 0 {
-            return bad("obs_dim and act_dim must be > 0");
+        let max = crate::nn::params::MAX_LAYER_WIDTH;
+        let sizes = [self.obs_dim, self.act_dim, self.latent, self.hidden];
+        if sizes.iter().any(|d| !(1..=max).contains(d)) {
+            return bad(&format!(
+                "obs_dim, act_dim, latent and hidden must be in 1..={max}"
+            ));
+        }
+        if self.mlp_layers > 64 || self.encoder_layers > 64 || self.two_hot.bins > max {
+            return bad(&format!("at most 64 layers and {max} two-hot bins"));
         }
         if self.latent == 0
             || self.simnorm_group == 0
@@ -268,13 +275,13 @@ impl WorldModel {
             .out_ln(l, Activation::Identity)
             .simnorm(cfg.simnorm_group)
             .init(init)
-            .build(&mut store, "encoder", &mut rng);
+            .build(&mut store, "encoder", &mut rng)?;
         let dynamics = Mlp::builder(l + a)
             .hidden_n(cfg.mlp_layers, hdim, true, mish)
             .out_ln(l, Activation::Identity)
             .simnorm(cfg.simnorm_group)
             .init(init)
-            .build(&mut store, "dynamics", &mut rng);
+            .build(&mut store, "dynamics", &mut rng)?;
         let head = |store: &mut ParamStore,
                     name: &str,
                     inp: usize,
@@ -290,18 +297,18 @@ impl WorldModel {
         };
         let bins = cfg.two_hot.bins;
         // Reward and value heads start at zero (TD-MPC2), so early targets are neutral.
-        let reward = head(&mut store, "reward", l + a, bins, 0.0, &mut rng);
+        let reward = head(&mut store, "reward", l + a, bins, 0.0, &mut rng)?;
         let q = [
-            head(&mut store, "q0", l + a, bins, 0.0, &mut rng),
-            head(&mut store, "q1", l + a, bins, 0.0, &mut rng),
+            head(&mut store, "q0", l + a, bins, 0.0, &mut rng)?,
+            head(&mut store, "q1", l + a, bins, 0.0, &mut rng)?,
         ];
-        let pi = head(&mut store, "pi", l, 2 * a, 1.0, &mut rng);
-        let decoder = head(&mut store, "decoder", l, o, 1.0, &mut rng);
-        let constraint = head(&mut store, "constraint", l + a, 1, 1.0, &mut rng);
+        let pi = head(&mut store, "pi", l, 2 * a, 1.0, &mut rng)?;
+        let decoder = head(&mut store, "decoder", l, o, 1.0, &mut rng)?;
+        let constraint = head(&mut store, "constraint", l + a, 1, 1.0, &mut rng)?;
         let mut target_store = ParamStore::new();
         let q_target = [
-            head(&mut target_store, "q0", l + a, bins, 0.0, &mut rng),
-            head(&mut target_store, "q1", l + a, bins, 0.0, &mut rng),
+            head(&mut target_store, "q0", l + a, bins, 0.0, &mut rng)?,
+            head(&mut target_store, "q1", l + a, bins, 0.0, &mut rng)?,
         ];
         let mut wm = Self {
             adam: Adam::new(cfg.adam),
