@@ -500,3 +500,57 @@ fn an_invalid_realtime_priority_is_refused_at_connect() {
         Err(e) => panic!("{e}"),
     }
 }
+
+#[test]
+fn a_stalled_client_is_timed_out_and_the_next_one_served() {
+    let m = MockFranka::start(MockConfig {
+        handshake_timeout: Duration::from_millis(300),
+        ..MockConfig::default()
+    })
+    .expect("mock starts");
+    // A half-open connection: connected, never sends its Connect request.
+    let stalled = std::net::TcpStream::connect(m.addr()).unwrap();
+    std::thread::sleep(Duration::from_millis(50));
+    let t0 = Instant::now();
+    let mut robot = connect(&m);
+    let waited = t0.elapsed();
+    let motion = robot
+        .start_cartesian_velocity(&CartesianVelocityConfig::default())
+        .unwrap();
+    run_for(&mut robot, motion.as_ref(), 20);
+    finish(motion).unwrap();
+    let s = m.stats();
+    assert_eq!((s.sessions, s.timed_out_sessions), (2, 1), "{s:?}");
+    assert!(waited < Duration::from_secs(5), "served after {waited:?}");
+    drop(stalled);
+}
+
+#[test]
+fn a_malformed_state_longer_than_a_datagram_is_refused_at_start() {
+    let faults = Faults {
+        malformed_state_at: Some((3, usize::MAX)),
+        ..Faults::default()
+    };
+    let err = MockFranka::start(MockConfig {
+        faults,
+        ..MockConfig::default()
+    })
+    .err()
+    .expect("refused");
+    assert!(err.to_string().contains("malformed_state_at"), "{err}");
+    // Bursts that reach past the last tick do not overflow.
+    let faults = Faults {
+        state_bursts: vec![Burst {
+            at: u64::MAX,
+            len: u64::MAX,
+        }],
+        ..Faults::default()
+    };
+    let m = mock(MockMode::Lockstep, faults, 0);
+    let mut robot = connect(&m);
+    let motion = robot
+        .start_cartesian_velocity(&CartesianVelocityConfig::default())
+        .unwrap();
+    run_for(&mut robot, motion.as_ref(), 20);
+    finish(motion).unwrap();
+}

@@ -3,6 +3,7 @@
 //! measures the 1 kHz loop against an in-process mock.
 
 use std::net::SocketAddr;
+use std::time::Duration;
 
 use anyhow::{bail, Context};
 use clap::{Args, Subcommand};
@@ -34,6 +35,12 @@ struct MockArgs {
     /// Advance one tick per command instead of every millisecond.
     #[arg(long)]
     lockstep: bool,
+    /// Disconnect a client that has not sent its Connect request after this many seconds.
+    #[arg(long, default_value_t = 5.0, value_parser = super::args::seconds)]
+    handshake_timeout: f64,
+    /// Disconnect a connected client silent on TCP and UDP for this many seconds.
+    #[arg(long, default_value_t = 300.0, value_parser = super::args::seconds)]
+    idle_timeout: f64,
     /// Seed of the random faults.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -182,6 +189,8 @@ fn mock_franka(a: MockArgs) -> anyhow::Result<()> {
         faults,
         seed: a.seed,
         listen: a.listen,
+        handshake_timeout: Duration::from_secs_f64(a.handshake_timeout),
+        idle_timeout: Duration::from_secs_f64(a.idle_timeout),
         ..MockConfig::default()
     })
     .with_context(|| format!("starting the mock on {}", a.listen))?;

@@ -73,6 +73,9 @@ pub struct Faults {
     pub version: u16,
 }
 
+/// The largest UDP payload over IPv4.
+pub const MAX_DATAGRAM: usize = 65_507;
+
 impl Default for Faults {
     fn default() -> Self {
         Self {
@@ -112,10 +115,17 @@ impl Faults {
                 ));
             }
         }
+        if let Some((_, len)) = self.malformed_state_at {
+            if !(1..=MAX_DATAGRAM).contains(&len) {
+                return Err(format!(
+                    "fault `malformed_state_at` sends 1..={MAX_DATAGRAM} bytes (a UDP datagram), got {len}"
+                ));
+            }
+        }
         Ok(())
     }
 
     pub(crate) fn in_burst(bursts: &[Burst], tick: u64) -> bool {
-        bursts.iter().any(|b| tick >= b.at && tick < b.at + b.len)
+        bursts.iter().any(|b| tick >= b.at && tick - b.at < b.len)
     }
 }

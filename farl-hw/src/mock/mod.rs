@@ -13,7 +13,7 @@
 
 mod faults;
 
-pub use faults::{Burst, Faults};
+pub use faults::{Burst, Faults, MAX_DATAGRAM};
 
 use std::io::Write;
 use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream, UdpSocket};
@@ -64,6 +64,13 @@ pub struct MockConfig {
     pub lockstep_timeout: Duration,
     /// Address to listen on (use port 0 for an ephemeral port).
     pub listen: SocketAddr,
+    /// A client that has not sent its Connect request this long after connecting is
+    /// disconnected, so a stalled or half-open connection cannot hold the mock (it serves one
+    /// client at a time). Default 5 s.
+    pub handshake_timeout: Duration,
+    /// A connected client silent on both TCP and UDP this long is disconnected. Default 300 s:
+    /// long enough for a person to reset the scene between episodes.
+    pub idle_timeout: Duration,
 }
 
 impl Default for MockConfig {
@@ -75,6 +82,8 @@ impl Default for MockConfig {
             initial_q: kinematics::READY_Q,
             lockstep_timeout: Duration::from_secs(10),
             listen: SocketAddr::from(([127, 0, 0, 1], 0)),
+            handshake_timeout: Duration::from_secs(5),
+            idle_timeout: Duration::from_secs(300),
         }
     }
 }
@@ -114,6 +123,8 @@ pub struct MockStats {
     pub last_move_status: Option<MoveStatus>,
     /// Client sessions accepted.
     pub sessions: u64,
+    /// Sessions ended because the client stalled (no Connect, or silent past the idle timeout).
+    pub timed_out_sessions: u64,
 }
 
 struct Shared {
@@ -246,6 +257,8 @@ struct Session<'a> {
     stream_stopped: bool,
     next_deadline: Instant,
     state_buf: Box<[u8; ROBOT_STATE_SIZE]>,
+    /// When the client last sent a request or a command.
+    last_heard: Instant,
 }
 
 impl<'a> Session<'a> {
@@ -285,6 +298,7 @@ impl<'a> Session<'a> {
             stream_stopped: false,
             next_deadline: Instant::now(),
             state_buf: Box::new([0u8; ROBOT_STATE_SIZE]),
+            last_heard: Instant::now(),
         })
     }
 
@@ -295,6 +309,11 @@ impl<'a> Session<'a> {
     fn run(&mut self) -> std::io::Result<()> {
         while !self.shared.stop.load(Ordering::SeqCst) {
             if !self.poll_tcp()? {
+                return Ok(());
+            }
+            if self.stalled() {
+                self.stats().timed_out_sessions += 1;
+                let _ = self.tcp.shutdown(Shutdown::Both);
                 return Ok(());
             }
             if self.client_udp.is_none() {
@@ -312,6 +331,15 @@ impl<'a> Session<'a> {
         Ok(())
     }
 
+    /// The client has not completed its handshake in time, or has gone silent.
+    fn stalled(&self) -> bool {
+        let limit = match self.client_udp {
+            None => self.cfg.handshake_timeout,
+            Some(_) => self.cfg.idle_timeout,
+        };
+        self.last_heard.elapsed() > limit
+    }
+
     fn moving(&self) -> bool {
         self.arm.mode == RobotMode::Move
     }
@@ -327,6 +355,7 @@ impl<'a> Session<'a> {
                 Poll::Closed => return Ok(false),
                 Poll::Pending => return Ok(true),
                 Poll::Frame(n) => {
+                    self.last_heard = Instant::now();
                     let decoded = Request::decode(self.reader.frame(n));
                     self.reader.consume(n);
                     match decoded {
@@ -595,7 +624,8 @@ impl<'a> Session<'a> {
         if moving {
             if let Some((at, len)) = f.malformed_state_at {
                 if at == t {
-                    let junk = vec![0u8; len];
+                    // `len` is at most a datagram (checked when the mock starts).
+                    let junk = vec![0u8; len.min(faults::MAX_DATAGRAM)];
                     self.udp.send_to(&junk, to)?;
                     return Ok(false);
                 }
@@ -695,6 +725,7 @@ impl<'a> Session<'a> {
                 continue;
             };
             self.stats().commands_received += 1;
+            self.last_heard = Instant::now();
             if !self.moving() {
                 if cmd.message_id >= self.first_idle_id {
                     self.stats().commands_while_idle += 1;
