@@ -199,7 +199,16 @@ impl Manifest {
     /// Reads `dir/manifest.json`; one of another format is an error that says so.
     pub fn load(dir: &Path) -> Result<Self> {
         let path = dir.join(MANIFEST);
-        let value: serde_json::Value = load_json(&path)?;
+        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+        Self::from_json(&text, &path)
+    }
+
+    /// As [`Manifest::load`], for the text of a `manifest.json`; `path` names it in errors.
+    pub fn from_json(text: &str, path: &Path) -> Result<Self> {
+        let value: serde_json::Value = serde_json::from_str(text).map_err(|e| Error::Config {
+            context: path.display().to_string(),
+            message: e.to_string(),
+        })?;
         let format = value.get("format").and_then(|f| f.as_u64());
         if format != Some(MANIFEST_FORMAT as u64) {
             return Err(Error::Config {

@@ -77,7 +77,14 @@ pub trait Checkpoint: Sized {
     /// Rebuilds a network from a checkpoint (structure from its header).
     fn load(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let (header, values) = read_checked::<Self>(path)?;
+        Self::from_bytes(&read_file(path)?, path)
+    }
+
+    /// As [`Checkpoint::load`], for a file's bytes already in memory; `origin` names them in
+    /// errors.
+    fn from_bytes(bytes: &[u8], origin: &Path) -> Result<Self> {
+        let path = origin;
+        let (header, values) = parse_checked::<Self>(bytes, path)?;
         let cfg: Self::Config = serde_json::from_value(header.config.clone()).map_err(|e| {
             ckpt_err(
                 path,
@@ -97,7 +104,7 @@ pub trait Checkpoint: Sized {
     /// Loads weights into this network; fails if the checkpoint's shapes differ from its own.
     fn load_weights(&mut self, path: impl AsRef<Path>) -> Result<()> {
         let path = path.as_ref();
-        let (header, values) = read_checked::<Self>(path)?;
+        let (header, values) = parse_checked::<Self>(&read_file(path)?, path)?;
         fill(self, path, &header, &values)
     }
 }
@@ -109,11 +116,14 @@ fn ckpt_err(path: &Path, reason: impl Into<String>) -> ModelError {
     }
 }
 
-fn read_checked<N: Checkpoint>(path: &Path) -> Result<(Header, Vec<f32>)> {
-    let bytes = std::fs::read(path).map_err(|source| ModelError::Io {
+fn read_file(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|source| ModelError::Io {
         path: path.to_path_buf(),
         source,
-    })?;
+    })
+}
+
+fn parse_checked<N: Checkpoint>(bytes: &[u8], path: &Path) -> Result<(Header, Vec<f32>)> {
     if bytes.len() < 8 + 4 + 8 + 4 || &bytes[..8] != MAGIC {
         return Err(ckpt_err(path, "not a farl checkpoint (bad magic)"));
     }

@@ -157,8 +157,17 @@ impl Dataset {
     /// errors naming the problem; a file whose message count disagrees with its metadata is
     /// refused rather than silently returning fewer transitions.
     pub fn load_mcap(path: impl AsRef<Path>) -> Result<Dataset> {
-        let path = path.as_ref();
-        let file = McapFile::open(path)?;
+        Self::from_mcap(&McapFile::open(path.as_ref())?)
+    }
+
+    /// As [`Dataset::load_mcap`], for a file's bytes already in memory; `origin` names them in
+    /// errors.
+    pub fn from_mcap_bytes(origin: impl AsRef<Path>, bytes: Vec<u8>) -> Result<Dataset> {
+        Self::from_mcap(&McapFile::from_bytes(origin.as_ref(), bytes)?)
+    }
+
+    fn from_mcap(file: &McapFile) -> Result<Dataset> {
+        let path = file.path();
         let foreign = |detail: String| -> Error {
             DatasetError::Foreign {
                 path: path.to_path_buf(),

@@ -144,6 +144,13 @@ impl Drop for JsonMcapWriter {
     }
 }
 
+/// What reading messages has learnt so far: the channels declared, the messages read.
+#[derive(Default)]
+struct MessageReading {
+    topics: HashMap<u16, String>,
+    messages: usize,
+}
+
 /// A message read back from a JSON MCAP file.
 pub struct JsonMessage<'a> {
     /// Channel topic.
@@ -173,6 +180,12 @@ impl McapFile {
     pub fn open(path: impl Into<PathBuf>) -> Result<Self> {
         let path = path.into();
         let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+        Self::from_bytes(path, bytes)
+    }
+
+    /// As [`McapFile::open`], for bytes already in memory; `origin` names them in errors.
+    pub fn from_bytes(origin: impl Into<PathBuf>, bytes: Vec<u8>) -> Result<Self> {
+        let path = origin.into();
         if !bytes.starts_with(MAGIC) {
             return Err(DatasetError::NotMcap { path }.into());
         }
@@ -188,44 +201,7 @@ impl McapFile {
         }
         let file = Self { path, bytes };
         file.verify_crcs()?;
-        file.check_chunks()?;
         Ok(file)
-    }
-
-    /// Checks every chunk's compression and declared size before any is decompressed: a chunk
-    /// of another compression is named as unsupported, and one that claims to inflate past
-    /// [`MAX_CHUNK_BYTES`] or [`MAX_INFLATION`] times its size is refused rather than allocated.
-    fn check_chunks(&self) -> Result<()> {
-        let records =
-            mcap::read::LinearReader::new(&self.bytes).map_err(|e| self.corrupt(e.to_string()))?;
-        for record in records {
-            let record = record.map_err(|e| self.corrupt(e.to_string()))?;
-            let mcap::records::Record::Chunk { header, data } = record else {
-                continue;
-            };
-            if !["", "lz4", "zstd"].contains(&header.compression.as_str()) {
-                return Err(DatasetError::Unsupported {
-                    path: self.path.clone(),
-                    detail: format!(
-                        "chunk compression `{}` (farl reads lz4, zstd and uncompressed chunks)",
-                        header.compression
-                    ),
-                }
-                .into());
-            }
-            let bound = (data.len() as u64)
-                .saturating_mul(MAX_INFLATION)
-                .saturating_add(4096)
-                .min(MAX_CHUNK_BYTES);
-            if header.uncompressed_size > bound {
-                return Err(self.corrupt(format!(
-                    "a chunk of {} bytes claims to hold {} bytes",
-                    data.len(),
-                    header.uncompressed_size
-                )));
-            }
-        }
-        Ok(())
     }
 
     /// Checks the data-section and summary-section CRCs before anything is decoded, so that a
@@ -295,36 +271,141 @@ impl McapFile {
         }
     }
 
-    /// The metadata record called `name`, if present.
+    /// The metadata record called `name`, if present (the first, by a scan of the file's
+    /// records: the summary's index is not trusted with offsets).
     pub fn metadata(&self, name: &str) -> Result<Option<BTreeMap<String, String>>> {
-        let summary = mcap::Summary::read(&self.bytes)
-            .map_err(|e| self.corrupt(format!("summary section: {e}")))?
-            .ok_or_else(|| self.corrupt("no summary section"))?;
-        match summary.metadata_indexes.iter().find(|i| i.name == name) {
-            Some(idx) => {
-                let m = mcap::read::metadata(&self.bytes, idx)
-                    .map_err(|e| self.corrupt(format!("metadata `{name}`: {e}")))?;
-                Ok(Some(m.metadata))
+        let records =
+            mcap::read::LinearReader::new(&self.bytes).map_err(|e| self.corrupt(e.to_string()))?;
+        for record in records {
+            match record.map_err(|e| self.corrupt(format!("metadata `{name}`: {e}")))? {
+                mcap::records::Record::Metadata(m) if m.name == name => {
+                    return Ok(Some(m.metadata))
+                }
+                _ => {}
             }
-            None => Ok(None),
         }
+        Ok(None)
     }
 
-    /// Calls `f` on every message in file order, with chunk CRCs checked.
+    /// Calls `f` on every message in file order, with chunk CRCs checked. Chunks are
+    /// decompressed here, bounded by their declared size, and every record length inside one
+    /// is bounded by the chunk, so a crafted length is an error, never an allocation.
     pub fn for_each_message(&self, mut f: impl FnMut(JsonMessage<'_>) -> Result<()>) -> Result<()> {
-        let stream = mcap::MessageStream::new_with_options(
-            &self.bytes,
-            mcap::read::Options::ValidateChunkCrcs.into(),
-        )
-        .map_err(|e| self.corrupt(e.to_string()))?;
-        for (i, m) in stream.enumerate() {
-            let m = m.map_err(|e| self.corrupt(format!("message {i}: {e}")))?;
-            f(JsonMessage {
-                topic: Cow::Borrowed(m.channel.topic.as_str()),
-                log_time_ns: m.log_time,
-                data: m.data,
-            })?;
+        let mut reading = MessageReading::default();
+        let records =
+            mcap::read::LinearReader::new(&self.bytes).map_err(|e| self.corrupt(e.to_string()))?;
+        for record in records {
+            match record.map_err(|e| self.corrupt(e.to_string()))? {
+                mcap::records::Record::Chunk { header, data } => {
+                    let content = self.decompress(&header, &data)?;
+                    for inner in mcap::read::LinearReader::sans_magic(&content) {
+                        let inner = inner.map_err(|e| self.corrupt(format!("chunk: {e}")))?;
+                        self.visit(inner, &mut reading, &mut f)?;
+                    }
+                }
+                other => self.visit(other, &mut reading, &mut f)?,
+            }
         }
         Ok(())
+    }
+
+    fn visit(
+        &self,
+        record: mcap::records::Record<'_>,
+        reading: &mut MessageReading,
+        f: &mut impl FnMut(JsonMessage<'_>) -> Result<()>,
+    ) -> Result<()> {
+        use mcap::records::Record;
+        match record {
+            Record::Channel(c) => {
+                reading.topics.insert(c.id, c.topic);
+            }
+            Record::Message { header, data } => {
+                let i = reading.messages;
+                let topic = reading.topics.get(&header.channel_id).ok_or_else(|| {
+                    self.corrupt(format!(
+                        "message {i} is on channel {}, never declared",
+                        header.channel_id
+                    ))
+                })?;
+                f(JsonMessage {
+                    topic: Cow::Borrowed(topic.as_str()),
+                    log_time_ns: header.log_time,
+                    data,
+                })?;
+                reading.messages += 1;
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+
+    /// A chunk's records: checked for a supported compression and a plausible declared size
+    /// before anything is allocated, then decompressed and checked against size and CRC.
+    fn decompress<'c>(
+        &self,
+        header: &mcap::records::ChunkHeader,
+        data: &'c [u8],
+    ) -> Result<Cow<'c, [u8]>> {
+        let bound = (data.len() as u64)
+            .saturating_mul(MAX_INFLATION)
+            .saturating_add(4096)
+            .min(MAX_CHUNK_BYTES);
+        if header.uncompressed_size > bound {
+            return Err(self.corrupt(format!(
+                "a chunk of {} bytes claims to hold {} bytes",
+                data.len(),
+                header.uncompressed_size
+            )));
+        }
+        let size = header.uncompressed_size as usize;
+        let content: Cow<'c, [u8]> = match header.compression.as_str() {
+            "" => Cow::Borrowed(data),
+            "lz4" => {
+                let decoder =
+                    lz4::Decoder::new(data).map_err(|e| self.corrupt(format!("lz4 chunk: {e}")))?;
+                Cow::Owned(self.read_bounded(decoder, size, "lz4")?)
+            }
+            "zstd" => {
+                let decoder = zstd::stream::read::Decoder::with_buffer(data)
+                    .map_err(|e| self.corrupt(format!("zstd chunk: {e}")))?;
+                Cow::Owned(self.read_bounded(decoder, size, "zstd")?)
+            }
+            other => {
+                return Err(DatasetError::Unsupported {
+                    path: self.path.clone(),
+                    detail: format!(
+                        "chunk compression `{other}` (farl reads lz4, zstd and uncompressed chunks)"
+                    ),
+                }
+                .into())
+            }
+        };
+        if content.len() != size {
+            return Err(self.corrupt(format!(
+                "a chunk holds {} bytes, its header says {size}",
+                content.len()
+            )));
+        }
+        if header.uncompressed_crc != 0 && crc32fast::hash(&content) != header.uncompressed_crc {
+            return Err(self.corrupt("chunk CRC mismatch"));
+        }
+        Ok(content)
+    }
+
+    /// Reads at most one byte past `size` from a decoder (enough to tell a longer chunk).
+    fn read_bounded(
+        &self,
+        decoder: impl std::io::Read,
+        size: usize,
+        codec: &str,
+    ) -> Result<Vec<u8>> {
+        use std::io::Read;
+        let mut out = Vec::with_capacity(size);
+        decoder
+            .take(size as u64 + 1)
+            .read_to_end(&mut out)
+            .map_err(|e| self.corrupt(format!("{codec} chunk: {e}")))?;
+        Ok(out)
     }
 }
