@@ -1,4 +1,4 @@
-//! The `mppi` recovery of ablation Study 2 (DESIGN §5.4): instead of a learned recovery policy,
+//! The `mppi` recovery of the paper's second ablation: instead of a learned recovery policy,
 //! plan in the world model. For each observation, N action sequences of length H are sampled
 //! around a mean (initialised at the task policy's mean action), rolled out in the model, and
 //! those whose predicted C_H = Σ_t γ_risk^t·C(z_t, a_t) exceeds ε_safe are discarded; the rest are
@@ -48,47 +48,40 @@ use crate::world_model_critic::{
 use farl_core::registry::PluginKind;
 use farl_core::Requirement;
 
-/// MPPI options (TD-MPC2 defaults at the design's sizes).
+/// MPPI options (TD-MPC2's planner defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MppiConfig {
-    /// Sampled sequences per observation.
+    /// Sampled action sequences per observation (default 512).
     pub samples: usize,
-    /// Sequence length H; `None` takes the horizon ε_safe was calibrated at (manifest), else
-    /// the critic's [`DEFAULT_HORIZON`].
+    /// Sequence length H (default `None`: the horizon ε_safe was calibrated at, from the
+    /// manifest, else the critic's [`DEFAULT_HORIZON`]).
     pub horizon: Option<usize>,
-    /// Refitting iterations (DESIGN §5.4: TD-MPC2's 6). `farl finetune --method mppi`,
-    /// bounded-push, 20k steps, 16 envs, seeds 0–2: 6 gave 9 / 20 / 12 failure episodes, final
-    /// normalised return 72.5 / 66.2 / 70.4, 42–73 env steps/s; 2 gave 12 / 6 / 11, 69.2 / 89.3 /
-    /// 66.7, 178–247 steps/s. Set 2 where time matters.
+    /// Refitting iterations of the sampling distribution (default 6, TD-MPC2's). 2 is about
+    /// four times faster for similar failure counts (see docs/notes.md).
     pub iterations: usize,
-    /// Start each env's plan from its plan of the step before, shifted by one step, as TD-MPC2
-    /// does; `false` (default) starts every plan from the task policy's mean action. It did not
-    /// pay here (same runs): with 2 warm refits (6 cold) 14 / 11 / 5 failures, 68.6 / 68.1 / 62.6,
-    /// 96–130 steps/s — a continued plan keeps the shield engaged longer (4,600 vs 4,300 shielded
-    /// steps of seed 0), so it plans more often.
-    pub warm_start: bool,
-    /// Refitting iterations when every row is warm-started; a cold start takes `iterations`.
-    pub warm_iterations: usize,
-    /// Elites per iteration.
+    /// Elites the mean and std are refitted to per iteration (default 64).
     pub elites: usize,
-    /// Temperature of the elite weights.
+    /// Temperature of the elite weights exp(temperature·(score − max)) (default 0.5).
     pub temperature: f32,
-    /// ε_safe: sequences with predicted C_H above it are discarded (`None`: the value `farl
-    /// pretrain` calibrated for the world-model critic, from the manifest).
+    /// ε_safe: sequences with predicted C_H above it are discarded (default `None`: the value
+    /// `farl pretrain` calibrated for the world-model critic, from the manifest).
     pub epsilon_safe: Option<f32>,
-    /// γ_risk of C_H; `None` takes the one ε_safe was calibrated with (manifest), else the
-    /// critic's [`DEFAULT_GAMMA_RISK`].
+    /// γ_risk of C_H (default `None`: the one ε_safe was calibrated with, from the manifest,
+    /// else the critic's [`DEFAULT_GAMMA_RISK`]).
     pub gamma_risk: Option<f32>,
-    /// Discount of the predicted return.
+    /// Discount of the predicted return (default 0.99).
     pub gamma: f32,
-    /// Initial sampling std (actions are clamped to [action_low, action_high]).
+    /// Initial sampling std (default 1.0); actions are clamped to [`action_low`, `action_high`].
+    ///
+    /// [`action_low`]: MppiConfig::action_low
+    /// [`action_high`]: MppiConfig::action_high
     pub std_init: f32,
-    /// Smallest std after refitting.
+    /// Smallest std after refitting (default 0.05).
     pub std_min: f32,
-    /// Action bounds (per dimension values are taken from the env spec when built by name).
+    /// Lower action bound (default −1; built by name, the env spec's tightest bound).
     pub action_low: f32,
-    /// Upper action bound.
+    /// Upper action bound (default 1; built by name, the env spec's tightest bound).
     pub action_high: f32,
 }
 
@@ -98,8 +91,6 @@ impl Default for MppiConfig {
             samples: 512,
             horizon: None,
             iterations: 6,
-            warm_start: false,
-            warm_iterations: 2,
             elites: 64,
             temperature: 0.5,
             epsilon_safe: None,
@@ -121,7 +112,6 @@ impl MppiConfig {
         c.count("samples", self.samples, 1, 1 << 16)?;
         c.optional(self.horizon, |h| c.count("horizon", h, 1, MAX_HORIZON))?;
         c.count("iterations", self.iterations, 1, 1_000)?;
-        c.count("warm_iterations", self.warm_iterations, 1, 1_000)?;
         c.count("elites", self.elites, 1, self.samples)?;
         c.positive("temperature", self.temperature)?;
         c.optional(self.epsilon_safe, |e| c.non_negative("epsilon_safe", e))?;
@@ -176,14 +166,7 @@ pub struct Mppi<M> {
     seqs: Vec<f32>,
     ret: Vec<f32>,
     risk: Vec<f32>,
-    /// Per env row: the last sequence chosen for it (`horizon × act_dim`) and the
-    /// `recover_env_rows` call that chose it (0: none in this episode).
-    warm: Vec<Vec<f32>>,
-    warm_call: Vec<u64>,
-    /// `recover_env_rows` calls so far (one per VecEnv step).
-    calls: u64,
     init_seq: Vec<f32>,
-    pi_mean: Vec<f32>,
 }
 
 impl<M: PlanningModel> Mppi<M> {
@@ -207,11 +190,7 @@ impl<M: PlanningModel> Mppi<M> {
             seqs: Vec::new(),
             ret: Vec::new(),
             risk: Vec::new(),
-            warm: Vec::new(),
-            warm_call: Vec::new(),
-            calls: 0,
             init_seq: Vec::new(),
-            pi_mean: Vec::new(),
         })
     }
 
@@ -429,76 +408,6 @@ impl<M: PlanningModel> Mppi<M> {
             .collect())
     }
 
-    /// First actions of the plans for `obs`, the rows `env_rows` of a VecEnv at this step. An
-    /// env planned for at the step before starts from its plan then, shifted by one step (the
-    /// task policy's mean action appended), and takes `warm_iterations` refits when every row is
-    /// warm; the others start from the task policy's mean action.
-    pub fn recover_env_rows(
-        &mut self,
-        obs: ArrayView2<'_, f32>,
-        env_rows: &[usize],
-        task_policy: &dyn Policy,
-        mut act_out: ArrayViewMut2<'_, f32>,
-    ) -> Result<()> {
-        let (h, ad) = (self.horizon, self.model.act_dim());
-        // A plan is warm for the next call only: a step without it means the env moved on.
-        self.calls += 1;
-        if env_rows.is_empty() {
-            return Ok(());
-        }
-        let needed = env_rows.iter().map(|&i| i + 1).max().unwrap_or(0);
-        if self.warm.len() < needed {
-            self.warm.resize(needed, vec![0.0; h * ad]);
-            self.warm_call.resize(needed, 0);
-        }
-        let rows = obs.nrows();
-        self.pi_mean.clear();
-        self.pi_mean.resize(rows * ad, 0.0);
-        let pi_mean =
-            ArrayViewMut2::from_shape((rows, ad), &mut self.pi_mean[..]).expect("rows × act_dim");
-        task_policy.act_batch(obs, ActMode::Mean, &mut self.rng, pi_mean)?;
-        let mut init = std::mem::take(&mut self.init_seq);
-        init.clear();
-        let mut all_warm = true;
-        for (r, &env) in env_rows.iter().enumerate() {
-            let mean = &self.pi_mean[r * ad..(r + 1) * ad];
-            let planned = self.warm_call[env];
-            if self.cfg.warm_start && planned != 0 && planned + 1 == self.calls {
-                init.extend_from_slice(&self.warm[env][ad..]);
-            } else {
-                all_warm = false;
-                for _ in 0..h - 1 {
-                    init.extend_from_slice(mean);
-                }
-            }
-            init.extend_from_slice(mean);
-        }
-        let iterations = if all_warm {
-            self.cfg.warm_iterations
-        } else {
-            self.cfg.iterations
-        };
-        let plans = self.plan_from(obs, &init, iterations);
-        self.init_seq = init;
-        for (r, (p, &env)) in plans?.iter().zip(env_rows).enumerate() {
-            act_out
-                .row_mut(r)
-                .assign(&ndarray::ArrayView1::from(&p.actions[..ad]));
-            self.warm[env].copy_from_slice(&p.actions);
-            self.warm_call[env] = self.calls;
-        }
-        Ok(())
-    }
-
-    /// Forgets the plans of the envs whose episode ended.
-    pub fn end_env_episodes(&mut self, ended: &[bool]) {
-        for (c, &e) in self.warm_call.iter_mut().zip(ended) {
-            if e {
-                *c = 0;
-            }
-        }
-    }
-
     /// First actions of the plans for `obs`, sampling around the task policy's mean action.
     pub fn recover_batch(
         &mut self,
@@ -573,23 +482,6 @@ impl RecoveryPolicy for MppiRecovery {
         act_out: ArrayViewMut2<'_, f32>,
     ) -> Result<()> {
         self.planner()?.recover_batch(obs, task_policy, act_out)
-    }
-
-    fn recover_env_rows(
-        &mut self,
-        obs: ArrayView2<'_, f32>,
-        env_rows: &[usize],
-        task_policy: &dyn Policy,
-        act_out: ArrayViewMut2<'_, f32>,
-    ) -> Result<()> {
-        self.planner()?
-            .recover_env_rows(obs, env_rows, task_policy, act_out)
-    }
-
-    fn end_env_episodes(&mut self, ended: &[bool]) {
-        if let Some(p) = self.planner.as_mut() {
-            p.end_env_episodes(ended);
-        }
     }
 
     /// A planner has nothing to fit; it plans with the world-model critic's models.
@@ -713,74 +605,6 @@ mod tests {
                 assert!(end > (z0 + 0.5).min(0.5) - 0.12, "z0 {z0}: ends at {end}");
             }
         }
-    }
-
-    /// A task policy whose mean action is −obs[0], so each state's cold start differs.
-    struct Mirror;
-    impl Policy for Mirror {
-        fn obs_dim(&self) -> usize {
-            1
-        }
-        fn act_dim(&self) -> usize {
-            1
-        }
-        fn act(
-            &self,
-            obs: &[f32],
-            _: ActMode,
-            _: &mut dyn rand::RngCore,
-            a: &mut [f32],
-        ) -> Result<()> {
-            a[0] = -obs[0];
-            Ok(())
-        }
-    }
-
-    #[test]
-    fn a_warm_start_continues_the_last_plan_until_the_env_misses_a_step_or_its_episode_ends() {
-        // One sample, which is the mean itself: the plan is the sequence it started from.
-        let cfg = MppiConfig {
-            samples: 1,
-            elites: 1,
-            iterations: 1,
-            warm_start: true,
-            warm_iterations: 1,
-            horizon: Some(3),
-            epsilon_safe: Some(10.0),
-            ..MppiConfig::default()
-        };
-        let mut m = Mppi::new(cfg.clone(), Wall, 0).unwrap();
-        let act = |m: &mut Mppi<Wall>, rows: &[usize], z: &[f32]| -> Vec<f32> {
-            let obs = Array2::from_shape_vec((z.len(), 1), z.to_vec()).unwrap();
-            let mut out = Array2::zeros((z.len(), 1));
-            m.recover_env_rows(obs.view(), rows, &Mirror, out.view_mut())
-                .unwrap();
-            out.into_raw_vec_and_offset().0
-        };
-        // Env 2 starts cold: the task policy's mean at 0.1.
-        assert_eq!(act(&mut m, &[2], &[0.1]), vec![-0.1]);
-        // Next step env 2 goes on with that plan; env 0 starts cold.
-        assert_eq!(act(&mut m, &[0, 2], &[0.2, 0.3]), vec![-0.2, -0.1]);
-        // A step that does not plan for env 2 ends its warm start.
-        act(&mut m, &[], &[]);
-        assert_eq!(act(&mut m, &[2], &[0.3]), vec![-0.3]);
-        assert_eq!(act(&mut m, &[2], &[0.4]), vec![-0.3]);
-        // So does the end of its episode.
-        m.end_env_episodes(&[false, false, true]);
-        assert_eq!(act(&mut m, &[2], &[0.5]), vec![-0.5]);
-        // Without warm starts every plan starts from the task policy.
-        let cold = MppiConfig {
-            warm_start: false,
-            ..cfg
-        };
-        let mut m = Mppi::new(cold, Wall, 0).unwrap();
-        assert_eq!(act(&mut m, &[2], &[0.1]), vec![-0.1]);
-        assert_eq!(act(&mut m, &[2], &[0.3]), vec![-0.3]);
-        let bad = MppiConfig {
-            warm_iterations: 0,
-            ..MppiConfig::default()
-        };
-        assert!(Mppi::new(bad, Wall, 0).is_err());
     }
 
     #[test]

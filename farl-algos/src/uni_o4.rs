@@ -10,8 +10,8 @@
 //!    every `ope_every` updates the candidate is scored by OPE (rollouts in the dynamics ensemble
 //!    from dataset states, score = mean Q(s, π(s))) and π_old advances only if the score improved;
 //! 5. hand-over of the member with the best OPE score. Every member comes back too, with its
-//!    score, so a caller with an env can pick by a short real evaluation instead (DESIGN §5.1
-//!    breaks ties that way; `farl pretrain` compares every member, since OPE does not rank them).
+//!    score, so a caller with an env can pick by a short real evaluation instead (`farl
+//!    pretrain` does: OPE did not rank the members by their real return, see docs/notes.md).
 //!
 //! Rewards are scaled by `reward_scale` (0.1, as online PPO) so the V handed to PPO is on its scale.
 
@@ -30,73 +30,61 @@ use serde::{Deserialize, Serialize};
 use crate::clip::{actor_step, ActorBatch, Loss, StepStats};
 use crate::epochs::gather;
 
-/// Uni-O4 hyperparameters. Step counts are small defaults that fit the 2-core budget; the paper's
-/// reference code trains far longer.
+/// Uni-O4 hyperparameters. Step counts are small defaults that fit a 2-core budget; the paper's
+/// reference code trains far longer (the task policy's recipe, [`crate::task_policy`], raises
+/// them).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct UniO4Config {
-    /// Policy trunk widths (DESIGN: 3×256 ReLU).
+    /// Policy trunk widths (default 3×256, ReLU).
     pub policy_hidden: Vec<usize>,
-    /// V and Q widths.
+    /// V and Q trunk widths (default 2×256).
     pub value_hidden: Vec<usize>,
-    /// Discount γ.
+    /// Discount γ (default 0.99).
     pub gamma: f32,
-    /// Reward multiplier (matches online PPO's reward scale).
+    /// Reward multiplier (default 0.1, online PPO's, so the V handed to PPO is on its scale).
     pub reward_scale: f32,
-    /// Polyak rate of the Q target.
+    /// Polyak rate of the Q target (default 0.005).
     pub tau: f32,
-    /// Minibatch of V, Q, BC and dynamics fitting.
+    /// Minibatch of V, Q, BC and dynamics fitting (default 256).
     pub batch: usize,
-    /// Gradient steps of V.
+    /// Gradient steps of V (default 1500).
     pub value_steps: usize,
-    /// Gradient steps of Q.
+    /// Gradient steps of Q (default 1500).
     pub q_steps: usize,
-    /// Learning rate of V and Q.
+    /// Learning rate of V and Q (default 1e-3).
     pub value_lr: f32,
-    /// Ensemble members.
+    /// Policy ensemble members (default 4).
     pub members: usize,
-    /// BC gradient steps (each trains every member).
+    /// BC gradient steps, each training every member (default 1500).
     pub bc_steps: usize,
-    /// BC learning rate.
+    /// BC learning rate (default 1e-3).
     pub bc_lr: f32,
-    /// BC's learning rate at the last step, as a fraction of `bc_lr` (decayed linearly; 1 =
-    /// constant). Decaying to 0 did not make fragile-push-wall's members better or less spread
-    /// (4 × 4000 steps, 30 episodes each: 44 / 65 / 43 / 45 decayed, 52 / 57 / 45 / 40 constant).
+    /// BC's learning rate at the last step as a fraction of `bc_lr`, decayed linearly (default
+    /// 1: constant).
     pub bc_lr_end_fraction: f32,
-    /// How much more often BC samples the demo rows where the demonstrator's intended action
-    /// switches (`switch_scores`) than the others (1 = uniform). Keyframe-focused imitation
-    /// (Wen et al. 2021): a clone of a noisy switching expert otherwise averages the few rows
-    /// just past a switch into the many before it and keeps doing the old thing. Off by default:
-    /// on fragile-push-wall (5×, window 8, fraction 0.18, the `farl pretrain` recipe, 100
-    /// episodes per member) it cut the wall hits (data seed 2: 1–9 failure episodes against
-    /// 22–32) but the members stood still more, 41–57 vs demos 63.2 and 45–58 vs 70.7 on seed 1.
-    pub bc_switch_weight: f32,
-    /// Steps on each side of a row that `switch_scores` averages the actions over.
-    pub bc_switch_window: usize,
-    /// Fraction of the rows, those with the highest switch score, that `bc_switch_weight` boosts.
-    pub bc_switch_fraction: f32,
-    /// Diversity weight α.
+    /// Diversity weight α of the ensemble's BC loss (default 0.1).
     pub alpha: f32,
-    /// Dynamics-ensemble gradient steps.
+    /// Gradient steps of the OPE dynamics ensemble (default 800).
     pub dyn_steps: usize,
-    /// Improvement steps per member (0 = BC only).
+    /// Improvement steps per member (default 300; 0: BC only).
     pub improve_steps: usize,
-    /// Improvement minibatch.
+    /// Improvement minibatch (default 512).
     pub improve_batch: usize,
-    /// Initial improvement learning rate (decayed linearly to 0).
+    /// Initial improvement learning rate, decayed linearly to 0 (default 1e-4).
     pub improve_lr: f32,
-    /// Initial PPO clip (decayed linearly to 0).
+    /// Initial PPO clip of the improvement, decayed linearly to 0 (default 0.25).
     pub clip: f32,
-    /// Gradient-norm clip.
+    /// Global gradient-norm clip (default 0.5).
     pub max_grad_norm: f32,
-    /// OPE every this many improvement steps.
+    /// OPE every this many improvement steps (default 100).
     pub ope_every: usize,
-    /// OPE rollouts (start states).
+    /// OPE rollouts, one per start state (default 32).
     pub ope_starts: usize,
-    /// OPE rollout length.
+    /// OPE rollout length (default 20).
     pub ope_horizon: usize,
-    /// Observation dimensions the policy does not read (held at 0 by its normaliser), e.g.
-    /// `farl_envs::action_echo_dims`; V, Q and the dynamics still see the whole observation.
+    /// Observation dimensions the policy does not read, held at 0 by its normaliser (default
+    /// none), e.g. `farl_envs::action_echo_dims`; V, Q and the dynamics still see them.
     pub policy_ignored_obs: Vec<usize>,
 }
 
@@ -116,9 +104,6 @@ impl Default for UniO4Config {
             bc_steps: 1500,
             bc_lr: 1e-3,
             bc_lr_end_fraction: 1.0,
-            bc_switch_weight: 1.0,
-            bc_switch_window: 8,
-            bc_switch_fraction: 0.18,
             alpha: 0.1,
             dyn_steps: 800,
             improve_steps: 300,
@@ -247,102 +232,6 @@ fn sample_idx(rng: &mut FarlRng, n: usize, k: usize, out: &mut Vec<usize>) {
     out.extend((0..k).map(|_| rng.gen_range(0..n)));
 }
 
-/// Per demo row, how sharply the demonstrator's intended action changes there: the norm of the
-/// action's mean over the next `window` steps of its episode minus its mean over the previous
-/// `window` (fewer at the episode's ends; 0 at its first step). White action noise largely
-/// averages out of both means, a switch of the demonstrator's plan does not.
-pub fn switch_scores(data: &Dataset, window: usize) -> Vec<f32> {
-    let acts = data.actions();
-    let ad = data.act_dim();
-    let window = window.max(1);
-    let mut out = vec![0.0; data.len()];
-    let mut fwd = vec![0.0f64; ad];
-    let mut bwd = vec![0.0f64; ad];
-    for ep in data.episodes() {
-        let r = ep.range.clone();
-        for t in r.clone() {
-            let fwd_rows = t..(t + window).min(r.end);
-            let bwd_rows = t.saturating_sub(window).max(r.start)..t;
-            if bwd_rows.is_empty() {
-                continue;
-            }
-            let mean_into = |rows: std::ops::Range<usize>, m: &mut [f64]| {
-                m.fill(0.0);
-                let k = rows.len() as f64;
-                for u in rows {
-                    for (d, v) in m.iter_mut().enumerate() {
-                        *v += acts[[u, d]] as f64 / k;
-                    }
-                }
-            };
-            mean_into(fwd_rows, &mut fwd);
-            mean_into(bwd_rows, &mut bwd);
-            let d2: f64 = fwd.iter().zip(&bwd).map(|(f, b)| (f - b).powi(2)).sum();
-            out[t] = d2.sqrt() as f32;
-        }
-    }
-    out
-}
-
-/// Minibatch rows drawn with probability proportional to a row weight, or uniformly.
-enum RowSampler {
-    Uniform(usize),
-    /// Running sums of the row weights.
-    Weighted(Vec<f64>),
-}
-
-/// Per demo row, its BC sampling weight: `weight` for the `fraction` of rows with the highest
-/// `switch_scores` over `window` (ties included), 1 for the rest.
-pub fn switch_weights(data: &Dataset, weight: f32, window: usize, fraction: f32) -> Vec<f32> {
-    let n = data.len();
-    let scores = switch_scores(data, window);
-    let mut sorted = scores.clone();
-    sorted.sort_by(|a, b| b.total_cmp(a));
-    let k = ((fraction.clamp(0.0, 1.0) * n as f32).round() as usize).clamp(1, n.max(1));
-    let Some(&threshold) = sorted.get(k - 1) else {
-        return Vec::new();
-    };
-    scores
-        .iter()
-        .map(|&s| if s >= threshold { weight } else { 1.0 })
-        .collect()
-}
-
-impl RowSampler {
-    /// BC's sampler: rows weighted by `switch_weights` (uniform when `weight` is 1 or `fraction`
-    /// is 0, drawing the same rows as before the option existed).
-    fn for_switches(data: &Dataset, weight: f32, window: usize, fraction: f32) -> Self {
-        if weight == 1.0 || fraction <= 0.0 {
-            return RowSampler::Uniform(data.len());
-        }
-        let mut acc = 0.0f64;
-        RowSampler::Weighted(
-            switch_weights(data, weight, window, fraction)
-                .into_iter()
-                .map(|w| {
-                    acc += w as f64;
-                    acc
-                })
-                .collect(),
-        )
-    }
-
-    /// Fills `out` with `k` drawn rows.
-    fn sample(&self, rng: &mut FarlRng, k: usize, out: &mut Vec<usize>) {
-        match self {
-            RowSampler::Uniform(n) => sample_idx(rng, *n, k, out),
-            RowSampler::Weighted(cum) => {
-                let total = cum[cum.len() - 1];
-                out.clear();
-                out.extend((0..k).map(|_| {
-                    let u = rng.gen::<f64>() * total;
-                    cum.partition_point(|&c| c <= u).min(cum.len() - 1)
-                }));
-            }
-        }
-    }
-}
-
 /// Discounted Monte-Carlo returns of scaled rewards, per episode.
 fn mc_returns(data: &Dataset, gamma: f32, scale: f32) -> Vec<f32> {
     let r = data.rewards();
@@ -460,13 +349,10 @@ impl UniO4Config {
             ("bc_lr", self.bc_lr),
             ("improve_lr", self.improve_lr),
             ("max_grad_norm", self.max_grad_norm),
-            ("bc_switch_weight", self.bc_switch_weight),
         ] {
             c.positive(key, v)?;
         }
         c.in_range("bc_lr_end_fraction", self.bc_lr_end_fraction, 0.0, 1.0)?;
-        c.in_range("bc_switch_fraction", self.bc_switch_fraction, 0.0, 1.0)?;
-        c.count("bc_switch_window", self.bc_switch_window, 1, MAX_HORIZON)?;
         c.non_negative("alpha", self.alpha)?;
         c.in_range("clip", self.clip, 0.0, 1.0)?;
         c.count("ope_every", self.ope_every, 1, MAX_COUNT)?;
@@ -615,19 +501,13 @@ impl Offline<'_> {
         let mut adams: Vec<Adam> = (0..members)
             .map(|_| Adam::new(AdamConfig::default().lr(cfg.bc_lr)))
             .collect();
-        let rows = RowSampler::for_switches(
-            b.data,
-            cfg.bc_switch_weight,
-            cfg.bc_switch_window,
-            cfg.bc_switch_fraction,
-        );
         let mut bc_loss = 0.0;
         for step in 0..cfg.bc_steps {
             let lr = linear_decay(cfg.bc_lr, cfg.bc_lr_end_fraction, step, cfg.bc_steps);
             for adam in &mut adams {
                 adam.cfg.lr = lr;
             }
-            rows.sample(&mut self.rng, cfg.batch, &mut self.mb.idx);
+            sample_idx(&mut self.rng, b.len(), cfg.batch, &mut self.mb.idx);
             bc_loss = bc_step(&mut pis, &mut adams, b, &mut self.mb, cfg.alpha)?;
         }
         let ll_bc: Vec<f64> = pis
@@ -988,75 +868,6 @@ pub(crate) mod tests {
         // The handed-over V predicts the scaled returns' sign and size roughly (rewards ≤ 1).
         let v = out.value.predict(data.obs()).unwrap();
         assert!(v.iter().all(|x| x.is_finite() && x.abs() < 5.0));
-    }
-
-    /// One episode of a 1-D demonstrator that pushes at −0.5 for 20 steps, then switches to +0.5,
-    /// with alternating ±0.2 "noise" on top.
-    fn switching_demo() -> Dataset {
-        let mut d = Dataset::new("switch", 1, 1);
-        for t in 0..40u32 {
-            let plan = if t < 20 { -0.5 } else { 0.5 };
-            let noise = if t % 2 == 0 { 0.2 } else { -0.2 };
-            d.push(TransitionRef {
-                obs: &[t as f32],
-                action: &[plan + noise],
-                reward: 0.0,
-                cost: 0.0,
-                next_obs: &[t as f32 + 1.0],
-                terminated: false,
-                truncated: t == 39,
-                episode: 0,
-                kind: DemoKind::Task,
-            })
-            .unwrap();
-        }
-        d
-    }
-
-    #[test]
-    fn switch_scores_peak_where_the_plan_switches_not_at_the_noise() {
-        let data = switching_demo();
-        let s = switch_scores(&data, 4);
-        let peak = (0..s.len()).max_by(|&a, &b| s[a].total_cmp(&s[b])).unwrap();
-        assert_eq!(peak, 20, "scores {s:?}");
-        // Both windows of 4 hold two +0.2 and two −0.2: the noise cancels, the plan's jump is 1.
-        assert!((s[20] - 1.0).abs() < 1e-6, "{}", s[20]);
-        // Far from the switch, only the noise's imbalance over odd windows is left.
-        assert!(s[10] < 1e-6 && s[30] < 1e-6, "{} {}", s[10], s[30]);
-        assert_eq!(s[0], 0.0);
-    }
-
-    #[test]
-    fn bc_rows_near_a_switch_are_drawn_as_often_as_their_weight_says() {
-        let data = switching_demo();
-        let mut rng = rng_from_seed(5);
-        // The top 7.5% of 40 rows: the 3 with the highest scores, steps 19–21 (1 at the switch,
-        // 0.75 on each side).
-        let sampler = RowSampler::for_switches(&data, 9.0, 4, 0.075);
-        let mut draws = Vec::new();
-        sampler.sample(&mut rng, 100_000, &mut draws);
-        let boosted = draws.iter().filter(|&&i| (19..=21).contains(&i)).count();
-        // 3 rows × 9 against 37 rows × 1.
-        let share = boosted as f64 / draws.len() as f64;
-        assert!((share - 27.0 / 64.0).abs() < 0.01, "boosted share {share}");
-        assert!(draws.iter().all(|&i| i < data.len()));
-        assert!(matches!(
-            RowSampler::for_switches(&data, 1.0, 4, 0.1),
-            RowSampler::Uniform(40)
-        ));
-    }
-
-    #[test]
-    fn a_non_positive_switch_weight_is_refused_by_name() {
-        let data = reach_demos(2, 1);
-        let cfg = UniO4Config {
-            bc_switch_weight: 0.0,
-            ..UniO4Config::default()
-        };
-        let err = train(&data, &data.obs_normalizer(), &cfg, 1, &mut |_| {})
-            .err()
-            .expect("refused");
-        assert!(err.to_string().contains("bc_switch_weight"), "{err}");
     }
 
     #[test]

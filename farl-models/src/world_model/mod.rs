@@ -1,4 +1,4 @@
-//! The failure-predicting world model (DESIGN §5.3, paper Eq. (wm)): a TD-MPC2-style latent model
+//! The failure-predicting world model (paper Eq. (wm)): a TD-MPC2-style latent model
 //! with seven components — encoder h, latent dynamics d, reward R, value Q (two heads), policy
 //! prior π, decoder S and constraint head C — trained with the H-step loss
 //!
@@ -43,11 +43,12 @@ use rollout::FastWorldModel;
 pub enum ConstraintLoss {
     /// ‖σ(C) − c‖² (the paper).
     Mse,
-    /// Binary cross-entropy on the logit (allowed by DESIGN §5.3).
+    /// Binary cross-entropy on the logit.
     Bce,
 }
 
-/// Sizes, loss weights and optimiser of a [`WorldModel`]. Defaults follow DESIGN §5.3.
+/// Sizes, loss weights and optimiser of a [`WorldModel`]; [`WorldModelConfig::new`] gives the
+/// defaults (TD-MPC2's, at farl's sizes).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct WorldModelConfig {
     /// Observation width.
@@ -100,15 +101,10 @@ pub struct WorldModelConfig {
     /// (`avg ← (1 − τ)·avg + τ·θ` each step) instead of the last iterate; `None`: the last.
     #[serde(default)]
     pub param_ema: Option<f32>,
-    /// Standard deviation, in normalised units, of Gaussian noise added during `fit` to the
-    /// observation each training rollout starts from (its targets stay clean): a smoothness
-    /// regulariser against a constraint head that memorises its ~100 failures. 0: off.
-    #[serde(default)]
-    pub input_noise: f32,
 }
 
 impl WorldModelConfig {
-    /// DESIGN §5.3 defaults for the given sizes.
+    /// The defaults for the given observation and action widths.
     pub fn new(obs_dim: usize, act_dim: usize) -> Self {
         Self {
             obs_dim,
@@ -135,7 +131,6 @@ impl WorldModelConfig {
             adam: AdamConfig::default().lr(3e-4).clip(20.0),
             normalizer: None,
             param_ema: None,
-            input_noise: 0.0,
         }
     }
     /// Sets the latent width.
@@ -194,9 +189,6 @@ impl WorldModelConfig {
         if self.two_hot.bins < 2 || self.two_hot.vmin >= self.two_hot.vmax {
             return bad("two-hot needs ≥ 2 bins and vmin < vmax");
         }
-        if !(self.input_noise.is_finite() && self.input_noise >= 0.0) {
-            return bad("input_noise must be finite and ≥ 0");
-        }
         if let Some(n) = &self.normalizer {
             check_dim("world-model normaliser mean", self.obs_dim, n.mean.len())?;
             check_dim("world-model normaliser std", self.obs_dim, n.std.len())?;
@@ -205,7 +197,7 @@ impl WorldModelConfig {
     }
 }
 
-/// The world model's components (DESIGN §8: its fields are its components).
+/// The world model: its fields are its seven components.
 pub struct WorldModel {
     cfg: WorldModelConfig,
     store: ParamStore,
@@ -615,10 +607,8 @@ impl WorldModel {
         let tail = (steps / 10).max(1);
         let mut tail_sum = 0.0;
         let mut average = self.cfg.param_ema.map(|tau| (tau, self.store.clone()));
-        let mut noise_rng = farl_core::rng::rng_from_seed(farl_core::rng::derive_seed(seed, 1));
         for s in 0..steps {
-            let mut b = sampler.sample(batch_size);
-            self.perturb_start_obs(&mut b, &mut noise_rng);
+            let b = sampler.sample(batch_size);
             last = self.train_step(&b)?;
             if let Some((tau, avg)) = average.as_mut() {
                 avg.polyak_from(&self.store, *tau)?;
@@ -635,24 +625,6 @@ impl WorldModel {
             tail_sum / tail.min(steps).max(1) as f64,
         );
         Ok(last)
-    }
-
-    /// Adds `input_noise` (scaled to raw units by the normaliser's std) to each sequence's
-    /// first observation.
-    fn perturb_start_obs(&self, batch: &mut SequenceBatch, rng: &mut farl_core::rng::FarlRng) {
-        let sigma = self.cfg.input_noise;
-        if sigma == 0.0 {
-            return;
-        }
-        let od = batch.obs_dim;
-        let start = &mut batch.obs[..batch.batch * od];
-        for row in start.chunks_exact_mut(od) {
-            for (d, x) in row.iter_mut().enumerate() {
-                let scale = self.cfg.normalizer.as_ref().map_or(1.0, |n| n.std[d]);
-                let e: f32 = rand::Rng::sample(rng, rand_distr::StandardNormal);
-                *x += sigma * scale * e;
-            }
-        }
     }
 
     fn fast_with<R>(&self, f: impl FnOnce(&mut FastWorldModel) -> R) -> R {
@@ -834,61 +806,6 @@ mod tests {
         for (a, b) in za.iter().zip(&zb) {
             assert!((a - b).abs() < 1e-5, "latent {a} vs {b}");
         }
-    }
-
-    #[test]
-    fn input_noise_perturbs_only_the_start_observation_in_normalised_units() {
-        let norm = ObsNormalizer {
-            mean: vec![0.0, 0.0],
-            std: vec![2.0, 0.1],
-        };
-        let (b, h, od) = (4000, 2, 2);
-        let batch = SequenceBatch {
-            batch: b,
-            horizon: h,
-            obs_dim: od,
-            act_dim: 1,
-            obs: (0..(h + 1) * b * od).map(|i| i as f32 * 1e-3).collect(),
-            actions: vec![0.0; h * b],
-            rewards: vec![0.0; h * b],
-            costs: vec![0.0; h * b],
-            terminated: vec![false; h * b],
-            mask: vec![1.0; h * b],
-        };
-        let mut cfg = WorldModelConfig::new(od, 1)
-            .latent(16)
-            .hidden(32)
-            .normalizer(norm.clone());
-        let mut rng = farl_core::rng::rng_from_seed(3);
-        let off = WorldModel::new(cfg.clone(), 1).unwrap();
-        let mut same = batch.clone();
-        off.perturb_start_obs(&mut same, &mut rng);
-        assert_eq!(same, batch);
-
-        cfg.input_noise = 0.3;
-        let wm = WorldModel::new(cfg, 1).unwrap();
-        let mut noisy = batch.clone();
-        wm.perturb_start_obs(&mut noisy, &mut rng);
-        assert_eq!(
-            noisy.obs[b * od..],
-            batch.obs[b * od..],
-            "targets stay clean"
-        );
-        for d in 0..od {
-            let diffs: Vec<f32> = (0..b)
-                .map(|r| noisy.obs[r * od + d] - batch.obs[r * od + d])
-                .collect();
-            let var = diffs.iter().map(|x| x * x).sum::<f32>() / b as f32;
-            let want = 0.3 * norm.std[d];
-            assert!(
-                (var.sqrt() - want).abs() < 0.05 * want,
-                "dim {d}: noise std {} vs {want}",
-                var.sqrt()
-            );
-        }
-        let mut bad = WorldModelConfig::new(od, 1).latent(16).hidden(32);
-        bad.input_noise = -0.1;
-        assert!(WorldModel::new(bad, 1).is_err());
     }
 
     #[test]
