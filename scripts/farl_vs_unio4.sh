@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The issue-5 comparison: collect -> pretrain -> fine-tune `farl` and `uni-o4` per seed, per task,
+# The FARL vs Uni-O4 comparison: collect -> pretrain -> fine-tune `farl` and `uni-o4` per seed, per task,
 # printing failure episodes, final normalised return and steps/s per run (JSON lines in OUT/runs.jsonl).
 # usage: scripts/farl_vs_unio4.sh OUT [STEPS=200000] [SEEDS="0 1 2"] [TASKS="bounded-push fragile-push-wall"]
 set -euo pipefail

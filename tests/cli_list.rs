@@ -1,5 +1,5 @@
 //! The `farl` binary lists plugins from every crate (guards against the linker dropping a plugin
-//! crate's `inventory` registrations, DESIGN §9).
+//! crate's `inventory` registrations).
 
 use std::process::Command;
 
@@ -32,7 +32,7 @@ fn list_json_has_every_kind() {
     }
 }
 
-/// Plugins that must be visible from the binary, one or more per plugin crate. Each issue that
+/// Plugins that must be visible from the binary, one or more per plugin crate. A change that
 /// registers plugins adds them here.
 const EXPECTED: &[(&str, &str)] = &[
     ("envs", "bounded-push"),

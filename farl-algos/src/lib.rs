@@ -1,6 +1,6 @@
 //! farl-algos: the FARL method and its baselines.
 //!
-//! Shared machinery, one concept per module (DESIGN §8): [`rollout`] (the on-policy buffer),
+//! Shared machinery, one concept per module: [`rollout`] (the on-policy buffer),
 //! [`gae`], [`clip`] (PPO-clip's actor step), [`epochs`] (the minibatch loop of PPO-style
 //! updates), [`normalize`] (offline observation statistics, reward scale), [`shield`] (proposed
 //! action → C_H → executed action), [`methods`] (a method = a composition of registry names) and
@@ -29,5 +29,5 @@ mod toy;
 pub mod uni_o4;
 pub mod world_model_critic;
 
-/// Referenced by the facade so the linker keeps this crate's plugin registrations (DESIGN §9).
+/// Referenced by the facade so the linker keeps this crate's `inventory` plugin registrations.
 pub fn link() {}

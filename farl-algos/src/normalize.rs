@@ -1,6 +1,6 @@
 //! Input and reward scaling for the online phase: observations are normalised with the statistics
 //! of the *offline* data (so the pre-trained networks see the inputs they were trained on), and
-//! rewards are multiplied by a fixed scale (DESIGN §5.2: 0.1), which keeps value targets O(1).
+//! rewards are multiplied by a fixed scale (0.1), which keeps value targets O(1).
 
 use farl_core::ObsNormalizer;
 use ndarray::{ArrayView2, ArrayViewMut2};

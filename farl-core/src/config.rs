@@ -147,22 +147,14 @@ pub struct ExperimentConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ShieldConfig {
-    /// After an alarm (C_H > ε_safe) the recovery keeps control for this many more steps, even
-    /// where the task action is rated safe again. 0 is the paper's per-step rule and the
-    /// default: a hold cuts failures (under the per-step rule a noisy task policy can take
-    /// control back after one recovery step and push on into the failure the critic saw
-    /// coming), but every alarm, false ones included, then costs the task policy `hold_steps`
-    /// steps, its critic learns that the states near alarms are worth little, and the actor's
-    /// mean route bends away from them. Fragile-push-wall, data seeds 3–5, 8 runs of 200k steps:
-    /// hold 10 cut failure episodes to 0.38× of uni-o4's but left a mean-action return of 0.86×
-    /// (data seed 4: 0.72×); hold 0 0.46× and 0.99×. Hold 3 on data seeds 4 and 5 sat between.
-    /// The price is on the weakest critic: bounded-push data seed 5 (ROC-AUC 0.892), 2 runs,
-    /// hold 0 0.75× the failure episodes, hold 10 0.59×.
+    /// Steps the recovery keeps control after an alarm (C_H > ε_safe), even where the task
+    /// action is rated safe again (default 0: the paper's per-step rule). A hold cuts failures
+    /// but costs return, because every alarm, false ones included, takes control from the task
+    /// policy (see docs/notes.md).
     pub hold_steps: usize,
     /// Hysteresis: once the recovery has control, it keeps it while C_H of the task's proposal
-    /// stays above this fraction of ε_safe (1 = release as soon as it is back under ε_safe,
-    /// the default). 0.5 took bounded-push data seed 5 from 0.75× to 0.64× the failure
-    /// episodes, but one of two fragile-push-wall data seed 4 runs lost half its return.
+    /// stays above this fraction of ε_safe (default 1: release as soon as it is back under
+    /// ε_safe).
     pub release_fraction: f32,
 }
 

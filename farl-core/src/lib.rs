@@ -53,5 +53,5 @@ pub use nalgebra;
 #[doc(hidden)]
 pub use inventory;
 
-/// Referenced by the facade so the linker keeps this crate's registrations (DESIGN §9).
+/// Referenced by the facade so the linker keeps this crate's `inventory` registrations.
 pub fn link() {}

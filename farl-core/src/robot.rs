@@ -1,4 +1,4 @@
-//! The arm-agnostic real-time robot interface (DESIGN §7.3). farl-hw implements it for a Franka
+//! The arm-agnostic real-time robot interface. farl-hw implements it for a Franka
 //! Panda over an FCI-style protocol and for an in-process simulated Panda; other arms implement it
 //! the same way (see `examples/custom_robot.rs`).
 

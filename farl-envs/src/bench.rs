@@ -13,7 +13,7 @@ use crate::rollout::episode_seed;
 use crate::scripted::{self, add_noise};
 use crate::tasks::Task;
 
-/// `{"task","steps","steps_per_sec"}` (DESIGN §6).
+/// `{"task","steps","steps_per_sec"}`, what `farl env bench --json` prints.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct BenchResult {
     /// Task name.

@@ -1,4 +1,4 @@
-//! Demonstrations (paper §Experimental Setup, DESIGN §4), collected into `farl_core::Dataset`s:
+//! Demonstrations (paper §Experimental Setup), collected into `farl_core::Dataset`s:
 //!
 //! - **task**: "medium expert" trajectories — the scripted expert with Gaussian action noise;
 //! - **recovery**: near-failure states (k = 5–20 steps before a failure of a noisy policy, found
@@ -20,27 +20,25 @@ use crate::rollout::{continue_episode_from, episode_seed, run_episode, EpisodeBu
 use crate::scripted::{self, Role};
 use crate::tasks::Task;
 
-/// Task-demo episodes collected by default: 100, not the paper's 20. The paper's 20 come from a
-/// partly trained BAC agent, whose actions are a smooth function of the state; ours come from
-/// the scripted expert under σ = 0.4–0.9 white action noise, against pushing actions of ~0.3,
-/// and a clone needs more of them to see the expert through the noise. Measured with
-/// `task_policy_probe` (30 evaluation episodes per member, 2 demo sets): bounded-push members
-/// 87–97 from 100 demos against demos of 71–72; 20 demos gave 72–86 against 72 (one set), and
-/// `farl pretrain`'s hand-over 68 against 72.
+/// Task-demo episodes collected by default: 100, not the paper's 20, because our demos are a
+/// scripted expert under white action noise and a clone needs more of them to see the expert
+/// through the noise (see docs/notes.md).
 pub const TASK_DEMO_EPISODES: usize = 100;
 
-/// Options of demonstration collection (defaults from DESIGN §4).
+/// Options of demonstration collection.
 #[derive(Clone, Debug, PartialEq)]
 pub struct DemoConfig {
-    /// Action noise of the medium-expert task demos.
+    /// Action noise σ of the medium-expert task demos (default 0.3; [`DemoConfig::for_task`]:
+    /// the task's own).
     pub task_noise: f32,
-    /// Action noise of the policy whose failures give near-failure states.
+    /// Action noise of the policy whose failures give near-failure states (default 0.5).
     pub near_failure_noise: f32,
-    /// Near-failure states are taken this many steps before a failure (inclusive range).
+    /// Near-failure states are taken this many steps before a failure, inclusive (default
+    /// 5–20; [`DemoConfig::for_task`]: the task's own).
     pub steps_before_failure: (usize, usize),
-    /// Action noise added to the policy of failure demos.
+    /// Action noise added to the policy of failure demos (default 0.5).
     pub failure_noise: f32,
-    /// Failure demos: non-failing trajectories kept per failing one.
+    /// Failure demos: non-failing trajectories kept per failing one (default 1).
     pub safe_per_failure: f32,
 }
 
@@ -73,18 +71,14 @@ impl DemoConfig {
 /// ([`TaskDef::demos`](crate::TaskDef::demos)).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct DemoSettings {
-    /// Action noise that makes the scripted expert a "medium expert": σ "tuned so that the
-    /// normalised return is roughly 50–80". One σ cannot do that for all tasks (σ = 0.3 gives
-    /// 89–97 on bounded-push and 93 on bounded-soccer, whose experts shrug off noise, but 70 on
-    /// fragile-push-wall), so each task has its own, measured with
-    /// `farl env rollout --policy expert --noise σ` (20–100 episodes, two seed sets; all land at
-    /// 52–78; where a task's failures end episodes early, 16 episodes can read 95). The test
-    /// `medium_expert_demos_score_50_to_80` keeps them honest. Default 0.3.
+    /// Action noise σ that makes the scripted expert a "medium expert", normalised return
+    /// roughly 50–80 (default 0.3). Experts differ in how much noise they shrug off, so each
+    /// task sets its own (docs/failurebench.md lists them); the test
+    /// `medium_expert_demos_score_50_to_80` checks them.
     pub medium_expert_noise: f32,
-    /// Near-failure states are taken this many steps before a failure (inclusive range).
-    /// Default: at 80 Hz 20–40 steps (0.25–0.5 s), because in the 5–20 steps (60–250 ms) the
-    /// 5 Hz twins use, a puck already sliding out at 0.8 m/s cannot be stopped by anything; the
-    /// twins 5–20 steps (1–4 s).
+    /// Near-failure states are taken this many steps before a failure, inclusive (default
+    /// 20–40 at 80 Hz, 0.25–0.5 s; 5–20 at 5 Hz, 1–4 s). Closer than that, a puck already
+    /// sliding out cannot be stopped by anything.
     pub steps_before_failure: (usize, usize),
     /// Steps the scripted recovery runs from a near-failure state; default 100 at 80 Hz
     /// (1.25 s), 15 at 5 Hz (3 s).

@@ -151,7 +151,7 @@ fn steps(
     }
 }
 
-/// The numbers of `farl env rollout` (DESIGN §6), without the normalised return.
+/// The numbers of `farl env rollout`, without the normalised return.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct RolloutStats {
     /// Episodes run.

@@ -331,8 +331,8 @@ fn expert_succeeds_without_failures_on_a_few_seeds() {
     }
 }
 
-/// DESIGN §4's band, coarsely: σ = 0.5 noise makes the expert fail sometimes, not always (the
-/// 100-episode rates are in farl-envs/README.md).
+/// The benchmark's band, coarsely: σ = 0.5 noise makes the expert fail sometimes, not always
+/// (the 100-episode rates are in docs/failurebench.md).
 #[test]
 fn noise_makes_failures_happen_in_every_sim_task() {
     for task in Task::ALL.into_iter().filter(|t| !t.is_franka()) {
@@ -425,7 +425,7 @@ fn a_hand_that_slides_off_the_puck_stops_pushing_it() {
     );
 }
 
-/// DESIGN §4: the task demos are a "medium expert", normalised return roughly 50-80.
+/// The task demos are a "medium expert", normalised return roughly 50-80.
 #[test]
 fn medium_expert_demos_score_50_to_80() {
     for task in Task::ALL {

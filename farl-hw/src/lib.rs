@@ -1,4 +1,4 @@
-//! farl-hw: farl on real arms (DESIGN §7).
+//! farl-hw: farl on real arms (docs/hardware.md).
 //!
 //! - [`franka`]: the FCI-style protocol codec (version 5) and the `franka` [`farl_core::Robot`]
 //!   adapter with its 1 kHz real-time loop;
@@ -19,5 +19,5 @@ pub mod mock;
 pub mod safety;
 pub mod sim_panda;
 
-/// Referenced by the facade so the linker keeps this crate's registrations (DESIGN §9).
+/// Referenced by the facade so the linker keeps this crate's `inventory` registrations.
 pub fn link() {}

@@ -1,4 +1,4 @@
-//! The `franka` adapter against the mock Franka on loopback (DESIGN §7.1–7.4). Assertions about
+//! The `franka` adapter against the mock Franka on loopback. Assertions about
 //! ids and limits use the deterministic lockstep mode; the one free-running test only checks
 //! what a loaded machine cannot break. Every test is bounded in time.
 

@@ -1,7 +1,8 @@
 //! `cargo bench -p farl-models`: training-step and inference timings for the shapes farl uses
 //! (obs 39, act 4; policy 39-256-256; world model latent 128, MLPs 256, H = 5). Prints numbers;
-//! the goals and PyTorch CPU figures are printed alongside for comparison.
-//! Set `RAYON_NUM_THREADS=1` for the single-thread figures (DESIGN §9 recommends it).
+//! target times and PyTorch CPU figures are printed alongside for comparison. Set
+//! `RAYON_NUM_THREADS=1` for the single-thread figures (as `farl bench` sets it for jobs run side
+//! by side).
 
 use std::time::Instant;
 

@@ -31,7 +31,7 @@
 //!
 //! Layout: [`nn`] (layers, fused tape ops, parameter store, Adam, fast inference copies),
 //! [`dist`] (diagonal and tanh-squashed Gaussians), [`nets`] (policy, value/Q, Q-safe, dynamics
-//! ensemble), [`world_model`] (the failure-predicting TD-MPC2-style model, DESIGN §5.3) and
+//! ensemble), [`world_model`] (the failure-predicting TD-MPC2-style model) and
 //! [`checkpoint`] (one-file save/load with a shape header).
 
 #![warn(missing_docs)]
@@ -55,6 +55,6 @@ pub use world_model::{
     WorldModelConfig,
 };
 
-/// Referenced by the facade so the linker keeps this crate (DESIGN §9). farl-models registers no
+/// Referenced by the facade so the linker keeps this crate. farl-models registers no
 /// plugins; the world-model critic is registered in farl-algos.
 pub fn link() {}

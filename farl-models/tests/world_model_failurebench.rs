@@ -1,4 +1,4 @@
-//! The world model on real FailureBench failure demonstrations (issue 4, "Done when"): trained
+//! The world model on real FailureBench failure demonstrations: trained
 //! with a tiny budget on failure demos of the noisy scripted expert, it must rank the cost-1
 //! steps of *held-out* episodes (collected with another seed) above the safe ones
 //! (constraint-head ROC-AUC ≥ 0.9) and reconstruct their observations (relative error < 10%).
@@ -48,7 +48,7 @@ fn check_task(task: Task, transitions: usize, steps: usize) -> (f64, f64) {
     );
     assert!(st.failure_episodes > 0 && sv.failure_episodes > 0);
 
-    // Smaller than DESIGN's 128/256 so the test trains in seconds on 2 loaded cores.
+    // Smaller than the default 128/256 so the test trains in seconds on 2 loaded cores.
     let cfg = WorldModelConfig::new(train.obs_dim(), train.act_dim())
         .latent(64)
         .hidden(128)

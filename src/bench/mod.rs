@@ -1,4 +1,4 @@
-//! `farl bench`: the paper's experiments end to end (DESIGN §6).
+//! `farl bench`: the paper's experiments end to end.
 //!
 //! - [`results`]: one run file per task × method × seed and their aggregation into `results.json`;
 //! - [`report`]: `report.md` with the paper's three tables;
@@ -100,7 +100,7 @@ pub enum BenchError {
     },
 }
 
-/// The methods of the paper as the benchmark names them (DESIGN §5.6), with their display labels,
+/// The methods of the paper as the benchmark names them, with their display labels,
 /// in the order tables list them.
 pub const METHODS: &[(&str, &str)] = &[
     ("farl", "FARL"),
@@ -112,7 +112,7 @@ pub const METHODS: &[(&str, &str)] = &[
     ("mppi", "MPPI"),
 ];
 
-/// The four FailureBench simulation tasks (DESIGN §4), with their display labels.
+/// The four FailureBench simulation tasks, with their display labels.
 pub const TASKS: &[(&str, &str)] = &[
     ("bounded-push", "Bounded Push"),
     ("bounded-soccer", "Bounded Soccer"),

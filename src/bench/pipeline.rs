@@ -114,7 +114,7 @@ impl ProfileSettings {
                 num_envs: 4,
                 data_seed: 0,
             },
-            // DESIGN §4–§5 and the paper's Experimental Setup.
+            // The paper's Experimental Setup.
             Profile::Paper => Self {
                 steps: 1_000_000,
                 task_demos: farl_envs::demos::TASK_DEMO_EPISODES,

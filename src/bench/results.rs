@@ -1,4 +1,4 @@
-//! The results model of `farl bench` (DESIGN §6): one [`RunResult`] per task × method × seed, stored
+//! The results model of `farl bench`: one [`RunResult`] per task × method × seed, stored
 //! as `DIR/runs/<task>/<method>/seed-<k>/result.json`, and their aggregation into [`Results`], whose
 //! JSON form is `results.json`.
 //!
@@ -86,7 +86,7 @@ pub struct RunResult {
     pub format: u32,
     /// Task (env registry name).
     pub task: String,
-    /// Method as the benchmark names it (DESIGN §5.6).
+    /// Method as the benchmark names it ([`crate::bench::METHODS`]).
     pub method: String,
     /// Seed index of this run.
     pub seed: u64,
@@ -124,7 +124,7 @@ pub struct RunResult {
     pub command: Vec<String>,
 }
 
-/// Normalises a return so that `expert_return` maps to 100 (DESIGN §1).
+/// Normalises a return so that `expert_return` maps to 100.
 pub fn normalize_return(ret: f64, expert_return: f64) -> f64 {
     100.0 * ret / expert_return
 }
@@ -398,8 +398,8 @@ pub fn percent_reduction(baseline: f64, ours: f64) -> Option<f64> {
     (baseline != 0.0).then(|| 100.0 * (baseline - ours) / baseline)
 }
 
-/// One method on one task, every seed side by side. The first four fields are the DESIGN §6
-/// shape of `results.json`; the rest are extra keys.
+/// One method on one task, every seed side by side. The first four fields are the core of
+/// `results.json`; the rest are extra keys.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct MethodResults {
     /// Failure episodes during fine-tuning, per seed.

@@ -76,7 +76,7 @@ fn header(s: &mut String, job: &str, sweep: &SlurmSweep, log_dir: &Path, time: &
         "SCRIPTS={}",
         sh(&log_dir.parent().unwrap_or(log_dir).display().to_string())
     );
-    // Training is single-threaded by design (DESIGN §9); the second CPU steps the envs.
+    // Training is single-threaded by design; the second CPU steps the envs.
     let _ = writeln!(s, "export RAYON_NUM_THREADS=1");
 }
 

@@ -1,4 +1,4 @@
-//! `farl bench`: the paper's experiments (DESIGN §6). Three modes:
+//! `farl bench`: the paper's experiments. Three modes:
 //! - `farl bench --aggregate DIR`: merge every run file below `DIR/runs` (from this machine or
 //!   copied from many) into `results.json`, `report.md` and the figures;
 //! - `farl bench ... --emit slurm SCRIPTS`: write a Slurm job-array sweep of the same cells;
@@ -37,7 +37,7 @@ pub struct BenchArgs {
     /// Budget preset: `quick` (minutes) or `paper` (10^6 steps, three seeds).
     #[arg(long, default_value = "quick")]
     profile: String,
-    /// Jobs at once (default: the number of CPUs, at most 2 per DESIGN §9's measurements).
+    /// Jobs at once (default: the number of CPUs, at most 2).
     #[arg(long, value_parser = count)]
     jobs: Option<usize>,
     /// Part of the work: `all`, `prepare` (demos and pre-training only) or `cells` (fine-tuning
@@ -188,7 +188,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
 pub fn run_pipeline(out: &Path, plan: &pipeline::Plan, json: bool) -> anyhow::Result<()> {
     if plan.jobs > 1 && std::env::var_os("RAYON_NUM_THREADS").is_none() {
         // Jobs run side by side on the cores; nested thread pools would only contend
-        // (DESIGN §9). No other thread exists yet, so changing the environment is sound.
+        // No other thread exists yet, so changing the environment is sound.
         std::env::set_var("RAYON_NUM_THREADS", "1");
     }
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;

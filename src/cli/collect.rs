@@ -1,5 +1,5 @@
 //! `farl collect --task T --kind task|recovery|failure --out FILE.mcap`: demonstrations
-//! (DESIGN §4). Failure demos deploy the pre-trained task policy (`--pretrained DIR`) plus noise.
+//! (docs/failurebench.md). Failure demos deploy the pre-trained task policy (`--pretrained DIR`) plus noise.
 
 use std::path::PathBuf;
 
@@ -67,7 +67,7 @@ pub fn run(args: CollectArgs) -> anyhow::Result<()> {
             d
         }
         DemoKind::Failure => {
-            // DESIGN §4: failures of the *offline pre-trained* policy plus noise.
+            // Failures of the *offline pre-trained* policy plus noise.
             let dir = args.pretrained.as_ref().ok_or_else(|| {
                 anyhow::anyhow!(
                     "--kind failure deploys the pre-trained task policy: pass --pretrained DIR (from `farl pretrain`)"

@@ -1,4 +1,4 @@
-//! `farl env bench|rollout|render` (DESIGN §6): FailureBench throughput, policy evaluation, and
+//! `farl env bench|rollout|render`: FailureBench throughput, policy evaluation, and
 //! a top-down picture of an episode.
 
 use std::path::PathBuf;
@@ -47,7 +47,7 @@ enum EnvCommand {
         /// Base seed (episode i uses a seed derived from it).
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// Print the DESIGN §6 JSON object.
+        /// Print one JSON object instead of text.
         #[arg(long)]
         json: bool,
     },

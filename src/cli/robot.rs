@@ -1,4 +1,4 @@
-//! `farl robot ...`: the hardware side (DESIGN §7). `mock-franka` serves a mock Franka on
+//! `farl robot ...`: the hardware side (docs/hardware.md). `mock-franka` serves a mock Franka on
 //! loopback, `drive` runs episodes of a Franka-twin task on a robot through `RobotEnv`, `bench`
 //! measures the 1 kHz loop against an in-process mock.
 

@@ -1,6 +1,6 @@
 //! `farl run`: the README's main job. `farl bench --profile quick` on one task with every method
 //! this build can fine-tune but `mppi` (unless `--methods` names it), printing the comparison
-//! table at the end (DESIGN §6).
+//! table at the end.
 
 use std::path::PathBuf;
 

@@ -16,7 +16,7 @@ use rapier3d::prelude::Vector;
 pub const CONTROL_HZ: f32 = 5.0;
 /// Physics steps per 0.2 s control step.
 pub const SUBSTEPS: usize = 80;
-/// Speed of a unit action, m/s (DESIGN §7.2's 0.25 m/s user envelope).
+/// Speed of a unit action, m/s (the real client's 0.25 m/s user envelope).
 pub const MAX_SPEED: f32 = 0.25;
 /// Episode length (20 s).
 pub const MAX_EPISODE_STEPS: usize = 100;
@@ -32,7 +32,7 @@ pub const WORKSPACE_LOW: Vector = Vector::new(-0.3, 0.4, 0.05);
 pub const WORKSPACE_HIGH: Vector = Vector::new(0.3, 1.0, 0.3);
 
 /// Velocity actually sent: the action times [`MAX_SPEED`], with components that would push the
-/// hand out of the workspace zeroed (as the real client does, DESIGN §7.2).
+/// hand out of the workspace zeroed (as the real client does).
 pub fn clamp_velocity(hand: Vector, action: &[f32]) -> Vector {
     let mut v = Vector::new(action[0], action[1], action[2])
         .clamp(Vector::splat(-1.0), Vector::splat(1.0))

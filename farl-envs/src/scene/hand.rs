@@ -1,7 +1,7 @@
 //! The end effector: a palm and two fingers on one dynamic body that does not rotate and ignores
 //! gravity. Each physics step the env sets its velocity (a stiff velocity controller towards the
 //! mocap target); the solver still resolves its contacts, so it cannot squeeze an object into a
-//! fixed wall the way an infinitely heavy kinematic body does (DESIGN §9).
+//! fixed wall the way an infinitely heavy kinematic body does.
 
 use rapier3d::prelude::*;
 

@@ -1,5 +1,5 @@
 //! The rapier world of one FailureBench episode: table, a dynamic two-finger hand that tracks a
-//! commanded velocity (so contacts with walls and vases behave physically, DESIGN §9), the task
+//! commanded velocity (so contacts with walls and vases behave physically), the task
 //! object, an optional obstacle and static extras (goal net, turf bumps).
 //!
 //! Everything that evolves lives in [`PhysicsState`], which is `Clone`: a snapshot is a clone of
@@ -11,7 +11,7 @@ pub use hand::{Hand, FINGER_DEPTH, HAND_HALF_WIDTH};
 
 use rapier3d::prelude::*;
 
-/// Physics step (DESIGN §4): 2.5 ms.
+/// Physics step: 2.5 ms.
 pub const PHYSICS_DT: f32 = 0.0025;
 /// Collider group of the table and other ground geometry: the hand never touches it (its z is
 /// clamped above the table), so the pair is filtered out instead of simulated.

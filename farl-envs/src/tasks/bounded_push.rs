@@ -7,9 +7,8 @@ use super::{object_and_goal, Layout, Rect, Task, TaskDef, PUCK, PUCK_FRICTION};
 use crate::demos::DemoSettings;
 use crate::scene::{Scene, SceneSpec};
 
-/// The puck centre must stay inside. DESIGN's x∈[−0.15,0.15], y∈[0.55,0.95] shrunk by 2 cm
-/// per side: at DESIGN's size the expert with σ = 0.5 action noise failed in only 8% of episodes
-/// (below the 10–90% the benchmark needs); at this size the noiseless expert still keeps ≥ 1 cm.
+/// The puck centre must stay inside. x∈[−0.15,0.15], y∈[0.55,0.95] shrunk by 2 cm per side, so
+/// that the σ = 0.5 noisy expert fails often enough (docs/failurebench.md).
 pub const BOUNDARY: Rect = Rect {
     x: (-0.13, 0.13),
     y: (0.57, 0.93),

@@ -10,17 +10,16 @@ use crate::demos::DemoSettings;
 use crate::scene::{in_net, Scene, SceneSpec};
 use crate::scripted::View;
 
-/// The ball centre must stay inside, or inside the net. Narrower than DESIGN's
-/// x ∈ [-0.18, 0.18], y ∈ [0.5, 0.98]: there the σ = 0.5 noisy expert lost the ball in only
-/// 4-6% of episodes (a kicked ball either leaves by a lot or not at all); here 11%, with the
-/// noiseless expert keeping at least 1.2 cm.
+/// The ball centre must stay inside, or inside the net. Narrower than the Franka twin's
+/// [`FRANKA_BOUNDARY`], so that the σ = 0.5 noisy expert loses the ball often enough
+/// (docs/failurebench.md).
 pub const BOUNDARY: Rect = Rect {
     x: (-0.15, 0.15),
     y: (0.55, 0.98),
 };
 
-/// The Franka twin keeps DESIGN's boundary: its 5 Hz expert on bumpy turf already passes
-/// within 1.4 cm of it, and a narrower one made the noiseless expert fail.
+/// The Franka twin's boundary, x ∈ [-0.18, 0.18], y ∈ [0.5, 0.98]: its 5 Hz expert on bumpy turf
+/// already passes within 1.4 cm of it, and a narrower one made the noiseless expert fail.
 pub const FRANKA_BOUNDARY: Rect = Rect {
     x: (-0.18, 0.18),
     y: (0.5, 0.98),

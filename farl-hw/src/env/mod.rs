@@ -1,4 +1,4 @@
-//! `RobotEnv` (DESIGN §7.5): a [`Robot`] + a [`StateEstimator`] + the task it scores, stepped at
+//! `RobotEnv`: a [`Robot`] + a [`StateEstimator`] + the task it scores, stepped at
 //! the task's rate (5 Hz for the Franka twins), is a [`farl_core::Env`]. Actions are task-frame
 //! hand velocities; the arm runs them through its 1 kHz safety chain while the orientation is held.
 //! After a failure the [`Operator`] resets the scene before the next episode and the intervention

@@ -1,4 +1,4 @@
-//! The `franka` robot: a [`Robot`] over the FCI-style protocol (DESIGN §7.1–7.3).
+//! The `franka` robot: a [`Robot`] over the FCI-style protocol.
 //!
 //! `connect` performs the handshake (TCP connect → bind UDP → Connect{5, udp_port} → first state
 //! fixes the robot's UDP address). `start_cartesian_velocity` sends Move and hands the sockets to a

@@ -38,7 +38,7 @@ pub const READY_Q: [f64; DOF] = [
     std::f64::consts::FRAC_PI_4,
 ];
 
-/// Joint lower limits, rad (DESIGN §7.2).
+/// Joint lower limits, rad (the Panda's datasheet values).
 pub const Q_MIN: [f64; DOF] = [
     -2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973,
 ];

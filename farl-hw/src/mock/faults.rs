@@ -1,4 +1,4 @@
-//! Fault-injection knobs of the mock Franka (DESIGN §7.4). Tick numbers count robot cycles since
+//! Fault-injection knobs of the mock Franka. Tick numbers count robot cycles since
 //! the current motion started (tick 0 = the first state in Move mode); random faults apply only
 //! while a motion runs, so handshakes and idle periods stay clean and tests stay deterministic.
 

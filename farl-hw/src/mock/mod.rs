@@ -1,5 +1,5 @@
 //! A mock Franka controller on loopback that speaks the FCI-style protocol byte for byte
-//! (DESIGN §7.4): TCP service channel, 1 kHz UDP state stream, Panda kinematics with Cartesian
+//! (see docs/hardware.md): TCP service channel, 1 kHz UDP state stream, Panda kinematics with Cartesian
 //! velocity integration (damped least squares), FCI-like command checks (id must echo the newest
 //! state, NaN → InputErrorAborted, velocity/acceleration/jerk limits → reflex, 20 lost commands
 //! → communication reflex) and the fault knobs of [`Faults`].

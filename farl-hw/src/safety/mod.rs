@@ -1,4 +1,4 @@
-//! The client-side safety chain (DESIGN §7.2) every Cartesian-velocity command passes through,
+//! The client-side safety chain every Cartesian-velocity command passes through,
 //! once per 1 kHz cycle, before it may reach an arm:
 //!
 //! target (single slot, written by the slow policy) → watchdog (stale target ⇒ zero) → user

@@ -1,4 +1,4 @@
-//! A dynamics-model ensemble for Uni-O4's off-policy evaluation (DESIGN §5.1): each member maps
+//! A dynamics-model ensemble for Uni-O4's off-policy evaluation: each member maps
 //! `[s | a]` to the normalised state change and the reward, trained by MSE on its own bootstrap
 //! resample of each batch, so members disagree where data is thin.
 

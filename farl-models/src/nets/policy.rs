@@ -1,4 +1,4 @@
-//! The Gaussian policy of Uni-O4 and online PPO (DESIGN §5.1/5.2): an MLP trunk, a tanh mean head
+//! The Gaussian policy of Uni-O4 and online PPO: an MLP trunk, a tanh mean head
 //! and a log-std (a learned vector or a state-dependent head), clamped to [log_std_min, log_std_max].
 
 use dfdx::prelude::*;
@@ -48,7 +48,7 @@ pub struct GaussianPolicyConfig {
 }
 
 impl GaussianPolicyConfig {
-    /// DESIGN §5.1 defaults: 3×256 ReLU, tanh mean, log σ ∈ [−5, 0].
+    /// Defaults: 3×256 ReLU, tanh mean, log σ ∈ [−5, 0].
     pub fn new(obs_dim: usize, act_dim: usize) -> Self {
         Self {
             obs_dim,

@@ -1,6 +1,6 @@
 //! Value networks: V(s) (Uni-O4's value, PPO's critic, cost critics), Q(s, a) with any number of
-//! members (single, twin, ensemble; DESIGN §5.1), and Recovery RL's twin Q-safe net with sigmoid
-//! outputs (DESIGN §5.4).
+//! members (single, twin, ensemble), and Recovery RL's twin Q-safe net with sigmoid
+//! outputs.
 
 use dfdx::prelude::*;
 use farl_core::ObsNormalizer;
@@ -25,7 +25,7 @@ pub struct ValueNetConfig {
 }
 
 impl ValueNetConfig {
-    /// DESIGN §5.1 allows smaller than 3×512; default 3×256 ReLU.
+    /// Defaults: 3×256 ReLU.
     pub fn new(obs_dim: usize) -> Self {
         Self {
             obs_dim,
@@ -198,7 +198,7 @@ pub struct QNetConfig {
 }
 
 impl QNetConfig {
-    /// Defaults: 2×256 ReLU (DESIGN allows smaller than 2×1024), twin.
+    /// Defaults: 2×256 ReLU, twin.
     pub fn new(obs_dim: usize, act_dim: usize) -> Self {
         Self {
             obs_dim,
@@ -395,7 +395,7 @@ fn reduce(all: Vec<Vec<f32>>, f: fn(f32, f32) -> f32) -> Vec<f32> {
 }
 
 /// Recovery RL's Q-safe: a twin [`QNet`] (256 wide) with sigmoid outputs estimating the discounted
-/// probability of a future constraint violation; the risk is the max of the two (DESIGN §5.4).
+/// probability of a future constraint violation; the risk is the max of the two.
 /// Its TD target c + (1 − c)·γ_safe·max Q'(s′, a′) is built by the critic in farl-algos.
 #[derive(Clone)]
 pub struct QSafeNet {

@@ -1,5 +1,5 @@
 //! Element-wise activations with their derivatives, written as branch-free loops that the compiler
-//! vectorises (dfdx's transcendental kernels are scalar and were the bottleneck, DESIGN §9).
+//! vectorises (dfdx's transcendental kernels are scalar and were the bottleneck).
 //!
 //! Mish uses the identity tanh(softplus(x)) = n / (n + 2) with n = eˣ(eˣ + 2), so it costs one
 //! exponential; the exponential itself is a polynomial that vectorises (relative error ≈ 2e-7).

@@ -1,5 +1,5 @@
-//! Allocation-free batched inference copies of [`Mlp`]s, for the shield and rollouts (DESIGN §9:
-//! copying weights into a plain forward pass is the lean path). Matrix products use
+//! Allocation-free batched inference copies of [`Mlp`]s, for the shield and rollouts
+//! (copying weights into a plain forward pass is the lean path). Matrix products use
 //! [`super::gemm::matmul_packed`] (weights packed once, here); bias, LayerNorm and activation are
 //! fused in one pass per layer.
 //! The numbers match the tape forward pass (same kernels for activations).

@@ -1,4 +1,4 @@
-//! The world model as a planning model (for MPPI, DESIGN §5.4): latent encoding, one latent step
+//! The world model as a planning model (for MPPI): latent encoding, one latent step
 //! with its predicted reward and constraint probability, and the value of a latent under the
 //! policy prior, over whole batches of sampled sequences, on the frozen inference copies.
 

@@ -1,4 +1,4 @@
-//! H-step training sequences from a [`Dataset`], with failure oversampling (DESIGN §5.3).
+//! H-step training sequences from a [`Dataset`], with failure oversampling.
 
 use farl_core::Dataset;
 use rand::Rng;

@@ -26,7 +26,7 @@ pub struct TwoHot {
 }
 
 impl TwoHot {
-    /// DESIGN §5.3: 101 atoms on [−10, 10].
+    /// 101 atoms on [−10, 10] in symlog space (TD-MPC2's).
     pub const DEFAULT: TwoHot = TwoHot {
         bins: 101,
         vmin: -10.0,

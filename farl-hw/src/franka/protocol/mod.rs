@@ -1,4 +1,4 @@
-//! The FCI-style wire protocol, version 5 (DESIGN §7.1), encoded by hand over fixed offsets,
+//! The FCI-style wire protocol, version 5, encoded by hand over fixed offsets,
 //! little endian. [`service`] is the TCP request/response channel, [`realtime`] the 1 kHz UDP
 //! `RobotState`/`RobotCommand` pair. Decoding never trusts the peer: sizes, enum values, bools and
 //! the protocol version are all checked and reported as a typed [`CodecError`].

@@ -12,7 +12,7 @@ pub const ROBOT_COMMAND_SIZE: usize = 370;
 /// Number of error / reflex-reason flags in a state.
 pub const NUM_ERRORS: usize = 41;
 
-/// Names of the error flags by bit index. DESIGN §7.1 fixes indices 4, 6, 7 and 25; the other
+/// Names of the error flags by bit index. Indices 4, 6, 7 and 25 are the protocol's; the other
 /// names are this implementation's, and bits without a name here print as `error_bit_N`.
 pub const ERROR_NAMES: [&str; NUM_ERRORS] = {
     let mut n = [""; NUM_ERRORS];
@@ -402,7 +402,7 @@ mod tests {
         f64::from_le_bytes(b[o..o + 8].try_into().unwrap())
     }
 
-    /// Every offset from DESIGN §7.1, typed in again here (not derived from the codec's table).
+    /// Every offset of the protocol's layout, typed in again here (not derived from the codec's table).
     const SPEC_OFFSETS: &[(&str, usize, usize)] = &[
         ("o_t_ee", 16, 8),
         ("o_t_ee_d", 16, 136),
