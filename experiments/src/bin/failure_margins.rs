@@ -2,7 +2,7 @@
 //! expert comes to its task's failure, from the observations. Prints, per task and noise level,
 //! the failure rate and quantiles of the per-episode minimum margin (m; < 0 means it failed).
 //!
-//! `cargo run --release -p farl-envs --example failure_margins [episodes] [task]`
+//! `cargo run --release -p farl-experiments --bin failure_margins [episodes] [task]`
 use farl_core::Env;
 use farl_envs::rollout::{episode_seed, run_episode, EpisodeBuffers};
 use farl_envs::scene::ObstacleShape;

@@ -1,6 +1,6 @@
 //! Prints hand and object positions along one expert episode (development aid).
 //!
-//! `cargo run --release -p farl-envs --example trace [task] [seed|epN] [every] [noise]`
+//! `cargo run --release -p farl-experiments --bin trace [task] [seed|epN] [every] [noise]`
 use farl_core::{ActMode, Env};
 use farl_envs::{scripted, FailureBench, Task, TaskConfig};
 
