@@ -304,7 +304,7 @@ farl::core::register_robot!(
     build
 );
 
-fn main() -> anyhow::Result<()> {
+pub fn main() -> anyhow::Result<()> {
     farl::link_all();
     let robot =
         registry::build_robot("sim-ur5e", &Default::default(), &BuildContext::with_seed(0))?;

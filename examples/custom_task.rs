@@ -56,7 +56,7 @@ const LANE_PUSH: Task = Task::new(
 );
 farl::envs::register_task!(LANE_PUSH);
 
-fn main() -> farl::core::Result<()> {
+pub fn main() -> farl::core::Result<()> {
     farl::link_all();
     // By name, as `farl env rollout --task lane-push` and `farl collect` look it up.
     let task = Task::from_name("lane-push")?;
