@@ -18,7 +18,8 @@ use farl_models::checkpoint::Checkpoint;
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnedRecoveryConfig {
-    /// Offline training recipe on the recovery demos (Uni-O4's defaults).
+    /// Offline training recipe on the recovery demos, as a `[recoveries.uni_o4]` table (default:
+    /// [`UniO4Config::default`]).
     pub uni_o4: UniO4Config,
 }
 

@@ -29,21 +29,22 @@ pub const Q_SAFE: &str = "q_safe.ckpt";
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct QSafeConfig {
-    /// ε_safe: actions with risk above it are replaced (0.3 until `farl pretrain` calibrates it).
+    /// ε_safe: actions with risk above it are replaced (default 0.3, until `farl pretrain`
+    /// calibrates it).
     pub threshold: f32,
-    /// γ_safe.
+    /// Discount γ_safe of the risk target c + (1 − c)·γ_safe·max Q' (default 0.8).
     pub gamma_safe: f32,
-    /// Polyak rate of the target net.
+    /// Polyak rate of the target net (default 5e-3).
     pub tau: f32,
-    /// Adam learning rate.
+    /// Adam learning rate (default 3e-4).
     pub lr: f32,
-    /// Hidden widths of each head.
+    /// Hidden widths of each head (default 2×256).
     pub hidden: Vec<usize>,
-    /// Share of each batch drawn from cost-1 transitions.
+    /// Share of each batch drawn from cost-1 transitions (default 0.3).
     pub failure_fraction: f32,
-    /// Gradient steps of offline training.
+    /// Gradient steps of offline training (default 3000).
     pub steps: usize,
-    /// Batch size of offline training.
+    /// Batch size of offline training (default 256).
     pub batch: usize,
 }
 

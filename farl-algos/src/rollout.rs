@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ShieldedSteps {
-    /// Leave the step out of the actor's surrogate (the default; the README has the
+    /// Leave the step out of the actor's surrogate (the default; docs/notes.md has the
     /// measurements). The critics still learn from it, and its outcome reaches the task
     /// policy's own steps through GAE. A recovery action is no sample of the task policy: it
     /// often sits far in its tail, where the surrogate's gradient is large and says nothing about

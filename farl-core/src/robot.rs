@@ -101,17 +101,18 @@ pub struct RobotLimits {
 /// Options of a Cartesian-velocity motion driven by a slow policy.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CartesianVelocityConfig {
-    /// User envelope on translational speed, m/s (on top of the arm's limits).
+    /// User envelope on translational speed, m/s, on top of the arm's limits (default 0.25).
     pub max_linear_speed: f64,
-    /// User envelope on rotational speed, rad/s.
+    /// User envelope on rotational speed, rad/s (default 0.5).
     pub max_angular_speed: f64,
-    /// Low-pass cutoff of the commanded twist, Hz.
+    /// Low-pass cutoff of the commanded twist, Hz (default 100).
     pub cutoff_hz: f64,
-    /// Rate at which the policy writes targets, Hz; a target older than two periods ramps to zero.
+    /// Rate at which the policy writes targets, Hz (default 5); a target older than two periods
+    /// ramps to zero.
     pub policy_hz: f64,
-    /// Lower corner of the end-effector workspace box (base frame, m).
+    /// Lower corner of the end-effector workspace box, base frame, m (default 0.25, −0.4, 0.02).
     pub workspace_min: Vector3<f64>,
-    /// Upper corner of the workspace box.
+    /// Upper corner of the workspace box (default 0.8, 0.4, 0.6).
     pub workspace_max: Vector3<f64>,
 }
 

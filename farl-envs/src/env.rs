@@ -50,11 +50,12 @@ const MOCAP_LEAD: f32 = 0.005;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TaskConfig {
-    /// A failure ends the episode (`terminated`), because in reality a human must intervene.
+    /// A failure ends the episode (`terminated`; default true), because in reality a human must
+    /// intervene.
     pub failure_ends_episode: bool,
     /// Reaching the goal ends the episode (MetaWorld does not; default false).
     pub success_ends_episode: bool,
-    /// Override of the task's episode length.
+    /// Override of the task's episode length (default `None`: the task's own).
     pub max_episode_steps: Option<usize>,
 }
 

@@ -347,8 +347,8 @@ fn noise_makes_failures_happen_in_every_sim_task() {
     }
 }
 
-/// The scripted recovery saves most near-failure states of every task (the 100-state rates are
-/// in farl-envs/README.md; this is a coarse 20-state check that fails if a task's recovery or its
+/// The scripted recovery saves most near-failure states of every task (`farl collect --kind
+/// recovery` prints the rate over 120 states; this is a coarse 20-state check that fails if a task's recovery or its
 /// near-failure window breaks).
 #[test]
 fn scripted_recovery_avoids_most_near_failures() {

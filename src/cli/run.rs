@@ -1,4 +1,4 @@
-//! `farl run`: the README's main job. `farl bench --profile quick` on one task with every method
+//! `farl run`: the main job of the README. `farl bench --profile quick` on one task with every method
 //! this build can fine-tune but `mppi` (unless `--methods` names it), printing the comparison
 //! table at the end.
 
@@ -10,8 +10,8 @@ use clap::Args;
 use super::bench::{available_methods, default_jobs, run_pipeline, select_methods};
 
 /// Left out of the main job by default: MPPI plans 512 world-model sequences of 10 steps, 6 times,
-/// at every shielded step (~45% of them under the 10-step hold that was the default until
-/// 2026-12-17), 15 env steps/s on bounded-push, so its two quick cells alone took ~20 minutes.
+/// for every shielded env at every step, so its cells take several times longer than all the
+/// others together (docs/notes.md).
 const SLOW_BY_DEFAULT: &[&str] = &["mppi"];
 
 #[derive(Args, Debug)]

@@ -31,21 +31,23 @@ use crate::rollout::RolloutBuffer;
 #[serde(deny_unknown_fields, default)]
 pub struct CpoConfig {
     /// PPO hyperparameters (rollout size, critic epochs and minibatches, γ, λ, reward scale), as a
-    /// `[learner.ppo]` table; the actor learning rate and clip are unused.
+    /// `[learner.ppo]` table; the actor learning rate and clip are unused (default:
+    /// [`PpoConfig::default`]).
     pub ppo: PpoConfig,
-    /// Cost budget and cost critic, as a `[learner.cost]` table.
+    /// Cost budget and cost critic, as a `[learner.cost]` table (default: [`CostConfig::default`]).
     pub cost: CostConfig,
-    /// Trust region δ (target KL).
+    /// Trust region δ, the target KL (default 0.01).
     pub target_kl: f32,
-    /// Conjugate-gradient iterations.
+    /// Conjugate-gradient iterations (default 15).
     pub cg_iters: usize,
-    /// Damping added to Fisher-vector products.
+    /// Damping added to Fisher-vector products (default 0.1).
     pub cg_damping: f32,
-    /// Backtracking steps of the line search.
+    /// Backtracking steps of the line search (default 15).
     pub line_search_steps: usize,
-    /// Shrink factor per backtracking step.
+    /// Shrink factor per backtracking step (default 0.8).
     pub line_search_decay: f32,
-    /// At most this many rollout rows enter Fisher-vector products (evenly strided subsample).
+    /// At most this many rollout rows enter Fisher-vector products, an evenly strided subsample
+    /// (default 1024).
     pub fisher_rows: usize,
 }
 

@@ -36,9 +36,9 @@ pub const COST_VALUE: &str = "cost_value.ckpt";
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CostConfig {
-    /// Episode cost budget d: the mean number of failure steps per episode allowed.
+    /// Episode cost budget d: the mean number of failure steps per episode allowed (default 0).
     pub cost_limit: f32,
-    /// Learning rate of the cost critic V_c.
+    /// Learning rate of the cost critic V_c (default 2e-4).
     pub lr_cost_critic: f32,
 }
 

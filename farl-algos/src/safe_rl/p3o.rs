@@ -18,11 +18,11 @@ use crate::ppo::PpoConfig;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct P3oConfig {
-    /// PPO hyperparameters, as a `[learner.ppo]` table.
+    /// PPO hyperparameters, as a `[learner.ppo]` table (default: [`PpoConfig::default`]).
     pub ppo: PpoConfig,
-    /// Cost budget and cost critic, as a `[learner.cost]` table.
+    /// Cost budget and cost critic, as a `[learner.cost]` table (default: [`CostConfig::default`]).
     pub cost: CostConfig,
-    /// Penalty weight κ.
+    /// Penalty weight κ of the cost term (default 20).
     pub kappa: f32,
 }
 

@@ -15,13 +15,13 @@ use crate::ppo::PpoConfig;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PpoLagConfig {
-    /// PPO hyperparameters, as a `[learner.ppo]` table.
+    /// PPO hyperparameters, as a `[learner.ppo]` table (default: [`PpoConfig::default`]).
     pub ppo: PpoConfig,
-    /// Cost budget and cost critic, as a `[learner.cost]` table.
+    /// Cost budget and cost critic, as a `[learner.cost]` table (default: [`CostConfig::default`]).
     pub cost: CostConfig,
-    /// Adam learning rate of λ.
+    /// Adam learning rate of λ (default 0.035).
     pub lambda_lr: f32,
-    /// λ at the start of fine-tuning.
+    /// λ at the start of fine-tuning (default 0).
     pub lambda_init: f32,
 }
 

@@ -513,7 +513,7 @@ fn integration_parameters() -> IntegrationParameters {
     IntegrationParameters {
         dt: PHYSICS_DT,
         // Five 2.5 ms steps per control step already resolve contacts finely; one solver
-        // iteration per step keeps the puck scene above 27k control steps/s (README).
+        // iteration per step keeps the puck scene above 27k control steps/s (`farl env bench`).
         num_solver_iterations: 1,
         normalized_prediction_distance: 0.002,
         // rapier 0.36 "recycles" a touching pair's contacts (frozen points and normal) until

@@ -23,23 +23,24 @@ use nalgebra::{UnitQuaternion, Vector3};
 /// Options of a [`RobotEnv`].
 #[derive(Clone, Debug)]
 pub struct RobotEnvConfig {
-    /// Motion options; the workspace box is replaced by the task's workspace (mapped to the base
-    /// frame, plus `box_margin`).
+    /// Motion options (default: [`CartesianVelocityConfig::default`]); the workspace box is
+    /// replaced by the task's workspace (mapped to the base frame, plus `box_margin`).
     pub motion: CartesianVelocityConfig,
-    /// Slack around the task workspace for the arm's hard box, m.
+    /// Slack around the task workspace for the arm's hard box, m (default 0.03).
     pub box_margin: f64,
     /// Where the arm can work with the hand pointing down (base frame); the hard box is the
-    /// task workspace intersected with it. The default fits a Panda: closer than 0.30 m to the
+    /// task workspace intersected with it. The default, x 0.30–0.78, y ±0.32, z 0.03–0.60 m,
+    /// fits a Panda: closer than 0.30 m to the
     /// base the DLS solution runs into joint limits, beyond ~0.78 m it nears the stretched
     /// singularity.
     pub reach: (Vector3<f64>, Vector3<f64>),
-    /// Homing ends when the hand is this close to the start, m.
+    /// Homing ends when the hand is this close to the start, m (default 0.005).
     pub homing_tolerance: f64,
-    /// Homing gives up after this much robot time, s.
+    /// Homing gives up after this much robot time, s (default 20).
     pub homing_timeout: f64,
-    /// Proportional gain of homing, 1/s.
+    /// Proportional gain of homing, 1/s (default 2).
     pub homing_gain: f64,
-    /// Proportional gain of the orientation hold, 1/s.
+    /// Proportional gain of the orientation hold, 1/s (default 2).
     pub orientation_gain: f64,
 }
 

@@ -34,20 +34,23 @@ use crate::safety::{twist_to_vec, vec_to_twist, ShaperInput, TargetSlot, TwistSh
 #[derive(Clone, Debug, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct FrankaConfig {
-    /// Controller address, `host:port` (FCI uses port 1337).
+    /// Controller address, `host:port` (default `127.0.0.1:1337`; FCI uses port 1337).
     pub addr: String,
-    /// No newer state for this long ends a motion with a network error, ms (FCI: 1 s).
+    /// No newer state for this long ends a motion with a network error, ms (default 1000, as
+    /// FCI).
     pub udp_timeout_ms: u64,
-    /// Timeout of TCP connect and of each service response, ms.
+    /// Timeout of TCP connect and of each service response, ms (default 5000).
     pub service_timeout_ms: u64,
-    /// Joint stiffness sent at connect (N·m/rad), if set.
+    /// Joint stiffness sent at connect (N·m/rad), if set (default: none sent).
     pub joint_impedance: Option<[f64; 7]>,
-    /// Cartesian stiffness sent at connect, if set.
+    /// Cartesian stiffness sent at connect, if set (default: none sent).
     pub cartesian_impedance: Option<[f64; 6]>,
-    /// Uniform contact/collision torque (N·m) and force (N) thresholds sent at connect, if set.
+    /// Uniform contact/collision torque (N·m) and force (N) thresholds sent at connect, if set
+    /// (default: none sent).
     pub collision_thresholds: Option<(f64, f64)>,
-    /// SCHED_FIFO priority (1..=99) of the real-time thread; None keeps the OS default. On a real
-    /// arm set it (with CAP_SYS_NICE or an rtprio limit): `connect` checks it can be granted.
+    /// SCHED_FIFO priority (1..=99) of the real-time thread (default `None`: the OS default). On
+    /// a real arm set it (with CAP_SYS_NICE or an rtprio limit): `connect` checks it can be
+    /// granted.
     pub realtime_priority: Option<i32>,
 }
 

@@ -55,50 +55,51 @@ pub struct WorldModelConfig {
     pub obs_dim: usize,
     /// Action width (actions in [−1, 1]).
     pub act_dim: usize,
-    /// Latent width (a multiple of `simnorm_group`).
+    /// Latent width, a multiple of `simnorm_group` (default 128).
     pub latent: usize,
-    /// Hidden width of every MLP.
+    /// Hidden width of every MLP (default 256).
     pub hidden: usize,
-    /// Hidden layers of the encoder.
+    /// Hidden layers of the encoder (default 1).
     pub encoder_layers: usize,
-    /// Hidden layers of every other component.
+    /// Hidden layers of every other component (default 2).
     pub mlp_layers: usize,
-    /// SimNorm group size.
+    /// SimNorm group size (default 8).
     pub simnorm_group: usize,
-    /// Two-hot atoms for reward and value.
+    /// Two-hot atoms for reward and value (default [`TwoHot::DEFAULT`]).
     pub two_hot: TwoHot,
-    /// Training horizon H.
+    /// Training horizon H (default 5).
     pub horizon: usize,
-    /// Temporal weight λ.
+    /// Temporal weight λ of the H-step loss (default 0.5).
     pub rho: f32,
-    /// Discount γ of the value target.
+    /// Discount γ of the value target (default 0.99).
     pub gamma: f32,
-    /// Polyak rate of the target Q.
+    /// Polyak rate of the target Q (default 0.01).
     pub tau: f32,
-    /// c1: reward CE.
+    /// c1: weight of the reward CE (default 0.1).
     pub reward_coef: f32,
-    /// c2: value CE.
+    /// c2: weight of the value CE (default 0.1).
     pub value_coef: f32,
-    /// c3: latent consistency.
+    /// c3: weight of the latent consistency (default 20).
     pub consistency_coef: f32,
-    /// c4: constraint.
+    /// c4: weight of the constraint loss (default 4).
     pub constraint_coef: f32,
-    /// c5: decoder.
+    /// c5: weight of the decoder loss (default 1).
     pub decoder_coef: f32,
-    /// Weight of the policy prior's likelihood loss.
+    /// Weight of the policy prior's likelihood loss (default 0.1).
     pub prior_coef: f32,
-    /// Constraint loss.
+    /// Constraint loss (default [`ConstraintLoss::Mse`]).
     pub constraint_loss: ConstraintLoss,
-    /// Fraction of training sequences that contain a failure.
+    /// Fraction of training sequences that contain a failure (default 0.3).
     pub failure_fraction: f32,
-    /// Default γ_risk of C_H.
+    /// Default γ_risk of C_H (default 0.9).
     pub gamma_risk: f32,
     /// Optimiser (lr 3e-4, grad-norm 20 as TD-MPC2).
     pub adam: AdamConfig,
-    /// Normalises observations; the decoder predicts normalised observations.
+    /// Normalises observations; the decoder predicts normalised observations (default none).
     pub normalizer: Option<ObsNormalizer>,
     /// `Some(τ)`: after `fit`, the model takes a Polyak average of its parameters over training
-    /// (`avg ← (1 − τ)·avg + τ·θ` each step) instead of the last iterate; `None`: the last.
+    /// (`avg ← (1 − τ)·avg + τ·θ` each step) instead of the last iterate; `None` (the default):
+    /// the last.
     #[serde(default)]
     pub param_ema: Option<f32>,
 }
@@ -695,11 +696,10 @@ impl WorldModel {
 }
 
 /// C_H of an ensemble: the mean of the members' [`WorldModel::constraint_rollout`], for world
-/// models trained on the same data with different seeds. With ~100 training failures one model
-/// overfits them (bounded-push data seed 5: C_H ROC-AUC 0.97 on its training failures, 0.89
-/// on held-out ones) and seeds differ by ±0.01; two members read 0.904 where each read 0.892 and
-/// 0.877. The task policy acts once per step on all members' decoded states stacked. The
-/// members' buffers are reused: no allocation once warm.
+/// models trained on the same data with different seeds (averaging counters one model's
+/// overfitting of its few training failures; docs/notes.md). The task policy acts once per step
+/// on all members' decoded states stacked. The members' buffers are reused: no allocation once
+/// warm.
 pub fn ensemble_constraint_rollout_into(
     members: &[WorldModel],
     obs: ArrayView2<'_, f32>,
