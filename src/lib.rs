@@ -7,8 +7,10 @@
 //! - [`models`]: dfdx networks and the world model;
 //! - [`algos`]: Uni-O4, PPO, the FARL shield, critics, recoveries, safe-RL baselines;
 //! - [`hw`]: Robot implementations, the mock Franka server, RobotEnv;
-//! - [`bench`]: the `farl bench` experiment runner, its results, report, figures and Slurm sweeps;
+//! - [`mod@bench`]: the `farl bench` experiment runner, its results, report, figures and Slurm sweeps;
 //! - [`cli`]: the `farl` command line, callable from a researcher's own binary.
+
+#![warn(missing_docs)]
 
 pub mod bench;
 pub mod cli;

@@ -184,7 +184,6 @@ farl::core::register_learner!(
 
 #[test]
 fn downstream_recovery_and_learner_are_built_by_name() {
-    use farl::core::Env as _;
     farl::link_all();
     let cfg: toml::Table = toml::from_str("target = -0.5").unwrap();
     let mut r =

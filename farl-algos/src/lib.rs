@@ -6,6 +6,8 @@
 //! action → C_H → executed action), [`methods`] (a method = a composition of registry names) and
 //! [`runner`] (the online fine-tuning loop and its per-episode metrics).
 
+#![warn(missing_docs)]
+
 pub mod artifacts;
 pub mod clip;
 pub mod critic_eval;

@@ -9,6 +9,8 @@
 //! This crate depends on no other farl crate, so a researcher can implement a component against it
 //! alone and unit-test it in isolation.
 
+#![warn(missing_docs)]
+
 pub mod config;
 pub mod critic;
 pub mod dataset;

@@ -13,6 +13,8 @@
 //! assert_eq!(r.cost, 0.0);
 //! ```
 
+#![warn(missing_docs)]
+
 pub mod bench;
 pub mod control;
 pub mod demos;

@@ -8,7 +8,7 @@
 //! - [`safety`]: the client-side chain every command goes through (low-pass filter, jerk-limited
 //!   rate limiter, user envelope, workspace box, watchdog);
 //! - [`sim_panda`]: the `sim-panda` robot, in-process, no network;
-//! - [`env`]: `RobotEnv` = Robot + state estimator + task at 5 Hz = an [`farl_core::Env`].
+//! - [`mod@env`]: `RobotEnv` = Robot + state estimator + task at 5 Hz = an [`farl_core::Env`].
 
 #![warn(missing_docs)]
 

@@ -1,6 +1,6 @@
 //! Columnar transition datasets: demonstrations (task, recovery, failure) and online rollouts,
 //! with `ndarray` views for batching, per-episode iteration, statistics and observation
-//! normalisation. Stored as MCAP ([`mcap_store`]).
+//! normalisation. Stored as MCAP ([`Dataset::save_mcap`], [`Dataset::load_mcap`]).
 
 mod mcap_store;
 

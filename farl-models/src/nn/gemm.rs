@@ -1,4 +1,4 @@
-//! `y = A·W` with W packed into column panels of [`NR`] floats per inner index, so the kernel
+//! `y = A·W` with W packed into column panels of `NR` (32) floats per inner index, so the kernel
 //! reads each panel front to back. The inference path (shield, C_H rollouts, MPPI) packs its
 //! weights once, when a frozen network is copied; the training op [`super::ops::matmul_w`] packs
 //! per call (a `k × n` copy against `2·m·k·n` flops) and uses the strided left operand and the
