@@ -1,6 +1,6 @@
 //! Another vendor's arm behind farl's `Robot` trait: a simulated UR5e-style 6-DoF arm, registered
 //! by name and driven by the very same `RobotEnv` + Franka-twin task + scripted expert as the
-//! Panda. Run with `cargo run --release --example custom_robot`.
+//! Panda. Run with `cargo run --release --example custom_robot` (`tests/examples.rs` runs it too).
 //!
 //! What an implementation provides: kinematics (here standard DH + a numerical Jacobian), a
 //! 1 kHz loop that runs every target through farl's `TwistShaper` (low-pass, jerk-limited rate

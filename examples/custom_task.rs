@@ -4,7 +4,7 @@
 //! defaults) and one `register_task!` call make it a task like the built-in ones: found by name,
 //! built by the env registry, solved by the scripted expert, collected into demos.
 //!
-//! `cargo run --release --example custom_task`
+//! `cargo run --release --example custom_task` (`tests/examples.rs` runs it too).
 
 use farl::core::registry::{self, BuildContext};
 use farl::envs::scene::{Scene, SceneSpec};

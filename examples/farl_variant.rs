@@ -1,6 +1,7 @@
 //! A FARL variant composed from registry names in code: the `world-model` critic with a stricter
-//! ε_safe and a shorter horizon (8, the default is 10), the `learned` recovery, and a `ppo` learner with a short rollout,
-//! then a tiny online fine-tune on `bounded-push`.
+//! ε_safe and a shorter horizon (8, the default is 10), the `learned` recovery, a `ppo` learner
+//! with a short rollout and a 5-step shield hold, then a tiny online fine-tune on `bounded-push`.
+//! Any registered critic, recovery or learner, built-in or your own, is picked the same way.
 //!
 //! `cargo run --release --example farl_variant -- [PRETRAINED_DIR]`. Without a folder it first
 //! collects small demo sets and pre-trains on them with tiny budgets (about a minute), so the

@@ -19,6 +19,8 @@ fn custom_task_example_runs() {
 #[test]
 fn custom_robot_example_runs() {
     custom_robot::main().expect("examples/custom_robot.rs runs");
-    assert!(farl::core::registry::names::<farl::core::registry::RobotPlugin>()
-        .contains(&"sim-ur5e".to_string()));
+    assert!(
+        farl::core::registry::names::<farl::core::registry::RobotPlugin>()
+            .contains(&"sim-ur5e".to_string())
+    );
 }

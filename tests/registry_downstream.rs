@@ -194,8 +194,12 @@ fn downstream_recovery_and_learner_are_built_by_name() {
         .unwrap();
     assert!(act.iter().all(|&a| a == -0.5));
 
-    let env = registry::build_env("bounded-push", &toml::Table::new(), &BuildContext::default())
-        .unwrap();
+    let env = registry::build_env(
+        "bounded-push",
+        &toml::Table::new(),
+        &BuildContext::default(),
+    )
+    .unwrap();
     let ctx = BuildContext {
         env_spec: Some(env.spec().clone()),
         ..BuildContext::default()
@@ -204,9 +208,13 @@ fn downstream_recovery_and_learner_are_built_by_name() {
     let learner = registry::build_learner("downstream-counting", &cfg, &ctx).unwrap();
     assert_eq!(learner.policy().act_dim(), env.spec().act_dim);
     assert!(!learner.ready());
-    let err = registry::build_learner("downstream-counting", &toml::from_str("bach = 2").unwrap(), &ctx)
-        .err()
-        .expect("a misspelt key is refused")
-        .to_string();
+    let err = registry::build_learner(
+        "downstream-counting",
+        &toml::from_str("bach = 2").unwrap(),
+        &ctx,
+    )
+    .err()
+    .expect("a misspelt key is refused")
+    .to_string();
     assert!(err.contains("bach"), "{err}");
 }
