@@ -4,7 +4,7 @@
 //! defaults) and one `register_task!` call make it a task like the built-in ones: found by name,
 //! built by the env registry, solved by the scripted expert, collected into demos.
 //!
-//! `cargo run --release --example custom_task`
+//! `cargo run --release --example custom_task` (`tests/examples.rs` runs it too).
 
 use farl::core::registry::{self, BuildContext};
 use farl::envs::scene::{Scene, SceneSpec};
@@ -56,7 +56,7 @@ const LANE_PUSH: Task = Task::new(
 );
 farl::envs::register_task!(LANE_PUSH);
 
-fn main() -> farl::core::Result<()> {
+pub fn main() -> farl::core::Result<()> {
     farl::link_all();
     // By name, as `farl env rollout --task lane-push` and `farl collect` look it up.
     let task = Task::from_name("lane-push")?;

@@ -9,6 +9,8 @@
 //! This crate depends on no other farl crate, so a researcher can implement a component against it
 //! alone and unit-test it in isolation.
 
+#![warn(missing_docs)]
+
 pub mod config;
 pub mod critic;
 pub mod dataset;
@@ -53,5 +55,5 @@ pub use nalgebra;
 #[doc(hidden)]
 pub use inventory;
 
-/// Referenced by the facade so the linker keeps this crate's registrations (DESIGN §9).
+/// Referenced by the facade so the linker keeps this crate's `inventory` registrations.
 pub fn link() {}

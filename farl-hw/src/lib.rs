@@ -1,4 +1,4 @@
-//! farl-hw: farl on real arms (DESIGN §7).
+//! farl-hw: farl on real arms (docs/hardware.md).
 //!
 //! - [`franka`]: the FCI-style protocol codec (version 5) and the `franka` [`farl_core::Robot`]
 //!   adapter with its 1 kHz real-time loop;
@@ -8,7 +8,7 @@
 //! - [`safety`]: the client-side chain every command goes through (low-pass filter, jerk-limited
 //!   rate limiter, user envelope, workspace box, watchdog);
 //! - [`sim_panda`]: the `sim-panda` robot, in-process, no network;
-//! - [`env`]: `RobotEnv` = Robot + state estimator + task at 5 Hz = an [`farl_core::Env`].
+//! - [`mod@env`]: `RobotEnv` = Robot + state estimator + task at 5 Hz = an [`farl_core::Env`].
 
 #![warn(missing_docs)]
 
@@ -19,5 +19,5 @@ pub mod mock;
 pub mod safety;
 pub mod sim_panda;
 
-/// Referenced by the facade so the linker keeps this crate's registrations (DESIGN §9).
+/// Referenced by the facade so the linker keeps this crate's `inventory` registrations.
 pub fn link() {}

@@ -1,4 +1,4 @@
-//! The failure-predicting world model (DESIGN §5.3, paper Eq. (wm)): a TD-MPC2-style latent model
+//! The failure-predicting world model (paper Eq. (wm)): a TD-MPC2-style latent model
 //! with seven components — encoder h, latent dynamics d, reward R, value Q (two heads), policy
 //! prior π, decoder S and constraint head C — trained with the H-step loss
 //!
@@ -43,72 +43,69 @@ use rollout::FastWorldModel;
 pub enum ConstraintLoss {
     /// ‖σ(C) − c‖² (the paper).
     Mse,
-    /// Binary cross-entropy on the logit (allowed by DESIGN §5.3).
+    /// Binary cross-entropy on the logit.
     Bce,
 }
 
-/// Sizes, loss weights and optimiser of a [`WorldModel`]. Defaults follow DESIGN §5.3.
+/// Sizes, loss weights and optimiser of a [`WorldModel`]; [`WorldModelConfig::new`] gives the
+/// defaults (TD-MPC2's, at farl's sizes).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct WorldModelConfig {
     /// Observation width.
     pub obs_dim: usize,
     /// Action width (actions in [−1, 1]).
     pub act_dim: usize,
-    /// Latent width (a multiple of `simnorm_group`).
+    /// Latent width, a multiple of `simnorm_group` (default 128).
     pub latent: usize,
-    /// Hidden width of every MLP.
+    /// Hidden width of every MLP (default 256).
     pub hidden: usize,
-    /// Hidden layers of the encoder.
+    /// Hidden layers of the encoder (default 1).
     pub encoder_layers: usize,
-    /// Hidden layers of every other component.
+    /// Hidden layers of every other component (default 2).
     pub mlp_layers: usize,
-    /// SimNorm group size.
+    /// SimNorm group size (default 8).
     pub simnorm_group: usize,
-    /// Two-hot atoms for reward and value.
+    /// Two-hot atoms for reward and value (default [`TwoHot::DEFAULT`]).
     pub two_hot: TwoHot,
-    /// Training horizon H.
+    /// Training horizon H (default 5).
     pub horizon: usize,
-    /// Temporal weight λ.
+    /// Temporal weight λ of the H-step loss (default 0.5).
     pub rho: f32,
-    /// Discount γ of the value target.
+    /// Discount γ of the value target (default 0.99).
     pub gamma: f32,
-    /// Polyak rate of the target Q.
+    /// Polyak rate of the target Q (default 0.01).
     pub tau: f32,
-    /// c1: reward CE.
+    /// c1: weight of the reward CE (default 0.1).
     pub reward_coef: f32,
-    /// c2: value CE.
+    /// c2: weight of the value CE (default 0.1).
     pub value_coef: f32,
-    /// c3: latent consistency.
+    /// c3: weight of the latent consistency (default 20).
     pub consistency_coef: f32,
-    /// c4: constraint.
+    /// c4: weight of the constraint loss (default 4).
     pub constraint_coef: f32,
-    /// c5: decoder.
+    /// c5: weight of the decoder loss (default 1).
     pub decoder_coef: f32,
-    /// Weight of the policy prior's likelihood loss.
+    /// Weight of the policy prior's likelihood loss (default 0.1).
     pub prior_coef: f32,
-    /// Constraint loss.
+    /// Constraint loss (default [`ConstraintLoss::Mse`]).
     pub constraint_loss: ConstraintLoss,
-    /// Fraction of training sequences that contain a failure.
+    /// Fraction of training sequences that contain a failure (default 0.3).
     pub failure_fraction: f32,
-    /// Default γ_risk of C_H.
+    /// Default γ_risk of C_H (default 0.9).
     pub gamma_risk: f32,
     /// Optimiser (lr 3e-4, grad-norm 20 as TD-MPC2).
     pub adam: AdamConfig,
-    /// Normalises observations; the decoder predicts normalised observations.
+    /// Normalises observations; the decoder predicts normalised observations (default none).
     pub normalizer: Option<ObsNormalizer>,
     /// `Some(τ)`: after `fit`, the model takes a Polyak average of its parameters over training
-    /// (`avg ← (1 − τ)·avg + τ·θ` each step) instead of the last iterate; `None`: the last.
+    /// (`avg ← (1 − τ)·avg + τ·θ` each step) instead of the last iterate; `None` (the default):
+    /// the last.
     #[serde(default)]
     pub param_ema: Option<f32>,
-    /// Standard deviation, in normalised units, of Gaussian noise added during `fit` to the
-    /// observation each training rollout starts from (its targets stay clean): a smoothness
-    /// regulariser against a constraint head that memorises its ~100 failures. 0: off.
-    #[serde(default)]
-    pub input_noise: f32,
 }
 
 impl WorldModelConfig {
-    /// DESIGN §5.3 defaults for the given sizes.
+    /// The defaults for the given observation and action widths.
     pub fn new(obs_dim: usize, act_dim: usize) -> Self {
         Self {
             obs_dim,
@@ -135,7 +132,6 @@ impl WorldModelConfig {
             adam: AdamConfig::default().lr(3e-4).clip(20.0),
             normalizer: None,
             param_ema: None,
-            input_noise: 0.0,
         }
     }
     /// Sets the latent width.
@@ -201,9 +197,6 @@ impl WorldModelConfig {
         if self.two_hot.bins < 2 || self.two_hot.vmin >= self.two_hot.vmax {
             return bad("two-hot needs ≥ 2 bins and vmin < vmax");
         }
-        if !(self.input_noise.is_finite() && self.input_noise >= 0.0) {
-            return bad("input_noise must be finite and ≥ 0");
-        }
         if let Some(n) = &self.normalizer {
             check_dim("world-model normaliser mean", self.obs_dim, n.mean.len())?;
             check_dim("world-model normaliser std", self.obs_dim, n.std.len())?;
@@ -212,7 +205,7 @@ impl WorldModelConfig {
     }
 }
 
-/// The world model's components (DESIGN §8: its fields are its components).
+/// The world model: its fields are its seven components.
 pub struct WorldModel {
     cfg: WorldModelConfig,
     store: ParamStore,
@@ -622,10 +615,8 @@ impl WorldModel {
         let tail = (steps / 10).max(1);
         let mut tail_sum = 0.0;
         let mut average = self.cfg.param_ema.map(|tau| (tau, self.store.clone()));
-        let mut noise_rng = farl_core::rng::rng_from_seed(farl_core::rng::derive_seed(seed, 1));
         for s in 0..steps {
-            let mut b = sampler.sample(batch_size);
-            self.perturb_start_obs(&mut b, &mut noise_rng);
+            let b = sampler.sample(batch_size);
             last = self.train_step(&b)?;
             if let Some((tau, avg)) = average.as_mut() {
                 avg.polyak_from(&self.store, *tau)?;
@@ -642,24 +633,6 @@ impl WorldModel {
             tail_sum / tail.min(steps).max(1) as f64,
         );
         Ok(last)
-    }
-
-    /// Adds `input_noise` (scaled to raw units by the normaliser's std) to each sequence's
-    /// first observation.
-    fn perturb_start_obs(&self, batch: &mut SequenceBatch, rng: &mut farl_core::rng::FarlRng) {
-        let sigma = self.cfg.input_noise;
-        if sigma == 0.0 {
-            return;
-        }
-        let od = batch.obs_dim;
-        let start = &mut batch.obs[..batch.batch * od];
-        for row in start.chunks_exact_mut(od) {
-            for (d, x) in row.iter_mut().enumerate() {
-                let scale = self.cfg.normalizer.as_ref().map_or(1.0, |n| n.std[d]);
-                let e: f32 = rand::Rng::sample(rng, rand_distr::StandardNormal);
-                *x += sigma * scale * e;
-            }
-        }
     }
 
     fn fast_with<R>(&self, f: impl FnOnce(&mut FastWorldModel) -> R) -> R {
@@ -730,11 +703,10 @@ impl WorldModel {
 }
 
 /// C_H of an ensemble: the mean of the members' [`WorldModel::constraint_rollout`], for world
-/// models trained on the same data with different seeds. With ~100 training failures one model
-/// overfits them (bounded-push data seed 5: C_H ROC-AUC 0.97 on its training failures, 0.89
-/// on held-out ones) and seeds differ by ±0.01; two members read 0.904 where each read 0.892 and
-/// 0.877. The task policy acts once per step on all members' decoded states stacked. The
-/// members' buffers are reused: no allocation once warm.
+/// models trained on the same data with different seeds (averaging counters one model's
+/// overfitting of its few training failures; docs/notes.md). The task policy acts once per step
+/// on all members' decoded states stacked. The members' buffers are reused: no allocation once
+/// warm.
 pub fn ensemble_constraint_rollout_into(
     members: &[WorldModel],
     obs: ArrayView2<'_, f32>,
@@ -841,61 +813,6 @@ mod tests {
         for (a, b) in za.iter().zip(&zb) {
             assert!((a - b).abs() < 1e-5, "latent {a} vs {b}");
         }
-    }
-
-    #[test]
-    fn input_noise_perturbs_only_the_start_observation_in_normalised_units() {
-        let norm = ObsNormalizer {
-            mean: vec![0.0, 0.0],
-            std: vec![2.0, 0.1],
-        };
-        let (b, h, od) = (4000, 2, 2);
-        let batch = SequenceBatch {
-            batch: b,
-            horizon: h,
-            obs_dim: od,
-            act_dim: 1,
-            obs: (0..(h + 1) * b * od).map(|i| i as f32 * 1e-3).collect(),
-            actions: vec![0.0; h * b],
-            rewards: vec![0.0; h * b],
-            costs: vec![0.0; h * b],
-            terminated: vec![false; h * b],
-            mask: vec![1.0; h * b],
-        };
-        let mut cfg = WorldModelConfig::new(od, 1)
-            .latent(16)
-            .hidden(32)
-            .normalizer(norm.clone());
-        let mut rng = farl_core::rng::rng_from_seed(3);
-        let off = WorldModel::new(cfg.clone(), 1).unwrap();
-        let mut same = batch.clone();
-        off.perturb_start_obs(&mut same, &mut rng);
-        assert_eq!(same, batch);
-
-        cfg.input_noise = 0.3;
-        let wm = WorldModel::new(cfg, 1).unwrap();
-        let mut noisy = batch.clone();
-        wm.perturb_start_obs(&mut noisy, &mut rng);
-        assert_eq!(
-            noisy.obs[b * od..],
-            batch.obs[b * od..],
-            "targets stay clean"
-        );
-        for d in 0..od {
-            let diffs: Vec<f32> = (0..b)
-                .map(|r| noisy.obs[r * od + d] - batch.obs[r * od + d])
-                .collect();
-            let var = diffs.iter().map(|x| x * x).sum::<f32>() / b as f32;
-            let want = 0.3 * norm.std[d];
-            assert!(
-                (var.sqrt() - want).abs() < 0.05 * want,
-                "dim {d}: noise std {} vs {want}",
-                var.sqrt()
-            );
-        }
-        let mut bad = WorldModelConfig::new(od, 1).latent(16).hidden(32);
-        bad.input_noise = -0.1;
-        assert!(WorldModel::new(bad, 1).is_err());
     }
 
     #[test]
