@@ -10,6 +10,8 @@
 //! recomputed after the mutation, so the fuzzer reaches the decoders behind the checksum, as a
 //! deliberately crafted file would.
 
+#![warn(missing_docs)]
+
 pub mod mutate;
 pub mod reseal;
 pub mod seeds;

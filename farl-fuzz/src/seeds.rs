@@ -223,9 +223,11 @@ pub fn realtime_datagrams() -> Vec<(&'static str, Vec<u8>)> {
     let mut state = [0u8; ROBOT_STATE_SIZE];
     RobotState::default().encode(&mut state);
     let mut command = [0u8; ROBOT_COMMAND_SIZE];
-    let mut c = RobotCommand::default();
-    c.o_dp_ee_c = [0.01, 0.0, -0.02, 0.0, 0.0, 0.1];
-    c.message_id = 7;
+    let c = RobotCommand {
+        message_id: 7,
+        o_dp_ee_c: [0.01, 0.0, -0.02, 0.0, 0.0, 0.1],
+        ..RobotCommand::default()
+    };
     c.encode(&mut command);
     vec![("state", state.to_vec()), ("command", command.to_vec())]
 }

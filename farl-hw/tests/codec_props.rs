@@ -47,12 +47,11 @@ fn command() -> impl Strategy<Value = RobotCommand> {
         prop::array::uniform7(finite()),
         prop::array::uniform6(finite()),
     )
-        .prop_map(|(id, q, twist)| {
-            let mut c = RobotCommand::default();
-            c.message_id = id;
-            c.q_c = q;
-            c.o_dp_ee_c = twist;
-            c
+        .prop_map(|(id, q, twist)| RobotCommand {
+            message_id: id,
+            q_c: q,
+            o_dp_ee_c: twist,
+            ..RobotCommand::default()
         })
 }
 

@@ -62,7 +62,8 @@ fn mlp_step(act: Activation, batch: usize, rng: &mut farl_core::rng::FarlRng) ->
         .hidden(256, act)
         .hidden(256, act)
         .out(8, Activation::Identity)
-        .build(&mut store, "m", rng);
+        .build(&mut store, "m", rng)
+        .expect("a valid MLP");
     let mut adam = Adam::new(AdamConfig::default().clip(0.5));
     let dev = store.dev().clone();
     let x = mat(&dev, batch, OBS, rand_vec(rng, batch * OBS));

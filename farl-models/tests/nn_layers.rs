@@ -107,7 +107,7 @@ fn store_with_mlp(ln: bool, act: Activation, simnorm_group: Option<usize>) -> (P
     if let Some(g) = simnorm_group {
         b = b.simnorm(g);
     }
-    let mlp = b.build(&mut store, "m", &mut rng);
+    let mlp = b.build(&mut store, "m", &mut rng).unwrap();
     // Non-trivial LayerNorm parameters so their gradients are exercised.
     for id in store.ids().collect::<Vec<_>>() {
         if store.name(id).contains(".ln.") || store.name(id).ends_with(".b") {
@@ -267,7 +267,8 @@ fn mlp_fits_a_small_regression() {
         .hidden(64, Activation::Mish)
         .out(1, Activation::Identity)
         .out_gain(1.0)
-        .build(&mut store, "f", &mut rng);
+        .build(&mut store, "f", &mut rng)
+        .unwrap();
     let mut adam = Adam::new(AdamConfig::default().lr(3e-3).clip(10.0));
     let dev = store.dev().clone();
     let f = |x: f32| (2.0 * x).sin() + 0.3 * x;
