@@ -2,7 +2,7 @@
 //!
 //! Each target takes arbitrary bytes and must return without a panic or an abort whatever they
 //! are; a crafted input may only ever be an error. The same functions run under libFuzzer
-//! (`cargo +nightly fuzz run NAME` in `fuzz/`) and under this crate's seeded mutation fuzzer on
+//! (`RUSTC_BOOTSTRAP=1 cargo fuzz run NAME` in `fuzz/`) and under this crate's seeded mutation fuzzer on
 //! stable Rust (`cargo run -p farl-fuzz -- --seconds 20`), which CI runs for a bounded time over
 //! the corpus in `fuzz/corpus/NAME/`.
 //!

@@ -1,6 +1,9 @@
 //! `farl-fuzz`: writes the seed corpus, and fuzzes every target on stable Rust for a bounded
 //! time (CI runs `farl-fuzz run --seconds 20`). A panic saves the input that caused it under
-//! `--crashes` before the process fails.
+//! `--crashes` before the process fails. An allocation above [`MAX_ALLOCATION`] counts as a
+//! crash too (a crafted length that asks for gigabytes is an abort waiting for a smaller
+//! machine): it is refused, the input saved to `fuzz/crashes/oversized-allocation`, and the
+//! process aborts.
 
 use std::cell::RefCell;
 use std::path::{Path, PathBuf};
@@ -42,6 +45,70 @@ enum Cmd {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+}
+
+/// The largest single allocation a target may make.
+const MAX_ALLOCATION: usize = 1 << 30;
+
+/// The system allocator, refusing allocations above [`MAX_ALLOCATION`].
+struct CappedAllocator;
+
+// SAFETY: every request is passed to the system allocator unchanged, or refused with null,
+// which the allocation API allows.
+unsafe impl std::alloc::GlobalAlloc for CappedAllocator {
+    unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
+        if layout.size() > MAX_ALLOCATION {
+            return oversized(layout.size());
+        }
+        // SAFETY: the caller's layout, passed on.
+        unsafe { std::alloc::System.alloc(layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: std::alloc::Layout) -> *mut u8 {
+        if layout.size() > MAX_ALLOCATION {
+            return oversized(layout.size());
+        }
+        // SAFETY: the caller's layout, passed on.
+        unsafe { std::alloc::System.alloc_zeroed(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {
+        // SAFETY: `ptr` came from this allocator, which is the system's.
+        unsafe { std::alloc::System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: std::alloc::Layout, new: usize) -> *mut u8 {
+        if new > MAX_ALLOCATION {
+            return oversized(new);
+        }
+        // SAFETY: the caller's pointer and layout, passed on.
+        unsafe { std::alloc::System.realloc(ptr, layout, new) }
+    }
+}
+
+#[global_allocator]
+static ALLOCATOR: CappedAllocator = CappedAllocator;
+
+/// Saves the running input without allocating (libc calls on fixed paths) and returns null,
+/// so the allocation fails and the process aborts naming the size.
+fn oversized(size: usize) -> *mut u8 {
+    CURRENT.with(|c| {
+        if let Ok(c) = c.try_borrow() {
+            // SAFETY: fixed NUL-terminated paths; the buffer is the live input.
+            unsafe {
+                libc::mkdir(c"fuzz/crashes".as_ptr(), 0o755);
+                let path = c"fuzz/crashes/oversized-allocation";
+                let fd = libc::open(
+                    path.as_ptr(),
+                    libc::O_WRONLY | libc::O_CREAT | libc::O_TRUNC,
+                    0o644,
+                );
+                if fd >= 0 {
+                    libc::write(fd, c.1.as_ptr().cast(), c.1.len());
+                    libc::close(fd);
+                }
+            }
+        }
+    });
+    let _ = size;
+    std::ptr::null_mut()
 }
 
 thread_local! {

@@ -12,6 +12,7 @@ use serde::Serialize;
 
 use crate::dataset::DatasetError;
 use crate::error::{Error, Result};
+use crate::io::mcap_records::{chunk_records, file_records};
 use crate::io::tmp_path;
 
 /// Writes an MCAP file with JSON channels, atomically (temp file + rename on [`finish`](Self::finish)).
@@ -261,12 +262,10 @@ impl McapFile {
 
     /// The profile string of the MCAP header.
     pub fn profile(&self) -> Result<String> {
-        let mut records =
-            mcap::read::LinearReader::new(&self.bytes).map_err(|e| self.corrupt(e.to_string()))?;
-        match records.next() {
+        match file_records(&self.bytes).next() {
             Some(Ok(mcap::records::Record::Header(h))) => Ok(h.profile),
             Some(Ok(_)) => Err(self.corrupt("first record is not a header")),
-            Some(Err(e)) => Err(self.corrupt(e.to_string())),
+            Some(Err(e)) => Err(self.corrupt(e)),
             None => Err(self.corrupt("no header record")),
         }
     }
@@ -274,9 +273,7 @@ impl McapFile {
     /// The metadata record called `name`, if present (the first, by a scan of the file's
     /// records: the summary's index is not trusted with offsets).
     pub fn metadata(&self, name: &str) -> Result<Option<BTreeMap<String, String>>> {
-        let records =
-            mcap::read::LinearReader::new(&self.bytes).map_err(|e| self.corrupt(e.to_string()))?;
-        for record in records {
+        for record in file_records(&self.bytes) {
             match record.map_err(|e| self.corrupt(format!("metadata `{name}`: {e}")))? {
                 mcap::records::Record::Metadata(m) if m.name == name => {
                     return Ok(Some(m.metadata))
@@ -288,17 +285,16 @@ impl McapFile {
     }
 
     /// Calls `f` on every message in file order, with chunk CRCs checked. Chunks are
-    /// decompressed here, bounded by their declared size, and every record length inside one
-    /// is bounded by the chunk, so a crafted length is an error, never an allocation.
+    /// decompressed here, bounded by their declared size, and every length inside a record is
+    /// bounded by the record (see [`super::mcap_records`]), so a crafted length is an error,
+    /// never an allocation.
     pub fn for_each_message(&self, mut f: impl FnMut(JsonMessage<'_>) -> Result<()>) -> Result<()> {
         let mut reading = MessageReading::default();
-        let records =
-            mcap::read::LinearReader::new(&self.bytes).map_err(|e| self.corrupt(e.to_string()))?;
-        for record in records {
-            match record.map_err(|e| self.corrupt(e.to_string()))? {
+        for record in file_records(&self.bytes) {
+            match record.map_err(|e| self.corrupt(e))? {
                 mcap::records::Record::Chunk { header, data } => {
                     let content = self.decompress(&header, &data)?;
-                    for inner in mcap::read::LinearReader::sans_magic(&content) {
+                    for inner in chunk_records(&content) {
                         let inner = inner.map_err(|e| self.corrupt(format!("chunk: {e}")))?;
                         self.visit(inner, &mut reading, &mut f)?;
                     }

@@ -3,6 +3,7 @@
 //! [`mcap_json`].
 
 pub mod mcap_json;
+mod mcap_records;
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
