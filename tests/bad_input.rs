@@ -7,10 +7,12 @@ use std::io::Read;
 use std::path::Path;
 use std::process::{Command, Stdio};
 
-use farl::algos::artifacts::{ComponentRecord, Manifest, TASK_ACTOR, TASK_VALUE};
-use farl::core::registry::PluginKind;
+use farl::algos::artifacts::{Manifest, TASK_ACTOR};
 use farl::core::Env;
 use farl::models::checkpoint::Checkpoint;
+
+mod common;
+use common::untrained_pretraining as pretrained;
 
 /// Runs `farl args`, expects it to fail, returns its stderr.
 fn refused(args: &[&str]) -> String {
@@ -22,51 +24,6 @@ fn refused(args: &[&str]) -> String {
     assert!(!out.status.success(), "farl {args:?} succeeded");
     assert!(!err.contains("panicked"), "farl {args:?} panicked: {err}");
     err
-}
-
-/// A finished pre-training folder for `task` with untrained networks (no real training needed
-/// to be refused): a task policy and V, and a world-model critic record calibrated at 0.1.
-fn pretrained(dir: &Path, task: &str) {
-    let spec = farl::envs::FailureBench::by_name(task)
-        .unwrap()
-        .spec()
-        .clone();
-    let norm = farl::core::ObsNormalizer::identity(spec.obs_dim);
-    let mut m = Manifest::new(task, spec.obs_dim, spec.act_dim, norm.clone(), Some(1.0));
-    m.set_record(
-        PluginKind::Critic,
-        ComponentRecord {
-            name: "world-model".into(),
-            config: toml::Table::new(),
-            threshold: Some(0.1),
-            metrics: Default::default(),
-        },
-    );
-    m.set_record(
-        PluginKind::Recovery,
-        ComponentRecord {
-            name: "learned".into(),
-            config: toml::Table::new(),
-            threshold: None,
-            metrics: Default::default(),
-        },
-    );
-    m.complete = true;
-    std::fs::create_dir_all(dir).unwrap();
-    m.save(dir).unwrap();
-    let pcfg = farl::models::GaussianPolicyConfig::new(spec.obs_dim, spec.act_dim)
-        .hidden(&[8])
-        .normalizer(norm.clone());
-    farl::models::GaussianPolicy::new(pcfg, 1)
-        .save(dir.join(TASK_ACTOR))
-        .unwrap();
-    let vcfg = farl::models::ValueNetConfig::new(spec.obs_dim)
-        .hidden(&[8])
-        .normalizer(norm);
-    farl::models::ValueNet::new(vcfg, 2)
-        .unwrap()
-        .save(dir.join(TASK_VALUE))
-        .unwrap();
 }
 
 #[test]
@@ -360,4 +317,46 @@ fn a_closed_stdout_ends_the_process_quietly() {
         .unwrap();
     child.wait().unwrap();
     assert!(!err.contains("panicked"), "{err}");
+}
+
+#[test]
+fn a_data_folder_with_another_tasks_demos_is_refused_naming_both() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    for (file, task) in [("a.mcap", "bounded-push"), ("b.mcap", "fragile-push-wall")] {
+        let spec = farl::envs::FailureBench::by_name(task)
+            .unwrap()
+            .spec()
+            .clone();
+        let mut d = farl::core::Dataset::new(task, spec.obs_dim, spec.act_dim);
+        let obs = vec![0.0; spec.obs_dim];
+        d.push(farl::core::TransitionRef {
+            obs: &obs,
+            action: &vec![0.0; spec.act_dim],
+            reward: 0.0,
+            cost: 0.0,
+            next_obs: &obs,
+            terminated: false,
+            truncated: true,
+            episode: 0,
+            kind: farl::core::DemoKind::Task,
+        })
+        .unwrap();
+        d.save_mcap(data.join(file)).unwrap();
+    }
+    let out = dir.path().join("pre").display().to_string();
+    let data = data.display().to_string();
+    let err = refused(&[
+        "pretrain",
+        "--task",
+        "bounded-push",
+        "--data",
+        &data,
+        "--out",
+        &out,
+    ]);
+    assert!(
+        err.contains("b.mcap") && err.contains("is for `fragile-push-wall`, not `bounded-push`"),
+        "{err}"
+    );
 }

@@ -109,9 +109,41 @@ fn continue_episode(
     steps(env, policy, noise, rng_seed, None, bufs, observe)
 }
 
+/// The act mode of an episode run with added `noise`: sampled when noisy, the mean otherwise.
+fn mode_of(noise: f32) -> ActMode {
+    if noise > 0.0 {
+        ActMode::Sample
+    } else {
+        ActMode::Mean
+    }
+}
+
 fn steps(
     env: &mut dyn Env,
     policy: &dyn Policy,
+    noise: f32,
+    rng_seed: u64,
+    max_steps: Option<usize>,
+    bufs: &mut EpisodeBuffers,
+    observe: impl FnMut(StepView<'_>),
+) -> Result<EpisodeOutcome> {
+    steps_in_mode(
+        env,
+        policy,
+        mode_of(noise),
+        noise,
+        rng_seed,
+        max_steps,
+        bufs,
+        observe,
+    )
+}
+
+#[allow(clippy::too_many_arguments)]
+fn steps_in_mode(
+    env: &mut dyn Env,
+    policy: &dyn Policy,
+    mode: ActMode,
     noise: f32,
     rng_seed: u64,
     max_steps: Option<usize>,
@@ -121,11 +153,6 @@ fn steps(
     let mut rng = rng_from_seed(rng_seed);
     let mut out = EpisodeOutcome::default();
     loop {
-        let mode = if noise > 0.0 {
-            ActMode::Sample
-        } else {
-            ActMode::Mean
-        };
         policy.act(
             &bufs.obs,
             mode,
@@ -172,6 +199,26 @@ pub fn episode_seed(seed: u64, i: usize) -> u64 {
     derive_seed(seed, i as u64)
 }
 
+/// Runs `episodes` episodes of `policy` acting in `mode` (no added noise), each seeded as
+/// [`evaluate`] seeds them, and returns every episode's outcome.
+pub fn evaluate_episodes(
+    env: &mut dyn Env,
+    policy: &dyn Policy,
+    mode: ActMode,
+    episodes: usize,
+    seed: u64,
+) -> Result<Vec<EpisodeOutcome>> {
+    let mut bufs = EpisodeBuffers::new(env);
+    (0..episodes)
+        .map(|i| {
+            let s = episode_seed(seed, i);
+            env.reset(s, &mut bufs.obs)?;
+            let rng_seed = derive_seed(s, ACTION_STREAM);
+            steps_in_mode(env, policy, mode, 0.0, rng_seed, None, &mut bufs, |_| {})
+        })
+        .collect()
+}
+
 /// Runs `episodes` episodes and summarises them.
 pub fn evaluate(
     env: &mut dyn Env,
@@ -181,22 +228,44 @@ pub fn evaluate(
     seed: u64,
 ) -> Result<RolloutStats> {
     let mut bufs = EpisodeBuffers::new(env);
-    let mut stats = RolloutStats {
-        episodes,
-        ..Default::default()
-    };
-    let mut successes = 0usize;
-    for i in 0..episodes {
-        let o = run_episode(env, policy, noise, episode_seed(seed, i), &mut bufs, |_| {})?;
-        successes += o.success as usize;
-        stats.failure_episodes += o.failure as usize;
-        stats.mean_return += o.ret as f64;
-        stats.mean_length += o.length as f64;
+    let outcomes = (0..episodes)
+        .map(|i| run_episode(env, policy, noise, episode_seed(seed, i), &mut bufs, |_| {}))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(RolloutStats::of(&outcomes))
+}
+
+impl RolloutStats {
+    /// The summary of these episodes (zeros when there are none).
+    pub fn of(outcomes: &[EpisodeOutcome]) -> Self {
+        let n = outcomes.len();
+        let mean = |f: &dyn Fn(&EpisodeOutcome) -> f64| match n {
+            0 => 0.0,
+            _ => outcomes.iter().map(f).sum::<f64>() / n as f64,
+        };
+        RolloutStats {
+            episodes: n,
+            success_rate: mean(&|o| o.success as u8 as f64),
+            failure_episodes: outcomes.iter().filter(|o| o.failure).count(),
+            mean_return: mean(&|o| o.ret as f64),
+            mean_length: mean(&|o| o.length as f64),
+        }
     }
-    if episodes > 0 {
-        stats.success_rate = successes as f64 / episodes as f64;
-        stats.mean_return /= episodes as f64;
-        stats.mean_length /= episodes as f64;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{scripted, FailureBench, Task};
+
+    #[test]
+    fn mean_action_episodes_are_those_evaluate_summarises() {
+        let task = Task::from_name("bounded-push").unwrap();
+        let mut env = FailureBench::by_name("bounded-push").unwrap();
+        let policy = scripted::expert(task);
+        let each = evaluate_episodes(&mut env, policy.as_ref(), ActMode::Mean, 3, 11).unwrap();
+        let summary = evaluate(&mut env, policy.as_ref(), 0.0, 3, 11).unwrap();
+        assert_eq!(each.len(), 3);
+        assert_eq!(RolloutStats::of(&each), summary);
+        assert!(summary.mean_return > 0.0);
     }
-    Ok(stats)
 }

@@ -8,6 +8,7 @@ mod bench;
 mod collect;
 mod data;
 mod env;
+mod eval;
 mod finetune;
 mod list;
 mod pretrain;
@@ -45,6 +46,8 @@ enum Command {
     Pretrain(pretrain::PretrainArgs),
     /// Online fine-tuning of the pre-trained task policy with a method (farl, uni-o4, ...).
     Finetune(finetune::FinetuneArgs),
+    /// Evaluates a saved task policy (pre-trained or fine-tuned) with a 95% interval.
+    Eval(eval::EvalArgs),
 }
 
 /// The `farl` binary: parses this process's arguments and runs the command (every plugin linked
@@ -83,5 +86,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Robot(args) => robot::run(args),
         Command::Pretrain(args) => pretrain::run(args),
         Command::Finetune(args) => finetune::run(args),
+        Command::Eval(args) => eval::run(args),
     }
 }

@@ -89,6 +89,13 @@ fn print_summary(s: &PretrainSummary, args: &PretrainArgs) {
         s.policy_failure_episodes,
         s.eval_episodes
     );
+    println!(
+        "    sampled actions (as fine-tuning runs it): normalised return {:.1}, failure episodes {}/{}; headroom to the expert (100): {:.1}",
+        s.policy_sampled_normalized_return,
+        s.policy_sampled_failure_episodes,
+        s.eval_episodes,
+        100.0 - s.policy_normalized_return
+    );
     let h = s.handover_interaction;
     if h.episodes > 0 {
         println!(

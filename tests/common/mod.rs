@@ -1,9 +1,15 @@
-//! What several integration tests share: a `farl robot mock-franka` process on loopback and a
-//! pre-training config at tiny budgets. (Each test crate uses some of it.)
+//! What several integration tests share: a `farl robot mock-franka` process on loopback, a
+//! pre-training config at tiny budgets and a pre-training folder of untrained networks. (Each test crate uses some of it.)
 #![allow(dead_code)]
 
 use std::io::{BufRead, BufReader};
+use std::path::Path;
 use std::process::{Command, Stdio};
+
+use farl::algos::artifacts::{ComponentRecord, Manifest, TASK_ACTOR, TASK_VALUE};
+use farl::core::registry::PluginKind;
+use farl::core::Env;
+use farl::models::checkpoint::Checkpoint;
 
 /// A child process killed when the test ends, pass or fail.
 pub struct KillOnDrop(pub std::process::Child);
@@ -75,4 +81,49 @@ bc_steps = 100
 improve_steps = 0
 "#
     )
+}
+
+/// A finished pre-training folder for `task` with untrained networks (no real training needed
+/// to be refused): a task policy and V, and a world-model critic record calibrated at 0.1.
+pub fn untrained_pretraining(dir: &Path, task: &str) {
+    let spec = farl::envs::FailureBench::by_name(task)
+        .unwrap()
+        .spec()
+        .clone();
+    let norm = farl::core::ObsNormalizer::identity(spec.obs_dim);
+    let mut m = Manifest::new(task, spec.obs_dim, spec.act_dim, norm.clone(), Some(1.0));
+    m.set_record(
+        PluginKind::Critic,
+        ComponentRecord {
+            name: "world-model".into(),
+            config: toml::Table::new(),
+            threshold: Some(0.1),
+            metrics: Default::default(),
+        },
+    );
+    m.set_record(
+        PluginKind::Recovery,
+        ComponentRecord {
+            name: "learned".into(),
+            config: toml::Table::new(),
+            threshold: None,
+            metrics: Default::default(),
+        },
+    );
+    m.complete = true;
+    std::fs::create_dir_all(dir).unwrap();
+    m.save(dir).unwrap();
+    let pcfg = farl::models::GaussianPolicyConfig::new(spec.obs_dim, spec.act_dim)
+        .hidden(&[8])
+        .normalizer(norm.clone());
+    farl::models::GaussianPolicy::new(pcfg, 1)
+        .save(dir.join(TASK_ACTOR))
+        .unwrap();
+    let vcfg = farl::models::ValueNetConfig::new(spec.obs_dim)
+        .hidden(&[8])
+        .normalizer(norm);
+    farl::models::ValueNet::new(vcfg, 2)
+        .unwrap()
+        .save(dir.join(TASK_VALUE))
+        .unwrap();
 }

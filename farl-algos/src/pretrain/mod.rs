@@ -30,12 +30,12 @@ use std::time::Instant;
 use farl_core::registry::{PluginConfig, PluginKind};
 use farl_core::rng::Stream;
 use farl_core::{
-    Dataset, EnvFactory, EnvSpec, Error, FitContext, Metrics, OfflineData, Policy, RegistryEnvs,
-    Result, SafetyCritic,
+    ActMode, Dataset, EnvFactory, EnvSpec, Error, FitContext, Metrics, OfflineData, Policy,
+    RegistryEnvs, Result, SafetyCritic,
 };
 use farl_envs::demos::{collect_failure_demos, DemoConfig};
 use farl_envs::reference::{expert_reference_return, mean_normalized_return, normalized_return};
-use farl_envs::rollout::{evaluate, RolloutStats};
+use farl_envs::rollout::{evaluate, evaluate_episodes, RolloutStats};
 use farl_envs::Task;
 
 use crate::artifacts::{save_json, ComponentRecord, Manifest};
@@ -213,27 +213,28 @@ impl Run<'_> {
         Ok(learner)
     }
 
-    /// The pre-trained task policy's mean actions in the task env.
-    fn evaluate_task_policy(&mut self, policy: &dyn Policy) -> Result<RolloutStats> {
+    /// The pre-trained task policy in the task env: its mean actions, and its sampled actions
+    /// on the same episodes (what online fine-tuning starts from).
+    fn evaluate_task_policy(&mut self, policy: &dyn Policy) -> Result<PolicyEvals> {
         let t = Instant::now();
         let mut env = self.env.make(self.seed)?;
         let episodes = self.cfg.eval_episodes;
-        let eval = evaluate(
-            env.as_mut(),
-            policy,
-            0.0,
-            episodes,
-            Stream::PolicyEval.of(self.seed),
-        )?;
+        let seed = Stream::PolicyEval.of(self.seed);
+        let mean = evaluate(env.as_mut(), policy, 0.0, episodes, seed)?;
+        let sampled = evaluate_episodes(env.as_mut(), policy, ActMode::Sample, episodes, seed)?;
+        let sampled = RolloutStats::of(&sampled);
+        let norm = |s: &RolloutStats| normalized_return(self.task, s.mean_return);
         (self.log)(&format!(
-            "  pre-trained task policy: normalised return {:.1}, success {:.2}, failure episodes {}/{episodes}",
-            normalized_return(self.task, eval.mean_return),
-            eval.success_rate,
-            eval.failure_episodes,
+            "  pre-trained task policy: normalised return {:.1} (sampled actions {:.1}), success {:.2}, failure episodes {}/{episodes} (sampled {})",
+            norm(&mean),
+            norm(&sampled),
+            mean.success_rate,
+            mean.failure_episodes,
+            sampled.failure_episodes,
         ));
         self.seconds
             .insert("task_policy_eval", t.elapsed().as_secs_f64());
-        Ok(eval)
+        Ok(PolicyEvals { mean, sampled })
     }
 
     /// Failure demos from `policy` plus noise, seeded by `stream`, kept in `file` of the folder
@@ -411,7 +412,7 @@ impl Run<'_> {
     fn summary(
         &self,
         demos: &Demos,
-        eval: RolloutStats,
+        eval: PolicyEvals,
         failure: &Dataset,
         collected_here: bool,
         critics: Vec<CriticReport>,
@@ -439,10 +440,15 @@ impl Run<'_> {
             task: self.task.name().to_string(),
             task_demo_episodes: demos.task.episodes().len(),
             task_demo_normalized_return: mean_normalized_return(self.task, &demos.task),
-            policy_normalized_return: normalized_return(self.task, eval.mean_return),
-            policy_success_rate: eval.success_rate,
-            policy_failure_episodes: eval.failure_episodes,
-            eval_episodes: eval.episodes,
+            policy_normalized_return: normalized_return(self.task, eval.mean.mean_return),
+            policy_success_rate: eval.mean.success_rate,
+            policy_failure_episodes: eval.mean.failure_episodes,
+            policy_sampled_normalized_return: normalized_return(
+                self.task,
+                eval.sampled.mean_return,
+            ),
+            policy_sampled_failure_episodes: eval.sampled.failure_episodes,
+            eval_episodes: eval.mean.episodes,
             handover_interaction: interaction,
             recovery_transitions: demos.recovery.len(),
             failure_transitions: failure.len(),
@@ -452,6 +458,12 @@ impl Run<'_> {
             metrics,
         }
     }
+}
+
+/// The pre-trained task policy's evaluations, mean and sampled actions on the same episodes.
+struct PolicyEvals {
+    mean: RolloutStats,
+    sampled: RolloutStats,
 }
 
 /// `0.912 (95% CI 0.890–0.931)`, or `n/a` when one class is empty.

@@ -43,6 +43,13 @@ pub struct PretrainSummary {
     pub policy_success_rate: f64,
     /// Its failure episodes out of `eval_episodes`.
     pub policy_failure_episodes: usize,
+    /// The same policy sampling its actions (as online fine-tuning runs it), on the same
+    /// episodes: normalised return.
+    #[serde(default)]
+    pub policy_sampled_normalized_return: f64,
+    /// Its failure episodes out of `eval_episodes`.
+    #[serde(default)]
+    pub policy_sampled_failure_episodes: usize,
     /// Evaluation episodes.
     pub eval_episodes: usize,
     /// Real-env interaction the components spent while training (the task policy's hand-over
