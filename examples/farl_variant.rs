@@ -108,6 +108,7 @@ fn main() -> anyhow::Result<()> {
         n_envs: Some(8),
         steps: 4_096,
         eval_episodes: Some(0),
+        periodic_eval: None,
     };
     let outcome = finetune(&run, None, |_, _| {})?;
     let s = outcome.report.summary(10);

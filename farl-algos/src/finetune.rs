@@ -17,7 +17,7 @@ use farl_core::{
 use farl_envs::rollout::{evaluate, RolloutStats};
 
 use crate::artifacts::Manifest;
-use crate::runner::{run_online, RunOptions, RunReport};
+use crate::runner::{run_online_with, PeriodicEval, RunOptions, RunReport};
 use crate::shield::Shield;
 
 /// Episodes averaged for the initial and final returns of a run's summary.
@@ -165,6 +165,18 @@ pub struct FinetuneRequest<'a> {
     /// `envs` (0: none; `None`: [`DEFAULT_EVAL_EPISODES`], or none for an env that runs one at
     /// a time, such as a robot).
     pub eval_episodes: Option<usize>,
+    /// Periodic mean-action evaluations during the run (none by default), each on
+    /// [`PeriodicEvalRequest::episodes`] episodes in an env of their own.
+    pub periodic_eval: Option<PeriodicEvalRequest>,
+}
+
+/// How often a run evaluates its policy's mean action while it learns.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PeriodicEvalRequest {
+    /// Env steps between evaluations.
+    pub every_steps: usize,
+    /// Episodes per evaluation (50 resolve about 5 normalised points on FailureBench).
+    pub episodes: usize,
 }
 
 /// Evaluation episodes before and after a run when it does not say.
@@ -227,6 +239,39 @@ fn eval_episodes(
     }
 }
 
+/// The run's periodic evaluation, on an env of its own; refused, before any work, on an env
+/// that runs one at a time (a robot: there is no second arm to evaluate on).
+fn periodic_eval(
+    req: &FinetuneRequest<'_>,
+    max_parallel: Option<usize>,
+    run_seed: u64,
+) -> Result<Option<PeriodicEval>> {
+    let Some(p) = req.periodic_eval else {
+        return Ok(None);
+    };
+    let c = farl_core::validate::Checker::new("finetune periodic evaluation");
+    c.count(
+        "every_steps",
+        p.every_steps,
+        1,
+        farl_core::validate::MAX_COUNT,
+    )?;
+    c.count("episodes", p.episodes, 1, 100_000)?;
+    if max_parallel == Some(1) {
+        return Err(Error::Config {
+            context: "finetune periodic evaluation".into(),
+            message: "the env runs one at a time, so it cannot be evaluated beside the run".into(),
+        });
+    }
+    let seed = Stream::PeriodicEval.of(run_seed);
+    Ok(Some(PeriodicEval {
+        env: req.envs.make(seed)?,
+        every_steps: p.every_steps,
+        episodes: p.episodes,
+        seed,
+    }))
+}
+
 /// Runs `req`: evaluation, `req.steps` env steps of online fine-tuning, evaluation; when `out`
 /// is given writes the run's metrics, its config and the policy there. `on_progress(env_steps,
 /// report)` is called after every learner update.
@@ -253,11 +298,13 @@ pub fn finetune(
         seed: Stream::Online.of(run_seed),
         expert_return: ex.manifest.expert_return,
     };
-    let report = run_online(
+    let mut periodic = periodic_eval(req, ex.max_parallel, run_seed)?;
+    let report = run_online_with(
         &mut ex.venv,
         ex.learner.as_mut(),
         ex.shield.as_mut(),
         &opts,
+        periodic.as_mut(),
         on_progress,
     )?;
     if let Some(dir) = out {

@@ -203,6 +203,28 @@ pub(crate) fn rollout_metrics(buf: &RolloutBuffer, ret: &[f32], m: &mut Metrics)
     m.insert("rollout/shielded_frac", buf.shielded_fraction() as f64);
     let mean_target = ret.iter().sum::<f32>() / ret.len().max(1) as f32;
     m.insert("rollout/mean_return_target", mean_target as f64);
+    m.insert(
+        "value/explained_variance",
+        explained_variance(buf.values(0), ret),
+    );
+}
+
+/// 1 − Var(targets − predictions) / Var(targets): 1 for a value head that predicts its targets,
+/// 0 for one no better than their mean, negative for worse (CleanRL's `explained_var`; NaN
+/// when the targets do not vary).
+pub(crate) fn explained_variance(predictions: &[f32], targets: &[f32]) -> f64 {
+    let var = |xs: &mut dyn Iterator<Item = f64>| {
+        let v: Vec<f64> = xs.collect();
+        let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
+        v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / v.len().max(1) as f64
+    };
+    let residual = var(&mut predictions.iter().zip(targets).map(|(p, t)| (t - p) as f64));
+    let spread = var(&mut targets.iter().map(|&t| t as f64));
+    if spread == 0.0 {
+        f64::NAN
+    } else {
+        1.0 - residual / spread
+    }
 }
 
 impl Learner for PpoLearner {
@@ -289,6 +311,15 @@ farl_core::register_learner!(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn explained_variance_is_one_for_a_perfect_head_and_zero_for_the_mean() {
+        let t = [1.0, 2.0, 3.0, 6.0];
+        assert!((explained_variance(&t, &t) - 1.0).abs() < 1e-12);
+        assert!(explained_variance(&[3.0; 4], &t).abs() < 1e-12);
+        assert!(explained_variance(&[-3.0, 9.0, 0.0, 1.0], &t) < 0.0);
+        assert!(explained_variance(&[0.0; 3], &[2.0; 3]).is_nan());
+    }
     use crate::runner::{run_online, RunOptions};
     use crate::toy::reach_vec;
     use farl_core::ActMode;

@@ -11,7 +11,7 @@ use std::time::Instant;
 use farl_core::io::mcap_json::JsonMcapWriter;
 use farl_core::io::{write_atomic, AtomicFile};
 use farl_core::rng::rng_from_seed;
-use farl_core::{Error, Learner, Metrics, Policy, Result, StepBatch, VecEnv};
+use farl_core::{ActMode, Env, Error, Learner, Metrics, Policy, Result, StepBatch, VecEnv};
 use ndarray::{Array2, ArrayView2};
 use serde::{Deserialize, Serialize};
 
@@ -62,6 +62,75 @@ pub struct UpdateRecord {
     pub metrics: Metrics,
 }
 
+/// Mean-action evaluations of the policy during a run, on an env of their own: outside the
+/// run's step budget and its steps/s figure, so they change nothing the run does.
+pub struct PeriodicEval {
+    /// The env evaluated on (not one of the run's).
+    pub env: Box<dyn Env>,
+    /// Evaluates after the first update at or past every multiple of this many env steps, and
+    /// once before the first step.
+    pub every_steps: usize,
+    /// Episodes per evaluation.
+    pub episodes: usize,
+    /// Base seed of the episodes: every evaluation runs the same episodes.
+    pub seed: u64,
+}
+
+impl PeriodicEval {
+    fn measure(
+        &mut self,
+        policy: &dyn Policy,
+        env_steps: usize,
+        opts: &RunOptions,
+    ) -> Result<EvalPoint> {
+        let episodes = farl_envs::rollout::evaluate_episodes(
+            self.env.as_mut(),
+            policy,
+            ActMode::Mean,
+            self.episodes,
+            self.seed,
+        )?;
+        let n = episodes.len().max(1) as f64;
+        let mean_return = episodes.iter().map(|e| e.ret as f64).sum::<f64>() / n;
+        let sd = (episodes
+            .iter()
+            .map(|e| (e.ret as f64 - mean_return).powi(2))
+            .sum::<f64>()
+            / (n - 1.0).max(1.0))
+        .sqrt();
+        let norm = |v: f64| opts.expert_return.map(|x| 100.0 * v / x as f64);
+        Ok(EvalPoint {
+            env_steps,
+            episodes: episodes.len(),
+            mean_return,
+            normalized_return: norm(mean_return),
+            // Normal approximation: evaluations have ≥ 30 episodes in practice.
+            normalized_ci95: norm(1.96 * sd / n.sqrt()),
+            success_rate: episodes.iter().filter(|e| e.success).count() as f64 / n,
+            failure_episodes: episodes.iter().filter(|e| e.failure).count(),
+        })
+    }
+}
+
+/// One periodic evaluation of the policy's mean action.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalPoint {
+    /// Env steps of the run when it was taken.
+    pub env_steps: usize,
+    /// Episodes evaluated.
+    pub episodes: usize,
+    /// Their mean return.
+    pub mean_return: f64,
+    /// Its normalised value, when the expert return is known.
+    pub normalized_return: Option<f64>,
+    /// Half-width of its 95% interval.
+    pub normalized_ci95: Option<f64>,
+    /// Fraction of successful episodes.
+    pub success_rate: f64,
+    /// Episodes with a failure.
+    pub failure_episodes: usize,
+}
+
 /// Everything an online run produced.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct RunReport {
@@ -75,6 +144,9 @@ pub struct RunReport {
     pub wall_secs: f64,
     /// Total shield interventions.
     pub interventions: u64,
+    /// Periodic mean-action evaluations, in order (none unless asked for).
+    #[serde(default)]
+    pub evaluations: Vec<EvalPoint>,
 }
 
 /// Aggregates for reports and the benchmark table.
@@ -143,6 +215,7 @@ impl RunReport {
         let any = serde_json::json!({"type": "object"});
         let ep = w.add_channel("/farl/episodes", "farl.EpisodeRecord", &any)?;
         let up = w.add_channel("/farl/updates", "farl.UpdateRecord", &any)?;
+        let ev = w.add_channel("/farl/evaluations", "farl.EvalPoint", &any)?;
         w.write_metadata(
             "farl.run",
             meta.iter()
@@ -154,6 +227,9 @@ impl RunReport {
         }
         for u in &self.updates {
             w.write(up, u.env_steps as u64, u)?;
+        }
+        for e in &self.evaluations {
+            w.write(ev, e.env_steps as u64, e)?;
         }
         w.finish()?;
 
@@ -247,8 +323,21 @@ fn shield_step(
 pub fn run_online(
     venv: &mut VecEnv,
     learner: &mut dyn Learner,
+    shield: Option<&mut Shield>,
+    opts: &RunOptions,
+    on_progress: impl FnMut(usize, &RunReport),
+) -> Result<RunReport> {
+    run_online_with(venv, learner, shield, opts, None, on_progress)
+}
+
+/// [`run_online`], with periodic mean-action evaluations when `eval` is given (their time is
+/// not the loop's: `wall_secs` and steps/s leave it out).
+pub fn run_online_with(
+    venv: &mut VecEnv,
+    learner: &mut dyn Learner,
     mut shield: Option<&mut Shield>,
     opts: &RunOptions,
+    mut eval: Option<&mut PeriodicEval>,
     mut on_progress: impl FnMut(usize, &RunReport),
 ) -> Result<RunReport> {
     let n = venv.len();
@@ -261,8 +350,17 @@ pub fn run_online(
     let mut ep_interventions = vec![0u32; n];
     let mut report = RunReport::default();
     let mut last_losses = Metrics::new();
+    let mut eval_secs = 0.0;
+    let mut next_eval = 0;
     let start = Instant::now();
     while report.env_steps < opts.steps {
+        if let Some(e) = eval
+            .as_deref_mut()
+            .filter(|_| report.env_steps >= next_eval)
+        {
+            eval_secs += evaluate_now(e, learner, &mut report, opts)?;
+            next_eval = (report.env_steps / e.every_steps.max(1) + 1) * e.every_steps.max(1);
+        }
         learner.act(obs.view(), &mut rng, proposed.view_mut())?;
         let proposals = (obs.view(), proposed.view());
         let policy = learner.policy();
@@ -300,13 +398,29 @@ pub fn run_online(
                 env_steps: report.env_steps,
                 metrics: last_losses.clone(),
             });
-            report.wall_secs = start.elapsed().as_secs_f64();
+            report.wall_secs = start.elapsed().as_secs_f64() - eval_secs;
             on_progress(report.env_steps, &report);
         }
     }
-    report.wall_secs = start.elapsed().as_secs_f64();
+    if let Some(e) = eval {
+        eval_secs += evaluate_now(e, learner, &mut report, opts)?;
+    }
+    report.wall_secs = start.elapsed().as_secs_f64() - eval_secs;
     report.interventions = shield.map_or(0, |s| s.interventions());
     Ok(report)
+}
+
+/// Takes one periodic evaluation into `report`; returns the seconds it took.
+fn evaluate_now(
+    eval: &mut PeriodicEval,
+    learner: &dyn Learner,
+    report: &mut RunReport,
+    opts: &RunOptions,
+) -> Result<f64> {
+    let t = Instant::now();
+    let point = eval.measure(learner.policy(), report.env_steps, opts)?;
+    report.evaluations.push(point);
+    Ok(t.elapsed().as_secs_f64())
 }
 
 #[cfg(test)]
@@ -415,6 +529,62 @@ mod tests {
                 .unwrap();
         assert_eq!(s["failure_episodes"], 0);
         assert_eq!(s["method"], "toy");
+    }
+
+    #[test]
+    fn periodic_evaluations_are_taken_on_schedule_and_change_nothing_the_run_does() {
+        let cfg = PpoConfig {
+            rollout_steps: 256,
+            epochs: 2,
+            hidden: vec![16],
+            ..PpoConfig::default()
+        };
+        let opts = RunOptions {
+            steps: 3000,
+            seed: 3,
+            expert_return: Some(25.0),
+        };
+        let go = |eval: Option<&mut PeriodicEval>| {
+            let mut ppo = PpoLearner::from_scratch(cfg.clone(), 2, 1, 1).unwrap();
+            run_online_with(&mut reach_vec(4, 2), &mut ppo, None, &opts, eval, |_, _| {}).unwrap()
+        };
+        let mut eval = PeriodicEval {
+            env: Box::new(crate::toy::Reach::new()),
+            every_steps: 1000,
+            episodes: 4,
+            seed: 5,
+        };
+        let with = go(Some(&mut eval));
+        let without = go(None);
+        assert_eq!(
+            with.episodes, without.episodes,
+            "evaluating must not change the run"
+        );
+        assert_eq!(with.updates, without.updates);
+        assert!(without.evaluations.is_empty());
+        // Before the first step, after the first update past 1000 and 2000 steps, at the end.
+        let at: Vec<usize> = with.evaluations.iter().map(|e| e.env_steps).collect();
+        assert_eq!(at.len(), 4, "{at:?}");
+        assert_eq!(at[0], 0);
+        assert!(
+            at[1] >= 1000 && at[2] >= 2000 && at[3] == with.env_steps,
+            "{at:?}"
+        );
+        for e in &with.evaluations {
+            assert_eq!(e.episodes, 4);
+            assert!(e.normalized_return.is_some() && e.normalized_ci95.unwrap() >= 0.0);
+        }
+        let dir = tempfile::tempdir().unwrap();
+        with.write(dir.path(), 10, &[]).unwrap();
+        let mut n = 0;
+        McapFile::open(dir.path().join("metrics.mcap"))
+            .unwrap()
+            .for_each_message(|m| {
+                n += (m.topic == "/farl/evaluations") as usize;
+                Ok(())
+            })
+            .unwrap();
+        assert_eq!(n, 4);
     }
 
     #[test]

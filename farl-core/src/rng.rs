@@ -50,6 +50,8 @@ pub enum Stream {
     EvalAfter,
     /// Action sampling of the online loop.
     Online,
+    /// The episodes of the periodic evaluations during fine-tuning (the same at every one).
+    PeriodicEval,
 
     // Under an experiment seed.
     /// Building the envs.
@@ -104,7 +106,7 @@ impl Stream {
             EvalBefore | VecEnv | RecoveryPolicy => 2,
             EvalAfter | Learner | FailureData => 3,
             Online | Critic | WorldModelInit => 4,
-            Recovery => 5,
+            Recovery | PeriodicEval => 5,
             PolicyEval => 7,
             QSafeInit => 8,
             QSafeSampling => 9,

@@ -18,7 +18,7 @@
 use std::path::Path;
 use std::time::Instant;
 
-use farl_algos::finetune::{finetune, FinetuneOutcome, FinetuneRequest};
+use farl_algos::finetune::{finetune, FinetuneOutcome, FinetuneRequest, PeriodicEvalRequest};
 use farl_algos::methods::{find_method, METHODS as ALGO_METHODS};
 use farl_algos::pretrain::{pretrain, PretrainSummary, PRETRAIN_SUMMARY};
 use farl_algos::runner::RunReport;
@@ -130,6 +130,7 @@ pub fn run_cell(
         n_envs: budget.num_envs,
         steps: budget.steps,
         eval_episodes: budget.eval_episodes,
+        periodic_eval: budget.periodic_eval,
     };
     let outcome = finetune(&req, out, &mut on_progress)?;
     let result = match (&outcome.before, &outcome.after, &summary) {
@@ -162,6 +163,8 @@ pub struct CellBudget {
     pub num_envs: Option<usize>,
     /// Evaluation episodes before and after.
     pub eval_episodes: Option<usize>,
+    /// Periodic mean-action evaluations during the run (`None`: none).
+    pub periodic_eval: Option<PeriodicEvalRequest>,
 }
 
 impl CellBudget {
@@ -183,6 +186,10 @@ impl CellBudget {
         flag("data-seed", cfg.data_seed.to_string());
         if let Some(n) = self.eval_episodes {
             flag("eval-episodes", n.to_string());
+        }
+        if let Some(p) = self.periodic_eval {
+            flag("eval-every", p.every_steps.to_string());
+            flag("eval-every-episodes", p.episodes.to_string());
         }
         args
     }
@@ -252,6 +259,7 @@ impl Stages for FailureBenchStages {
             steps: cell.settings.steps as usize,
             num_envs: Some(cell.settings.num_envs),
             eval_episodes: Some(cell.settings.eval_episodes),
+            periodic_eval: None,
         };
         let pretrained = cell.prepared.stage_dir(PRETRAINED_STAGE);
         let mut reported = 0usize;

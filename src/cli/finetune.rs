@@ -8,7 +8,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
-use farl_algos::finetune::SUMMARY_WINDOW;
+use farl_algos::finetune::{PeriodicEvalRequest, SUMMARY_WINDOW};
 use farl_algos::methods::find_method;
 use farl_algos::runner::RunReport;
 use farl_core::ExperimentConfig;
@@ -48,6 +48,13 @@ pub struct FinetuneArgs {
     /// that runs one at a time).
     #[arg(long)]
     eval_episodes: Option<usize>,
+    /// Also evaluate the mean action every this many env steps while learning, on an env of
+    /// its own (outside the step budget and steps/s; not on a robot). Off by default.
+    #[arg(long, value_parser = count)]
+    eval_every: Option<usize>,
+    /// Episodes of each of those evaluations.
+    #[arg(long, default_value_t = 50, value_parser = count)]
+    eval_every_episodes: usize,
     /// ε_safe of the shield's critic (shielded methods only).
     #[arg(long, value_parser = non_negative)]
     epsilon_safe: Option<f32>,
@@ -131,6 +138,10 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         steps: args.steps,
         num_envs: args.envs,
         eval_episodes: args.eval_episodes,
+        periodic_eval: args.eval_every.map(|every_steps| PeriodicEvalRequest {
+            every_steps,
+            episodes: args.eval_every_episodes,
+        }),
     };
     let run = run_cell(
         &cfg,
@@ -152,6 +163,7 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
             v["initial_normalized_return"] = r.initial_normalized_return.into();
             v["normalized_return"] = r.normalized_return.into();
         }
+        v["evaluations"] = serde_json::to_value(&run.outcome.report.evaluations)?;
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
     }
@@ -182,6 +194,25 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         println!(
             "  evaluation (mean action): normalised return {:.1} before → {:.1} after",
             r.initial_normalized_return, r.normalized_return
+        );
+    }
+    let evals = &run.outcome.report.evaluations;
+    if let (Some(first), Some(last)) = (evals.first(), evals.last()) {
+        let norm = |e: &farl_algos::runner::EvalPoint| {
+            e.normalized_return
+                .zip(e.normalized_ci95)
+                .map_or(format!("{:.1} (raw)", e.mean_return), |(v, ci)| {
+                    format!("{v:.1} ± {ci:.1}")
+                })
+        };
+        println!(
+            "  periodic evaluation (mean action, {} points of {} episodes): {} at step {} → {} at step {}",
+            evals.len(),
+            last.episodes,
+            norm(first),
+            first.env_steps,
+            norm(last),
+            last.env_steps
         );
     }
     println!(
