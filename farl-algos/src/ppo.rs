@@ -207,6 +207,14 @@ pub(crate) fn rollout_metrics(buf: &RolloutBuffer, ret: &[f32], m: &mut Metrics)
         "value/explained_variance",
         explained_variance(buf.values(0), ret),
     );
+    // The Gaussian's entropy is Σ (log σ + ½ ln 2πe): its geometric-mean σ per action dimension.
+    if let Some(h) = m.get("policy/entropy") {
+        let per_dim = h / buf.act_dim().max(1) as f64;
+        m.insert(
+            "policy/std",
+            (per_dim - 0.5 * (2.0 * std::f64::consts::PI).ln() - 0.5).exp(),
+        );
+    }
 }
 
 /// 1 − Var(targets − predictions) / Var(targets): 1 for a value head that predicts its targets,
@@ -358,6 +366,22 @@ mod tests {
             last > first + 3.0,
             "return did not improve enough: first {first:.2}, last {last:.2}"
         );
+    }
+
+    #[test]
+    fn updates_report_the_policys_std_and_the_value_heads_explained_variance() {
+        let mut ppo = PpoLearner::from_scratch(cfg(), 2, 1, 3).unwrap();
+        let opts = RunOptions {
+            steps: 1024,
+            seed: 4,
+            expert_return: None,
+        };
+        let report = run_online(&mut reach_vec(8, 1), &mut ppo, None, &opts, |_, _| {}).unwrap();
+        let first = &report.updates[0].metrics;
+        // The policy starts at log σ = −0.5; one update moves it a little.
+        let std = first.get("policy/std").unwrap();
+        assert!((std - (-0.5f64).exp()).abs() < 0.05, "{std}");
+        assert!(first.get("value/explained_variance").unwrap() <= 1.0);
     }
 
     #[test]
