@@ -286,7 +286,7 @@ impl McapFile {
 
     /// Calls `f` on every message in file order, with chunk CRCs checked. Chunks are
     /// decompressed here, bounded by their declared size, and every length inside a record is
-    /// bounded by the record (see [`super::mcap_records`]), so a crafted length is an error,
+    /// bounded by the record (see `io/mcap_records.rs`), so a crafted length is an error,
     /// never an allocation.
     pub fn for_each_message(&self, mut f: impl FnMut(JsonMessage<'_>) -> Result<()>) -> Result<()> {
         let mut reading = MessageReading::default();
