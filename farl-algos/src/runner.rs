@@ -11,6 +11,7 @@ use std::time::Instant;
 use farl_core::io::mcap_json::JsonMcapWriter;
 use farl_core::io::{write_atomic, AtomicFile};
 use farl_core::rng::rng_from_seed;
+use farl_core::stats::Stats;
 use farl_core::{ActMode, Env, Error, Learner, Metrics, Policy, Result, StepBatch, VecEnv};
 use ndarray::{Array2, ArrayView2};
 use serde::{Deserialize, Serialize};
@@ -90,24 +91,18 @@ impl PeriodicEval {
             self.episodes,
             self.seed,
         )?;
-        let n = episodes.len().max(1) as f64;
-        let mean_return = episodes.iter().map(|e| e.ret as f64).sum::<f64>() / n;
-        let sd = (episodes
-            .iter()
-            .map(|e| (e.ret as f64 - mean_return).powi(2))
-            .sum::<f64>()
-            / (n - 1.0).max(1.0))
-        .sqrt();
+        let summary = farl_envs::rollout::RolloutStats::of(&episodes);
+        let returns: Vec<f64> = episodes.iter().map(|e| e.ret as f64).collect();
+        let half_width = Stats::of(&returns).map_or(f64::INFINITY, |s| s.ci95());
         let norm = |v: f64| opts.expert_return.map(|x| 100.0 * v / x as f64);
         Ok(EvalPoint {
             env_steps,
-            episodes: episodes.len(),
-            mean_return,
-            normalized_return: norm(mean_return),
-            // Normal approximation: evaluations have ≥ 30 episodes in practice.
-            normalized_ci95: norm(1.96 * sd / n.sqrt()),
-            success_rate: episodes.iter().filter(|e| e.success).count() as f64 / n,
-            failure_episodes: episodes.iter().filter(|e| e.failure).count(),
+            episodes: summary.episodes,
+            mean_return: summary.mean_return,
+            normalized_return: norm(summary.mean_return),
+            normalized_ci95: norm(half_width),
+            success_rate: summary.success_rate,
+            failure_episodes: summary.failure_episodes,
         })
     }
 }

@@ -27,6 +27,7 @@ pub mod recovery;
 pub mod registry;
 pub mod rng;
 pub mod robot;
+pub mod stats;
 pub mod validate;
 
 pub use config::{ExperimentConfig, PluginRef, ShieldConfig};

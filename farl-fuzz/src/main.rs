@@ -58,14 +58,14 @@ struct CappedAllocator;
 unsafe impl std::alloc::GlobalAlloc for CappedAllocator {
     unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
         if layout.size() > MAX_ALLOCATION {
-            return oversized(layout.size());
+            return oversized();
         }
         // SAFETY: the caller's layout, passed on.
         unsafe { std::alloc::System.alloc(layout) }
     }
     unsafe fn alloc_zeroed(&self, layout: std::alloc::Layout) -> *mut u8 {
         if layout.size() > MAX_ALLOCATION {
-            return oversized(layout.size());
+            return oversized();
         }
         // SAFETY: the caller's layout, passed on.
         unsafe { std::alloc::System.alloc_zeroed(layout) }
@@ -76,7 +76,7 @@ unsafe impl std::alloc::GlobalAlloc for CappedAllocator {
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: std::alloc::Layout, new: usize) -> *mut u8 {
         if new > MAX_ALLOCATION {
-            return oversized(new);
+            return oversized();
         }
         // SAFETY: the caller's pointer and layout, passed on.
         unsafe { std::alloc::System.realloc(ptr, layout, new) }
@@ -87,8 +87,8 @@ unsafe impl std::alloc::GlobalAlloc for CappedAllocator {
 static ALLOCATOR: CappedAllocator = CappedAllocator;
 
 /// Saves the running input without allocating (libc calls on fixed paths) and returns null,
-/// so the allocation fails and the process aborts naming the size.
-fn oversized(size: usize) -> *mut u8 {
+/// so the allocation fails and the process aborts (the standard library names the size).
+fn oversized() -> *mut u8 {
     CURRENT.with(|c| {
         if let Ok(c) = c.try_borrow() {
             // SAFETY: fixed NUL-terminated paths; the buffer is the live input.
@@ -107,7 +107,6 @@ fn oversized(size: usize) -> *mut u8 {
             }
         }
     });
-    let _ = size;
     std::ptr::null_mut()
 }
 

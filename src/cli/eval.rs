@@ -8,12 +8,11 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context};
 use clap::Args;
 use farl_algos::artifacts::{Manifest, TASK_ACTOR};
+use farl_core::stats::Stats;
 use farl_core::ActMode;
 use farl_envs::{reference, rollout, FailureBench, Task};
 use farl_models::checkpoint::Checkpoint;
 use farl_models::GaussianPolicy;
-
-use crate::bench::results::Stats;
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
@@ -87,23 +86,23 @@ fn evaluate(args: &EvalArgs) -> anyhow::Result<Evaluation> {
         ActMode::Mean
     };
     let episodes = rollout::evaluate_episodes(&mut env, &policy, mode, args.episodes, args.seed)?;
+    let summary = rollout::RolloutStats::of(&episodes);
     let expert = reference::expert_reference_return(task);
     let normalized: Vec<f64> = episodes
         .iter()
         .map(|e| 100.0 * e.ret as f64 / expert)
         .collect();
     let stats = Stats::of(&normalized).context("no evaluation episode")?;
-    let n = episodes.len() as f64;
     Ok(Evaluation {
         task: args.task.clone(),
         policy: args.policy.clone(),
         mode: if args.stochastic { "sampled" } else { "mean" },
-        episodes: episodes.len(),
-        success_rate: episodes.iter().filter(|e| e.success).count() as f64 / n,
-        failure_episodes: episodes.iter().filter(|e| e.failure).count(),
+        episodes: summary.episodes,
+        success_rate: summary.success_rate,
+        failure_episodes: summary.failure_episodes,
         normalized_return: stats.mean,
         normalized_return_ci95: stats.ci95(),
-        mean_return: episodes.iter().map(|e| e.ret as f64).sum::<f64>() / n,
+        mean_return: summary.mean_return,
     })
 }
 
