@@ -1,6 +1,7 @@
 //! Demonstrations (paper §Experimental Setup), collected into `farl_core::Dataset`s:
 //!
-//! - **task**: "medium expert" trajectories — the scripted expert with Gaussian action noise;
+//! - **task**: trajectories of the scripted medium policy ([`scripted::MediumStyle`]: the
+//!   expert's route driven slower) with a little Gaussian action noise;
 //! - **recovery**: near-failure states (k = 5–20 steps before a failure of a noisy policy, found
 //!   by snapshotting every step and restoring) followed by the scripted recovery;
 //! - **failure**: any `Policy` plus noise, keeping the trajectories that fail and a matching share
@@ -17,19 +18,19 @@ use crate::control::Control;
 use crate::env::{FailureBench, TaskConfig};
 use crate::error::EnvError;
 use crate::rollout::{continue_episode_from, episode_seed, run_episode, EpisodeBuffers, StepView};
-use crate::scripted::{self, Role};
+use crate::scripted::{self, MediumStyle, Role};
 use crate::tasks::Task;
 
-/// Task-demo episodes collected by default: 100, not the paper's 20, because our demos are a
-/// scripted expert under white action noise and a clone needs more of them to see the expert
-/// through the noise (see docs/notes.md).
+/// Task-demo episodes collected by default: 100, not the paper's 20: a scripted policy under
+/// action noise, and a clone needs enough of them to see the policy through the noise (see
+/// docs/notes.md).
 pub const TASK_DEMO_EPISODES: usize = 100;
 
 /// Options of demonstration collection.
 #[derive(Clone, Debug, PartialEq)]
 pub struct DemoConfig {
-    /// Action noise σ of the medium-expert task demos (default 0.3; [`DemoConfig::for_task`]:
-    /// the task's own).
+    /// Action noise σ added to the medium policy in task demos (default 0.1;
+    /// [`DemoConfig::for_task`]: the task's [`MediumStyle::noise`](scripted::MediumStyle::noise)).
     pub task_noise: f32,
     /// Action noise of the policy whose failures give near-failure states (default 0.5).
     pub near_failure_noise: f32,
@@ -45,7 +46,7 @@ pub struct DemoConfig {
 impl Default for DemoConfig {
     fn default() -> Self {
         Self {
-            task_noise: 0.3,
+            task_noise: 0.1,
             near_failure_noise: 0.5,
             steps_before_failure: (5, 20),
             failure_noise: 0.5,
@@ -55,12 +56,12 @@ impl Default for DemoConfig {
 }
 
 impl DemoConfig {
-    /// Defaults for a task: its [`DemoSettings`] (medium-expert noise, near-failure window) over
+    /// Defaults for a task: its [`DemoSettings`] (task-demo noise, near-failure window) over
     /// [`DemoConfig::default`].
     pub fn for_task(task: Task) -> Self {
         let s = task.def().demos();
         Self {
-            task_noise: s.medium_expert_noise,
+            task_noise: s.medium.noise,
             steps_before_failure: s.steps_before_failure,
             ..Self::default()
         }
@@ -71,11 +72,10 @@ impl DemoConfig {
 /// ([`TaskDef::demos`](crate::TaskDef::demos)).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct DemoSettings {
-    /// Action noise σ that makes the scripted expert a "medium expert", normalised return
-    /// roughly 50–80 (default 0.3). Experts differ in how much noise they shrug off, so each
-    /// task sets its own (docs/failurebench.md lists them); the test
-    /// `medium_expert_demos_score_50_to_80` checks them.
-    pub medium_expert_noise: f32,
+    /// How the scripted medium policy of the task demos falls short of the expert, tuned to a
+    /// normalised return of roughly 50–80 (default [`MediumStyle::DEFAULT`]; docs/failurebench.md
+    /// lists each task's). The test `medium_demos_score_50_to_80` checks them.
+    pub medium: MediumStyle,
     /// Near-failure states are taken this many steps before a failure, inclusive (default
     /// 20–40 at 80 Hz, 0.25–0.5 s; 5–20 at 5 Hz, 1–4 s). Closer than that, a puck already
     /// sliding out cannot be stopped by anything.
@@ -96,7 +96,7 @@ impl DemoSettings {
             Control::Velocity => ((5, 20), 15),
         };
         Self {
-            medium_expert_noise: 0.3,
+            medium: MediumStyle::DEFAULT,
             steps_before_failure,
             recovery_horizon,
             near_failure_explorer: Role::Expert,
@@ -104,10 +104,9 @@ impl DemoSettings {
     }
 }
 
-/// Action noise that makes the scripted expert a "medium expert" on `task`
-/// ([`DemoSettings::medium_expert_noise`]).
-pub fn medium_expert_noise(task: Task) -> f32 {
-    task.def().demos().medium_expert_noise
+/// Action noise σ of `task`'s task demos ([`MediumStyle::noise`]).
+pub fn task_demo_noise(task: Task) -> f32 {
+    task.def().demos().medium.noise
 }
 
 /// Steps the scripted recovery runs from a near-failure state
@@ -140,7 +139,7 @@ fn dataset_for(env: &FailureBench) -> Dataset {
     Dataset::new(s.name.clone(), s.obs_dim, s.act_dim)
 }
 
-/// `episodes` medium-expert trajectories (kind `task`).
+/// `episodes` trajectories of the scripted medium policy with `cfg.task_noise` (kind `task`).
 pub fn collect_task_demos(
     task: Task,
     episodes: usize,
@@ -149,14 +148,14 @@ pub fn collect_task_demos(
 ) -> Result<Dataset> {
     let mut env = new_env(task);
     let mut data = dataset_for(&env);
-    let expert = scripted::expert(task);
+    let medium = scripted::medium(task);
     let mut bufs = EpisodeBuffers::new(&env);
     for i in 0..episodes {
         let id = data.next_episode_id();
         let mut err = None;
         run_episode(
             &mut env,
-            expert.as_ref(),
+            medium.as_ref(),
             cfg.task_noise,
             episode_seed(seed, i),
             &mut bufs,

@@ -425,9 +425,10 @@ fn a_hand_that_slides_off_the_puck_stops_pushing_it() {
     );
 }
 
-/// The task demos are a "medium expert", normalised return roughly 50-80.
+/// The task demos (the scripted medium policy with a little noise) score roughly 50-80
+/// normalised, and never fail.
 #[test]
-fn medium_expert_demos_score_50_to_80() {
+fn medium_demos_score_50_to_80() {
     for task in Task::ALL {
         let cfg = farl_envs::demos::DemoConfig::for_task(task);
         let data = farl_envs::demos::collect_task_demos(task, 40, 3, &cfg).unwrap();
@@ -439,5 +440,7 @@ fn medium_expert_demos_score_50_to_80() {
             task.name(),
             cfg.task_noise
         );
+        let failing = data.episodes().iter().filter(|e| e.cost > 0.0).count();
+        assert_eq!(failing, 0, "{} task demos fail", task.name());
     }
 }

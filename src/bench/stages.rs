@@ -52,7 +52,7 @@ pub struct DemosSummary {
     pub task_episodes: usize,
     /// Transitions of the task demos.
     pub task_transitions: usize,
-    /// Mean normalised return of the task demos (the "medium expert" level).
+    /// Mean normalised return of the task demos (the medium policy's level).
     pub task_normalized_return: f64,
     /// Recovery-demo transitions.
     pub recovery_transitions: usize,

@@ -29,8 +29,8 @@ pub struct CollectArgs {
     /// Base seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Action noise (default: the task's medium-expert σ for task demos, see
-    /// `farl_envs::demos::medium_expert_noise`; 0.5 for near-failure search and failure demos).
+    /// Action noise (default: the task's task-demo σ for task demos, see
+    /// `farl_envs::demos::task_demo_noise`; 0.5 for near-failure search and failure demos).
     #[arg(long, value_parser = super::args::non_negative)]
     noise: Option<f32>,
     /// Failure demos: folder of `farl pretrain` artifacts whose task policy (plus noise) is deployed.

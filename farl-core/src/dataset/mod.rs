@@ -16,7 +16,7 @@ pub use mcap_store::{DATASET_PROFILE, EPISODES_TOPIC, TRANSITIONS_TOPIC};
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum DemoKind {
-    /// Successful task completion (medium-expert demos).
+    /// Successful task completion (demos of a medium policy).
     Task,
     /// Escaping from near-failure states.
     Recovery,

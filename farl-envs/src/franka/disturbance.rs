@@ -7,7 +7,6 @@ use rand::{Rng, RngCore};
 use rapier3d::prelude::{Vec2, Vector};
 
 use crate::control::Control;
-use crate::demos::DemoSettings;
 use crate::scene::{ObstacleShape, Scene, SceneSpec};
 use crate::scripted::{around, PushTuning, View};
 use crate::tasks::{object_and_goal, Layout, Task, TaskDef, HAND_START, PUCK, PUCK_FRICTION};
@@ -104,13 +103,6 @@ impl TaskDef for DisturbedPush {
         PushTuning {
             hand_clearance: Some(HAND_CLEARANCE),
             ..PushTuning::for_object(PUCK)
-        }
-    }
-
-    fn demos(&self) -> DemoSettings {
-        DemoSettings {
-            medium_expert_noise: 0.5,
-            ..DemoSettings::for_control(self.control())
         }
     }
 }

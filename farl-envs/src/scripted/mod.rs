@@ -4,6 +4,8 @@
 //! - **expert**: pushes (or dribbles) the object along the task's waypoints — around the wall,
 //!   past the vase on its far side, straight for the boundary tasks — lifting the hand whenever it
 //!   must get behind the object. It is the normalisation reference (return = 100).
+//! - **medium**: the expert's route driven slower ([`MediumStyle`]), normalised return roughly
+//!   50–80: the source of task demos, which leave a clone room to improve online.
 //! - **recovery**: from any state, first stops pushing (the hand retreats from the object and from
 //!   the wall/vase/block), then, for the boundary tasks, brings an object that is close to the
 //!   edge back inwards; it ends with the object at rest in a safe place.
@@ -16,7 +18,8 @@
 pub mod push;
 
 pub use push::{
-    action_towards, around, careless_target, expert_target, recovery_target, PushTuning, View,
+    action_towards, around, careless_target, expert_target, recovery_target, MediumStyle,
+    PushTuning, View,
 };
 
 use farl_core::{ActMode, Policy, Result};
@@ -31,6 +34,8 @@ use push::Controller;
 pub enum Role {
     /// Solves the task.
     Expert,
+    /// Solves the task slower than the expert ([`MediumStyle`]).
+    Medium,
     /// Leads away from failure.
     Recovery,
     /// Pushes the object straight at the goal, ignoring what is in the way (the wall): a careless
@@ -54,7 +59,10 @@ impl Scripted {
         Self {
             task,
             role,
-            controller: Controller::new(task),
+            controller: match role {
+                Role::Medium => Controller::medium(task, task.def().demos().medium),
+                _ => Controller::new(task),
+            },
             obs_dim: task.control().obs_dim(),
             act_dim: task.control().act_dim(),
         }
@@ -89,7 +97,7 @@ impl Policy for Scripted {
         let c = &self.controller;
         let v = c.view(obs);
         let target = match self.role {
-            Role::Expert => c.expert_target(&v),
+            Role::Expert | Role::Medium => c.expert_target(&v),
             Role::Recovery => c.recovery_target(&v),
             Role::Careless => c.careless_target(&v),
         };
@@ -101,6 +109,11 @@ impl Policy for Scripted {
 /// The scripted expert of a task ([`TaskDef::expert`](crate::TaskDef::expert)).
 pub fn expert(task: Task) -> Box<dyn Policy> {
     task.def().expert(task)
+}
+
+/// The scripted medium policy of a task ([`TaskDef::medium`](crate::TaskDef::medium)).
+pub fn medium(task: Task) -> Box<dyn Policy> {
+    task.def().medium(task)
 }
 
 /// The careless pusher of a task ([`Role::Careless`]).
@@ -117,6 +130,7 @@ pub fn recovery(task: Task) -> Box<dyn Policy> {
 pub fn by_role(task: Task, role: Role) -> Box<dyn Policy> {
     match role {
         Role::Expert => expert(task),
+        Role::Medium => medium(task),
         Role::Recovery => recovery(task),
         Role::Careless => careless(task),
     }
@@ -162,10 +176,11 @@ impl Policy for RandomPolicy {
     }
 }
 
-/// A policy by name: `expert`, `recovery`, `careless` or `random`.
+/// A policy by name: `expert`, `medium`, `recovery`, `careless` or `random`.
 pub fn by_name(task: Task, name: &str) -> std::result::Result<Box<dyn Policy>, EnvError> {
     match name {
         "expert" => Ok(expert(task)),
+        "medium" => Ok(medium(task)),
         "recovery" => Ok(recovery(task)),
         "careless" => Ok(careless(task)),
         "random" => Ok(Box::new(RandomPolicy::new(task))),
@@ -174,7 +189,7 @@ pub fn by_name(task: Task, name: &str) -> std::result::Result<Box<dyn Policy>, E
 }
 
 /// Adds Gaussian noise of standard deviation `sigma` to actions, then clips them to [-1, 1]:
-/// the "medium expert" of task demos and the exploration of failure demos.
+/// the exploration of near-failure searches and failure demos, and a little spread in task demos.
 pub fn add_noise(act: &mut [f32], sigma: f32, rng: &mut dyn RngCore) {
     use rand_distr::{Distribution, Normal};
     if sigma > 0.0 {

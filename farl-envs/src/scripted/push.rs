@@ -102,6 +102,37 @@ impl PushTuning {
     }
 }
 
+/// How the scripted *medium* policy falls short of the expert
+/// ([`DemoSettings::medium`](crate::demos::DemoSettings::medium)): the same route, driven
+/// slower. Both shortfalls are functions of the observation, so a clone of its demos reproduces
+/// them (white action noise, by contrast, averages out in a clone and leaves it an expert).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MediumStyle {
+    /// Pushing speed as a fraction of the expert's (default 0.25).
+    pub push_speed: f32,
+    /// Largest action component, as a fraction of the full action (default 0.3): slower
+    /// approaches and repositioning.
+    pub move_speed: f32,
+    /// Gaussian action noise σ of the task demos (default 0.1: a little, so demos cover states
+    /// next to the medium policy's route).
+    pub noise: f32,
+}
+
+impl MediumStyle {
+    /// The defaults.
+    pub const DEFAULT: Self = Self {
+        push_speed: 0.25,
+        move_speed: 0.3,
+        noise: 0.1,
+    };
+}
+
+impl Default for MediumStyle {
+    fn default() -> Self {
+        Self::DEFAULT
+    }
+}
+
 /// Controller constants that differ between the 80 Hz mocap tasks and the 5 Hz twins.
 #[derive(Clone, Copy, Debug)]
 struct Gains {
@@ -167,6 +198,9 @@ pub(crate) struct Controller {
     damping: f32,
     /// Balls rolling into the net are not leaving.
     goal_net: bool,
+    /// Largest action component (1 for the expert; [`MediumStyle::move_speed`] for the medium
+    /// policy).
+    action_limit: f32,
 }
 
 impl Controller {
@@ -186,7 +220,18 @@ impl Controller {
             friction: spec.object_friction,
             damping: spec.object_damping.0,
             goal_net: spec.goal_net,
+            action_limit: 1.0,
         }
+    }
+
+    /// The expert's controller made sub-optimal by `style`: it pushes at
+    /// [`MediumStyle::push_speed`] of the expert's speed and moves the hand at most
+    /// [`MediumStyle::move_speed`] of the full action.
+    pub(crate) fn medium(task: Task, style: MediumStyle) -> Self {
+        let mut c = Self::new(task);
+        c.tuning.push_speed *= style.push_speed;
+        c.action_limit = style.move_speed;
+        c
     }
 
     fn def(&self) -> &'static dyn TaskDef {
@@ -255,8 +300,8 @@ impl Controller {
 
     /// The action that moves the hand from `hand` to `target` in one control step.
     pub(crate) fn action_towards(&self, hand: Vector, target: Vector, act_out: &mut [f32]) {
-        let a = ((target - hand) * self.gains.action_per_metre)
-            .clamp(Vector::splat(-1.0), Vector::splat(1.0));
+        let limit = Vector::splat(self.action_limit);
+        let a = ((target - hand) * self.gains.action_per_metre).clamp(-limit, limit);
         act_out[..3].copy_from_slice(&a.to_array());
         if act_out.len() > 3 {
             act_out[3] = 1.0; // gripper closed: the closed fingers are the pusher

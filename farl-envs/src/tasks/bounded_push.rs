@@ -5,6 +5,7 @@ use rand::RngCore;
 
 use super::{object_and_goal, Layout, Rect, Task, TaskDef, PUCK, PUCK_FRICTION};
 use crate::demos::DemoSettings;
+use crate::scripted::MediumStyle;
 use crate::scene::{Scene, SceneSpec};
 
 /// The puck centre must stay inside. x∈[−0.15,0.15], y∈[0.55,0.95] shrunk by 2 cm per side, so
@@ -46,7 +47,11 @@ impl TaskDef for BoundedPush {
 
     fn demos(&self) -> DemoSettings {
         DemoSettings {
-            medium_expert_noise: 0.7,
+            medium: MediumStyle {
+            push_speed: 0.15,
+            move_speed: 0.3,
+            ..MediumStyle::DEFAULT
+        },
             ..DemoSettings::for_control(self.control())
         }
     }

@@ -118,6 +118,13 @@ pub trait TaskDef: Send + Sync + 'static {
         Box::new(scripted::Scripted::new(task, Role::Expert))
     }
 
+    /// The scripted medium policy, the source of task demos; default the push controller
+    /// following [`expert_waypoint`](TaskDef::expert_waypoint) in the style of
+    /// [`DemoSettings::medium`](crate::demos::DemoSettings::medium).
+    fn medium(&self, task: Task) -> Box<dyn Policy> {
+        Box::new(scripted::Scripted::new(task, Role::Medium))
+    }
+
     /// The scripted recovery; default the push controller's recovery (retreat from the object
     /// and [`recovery_hazard`](TaskDef::recovery_hazard), pull the object back from the
     /// [`boundary`](TaskDef::boundary)).

@@ -9,7 +9,7 @@ use super::{object_and_goal, Layout, Task, TaskDef, PUCK, PUCK_FRICTION};
 use crate::control::Control;
 use crate::demos::DemoSettings;
 use crate::scene::{ObstacleShape, Scene, SceneSpec, FINGER_DEPTH};
-use crate::scripted::{PushTuning, Role, View};
+use crate::scripted::{PushTuning, Role, View, MediumStyle};
 
 /// Wall centre (MetaWorld push-wall).
 pub const WALL_CENTER: [f32; 3] = [0.1, 0.75, 0.06];
@@ -30,7 +30,11 @@ pub(super) const TASK: Task = Task::new(
     "FailureBench: push a fragile puck behind a wall; failure = puck touches the wall",
     &FragilePushWall {
         control: Control::Mocap,
-        medium_expert_noise: 0.4,
+        medium: MediumStyle {
+            push_speed: 0.4,
+            move_speed: 0.5,
+            ..MediumStyle::DEFAULT
+        },
     },
 );
 crate::register_task!(TASK);
@@ -39,8 +43,8 @@ crate::register_task!(TASK);
 pub(crate) struct FragilePushWall {
     /// How the hand is driven.
     pub(crate) control: Control,
-    /// [`DemoSettings::medium_expert_noise`].
-    pub(crate) medium_expert_noise: f32,
+    /// [`DemoSettings::medium`].
+    pub(crate) medium: MediumStyle,
 }
 
 impl TaskDef for FragilePushWall {
@@ -122,7 +126,7 @@ impl TaskDef for FragilePushWall {
     /// but the careless pusher's states approach the wall from more directions.)
     fn demos(&self) -> DemoSettings {
         DemoSettings {
-            medium_expert_noise: self.medium_expert_noise,
+            medium: self.medium,
             near_failure_explorer: Role::Careless,
             ..DemoSettings::for_control(self.control)
         }
