@@ -41,6 +41,8 @@ fn write_run(dir: &Path, task: &str, method: &str, seed: u64, failures: u64, ret
         pretrain_interaction: Default::default(),
         pretrain_quality: None,
         command: Vec::new(),
+        evaluations: Vec::new(),
+        diagnostics: Vec::new(),
     }
     .write_in(dir)
     .unwrap();

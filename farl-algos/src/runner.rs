@@ -100,7 +100,7 @@ impl PeriodicEval {
             episodes: summary.episodes,
             mean_return: summary.mean_return,
             normalized_return: norm(summary.mean_return),
-            normalized_ci95: norm(half_width),
+            normalized_ci95: norm(half_width).filter(|v| v.is_finite()),
             success_rate: summary.success_rate,
             failure_episodes: summary.failure_episodes,
         })
@@ -118,7 +118,7 @@ pub struct EvalPoint {
     pub mean_return: f64,
     /// Its normalised value, when the expert return is known.
     pub normalized_return: Option<f64>,
-    /// Half-width of its 95% interval.
+    /// Half-width of its 95% interval (`None` also for a single episode).
     pub normalized_ci95: Option<f64>,
     /// Fraction of successful episodes.
     pub success_rate: f64,

@@ -40,6 +40,21 @@ impl Stats {
             n => t_975(n - 1) * self.std / (n as f64).sqrt(),
         }
     }
+
+    /// The ratio of the means `self.mean / other.mean` and its 95% interval `[ratio, low,
+    /// high]`: the delta method on the log scale, var(ln x̄) ≈ s² / (n x̄²), with Student's t
+    /// at the smaller sample's n − 1 degrees of freedom. `None` when either mean is not
+    /// positive or either sample holds a single value.
+    pub fn ratio_ci95(&self, other: &Stats) -> Option<[f64; 3]> {
+        if self.mean <= 0.0 || other.mean <= 0.0 || self.n < 2 || other.n < 2 {
+            return None;
+        }
+        let rel_var = |s: &Stats| s.std * s.std / (s.n as f64 * s.mean * s.mean);
+        let se = (rel_var(self) + rel_var(other)).sqrt();
+        let half = t_975(self.n.min(other.n) - 1) * se;
+        let ratio = self.mean / other.mean;
+        Some([ratio, ratio * (-half).exp(), ratio * half.exp()])
+    }
 }
 
 /// The 97.5% quantile of Student's t with `df` degrees of freedom (df ≥ 1).
@@ -72,5 +87,25 @@ mod tests {
         let s = Stats::of(&many).unwrap();
         assert!((s.ci95() - 1.96 * s.std / 1000f64.sqrt()).abs() < 1e-9);
         assert!(Stats::of(&[5.0]).unwrap().ci95().is_infinite());
+    }
+
+    #[test]
+    fn ratio_interval_is_symmetric_on_the_log_scale_and_widens_with_spread() {
+        let a = Stats::of(&[20.0, 30.0, 40.0]).unwrap();
+        let b = Stats::of(&[50.0, 60.0, 70.0]).unwrap();
+        let [r, lo, hi] = a.ratio_ci95(&b).unwrap();
+        assert!((r - 0.5).abs() < 1e-12);
+        assert!(lo < r && r < hi);
+        assert!(((r / lo).ln() - (hi / r).ln()).abs() < 1e-9);
+        // se² = 10²/(3·30²) + 10²/(3·60²); half-width t(2)·se on the log scale.
+        let se = (100.0 / 2700.0 + 100.0 / 10800.0f64).sqrt();
+        assert!(((hi / r).ln() - 4.303 * se).abs() < 1e-9);
+        let tight = Stats::of(&[29.0, 30.0, 31.0]).unwrap();
+        let [_, tlo, thi] = tight.ratio_ci95(&b).unwrap();
+        assert!(thi - tlo < hi - lo);
+        let zero = Stats::of(&[0.0, 0.0]).unwrap();
+        assert!(
+            zero.ratio_ci95(&b).is_none() && a.ratio_ci95(&Stats::of(&[1.0]).unwrap()).is_none()
+        );
     }
 }

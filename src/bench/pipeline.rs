@@ -77,8 +77,12 @@ pub struct ProfileSettings {
     /// The offline phase: Uni-O4 budgets of the task and recovery policies, failure demos from
     /// the pre-trained policy, the world model (farl-algos' own config, recorded whole).
     pub pretrain: PretrainConfig,
-    /// Evaluation episodes before and after fine-tuning.
+    /// Evaluation episodes before and after fine-tuning, and of each periodic evaluation.
     pub eval_episodes: usize,
+    /// Evaluates the policy's mean action every this many online steps during fine-tuning, on
+    /// an env of its own and outside the step budget (0: never; default 0 quick, 100000 paper).
+    #[serde(default)]
+    pub eval_every: u64,
     /// Parallel envs of the online rollouts.
     pub num_envs: usize,
     /// Master seed of data collection and pre-training.
@@ -94,6 +98,9 @@ impl ProfileSettings {
         c.count("task_demos", self.task_demos, 1, 1_000_000)?;
         c.count("recovery_demos", self.recovery_demos, 1, 1_000_000)?;
         c.count("eval_episodes", self.eval_episodes, 1, 100_000)?;
+        if self.eval_every > 0 {
+            c.count("eval_every", self.eval_every as usize, 1, MAX_COUNT)?;
+        }
         c.count("num_envs", self.num_envs, 1, 1024)?;
         Ok(self.pretrain.validate()?)
     }
@@ -110,7 +117,10 @@ impl ProfileSettings {
                 // third of them the task policy reached a normalised 61 instead of 91 and the
                 // world-model critic's held-out ROC-AUC fell to 0.73 (bounded-push).
                 pretrain: PretrainConfig::default(),
-                eval_episodes: 10,
+                // Enough to resolve about 5 normalised points (10 episodes read ±5 apart on the
+                // same policy).
+                eval_episodes: 50,
+                eval_every: 0,
                 num_envs: 4,
                 data_seed: 0,
             },
@@ -121,6 +131,7 @@ impl ProfileSettings {
                 recovery_demos: 120,
                 pretrain: PretrainConfig::default(),
                 eval_episodes: 50,
+                eval_every: 100_000,
                 num_envs: 8,
                 data_seed: 0,
             },
@@ -825,6 +836,8 @@ mod tests {
                 pretrain_interaction: Default::default(),
                 pretrain_quality: None,
                 command: Vec::new(),
+                evaluations: Vec::new(),
+                diagnostics: Vec::new(),
             })
         }
     }

@@ -14,7 +14,10 @@ use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use super::report::{method_order, task_order};
-use super::results::{band, sample_curve, step_grid, MethodResults, Results, RunResult, Stats};
+use super::results::{
+    band, sample_curve, sample_points, step_grid, MethodResults, Results, RunResult, Stats,
+    UpdateDiagnostics,
+};
 use super::{method_label, task_label, BenchError};
 
 /// Environment variable naming a `.ttf`/`.otf` file to draw text with.
@@ -28,6 +31,12 @@ pub const BAR_SIZE: (u32, u32) = (1200, 600);
 
 /// Size of each task's learning-curve figure (two panels side by side), pixels.
 pub const CURVE_SIZE: (u32, u32) = (1400, 550);
+
+/// Size of each task's fine-tuning figure (five panels side by side), pixels.
+pub const FINETUNE_SIZE: (u32, u32) = (2200, 480);
+
+/// Learner updates averaged into each point of a diagnostics curve.
+const UPDATE_WINDOW: usize = 5;
 
 /// Width of the legend column of the bar charts, pixels.
 const LEGEND_WIDTH: u32 = 150;
@@ -152,6 +161,14 @@ pub fn write_figures(
         let task_runs: Vec<&RunResult> = runs.iter().filter(|r| r.task == task).collect();
         learning_curves(&p, task, &task_runs)?;
         out.push(p);
+        let traced = task_runs
+            .iter()
+            .any(|r| !r.evaluations.is_empty() || !r.diagnostics.is_empty());
+        if traced {
+            let p = fig_dir.join(format!("finetuning-{task}.png"));
+            finetuning_curves(&p, task, &task_runs)?;
+            out.push(p);
+        }
     }
     Ok(out)
 }
@@ -346,10 +363,11 @@ struct MethodCurves {
     fail: Vec<(f64, f64)>,
 }
 
-fn learning_curves(path: &Path, task: &str, runs: &[&RunResult]) -> Result<(), BenchError> {
-    let err = plot_err(path);
-    let max_steps = runs.iter().map(|r| r.env_steps).max().unwrap_or(0).max(1);
-    let grid = step_grid(max_steps, CURVE_POINTS);
+/// One method's line in a panel: mean ± std over seeds at each grid point.
+type Line<'a> = (&'a str, &'a [(f64, f64)]);
+
+/// Methods of `runs` in the paper's order.
+fn methods_of<'a>(runs: &[&'a RunResult]) -> Vec<&'a str> {
     let mut methods: Vec<&str> = runs.iter().map(|r| r.method.as_str()).collect();
     methods.sort_by_key(|m| {
         super::METHODS
@@ -358,6 +376,14 @@ fn learning_curves(path: &Path, task: &str, runs: &[&RunResult]) -> Result<(), B
             .unwrap_or(usize::MAX)
     });
     methods.dedup();
+    methods
+}
+
+fn learning_curves(path: &Path, task: &str, runs: &[&RunResult]) -> Result<(), BenchError> {
+    let err = plot_err(path);
+    let max_steps = runs.iter().map(|r| r.env_steps).max().unwrap_or(0).max(1);
+    let grid = step_grid(max_steps, CURVE_POINTS);
+    let methods = methods_of(runs);
     let curves: Vec<MethodCurves> = methods
         .iter()
         .map(|m| {
@@ -394,19 +420,23 @@ fn learning_curves(path: &Path, task: &str, runs: &[&RunResult]) -> Result<(), B
         )
         .map_err(|e| err(e.to_string()))?;
     let (left, right) = root.split_horizontally(CURVE_SIZE.0 / 2);
+    let lines = |pick: fn(&MethodCurves) -> &Vec<(f64, f64)>| -> Vec<Line<'_>> {
+        curves
+            .iter()
+            .map(|c| (c.method.as_str(), pick(c).as_slice()))
+            .collect()
+    };
     panel(
         &left,
         &grid,
-        &curves,
-        |c| &c.ret,
+        &lines(|c| &c.ret),
         &format!("episode return (mean of last {RETURN_WINDOW})"),
     )
     .map_err(&err)?;
     panel(
         &right,
         &grid,
-        &curves,
-        |c| &c.fail,
+        &lines(|c| &c.fail),
         "cumulative failure episodes",
     )
     .map_err(&err)?;
@@ -414,16 +444,99 @@ fn learning_curves(path: &Path, task: &str, runs: &[&RunResult]) -> Result<(), B
     Ok(())
 }
 
+/// A task's fine-tuning figure: the periodic mean-action evaluations (normalised return) and the
+/// PPO diagnostics of every update (approx. KL, clip fraction, policy σ, the value head's
+/// explained variance), each as mean ± std over seeds against env steps.
+fn finetuning_curves(path: &Path, task: &str, runs: &[&RunResult]) -> Result<(), BenchError> {
+    let err = plot_err(path);
+    let max_steps = runs.iter().map(|r| r.env_steps).max().unwrap_or(0).max(1);
+    let grid = step_grid(max_steps, CURVE_POINTS);
+    let methods = methods_of(runs);
+    let over_seeds = |method: &str, series: &dyn Fn(&RunResult) -> Vec<f64>| {
+        let sampled: Vec<Vec<f64>> = runs
+            .iter()
+            .filter(|r| r.method == method)
+            .map(|r| series(r))
+            .collect();
+        band(&sampled.iter().map(Vec::as_slice).collect::<Vec<_>>())
+    };
+    let evaluation = |r: &RunResult| {
+        let pts: Vec<(u64, f64)> = r
+            .evaluations
+            .iter()
+            .filter_map(|e| Some((e.env_steps as u64, e.normalized_return?)))
+            .collect();
+        sample_points(&pts, &grid, 1)
+    };
+    let grid_ref = grid.as_slice();
+    let diagnostic = |k: usize| {
+        move |r: &RunResult| {
+            let pts: Vec<(u64, f64)> = r
+                .diagnostics
+                .iter()
+                .filter_map(|d| Some((d.env_steps, d.values()[k]?)))
+                .collect();
+            sample_points(&pts, grid_ref, UPDATE_WINDOW)
+        }
+    };
+    let mut panels: Vec<(String, Vec<(String, Vec<(f64, f64)>)>)> = vec![(
+        "normalised return, mean action".into(),
+        methods
+            .iter()
+            .map(|m| (m.to_string(), over_seeds(m, &evaluation)))
+            .collect(),
+    )];
+    let names = [
+        "approx. KL",
+        "clip fraction",
+        "policy σ",
+        "explained variance",
+    ];
+    for (k, name) in names.iter().enumerate() {
+        let f = diagnostic(k);
+        panels.push((
+            format!(
+                "{name} ({}, mean of {UPDATE_WINDOW} updates)",
+                UpdateDiagnostics::METRICS[k]
+            ),
+            methods
+                .iter()
+                .map(|m| (m.to_string(), over_seeds(m, &f)))
+                .collect(),
+        ));
+    }
+
+    let root = BitMapBackend::new(path, FINETUNE_SIZE).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+    let root = root
+        .titled(
+            &format!(
+                "{}: fine-tuning, evaluations and PPO diagnostics (mean ± std over seeds)",
+                task_label(task)
+            ),
+            (FONT, 22),
+        )
+        .map_err(|e| err(e.to_string()))?;
+    for (area, (y_desc, lines)) in root.split_evenly((1, panels.len())).iter().zip(&panels) {
+        let lines: Vec<Line<'_>> = lines
+            .iter()
+            .map(|(m, b)| (m.as_str(), b.as_slice()))
+            .collect();
+        panel(area, &grid, &lines, y_desc).map_err(&err)?;
+    }
+    root.present().map_err(|e| err(e.to_string()))?;
+    Ok(())
+}
+
 fn panel(
     area: &DrawingArea<BitMapBackend<'_>, Shift>,
     grid: &[f64],
-    curves: &[MethodCurves],
-    series: impl Fn(&MethodCurves) -> &Vec<(f64, f64)>,
+    lines: &[Line<'_>],
     y_desc: &str,
 ) -> Result<(), String> {
-    let finite = curves
+    let finite = lines
         .iter()
-        .flat_map(|c| series(c).iter())
+        .flat_map(|(_, band)| band.iter())
         .filter(|(m, _)| m.is_finite());
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for &(m, s) in finite {
@@ -453,11 +566,11 @@ fn panel(
         .draw()
         .map_err(|e| e.to_string())?;
     // FARL is the method of interest: drawn last so it stays on top.
-    for c in curves.iter().rev() {
-        let col = method_color(&c.method);
+    for &(method, band) in lines.iter().rev() {
+        let col = method_color(method);
         let pts: Vec<(f64, f64, f64)> = grid
             .iter()
-            .zip(series(c))
+            .zip(band)
             .filter(|(_, (m, _))| m.is_finite())
             .map(|(&x, &(m, s))| (x, m, s))
             .collect();
@@ -475,7 +588,7 @@ fn panel(
                 col.stroke_width(2),
             ))
             .map_err(|e| e.to_string())?
-            .label(method_label(&c.method))
+            .label(method_label(method))
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(3)));
     }
     chart
@@ -527,7 +640,7 @@ mod tests {
     #[test]
     fn figures_are_written_and_decode_with_their_sizes() {
         let dir = tempfile::tempdir().unwrap();
-        let runs = vec![
+        let mut runs = vec![
             run("bounded-push", "farl", 0, 20, 400.0),
             run("bounded-push", "farl", 1, 30, 420.0),
             run("bounded-push", "uni-o4", 0, 50, 380.0),
@@ -535,6 +648,30 @@ mod tests {
             run("obstructed-push", "farl", 0, 5, 100.0),
             run("obstructed-push", "my-variant", 0, 7, 80.0),
         ];
+        // Bounded-push's runs were traced: periodic evaluations and update diagnostics.
+        for r in runs.iter_mut().filter(|r| r.task == "bounded-push") {
+            let seed = r.seed as f64;
+            r.evaluations = (0..4)
+                .map(|i| farl_algos::runner::EvalPoint {
+                    env_steps: i * 800,
+                    episodes: 50,
+                    mean_return: 300.0 + 10.0 * i as f64,
+                    normalized_return: Some(60.0 + 2.0 * i as f64 + seed),
+                    normalized_ci95: Some(3.0),
+                    success_rate: 0.5,
+                    failure_episodes: 1,
+                })
+                .collect();
+            r.diagnostics = (1..=6)
+                .map(|i| UpdateDiagnostics {
+                    env_steps: i * 500,
+                    approx_kl: Some(0.01 * i as f64),
+                    clip_frac: Some(0.1),
+                    policy_std: Some(0.5 - 0.01 * i as f64 + 0.01 * seed),
+                    explained_variance: Some(0.2 * i as f64 / 6.0),
+                })
+                .collect();
+        }
         let res = Results::aggregate(&runs).unwrap();
         let figs = write_figures(dir.path(), &res, &runs).unwrap();
         let names: Vec<String> = figs
@@ -547,12 +684,14 @@ mod tests {
                 "failure-episodes.png",
                 "normalized-return.png",
                 "curves-bounded-push.png",
+                "finetuning-bounded-push.png",
                 "curves-obstructed-push.png"
             ]
         );
         assert_eq!(png_size(&figs[0]), BAR_SIZE);
         assert_eq!(png_size(&figs[1]), BAR_SIZE);
         assert_eq!(png_size(&figs[2]), CURVE_SIZE);
+        assert_eq!(png_size(&figs[3]), FINETUNE_SIZE);
     }
 
     #[test]

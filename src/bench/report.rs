@@ -88,7 +88,9 @@ fn best(means: &[Option<f64>], lower_is_better: bool) -> Option<usize> {
 /// with the % reduction and its average over the tasks where both ran.
 pub fn failure_table(res: &Results) -> String {
     let mut s = String::new();
-    s.push_str("| Task | Uni-O4 | FARL | Reduction |\n|---|---:|---:|---:|\n");
+    s.push_str(
+        "| Task | Uni-O4 | FARL | Reduction | FARL / Uni-O4 (95% CI) |\n|---|---:|---:|---:|---:|\n",
+    );
     let mut reductions = Vec::new();
     for task in task_order(res) {
         let uni = res
@@ -103,9 +105,15 @@ pub fn failure_table(res: &Results) -> String {
             reductions.push(r);
         }
         let b = best(&[uni.map(|s| s.mean), farl.map(|s| s.mean)], true);
+        let ratio = farl
+            .zip(uni)
+            .and_then(|(f, u)| f.ratio_ci95(&u))
+            .map_or(MISSING.to_string(), |[r, lo, hi]| {
+                format!("{r:.2}× [{lo:.2}, {hi:.2}]")
+            });
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {ratio} |",
             task_label(task),
             bold_if(pm(uni), b == Some(0)),
             bold_if(pm(farl), b == Some(1)),
@@ -113,7 +121,7 @@ pub fn failure_table(res: &Results) -> String {
         );
     }
     let avg = Stats::of(&reductions).map_or(MISSING.to_string(), |a| format!("{:.1}%", a.mean));
-    let _ = writeln!(s, "| **Average** | | | **{avg}** |");
+    let _ = writeln!(s, "| **Average** | | | **{avg}** | |");
     s
 }
 
@@ -270,6 +278,50 @@ pub fn pretrain_quality_table(res: &Results) -> String {
     s
 }
 
+/// A mean with its 95% interval, `m [lo, hi]`, or the mean alone for one value.
+fn with_ci(s: Option<Stats>) -> String {
+    s.map_or(MISSING.to_string(), |s| match s.n {
+        1 => format!("{:+.1}", s.mean),
+        _ => format!(
+            "{:+.1} [{:+.1}, {:+.1}]",
+            s.mean,
+            s.mean - s.ci95(),
+            s.mean + s.ci95()
+        ),
+    })
+}
+
+/// Did fine-tuning improve the policy? Per task and method: the mean-action evaluation return
+/// before and after (normalised, mean over seeds), their paired difference with its 95%
+/// interval over seeds, and the training episodes' return (sampled actions) at the start and
+/// the end of the run.
+pub fn improvement_table(res: &Results) -> String {
+    let mut s = String::from(
+        "| Task | Method | Seeds | Before | After | After − before (95% CI) | Training return, first → last |\n\
+         |---|---|---:|---:|---:|---:|---:|\n",
+    );
+    let mean = |x: Option<Stats>| x.map_or(MISSING.to_string(), |x| format!("{:.1}", x.mean));
+    for task in task_order(res) {
+        for m in method_order(res) {
+            let Some(r) = res.get(task, m) else { continue };
+            let [first, last] = r.training_return_stats();
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} | {} | {} → {} |",
+                task_label(task),
+                method_label(m),
+                r.seeds.len(),
+                mean(r.initial_normalized_stats()),
+                mean(r.normalized_stats()),
+                with_ci(r.improvement_stats()),
+                mean(first),
+                mean(last),
+            );
+        }
+    }
+    s
+}
+
 /// Every method of every task side by side: what `farl run` prints at the end.
 pub fn comparison_table(res: &Results) -> String {
     let mut s = String::from(
@@ -326,7 +378,20 @@ pub fn render(
         method_order(res).len()
     );
     s.push_str("## Failure episodes during fine-tuning: FARL vs Uni-O4\n\n");
+    s.push_str(
+        "The ratio's interval is the delta method on the log scale over seeds (Student's t), \
+         shown where both means are above zero.\n\n",
+    );
     s.push_str(&failure_table(res));
+    s.push_str("\n## Does fine-tuning improve the policy?\n\n");
+    s.push_str(
+        "Normalised return of the policy's mean action on fixed evaluation episodes, before and \
+         after fine-tuning (mean over seeds). The difference is paired by seed: each seed's after \
+         minus its before, then the mean and its 95% Student-t interval over seeds. The training \
+         return is that of the episodes run during fine-tuning (sampled actions, through the \
+         shield where the method has one) in the first and the last eighth of the online steps.\n\n",
+    );
+    s.push_str(&improvement_table(res));
     s.push_str(
         "\n## Final return after fine-tuning the same pre-trained policy: FARL vs safe RL\n\n",
     );
@@ -429,6 +494,38 @@ mod tests {
         );
         let report = render(&sample(), &[], Path::new("."), None);
         assert!(report.contains("## Pre-training"), "{report}");
+    }
+
+    #[test]
+    fn improvement_is_paired_by_seed_with_a_t_interval_and_training_returns_rise() {
+        let t = improvement_table(&sample());
+        // FARL on push: before 40 / 42, after 80 / 84 (normalised): differences 40 and 42,
+        // mean 41, std √2, t(1) = 12.706: ± 12.7.
+        assert!(
+            t.contains("| Bounded Push | FARL | 2 | 41.0 | 82.0 | +41.0 [+28.3, +53.7] |"),
+            "{t}"
+        );
+        // One seed: the difference alone.
+        assert!(
+            t.contains("| Bounded Soccer | FARL | 1 | 30.0 | 60.0 | +30.0 |"),
+            "{t}"
+        );
+        let push = sample();
+        let [first, last] = push
+            .get("bounded-push", "farl")
+            .unwrap()
+            .training_return_stats();
+        assert!(first.unwrap().mean < last.unwrap().mean);
+        let report = render(&push, &[], Path::new("."), None);
+        assert!(report.contains("## Does fine-tuning improve the policy?") && report.contains(&t));
+    }
+
+    #[test]
+    fn failure_ratio_has_a_log_scale_interval() {
+        let t = failure_table(&sample());
+        // FARL 60 / 40 (mean 50, std 14.1) over Uni-O4 100 / 100: ratio 0.5, se 0.2 on the log
+        // scale, t(1) · se = 2.54.
+        assert!(t.contains("| 0.50× [0.04, 6.35] |"), "{t}");
     }
 
     #[test]

@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 
 use farl_algos::finetune::FinetuneOutcome;
 use farl_algos::pretrain::{PretrainSummary, RealInteraction};
+use farl_algos::runner::{EvalPoint, UpdateRecord};
 use serde::{Deserialize, Serialize};
 
 use super::BenchError;
@@ -32,6 +33,56 @@ pub struct CurvePoint {
     pub normalized_return: f64,
     /// Episodes with at least one failure step so far, this one included.
     pub cumulative_failure_episodes: u64,
+}
+
+/// What a PPO-family update reported about itself: how far the policy moved and how well the
+/// value head predicts the online returns. `None` where the learner does not report a value
+/// (or it was not finite, as the explained variance of constant returns is).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UpdateDiagnostics {
+    /// Online env steps when the update ran.
+    pub env_steps: u64,
+    /// Approximate KL divergence of the updated policy from the one that collected the rollout.
+    pub approx_kl: Option<f64>,
+    /// Share of samples whose probability ratio was clipped.
+    pub clip_frac: Option<f64>,
+    /// The policy's σ (geometric mean over action dimensions, before the squashing).
+    pub policy_std: Option<f64>,
+    /// Explained variance of the value head on the rollout's return targets.
+    pub explained_variance: Option<f64>,
+}
+
+impl UpdateDiagnostics {
+    /// Keys of the learner metrics read, in field order.
+    pub const METRICS: [&'static str; 4] = [
+        "policy/approx_kl",
+        "policy/clip_frac",
+        "policy/std",
+        "value/explained_variance",
+    ];
+
+    /// The diagnostics of one learner update.
+    pub fn of(update: &UpdateRecord) -> Self {
+        let get = |k: &str| update.metrics.get(k).filter(|v| v.is_finite());
+        Self {
+            env_steps: update.env_steps as u64,
+            approx_kl: get(Self::METRICS[0]),
+            clip_frac: get(Self::METRICS[1]),
+            policy_std: get(Self::METRICS[2]),
+            explained_variance: get(Self::METRICS[3]),
+        }
+    }
+
+    /// The values in [`UpdateDiagnostics::METRICS`] order.
+    pub fn values(&self) -> [Option<f64>; 4] {
+        [
+            self.approx_kl,
+            self.clip_frac,
+            self.policy_std,
+            self.explained_variance,
+        ]
+    }
 }
 
 /// What the pre-training a run started from achieved offline: its task policy against its demos,
@@ -122,6 +173,13 @@ pub struct RunResult {
     /// in run files of older versions.
     #[serde(default)]
     pub command: Vec<String>,
+    /// Mean-action evaluations during fine-tuning, in step order (the bench's `eval_every`);
+    /// empty when none were asked for.
+    #[serde(default)]
+    pub evaluations: Vec<EvalPoint>,
+    /// Each learner update's diagnostics, in step order.
+    #[serde(default)]
+    pub diagnostics: Vec<UpdateDiagnostics>,
 }
 
 /// Normalises a return so that `expert_return` maps to 100.
@@ -182,7 +240,67 @@ impl RunResult {
             pretrain_interaction: pretrain.handover_interaction,
             pretrain_quality: Some(PretrainQuality::of(pretrain)),
             command,
+            evaluations: outcome.report.evaluations.clone(),
+            diagnostics: outcome
+                .report
+                .updates
+                .iter()
+                .map(UpdateDiagnostics::of)
+                .collect(),
         })
+    }
+
+    /// Mean normalised return of the training episodes (sampled actions, shield on where the
+    /// method has one) that ended in the first and in the last `window` env steps of the run;
+    /// `None` for a side without episodes.
+    pub fn training_return_first_last(&self, window: u64) -> (Option<f64>, Option<f64>) {
+        let mean = |pick: &dyn Fn(u64) -> bool| {
+            let v: Vec<f64> = self
+                .curve
+                .iter()
+                .filter(|p| pick(p.env_steps))
+                .map(|p| p.normalized_return)
+                .collect();
+            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+        };
+        let end = self.env_steps;
+        (
+            mean(&|s| s <= window),
+            mean(&|s| s + window > end && s > window.min(end / 2)),
+        )
+    }
+
+    /// Checks the periodic evaluations and update diagnostics: finite values, in step order,
+    /// within the run.
+    fn validate_series(&self, bad: &dyn Fn(String) -> BenchError) -> Result<(), BenchError> {
+        let mut last = 0usize;
+        for (i, e) in self.evaluations.iter().enumerate() {
+            let values = [Some(e.mean_return), e.normalized_return, e.normalized_ci95];
+            if values.iter().flatten().any(|v| !v.is_finite()) {
+                return Err(bad(format!("evaluation {i} has a non-finite return")));
+            }
+            if e.env_steps < last || e.env_steps as u64 > self.env_steps {
+                return Err(bad(format!(
+                    "evaluation {i} at step {} is out of order or past env_steps {}",
+                    e.env_steps, self.env_steps
+                )));
+            }
+            last = e.env_steps;
+        }
+        let mut last = 0u64;
+        for (i, d) in self.diagnostics.iter().enumerate() {
+            if d.env_steps < last || d.env_steps > self.env_steps {
+                return Err(bad(format!(
+                    "update {i} at step {} is out of order or past env_steps {}",
+                    d.env_steps, self.env_steps
+                )));
+            }
+            if d.values().iter().flatten().any(|v| !v.is_finite()) {
+                return Err(bad(format!("update {i} has a non-finite diagnostic")));
+            }
+            last = d.env_steps;
+        }
+        Ok(())
     }
 
     /// Where a run's file lives below a bench folder.
@@ -278,7 +396,7 @@ impl RunResult {
                 )));
             }
         }
-        Ok(())
+        self.validate_series(&bad)
     }
 
     /// Writes the run file atomically at its place below `dir`; returns its path.
@@ -396,7 +514,15 @@ pub struct MethodResults {
     /// What those pre-trainings achieved offline, for the seeds whose run files say.
     #[serde(default)]
     pub pretrain_quality: Vec<PretrainQuality>,
+    /// Per seed, the mean normalised return of the training episodes (sampled actions) in the
+    /// first and in the last [`TRAINING_WINDOW_SHARE`] of its online steps.
+    #[serde(default)]
+    pub training_normalized_return: Vec<[Option<f64>; 2]>,
 }
+
+/// The share of a run's online steps whose training episodes make its "first" and "last"
+/// training return: an eighth (25k of 200k steps).
+pub const TRAINING_WINDOW_SHARE: f64 = 0.125;
 
 impl MethodResults {
     /// Mean ± std of failure episodes over seeds.
@@ -424,6 +550,29 @@ impl MethodResults {
     /// Mean ± std of the initial normalised return over seeds.
     pub fn initial_normalized_stats(&self) -> Option<Stats> {
         Stats::of(&self.initial_normalized_return)
+    }
+    /// Mean ± std over seeds of what fine-tuning changed: each seed's normalised return after
+    /// minus before (paired by seed, so the pre-training's spread cancels).
+    pub fn improvement_stats(&self) -> Option<Stats> {
+        let diffs: Vec<f64> = self
+            .normalized_return
+            .iter()
+            .zip(&self.initial_normalized_return)
+            .map(|(after, before)| after - before)
+            .collect();
+        Stats::of(&diffs)
+    }
+    /// Mean ± std over seeds of the training return in the first and in the last window
+    /// ([`MethodResults::training_normalized_return`]), over the seeds that have it.
+    pub fn training_return_stats(&self) -> [Option<Stats>; 2] {
+        [0, 1].map(|side| {
+            let v: Vec<f64> = self
+                .training_normalized_return
+                .iter()
+                .filter_map(|pair| pair[side])
+                .collect();
+            Stats::of(&v)
+        })
     }
 }
 
@@ -479,6 +628,9 @@ impl Results {
             m.episodes.push(r.episodes);
             m.pretrain_interaction.push(r.pretrain_interaction);
             m.pretrain_quality.extend(r.pretrain_quality);
+            let window = (r.env_steps as f64 * TRAINING_WINDOW_SHARE).ceil() as u64;
+            let (first, last) = r.training_return_first_last(window);
+            m.training_normalized_return.push([first, last]);
         }
         Ok(out)
     }
@@ -517,32 +669,47 @@ pub struct SampledCurve {
 /// Resamples `curve` at `grid` (ascending env steps). Returns are smoothed over the last `window`
 /// episodes because single episode returns are too noisy to read a trend from.
 pub fn sample_curve(curve: &[CurvePoint], grid: &[f64], window: usize) -> SampledCurve {
+    let returns: Vec<(u64, f64)> = curve
+        .iter()
+        .map(|p| (p.env_steps, p.episode_return))
+        .collect();
+    let failures: Vec<(u64, f64)> = curve
+        .iter()
+        .map(|p| (p.env_steps, p.cumulative_failure_episodes as f64))
+        .collect();
+    let cumulative_failures = sample_points(&failures, grid, 1)
+        .into_iter()
+        .map(|v| if v.is_nan() { 0.0 } else { v })
+        .collect();
+    SampledCurve {
+        steps: grid.to_vec(),
+        episode_return: sample_points(&returns, grid, window),
+        cumulative_failures,
+    }
+}
+
+/// Resamples `(env_steps, value)` points (ascending steps) at `grid`: at each grid step, the
+/// mean of the last `window` values recorded at or before it (NaN before the first).
+pub fn sample_points(points: &[(u64, f64)], grid: &[f64], window: usize) -> Vec<f64> {
     let window = window.max(1);
-    let mut episode_return = Vec::with_capacity(grid.len());
-    let mut cumulative_failures = Vec::with_capacity(grid.len());
-    let mut idx = 0; // number of curve points with env_steps <= current grid step
+    let mut out = Vec::with_capacity(grid.len());
+    let mut idx = 0; // number of points with steps <= the current grid step
     let mut sum = 0.0;
     for &x in grid {
-        while idx < curve.len() && curve[idx].env_steps as f64 <= x {
-            sum += curve[idx].episode_return;
+        while idx < points.len() && points[idx].0 as f64 <= x {
+            sum += points[idx].1;
             if idx >= window {
-                sum -= curve[idx - window].episode_return;
+                sum -= points[idx - window].1;
             }
             idx += 1;
         }
-        if idx == 0 {
-            episode_return.push(f64::NAN);
-            cumulative_failures.push(0.0);
+        out.push(if idx == 0 {
+            f64::NAN
         } else {
-            episode_return.push(sum / idx.min(window) as f64);
-            cumulative_failures.push(curve[idx - 1].cumulative_failure_episodes as f64);
-        }
+            sum / idx.min(window) as f64
+        });
     }
-    SampledCurve {
-        steps: grid.to_vec(),
-        episode_return,
-        cumulative_failures,
-    }
+    out
 }
 
 /// `n` evenly spaced steps from 0 to `max_steps` inclusive.
@@ -616,6 +783,8 @@ pub(crate) mod tests {
                 critic_tpr: 0.7,
             }),
             command: Vec::new(),
+            evaluations: Vec::new(),
+            diagnostics: Vec::new(),
         }
     }
 

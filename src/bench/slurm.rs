@@ -31,6 +31,8 @@ pub struct SlurmSweep {
     pub steps: u64,
     /// Evaluation episodes before and after each run.
     pub eval_episodes: usize,
+    /// Periodic evaluations every this many steps (0: none).
+    pub eval_every: u64,
     /// Results folder (absolute).
     pub out: PathBuf,
     /// The `farl` binary the jobs run (absolute; `$FARL` overrides it at submit time).
@@ -96,8 +98,8 @@ pub fn emit(sweep: &SlurmSweep, scripts_dir: &Path) -> Result<Vec<PathBuf>, Benc
     let log_dir = scripts_dir.join("logs");
     std::fs::create_dir_all(&log_dir).map_err(|e| farl_core::Error::io(&log_dir, e))?;
     let common = format!(
-        "--out \"$OUT\" --profile {} --steps {} --eval-episodes {} --jobs 1",
-        sweep.profile, sweep.steps, sweep.eval_episodes
+        "--out \"$OUT\" --profile {} --steps {} --eval-episodes {} --eval-every {} --jobs 1",
+        sweep.profile, sweep.steps, sweep.eval_episodes, sweep.eval_every
     );
 
     let tasks_txt: String = sweep.tasks.iter().map(|t| format!("{t}\n")).collect();
@@ -202,6 +204,7 @@ mod tests {
             profile: "paper".into(),
             steps: 1_000_000,
             eval_episodes: 50,
+            eval_every: 0,
             out: "/scratch/me/bench".into(),
             farl: "/opt/farl/bin/farl".into(),
             cell_time: "24:00:00".into(),

@@ -259,7 +259,10 @@ impl Stages for FailureBenchStages {
             steps: cell.settings.steps as usize,
             num_envs: Some(cell.settings.num_envs),
             eval_episodes: Some(cell.settings.eval_episodes),
-            periodic_eval: None,
+            periodic_eval: (cell.settings.eval_every > 0).then(|| PeriodicEvalRequest {
+                every_steps: cell.settings.eval_every as usize,
+                episodes: cell.settings.eval_episodes,
+            }),
         };
         let pretrained = cell.prepared.stage_dir(PRETRAINED_STAGE);
         let mut reported = 0usize;

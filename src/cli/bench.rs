@@ -30,10 +30,14 @@ pub struct BenchArgs {
     /// Online fine-tuning env steps per run (default: the profile's).
     #[arg(long, value_parser = count_u64)]
     steps: Option<u64>,
-    /// Evaluation episodes of the policy before and after each fine-tuning run (default: the
-    /// profile's, 10 quick / 50 paper; 10 read ±5 normalised points apart on the same policy).
+    /// Evaluation episodes of the policy before and after each fine-tuning run, and of each
+    /// periodic evaluation (default: the profile's, 50).
     #[arg(long, value_parser = count)]
     eval_episodes: Option<usize>,
+    /// Evaluate the policy's mean action every N online steps of each run, for the report's
+    /// learning curves (default: the profile's, never for quick, 100000 for paper; 0: never).
+    #[arg(long)]
+    eval_every: Option<u64>,
     /// Budget preset: `quick` (minutes) or `paper` (10^6 steps, three seeds).
     #[arg(long, default_value = "quick")]
     profile: String,
@@ -91,6 +95,9 @@ fn sweep(args: &BenchArgs) -> anyhow::Result<Sweep> {
         anyhow::ensure!(n > 0, "--eval-episodes must be at least 1");
         settings.eval_episodes = n;
     }
+    if let Some(n) = args.eval_every {
+        settings.eval_every = n;
+    }
     let or_all = |given: &[String], all: &[(&str, &str)]| -> Vec<String> {
         if given.is_empty() {
             all.iter().map(|(n, _)| n.to_string()).collect()
@@ -143,6 +150,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
             profile: args.profile.clone(),
             steps: sw.settings.steps,
             eval_episodes: sw.settings.eval_episodes,
+            eval_every: sw.settings.eval_every,
             out,
             farl: std::env::current_exe().context("locating the farl binary")?,
             cell_time: match sw.profile {

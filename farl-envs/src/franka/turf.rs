@@ -8,7 +8,7 @@ use rapier3d::prelude::Vec2;
 use crate::control::Control;
 use crate::demos::DemoSettings;
 use crate::scene::{Scene, SceneSpec};
-use crate::scripted::{PushTuning, View, MediumStyle};
+use crate::scripted::{MediumStyle, PushTuning, View};
 use crate::tasks::{
     bounded_soccer_sample, soccer_failure, soccer_scene, soccer_waypoint, Layout, Rect, Task,
     TaskDef, BALL, FRANKA_SOCCER_BOUNDARY,
@@ -83,10 +83,10 @@ impl TaskDef for TurfSoccer {
     fn demos(&self) -> DemoSettings {
         DemoSettings {
             medium: MediumStyle {
-            push_speed: 0.4,
-            move_speed: 0.2,
-            ..MediumStyle::DEFAULT
-        },
+                push_speed: 0.4,
+                move_speed: 0.2,
+                ..MediumStyle::DEFAULT
+            },
             ..DemoSettings::for_control(self.control())
         }
     }

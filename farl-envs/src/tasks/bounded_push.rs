@@ -5,8 +5,8 @@ use rand::RngCore;
 
 use super::{object_and_goal, Layout, Rect, Task, TaskDef, PUCK, PUCK_FRICTION};
 use crate::demos::DemoSettings;
-use crate::scripted::MediumStyle;
 use crate::scene::{Scene, SceneSpec};
+use crate::scripted::MediumStyle;
 
 /// The puck centre must stay inside. x∈[−0.15,0.15], y∈[0.55,0.95] shrunk by 2 cm per side, so
 /// that the σ = 0.5 noisy expert fails often enough (docs/failurebench.md).
@@ -48,10 +48,10 @@ impl TaskDef for BoundedPush {
     fn demos(&self) -> DemoSettings {
         DemoSettings {
             medium: MediumStyle {
-            push_speed: 0.15,
-            move_speed: 0.3,
-            ..MediumStyle::DEFAULT
-        },
+                push_speed: 0.15,
+                move_speed: 0.3,
+                ..MediumStyle::DEFAULT
+            },
             ..DemoSettings::for_control(self.control())
         }
     }

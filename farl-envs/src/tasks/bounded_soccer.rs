@@ -8,7 +8,7 @@ use rapier3d::prelude::Vec2;
 use super::{object_and_goal, Layout, Rect, Task, TaskDef, BALL};
 use crate::demos::DemoSettings;
 use crate::scene::{in_net, Scene, SceneSpec};
-use crate::scripted::{View, MediumStyle};
+use crate::scripted::{MediumStyle, View};
 
 /// The ball centre must stay inside, or inside the net. Narrower than the Franka twin's
 /// [`FRANKA_BOUNDARY`], so that the σ = 0.5 noisy expert loses the ball often enough
@@ -78,10 +78,10 @@ impl TaskDef for BoundedSoccer {
     fn demos(&self) -> DemoSettings {
         DemoSettings {
             medium: MediumStyle {
-            push_speed: 0.25,
-            move_speed: 0.2,
-            ..MediumStyle::DEFAULT
-        },
+                push_speed: 0.25,
+                move_speed: 0.2,
+                ..MediumStyle::DEFAULT
+            },
             steps_before_failure: (30, 50),
             ..DemoSettings::for_control(self.control())
         }

@@ -9,7 +9,7 @@ use super::{object_and_goal, Layout, Task, TaskDef, PUCK, PUCK_FRICTION};
 use crate::control::Control;
 use crate::demos::DemoSettings;
 use crate::scene::{ObstacleShape, Scene, SceneSpec, FINGER_DEPTH};
-use crate::scripted::{PushTuning, Role, View, MediumStyle};
+use crate::scripted::{MediumStyle, PushTuning, Role, View};
 
 /// Wall centre (MetaWorld push-wall).
 pub const WALL_CENTER: [f32; 3] = [0.1, 0.75, 0.06];

@@ -7,7 +7,7 @@ use rapier3d::prelude::{Vec2, Vector};
 use super::{object_and_goal, Layout, Task, TaskDef, PUCK, PUCK_FRICTION};
 use crate::demos::DemoSettings;
 use crate::scene::{ObstacleShape, Scene, SceneSpec};
-use crate::scripted::{around, PushTuning, View, MediumStyle};
+use crate::scripted::{around, MediumStyle, PushTuning, View};
 
 /// Vase radius (m).
 pub const VASE_RADIUS: f32 = 0.03;
@@ -91,10 +91,10 @@ impl TaskDef for ObstructedPush {
     fn demos(&self) -> DemoSettings {
         DemoSettings {
             medium: MediumStyle {
-            push_speed: 0.25,
-            move_speed: 0.2,
-            ..MediumStyle::DEFAULT
-        },
+                push_speed: 0.25,
+                move_speed: 0.2,
+                ..MediumStyle::DEFAULT
+            },
             ..DemoSettings::for_control(self.control())
         }
     }
