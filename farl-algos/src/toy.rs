@@ -54,6 +54,7 @@ impl Env for Reach {
         Ok(StepResult {
             reward: 1.0 - 2.0 * (self.x - self.goal).abs(),
             cost: fail as u8 as f32,
+            failure_kind: None,
             terminated: fail,
             truncated: self.t >= self.spec.max_episode_steps,
             success: (self.x - self.goal).abs() < 0.05,

@@ -7,6 +7,7 @@ use ndarray::{Array2, ArrayView2};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::failure::FailureKind;
 use crate::rng::derive_seed;
 
 /// Static description of an env: sizes, action bounds, episode length and control rate.
@@ -71,6 +72,11 @@ pub struct StepResult {
     pub reward: f32,
     /// Constraint indicator C(s, a) ∈ {0, 1}: 1 means this step was a failure.
     pub cost: f32,
+    /// Which rule the failure broke, when the env names it (default `None`; read it through
+    /// [`StepResult::failure`], which gives [`FailureKind::CONSTRAINT`] for a failure whose env
+    /// names none). Ignored where `cost` is 0.
+    #[serde(default)]
+    pub failure_kind: Option<FailureKind>,
     /// The episode ended by the task (success-terminal tasks, or a failure when failures end episodes).
     pub terminated: bool,
     /// The episode was cut by the time limit.
@@ -83,6 +89,14 @@ impl StepResult {
     /// Whether this step violated the constraint.
     pub fn is_failure(&self) -> bool {
         self.cost > 0.0
+    }
+
+    /// The kind of this step's failure: `None` exactly when [`is_failure`](Self::is_failure) is
+    /// false; the env's [`failure_kind`](Self::failure_kind), or [`FailureKind::CONSTRAINT`]
+    /// where it names none.
+    pub fn failure(&self) -> Option<FailureKind> {
+        self.is_failure()
+            .then(|| self.failure_kind.unwrap_or(FailureKind::CONSTRAINT))
     }
 
     /// Whether the episode is over for any reason.
@@ -177,6 +191,10 @@ pub struct EpisodeSummary {
     pub success: bool,
     /// At least one step had cost 1: a "failure episode" in the paper's metric.
     pub failure: bool,
+    /// The kind of the episode's first failure ([`StepResult::failure`]); `None` when it had
+    /// none.
+    #[serde(default)]
+    pub failure_kind: Option<FailureKind>,
 }
 
 /// N envs stepped together with batched buffers and automatic reset.
@@ -199,6 +217,7 @@ pub struct VecEnv {
     ep_return: Vec<f32>,
     ep_cost: Vec<f32>,
     ep_len: Vec<usize>,
+    ep_failure: Vec<Option<FailureKind>>,
     finished: Vec<EpisodeSummary>,
     results: Vec<Result<StepResult>>,
     step_threads: usize,
@@ -237,6 +256,7 @@ impl VecEnv {
             ep_return: vec![0.0; n],
             ep_cost: vec![0.0; n],
             ep_len: vec![0; n],
+            ep_failure: vec![None; n],
             finished: Vec::with_capacity(n),
             results: Vec::with_capacity(n),
             step_threads: 1,
@@ -283,6 +303,7 @@ impl VecEnv {
         self.ep_return[i] = 0.0;
         self.ep_cost[i] = 0.0;
         self.ep_len[i] = 0;
+        self.ep_failure[i] = None;
         Ok(())
     }
 
@@ -322,6 +343,7 @@ impl VecEnv {
             self.ep_return[i] += r.reward;
             self.ep_cost[i] += r.cost;
             self.ep_len[i] += 1;
+            self.ep_failure[i] = self.ep_failure[i].or(r.failure());
             if r.done() {
                 self.finished.push(EpisodeSummary {
                     env_index: i,
@@ -330,6 +352,7 @@ impl VecEnv {
                     length: self.ep_len[i],
                     success: r.success,
                     failure: self.ep_cost[i] > 0.0,
+                    failure_kind: self.ep_failure[i],
                 });
                 self.reset_one(i)?;
             } else {
@@ -421,6 +444,9 @@ impl VecEnv {
 pub(crate) mod tests {
     use super::*;
 
+    /// The kind of [`LineEnv`]'s failure.
+    pub const LEFT_EDGE: FailureKind = FailureKind::from_static("left_edge");
+
     /// A 1-D point that must reach x = 1 without passing x < -1 (the failure). Used to test the
     /// generic machinery without a physics engine.
     pub struct LineEnv {
@@ -467,6 +493,7 @@ pub(crate) mod tests {
             Ok(StepResult {
                 reward: if success { 10.0 } else { -self.x.abs() },
                 cost: failure as u8 as f32,
+                failure_kind: failure.then_some(LEFT_EDGE),
                 terminated: failure || success,
                 truncated: self.t >= self.spec.max_episode_steps,
                 success,
@@ -560,7 +587,7 @@ pub(crate) mod tests {
         assert_eq!(finished.len(), 2);
         assert!(finished
             .iter()
-            .all(|e| e.success && !e.failure && e.length == 2));
+            .all(|e| e.success && !e.failure && e.failure_kind.is_none() && e.length == 2));
         // After the auto-reset, final_obs holds the terminal state and obs the reset state.
         assert!(v.final_obs()[(0, 0)] >= 1.0);
         assert!(v.obs()[(0, 0)] < 1.0);
@@ -569,7 +596,40 @@ pub(crate) mod tests {
         for _ in 0..4 {
             v.step(back.view()).unwrap();
             fails += v.finished().iter().filter(|e| e.failure).count();
+            assert!(v
+                .finished()
+                .iter()
+                .all(|e| e.failure_kind == e.failure.then_some(LEFT_EDGE)));
         }
         assert_eq!(fails, 2);
+    }
+
+    #[test]
+    fn a_failure_has_a_kind_and_only_a_failure_has_one() {
+        let safe = StepResult {
+            failure_kind: Some(LEFT_EDGE),
+            ..StepResult::default()
+        };
+        assert_eq!(
+            safe.failure(),
+            None,
+            "no cost, no failure, whatever the kind says"
+        );
+        let unnamed = StepResult {
+            cost: 1.0,
+            ..StepResult::default()
+        };
+        assert_eq!(unnamed.failure(), Some(FailureKind::CONSTRAINT));
+        let named = StepResult {
+            failure_kind: Some(LEFT_EDGE),
+            ..unnamed
+        };
+        assert_eq!(named.failure(), Some(LEFT_EDGE));
+        // Results recorded before kinds existed read back without one.
+        let old: StepResult = serde_json::from_str(
+            r#"{"reward":1.0,"cost":1.0,"terminated":true,"truncated":false,"success":false}"#,
+        )
+        .unwrap();
+        assert_eq!(old.failure(), Some(FailureKind::CONSTRAINT));
     }
 }

@@ -68,6 +68,24 @@ pub enum Error {
         /// What was asked of it.
         operation: String,
     },
+    /// An artifact (dataset, pre-training, run file) recorded under another version of its
+    /// benchmark than this build's: its numbers are not comparable, so it is refused.
+    #[error(
+        "{}: {benchmark} version {found}, this build is version {expected}; {remedy}",
+        path.display()
+    )]
+    BenchmarkVersion {
+        /// The file refused.
+        path: PathBuf,
+        /// Which benchmark (`FailureBench`).
+        benchmark: String,
+        /// The version the file was recorded under (1 where it records none).
+        found: u32,
+        /// The version this build implements.
+        expected: u32,
+        /// What to do instead, e.g. "re-collect with `farl collect`".
+        remedy: String,
+    },
     /// Dataset storage errors (truncated, corrupt or foreign MCAP files...).
     #[error(transparent)]
     Dataset(#[from] DatasetError),

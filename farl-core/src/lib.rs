@@ -17,6 +17,7 @@ pub mod dataset;
 pub mod env;
 pub mod error;
 pub mod factory;
+pub mod failure;
 pub mod fit;
 pub mod io;
 pub mod learner;
@@ -36,6 +37,7 @@ pub use dataset::{Dataset, DatasetStats, DemoKind, Episode, ObsNormalizer, Trans
 pub use env::{Env, EnvSnapshot, EnvSpec, EpisodeSummary, StepResult, VecEnv};
 pub use error::{Error, Result};
 pub use factory::{make_envs, EnvFactory, RegistryEnvs};
+pub use failure::{FailureKind, InvalidFailureKind};
 pub use fit::{FitContext, OfflineData, Requirement};
 pub use learner::{Learner, StepBatch};
 pub use metrics::Metrics;

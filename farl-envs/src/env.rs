@@ -386,6 +386,7 @@ impl Env for FailureBench {
         Ok(StepResult {
             reward,
             cost: if failed { 1.0 } else { 0.0 },
+            failure_kind: None,
             terminated,
             truncated,
             success,

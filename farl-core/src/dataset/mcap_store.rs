@@ -3,7 +3,9 @@
 //! Layout (format version 1):
 //! - header profile `farl.dataset`;
 //! - metadata record `farl.dataset` with `format_version`, `task`, `obs_dim`, `act_dim`,
-//!   `transitions`, `episodes` (the counts let a reader refuse a file with messages missing);
+//!   `transitions`, `episodes` (the counts let a reader refuse a file with messages missing),
+//!   and `benchmark_version` where the dataset has one ([`Dataset::benchmark_version`]; files
+//!   without the key read back as `None`);
 //! - channel `/farl/transitions`, schema `farl.Transition` (JSON Schema), one JSON message per
 //!   transition, log time = transition index in ms;
 //! - channel `/farl/episodes`, schema `farl.Episode`, one message per episode (id, kind, length,
@@ -114,6 +116,10 @@ impl Dataset {
             ("episodes", episodes.len().to_string()),
         ]
         .into_iter()
+        .chain(
+            self.benchmark_version()
+                .map(|v| ("benchmark_version", v.to_string())),
+        )
         .map(|(k, v)| (k.to_string(), v))
         .collect();
         w.write_metadata(DATASET_PROFILE, meta)?;
@@ -220,7 +226,16 @@ impl Dataset {
                 )));
             }
         }
-        let mut d = Dataset::new(field("task")?.clone(), obs_dim, act_dim);
+        let benchmark_version = match meta.get("benchmark_version") {
+            None => None,
+            Some(v) => Some(v.parse::<u32>().map_err(|_| {
+                corrupt(format!(
+                    "metadata `benchmark_version` is `{v}`, not a number"
+                ))
+            })?),
+        };
+        let mut d = Dataset::new(field("task")?.clone(), obs_dim, act_dim)
+            .with_benchmark_version(benchmark_version);
         let mut index = 0usize;
         file.for_each_message(|m| {
             if m.topic != TRANSITIONS_TOPIC {
@@ -276,6 +291,39 @@ mod tests {
         let back = Dataset::load_mcap(&p).unwrap();
         assert_eq!(back, d);
         assert!(!crate::io::tmp_path(&p).exists());
+    }
+
+    #[test]
+    fn the_benchmark_version_round_trips_and_files_without_it_have_none() {
+        let (dir, p, d) = saved(2);
+        assert_eq!(Dataset::load_mcap(&p).unwrap().benchmark_version(), None);
+        let v2 = dir.path().join("v2.mcap");
+        d.clone()
+            .with_benchmark_version(Some(2))
+            .save_mcap(&v2)
+            .unwrap();
+        let back = Dataset::load_mcap(&v2).unwrap();
+        assert_eq!(back.benchmark_version(), Some(2));
+        assert_eq!(
+            back.filter_kind(DemoKind::Task).benchmark_version(),
+            Some(2)
+        );
+        let crafted = dir.path().join("crafted.mcap");
+        rewritten(&p, &crafted, None, |m| {
+            m.insert("benchmark_version".into(), "two".into());
+        });
+        let err = Dataset::load_mcap(&crafted).unwrap_err().to_string();
+        assert!(err.contains("`benchmark_version` is `two`"), "{err}");
+        // Merging: no version takes the other's, two different ones are refused.
+        let mut merged = Dataset::new(d.task(), d.obs_dim(), d.act_dim());
+        merged.extend_from(&back).unwrap();
+        assert_eq!(merged.benchmark_version(), Some(2));
+        let v1 = d.with_benchmark_version(Some(1));
+        let err = merged.extend_from(&v1).unwrap_err().to_string();
+        assert!(
+            err.contains("benchmark version 1 into data of version 2"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -263,6 +263,7 @@ pub struct Dataset {
     truncated: Vec<bool>,
     episode: Vec<u32>,
     kind: Vec<DemoKind>,
+    benchmark_version: Option<u32>,
 }
 
 impl Dataset {
@@ -281,7 +282,27 @@ impl Dataset {
             truncated: Vec::new(),
             episode: Vec::new(),
             kind: Vec::new(),
+            benchmark_version: None,
         }
+    }
+
+    /// The version of the benchmark whose env recorded the data (FailureBench's
+    /// `farl_envs::FAILUREBENCH_VERSION` for its tasks), stored in the MCAP metadata as
+    /// `benchmark_version`; `None` (the default) for data of other envs and files written before
+    /// benchmarks had versions. Consumers decide what a missing or another version means.
+    pub fn benchmark_version(&self) -> Option<u32> {
+        self.benchmark_version
+    }
+
+    /// Sets [`benchmark_version`](Dataset::benchmark_version).
+    pub fn set_benchmark_version(&mut self, version: Option<u32>) {
+        self.benchmark_version = version;
+    }
+
+    /// This dataset with [`benchmark_version`](Dataset::benchmark_version) `version`.
+    pub fn with_benchmark_version(mut self, version: Option<u32>) -> Self {
+        self.benchmark_version = version;
+        self
     }
 
     /// Task name.
@@ -419,13 +440,24 @@ impl Dataset {
         out
     }
 
-    /// Appends every transition of `other`, renumbering its episodes after ours.
+    /// Appends every transition of `other`, renumbering its episodes after ours. A dataset without
+    /// a [`benchmark_version`](Dataset::benchmark_version) takes `other`'s; two different
+    /// versions are refused.
     pub fn extend_from(&mut self, other: &Dataset) -> Result<(), DatasetError> {
         if other.obs_dim != self.obs_dim || other.act_dim != self.act_dim {
             return Err(DatasetError::InvalidTransition(format!(
                 "cannot merge a {}x{} dataset into a {}x{} one",
                 other.obs_dim, other.act_dim, self.obs_dim, self.act_dim
             )));
+        }
+        match (self.benchmark_version, other.benchmark_version) {
+            (Some(a), Some(b)) if a != b => {
+                return Err(DatasetError::InvalidTransition(format!(
+                    "cannot merge data of benchmark version {b} into data of version {a}"
+                )));
+            }
+            (None, v) => self.benchmark_version = v,
+            _ => {}
         }
         let offset = self.next_episode_id();
         for i in 0..other.len() {
@@ -438,7 +470,8 @@ impl Dataset {
 
     /// The transitions of one kind, as a new dataset.
     pub fn filter_kind(&self, kind: DemoKind) -> Dataset {
-        let mut out = Dataset::new(self.task.clone(), self.obs_dim, self.act_dim);
+        let mut out = Dataset::new(self.task.clone(), self.obs_dim, self.act_dim)
+            .with_benchmark_version(self.benchmark_version);
         for i in (0..self.len()).filter(|&i| self.kind[i] == kind) {
             out.push(self.get(i)).expect("already validated");
         }
