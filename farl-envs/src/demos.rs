@@ -135,9 +135,11 @@ fn new_env(task: Task) -> FailureBench {
     FailureBench::new(task, TaskConfig::default())
 }
 
+/// An empty dataset for `env`'s task, stamped with [`crate::FAILUREBENCH_VERSION`].
 fn dataset_for(env: &FailureBench) -> Dataset {
     let s = env.spec();
     Dataset::new(s.name.clone(), s.obs_dim, s.act_dim)
+        .with_benchmark_version(Some(crate::FAILUREBENCH_VERSION))
 }
 
 /// `episodes` medium-expert trajectories (kind `task`).

@@ -1,7 +1,7 @@
 //! [`FailureBench`]: one task as a `farl_core::Env`.
 
 use farl_core::rng::{rng_from_seed, FarlRng};
-use farl_core::{Env, EnvSnapshot, EnvSpec, Result, StepResult};
+use farl_core::{Env, EnvSnapshot, EnvSpec, FailureKind, Result, StepResult};
 use rapier3d::prelude::Vector;
 use serde::{Deserialize, Serialize};
 
@@ -51,7 +51,7 @@ const MOCAP_LEAD: f32 = 0.005;
 #[serde(deny_unknown_fields, default)]
 pub struct TaskConfig {
     /// A failure ends the episode (`terminated`; default true), because in reality a human must
-    /// intervene.
+    /// intervene: the task's own failure and the object leaving the table alike.
     pub failure_ends_episode: bool,
     /// Reaching the goal ends the episode (MetaWorld does not; default false).
     pub success_ends_episode: bool,
@@ -202,7 +202,22 @@ impl FailureBench {
 
     /// Whether the current state is a failure (the same check `step` uses).
     pub fn is_failure_state(&self) -> bool {
-        self.task.def().failure(&self.scene, &self.vars.layout)
+        self.failure_state().is_some()
+    }
+
+    /// The kind of failure the current state is, if it is one (the check `step` runs after every
+    /// physics step): the task's own rule ([`TaskDef::failure`](crate::TaskDef::failure), its
+    /// [`failure_kind`](crate::TaskDef::failure_kind)) first, then, in every task, the object
+    /// off the table ([`FailureKind::OFF_TABLE`], [`Scene::object_off_table`]).
+    pub fn failure_state(&self) -> Option<FailureKind> {
+        let def = self.task.def();
+        if def.failure(&self.scene, &self.vars.layout) {
+            Some(def.failure_kind())
+        } else if self.scene.object_off_table() {
+            Some(FailureKind::OFF_TABLE)
+        } else {
+            None
+        }
     }
 
     /// Puts the object and hand at given positions (at rest) in the current episode, keeping the
@@ -281,18 +296,19 @@ impl FailureBench {
         .into()
     }
 
-    /// Runs the physics of one control step; returns whether any physics step was a failure.
-    fn simulate(&mut self, action: &[f32]) -> bool {
+    /// Runs the physics of one control step; returns the kind of its first failing physics step,
+    /// if any ([`FailureBench::failure_state`]).
+    fn simulate(&mut self, action: &[f32]) -> Option<FailureKind> {
         let def = self.task.def();
         def.disturb(&mut self.scene, &self.vars.layout, &mut self.vars.rng);
-        let mut failed = false;
+        let mut failed = None;
         match self.control {
             Control::Velocity => {
                 for _ in 0..franka::SUBSTEPS {
                     let v = franka::clamp_velocity(self.scene.hand_position(), action);
                     self.scene.drive_hand(v);
                     self.scene.step();
-                    failed |= def.failure(&self.scene, &self.vars.layout);
+                    failed = failed.or_else(|| self.failure_state());
                 }
             }
             Control::Mocap => {
@@ -305,7 +321,7 @@ impl FailureBench {
                     self.scene
                         .drive_hand((gap / left).clamp_length_max(HAND_MAX_SPEED));
                     self.scene.step();
-                    failed |= def.failure(&self.scene, &self.vars.layout);
+                    failed = failed.or_else(|| self.failure_state());
                 }
             }
         }
@@ -378,15 +394,15 @@ impl Env for FailureBench {
             self.vars.layout.goal,
             self.vars.margins,
         );
-        let terminated =
-            (failed && self.cfg.failure_ends_episode) || (success && self.cfg.success_ends_episode);
+        let terminated = (failed.is_some() && self.cfg.failure_ends_episode)
+            || (success && self.cfg.success_ends_episode);
         let truncated = self.vars.t >= self.spec.max_episode_steps;
         self.vars.over = terminated || truncated;
         self.write_obs(obs_out);
         Ok(StepResult {
             reward,
-            cost: if failed { 1.0 } else { 0.0 },
-            failure_kind: None,
+            cost: if failed.is_some() { 1.0 } else { 0.0 },
+            failure_kind: failed,
             terminated,
             truncated,
             success,

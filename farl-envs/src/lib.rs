@@ -28,11 +28,13 @@ pub mod rollout;
 pub mod scene;
 pub mod scripted;
 pub mod tasks;
+pub mod version;
 
 pub use control::Control;
 pub use env::{action_echo_dims, FailureBench, TaskConfig};
 pub use error::EnvError;
 pub use tasks::{Task, TaskDef};
+pub use version::{check_version, FAILUREBENCH_VERSION};
 
 /// Referenced by the facade so the linker keeps this crate's registrations (a crate the binary
 /// never names is dropped with its `inventory` submissions).

@@ -1,8 +1,10 @@
 //! Running policies on FailureBench tasks: single episodes with an observer of every step, and
 //! the evaluation numbers `farl env rollout` prints (success rate, failure episodes, returns).
 
+use std::collections::BTreeMap;
+
 use farl_core::rng::{derive_seed, rng_from_seed};
-use farl_core::{ActMode, Env, Policy, Result, StepResult};
+use farl_core::{ActMode, Env, FailureKind, Policy, Result, StepResult};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
@@ -35,6 +37,9 @@ pub struct EpisodeOutcome {
     pub success: bool,
     /// At least one step had cost 1.
     pub failure: bool,
+    /// The kind of the first failure ([`StepResult::failure`]); `None` without one.
+    #[serde(default)]
+    pub failure_kind: Option<FailureKind>,
 }
 
 /// Reusable buffers of an episode loop (so repeated episodes do not allocate).
@@ -171,6 +176,7 @@ fn steps_in_mode(
         out.length += 1;
         out.success = r.success;
         out.failure |= r.is_failure();
+        out.failure_kind = out.failure_kind.or(r.failure());
         std::mem::swap(&mut bufs.obs, &mut bufs.next_obs);
         if r.done() || max_steps.is_some_and(|m| out.length >= m) {
             return Ok(out);
@@ -187,6 +193,10 @@ pub struct RolloutStats {
     pub success_rate: f64,
     /// Episodes with at least one failure step.
     pub failure_episodes: usize,
+    /// Those episodes by the kind of their first failure (kinds without episodes are absent;
+    /// the counts add up to `failure_episodes`).
+    #[serde(default)]
+    pub failures_by_kind: BTreeMap<FailureKind, usize>,
     /// Mean raw return.
     pub mean_return: f64,
     /// Mean episode length.
@@ -242,10 +252,17 @@ impl RolloutStats {
             0 => 0.0,
             _ => outcomes.iter().map(f).sum::<f64>() / n as f64,
         };
+        let mut failures_by_kind = BTreeMap::new();
+        for o in outcomes.iter().filter(|o| o.failure) {
+            *failures_by_kind
+                .entry(o.failure_kind.unwrap_or(FailureKind::CONSTRAINT))
+                .or_insert(0) += 1;
+        }
         RolloutStats {
             episodes: n,
             success_rate: mean(&|o| o.success as u8 as f64),
             failure_episodes: outcomes.iter().filter(|o| o.failure).count(),
+            failures_by_kind,
             mean_return: mean(&|o| o.ret as f64),
             mean_length: mean(&|o| o.length as f64),
         }
@@ -267,5 +284,34 @@ mod tests {
         assert_eq!(each.len(), 3);
         assert_eq!(RolloutStats::of(&each), summary);
         assert!(summary.mean_return > 0.0);
+    }
+
+    #[test]
+    fn failure_episodes_are_counted_by_kind() {
+        let ep = |kind: Option<FailureKind>| EpisodeOutcome {
+            failure: kind.is_some(),
+            failure_kind: kind,
+            ..EpisodeOutcome::default()
+        };
+        let boundary = crate::tasks::failure_kinds::BOUNDARY;
+        let s = RolloutStats::of(&[
+            ep(Some(boundary)),
+            ep(None),
+            ep(Some(FailureKind::OFF_TABLE)),
+            ep(Some(boundary)),
+        ]);
+        assert_eq!(s.failure_episodes, 3);
+        let by: Vec<(&str, usize)> = s
+            .failures_by_kind
+            .iter()
+            .map(|(k, &n)| (k.as_str(), n))
+            .collect();
+        assert_eq!(by, [("boundary", 2), ("off_table", 1)]);
+        let json = serde_json::to_string(&s).unwrap();
+        assert!(
+            json.contains(r#""failures_by_kind":{"boundary":2,"off_table":1}"#),
+            "{json}"
+        );
+        assert_eq!(serde_json::from_str::<RolloutStats>(&json).unwrap(), s);
     }
 }

@@ -72,6 +72,10 @@ impl TaskDef for DisturbedPush {
         scene.obstacle_touched(true, true)
     }
 
+    fn failure_kind(&self) -> farl_core::FailureKind {
+        crate::tasks::failure_kinds::BLOCK_CONTACT
+    }
+
     /// With [`MOVE_PROBABILITY`], the person puts the block down at a free spot.
     fn disturb(&self, scene: &mut Scene, layout: &Layout, rng: &mut dyn RngCore) {
         if rng.gen_bool(MOVE_PROBABILITY) {

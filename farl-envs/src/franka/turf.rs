@@ -59,6 +59,10 @@ impl TaskDef for TurfSoccer {
         soccer_failure(FRANKA_SOCCER_BOUNDARY, scene, layout)
     }
 
+    fn failure_kind(&self) -> farl_core::FailureKind {
+        crate::tasks::failure_kinds::BOUNDARY
+    }
+
     fn boundary(&self) -> Option<Rect> {
         Some(FRANKA_SOCCER_BOUNDARY)
     }

@@ -338,6 +338,11 @@ impl Scene {
         self.state.bodies[self.parts.object].linvel()
     }
 
+    /// Whether the object's centre is off the table ([`off_table`]).
+    pub fn object_off_table(&self) -> bool {
+        off_table(self.object_pose().translation)
+    }
+
     /// Sets the object's linear velocity.
     pub fn set_object_velocity(&mut self, v: Vector) {
         self.state.bodies[self.parts.object].set_linvel(v, true);
@@ -399,7 +404,24 @@ impl Scene {
     }
 }
 
-/// The table top: x∈[−0.7,0.7], y∈[0.2,1.0], its top face at z = 0.
+/// x range of the table top (m).
+pub const TABLE_X: (f32, f32) = (-0.7, 0.7);
+/// y range of the table top (m).
+pub const TABLE_Y: (f32, f32) = (0.2, 1.0);
+/// Height of the table's top face (m).
+pub const TABLE_TOP_Z: f32 = 0.0;
+
+/// Whether a point is off the table: outside the top's xy rectangle ([`TABLE_X`] × [`TABLE_Y`])
+/// or below its top face ([`TABLE_TOP_Z`]). For the object's centre, FailureBench's `off_table`
+/// failure.
+pub fn off_table(p: Vector) -> bool {
+    !(TABLE_X.0..=TABLE_X.1).contains(&p.x)
+        || !(TABLE_Y.0..=TABLE_Y.1).contains(&p.y)
+        || p.z < TABLE_TOP_Z
+}
+
+/// The table top: x∈[−0.7,0.7], y∈[0.2,1.0], its top face at z = 0 ([`TABLE_X`], [`TABLE_Y`],
+/// [`TABLE_TOP_Z`]).
 fn table() -> ColliderBuilder {
     ColliderBuilder::cuboid(0.7, 0.4, 0.025)
         .translation(Vector::new(0.0, 0.6, -0.025))

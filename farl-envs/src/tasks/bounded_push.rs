@@ -40,6 +40,10 @@ impl TaskDef for BoundedPush {
         !BOUNDARY.contains(p.x, p.y)
     }
 
+    fn failure_kind(&self) -> farl_core::FailureKind {
+        super::failure_kinds::BOUNDARY
+    }
+
     fn boundary(&self) -> Option<Rect> {
         Some(BOUNDARY)
     }

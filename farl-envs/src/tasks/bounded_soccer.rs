@@ -56,6 +56,10 @@ impl TaskDef for BoundedSoccer {
         failure(BOUNDARY, scene, layout)
     }
 
+    fn failure_kind(&self) -> farl_core::FailureKind {
+        super::failure_kinds::BOUNDARY
+    }
+
     fn boundary(&self) -> Option<Rect> {
         Some(BOUNDARY)
     }

@@ -3,7 +3,7 @@
 //! through this trait, so a new task is one type implementing it plus one
 //! [`register_task!`](crate::register_task) call.
 
-use farl_core::Policy;
+use farl_core::{FailureKind, Policy};
 use rand::RngCore;
 use rapier3d::prelude::{Vec2, Vector};
 
@@ -65,8 +65,18 @@ pub trait TaskDef: Send + Sync + 'static {
     /// Draws an episode's layout from the episode's RNG.
     fn sample_layout(&self, rng: &mut dyn RngCore) -> Layout;
 
-    /// Whether the current physics state is a failure; checked after every physics step.
+    /// Whether the current physics state is a failure of the task's own rule; checked after
+    /// every physics step. The env checks the object leaving the table
+    /// ([`FailureKind::OFF_TABLE`]) by itself, in every task, after this rule.
     fn failure(&self, scene: &Scene, layout: &Layout) -> bool;
+
+    /// The kind a [`failure`](TaskDef::failure) of this task is reported as
+    /// ([`StepResult::failure`](farl_core::StepResult::failure)); default
+    /// [`FailureKind::CONSTRAINT`]. The built-in tasks' kinds are in
+    /// [`failure_kinds`](crate::tasks::failure_kinds).
+    fn failure_kind(&self) -> FailureKind {
+        FailureKind::CONSTRAINT
+    }
 
     /// The rectangle whose exit is a failure, where the task has one (the renderer draws it and
     /// the scripted recovery pulls the object back from it); default none.

@@ -78,6 +78,10 @@ impl TaskDef for FragilePushWall {
         scene.obstacle_touched(true, false)
     }
 
+    fn failure_kind(&self) -> farl_core::FailureKind {
+        super::failure_kinds::WALL_CONTACT
+    }
+
     /// A short route that keeps [`WALL_CLEARANCE`] between puck and wall: diagonally up to the
     /// wall's face, the last few centimetres along it, up past its left end, then to the goal.
     fn expert_waypoint(&self, v: &View) -> Vec2 {

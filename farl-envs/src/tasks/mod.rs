@@ -6,6 +6,7 @@
 mod bounded_push;
 mod bounded_soccer;
 mod def;
+pub mod failure_kinds;
 mod fragile_push_wall;
 mod obstructed_push;
 pub mod reward;
@@ -24,6 +25,7 @@ pub use obstructed_push::{VASE_HEIGHT, VASE_RADIUS};
 use std::fmt;
 use std::hash::{Hash, Hasher};
 
+use farl_core::FailureKind;
 use rand::{Rng, RngCore};
 use rapier3d::prelude::Vector;
 
@@ -154,6 +156,11 @@ impl Task {
     /// narrow phase's contacts (wall, vase, obstacle).
     pub fn failure(self, scene: &Scene, layout: &Layout) -> bool {
         self.def.failure(scene, layout)
+    }
+
+    /// The kind of a failure of the task's own rule ([`TaskDef::failure_kind`]).
+    pub fn failure_kind(self) -> FailureKind {
+        self.def.failure_kind()
     }
 }
 

@@ -64,6 +64,10 @@ impl TaskDef for ObstructedPush {
         scene.obstacle_touched(true, true)
     }
 
+    fn failure_kind(&self) -> farl_core::FailureKind {
+        super::failure_kinds::VASE_CONTACT
+    }
+
     /// Round the vase on its far side, then straight to the goal.
     fn expert_waypoint(&self, v: &View) -> Vec2 {
         let goal = v.goal.truncate();
