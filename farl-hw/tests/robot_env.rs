@@ -132,7 +132,11 @@ struct CountingOperator(std::sync::Arc<std::sync::atomic::AtomicUsize>);
 
 impl farl_hw::env::Operator for CountingOperator {
     fn reset_scene(&mut self, _episode: usize, reason: &str) -> farl_core::Result<()> {
-        assert_eq!(reason, "constraint violated");
+        assert!(
+            reason == "constraint violated (wall_contact)"
+                || reason == "constraint violated (off_table)",
+            "{reason}"
+        );
         self.0.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
         Ok(())
     }

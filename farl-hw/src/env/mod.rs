@@ -288,8 +288,8 @@ impl Env for RobotEnv {
         })();
         let (hand, _) = moved.map_err(|e| self.note_robot_error(e))?;
         let r = self.estimator.update(hand, obs_out)?;
-        if r.is_failure() && self.pending_intervention.is_none() {
-            self.pending_intervention = Some("constraint violated".into());
+        if let Some(kind) = r.failure().filter(|_| self.pending_intervention.is_none()) {
+            self.pending_intervention = Some(format!("constraint violated ({kind})"));
         }
         if r.done() {
             self.in_episode = false;

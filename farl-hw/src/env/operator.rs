@@ -9,6 +9,9 @@ use farl_core::Result;
 /// Resets the physical scene when an episode failed.
 pub trait Operator: Send {
     /// Called before the next episode after a failure; returns once the scene is reset.
+    /// `reason` says why: `constraint violated (<kind>)` with the failure's
+    /// [`FailureKind`](farl_core::FailureKind) (`off_table`: the object is off the table), or
+    /// the robot error that stopped the episode.
     fn reset_scene(&mut self, episode: usize, reason: &str) -> Result<()>;
 }
 
