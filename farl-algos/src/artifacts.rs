@@ -102,6 +102,13 @@ pub struct Manifest {
     /// Every stage finished; a killed pre-training leaves it `false` (run it again to resume).
     #[serde(default)]
     pub complete: bool,
+    /// The FailureBench version of the task and data it was trained on
+    /// ([`farl_envs::FAILUREBENCH_VERSION`], set by [`Manifest::new`] for a FailureBench task;
+    /// `None` for other envs, and in manifests written before versions, which count as version
+    /// 1). [`Manifest::load`] refuses another version of a FailureBench task. Left out of the
+    /// JSON when `None`, so the seal of a manifest written before the field still holds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub benchmark_version: Option<u32>,
     /// CRC-32 of the manifest's contents (computed with this field 0), so an edited or
     /// corrupted manifest is refused rather than trusted.
     #[serde(default)]
@@ -126,7 +133,8 @@ pub(crate) fn load_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T
 }
 
 impl Manifest {
-    /// A manifest with no components yet.
+    /// A manifest with no components yet, of the current FailureBench version where `task` is a
+    /// FailureBench task.
     pub fn new(
         task: &str,
         obs_dim: usize,
@@ -145,6 +153,7 @@ impl Manifest {
             critics: Vec::new(),
             recoveries: Vec::new(),
             complete: false,
+            benchmark_version: farl_envs::version::version_for(task),
             checksum: 0,
         }
     }
@@ -196,7 +205,8 @@ impl Manifest {
         Ok(())
     }
 
-    /// Reads `dir/manifest.json`; one of another format is an error that says so.
+    /// Reads `dir/manifest.json`; one of another format, or of another FailureBench version
+    /// ([`farl_core::Error::BenchmarkVersion`]), is an error that says so.
     pub fn load(dir: &Path) -> Result<Self> {
         let path = dir.join(MANIFEST);
         let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
@@ -230,6 +240,12 @@ impl Manifest {
             });
         }
         manifest.validate(&path.display().to_string())?;
+        farl_envs::check_version(
+            &manifest.task,
+            manifest.benchmark_version,
+            path,
+            "pre-train again with `farl pretrain` on data re-collected with `farl collect`",
+        )?;
         Ok(manifest)
     }
 
@@ -427,6 +443,41 @@ mod tests {
         bad.save(dir.path()).unwrap();
         let err = Manifest::load(dir.path()).unwrap_err().to_string();
         assert!(err.contains("`obs_dim` must be in 1..="), "{err}");
+    }
+
+    #[test]
+    fn a_manifest_of_another_failurebench_version_is_refused_with_what_to_do() {
+        let dir = tempfile::tempdir().unwrap();
+        let m = Manifest::new("bounded-push", 2, 1, ObsNormalizer::identity(2), Some(10.0));
+        assert_eq!(m.benchmark_version, Some(farl_envs::FAILUREBENCH_VERSION));
+        // Sealed as it was written before versions (no key: version 1), and as version 3.
+        for (version, found) in [(None, 1), (Some(3), 3)] {
+            Manifest {
+                benchmark_version: version,
+                ..m.clone()
+            }
+            .save(dir.path())
+            .unwrap();
+            let err = Manifest::load(dir.path()).unwrap_err();
+            assert!(
+                matches!(err, Error::BenchmarkVersion { found: f, expected: 2, .. } if f == found),
+                "{err}"
+            );
+            let msg = err.to_string();
+            assert!(
+                msg.contains(&format!(
+                    "manifest.json: FailureBench version {found}, this build is version 2"
+                )) && msg.contains("farl pretrain"),
+                "{msg}"
+            );
+        }
+        // A toy env's manifest has no version and needs none.
+        let toy = Manifest::new("toy-reach", 2, 1, ObsNormalizer::identity(2), None);
+        assert_eq!(toy.benchmark_version, None);
+        toy.save(dir.path()).unwrap();
+        let text = std::fs::read_to_string(dir.path().join(MANIFEST)).unwrap();
+        assert!(!text.contains("benchmark_version"), "{text}");
+        Manifest::load(dir.path()).unwrap();
     }
 
     #[test]

@@ -4,6 +4,7 @@
 //! when a rollout is full the learner updates. Per-episode metrics are collected into a
 //! [`RunReport`] that writes `metrics.mcap`, `episodes.csv` and `summary.json` atomically.
 
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::Path;
 use std::time::Instant;
@@ -12,7 +13,9 @@ use farl_core::io::mcap_json::JsonMcapWriter;
 use farl_core::io::{write_atomic, AtomicFile};
 use farl_core::rng::rng_from_seed;
 use farl_core::stats::Stats;
-use farl_core::{ActMode, Env, Error, Learner, Metrics, Policy, Result, StepBatch, VecEnv};
+use farl_core::{
+    ActMode, Env, Error, FailureKind, Learner, Metrics, Policy, Result, StepBatch, VecEnv,
+};
 use ndarray::{Array2, ArrayView2};
 use serde::{Deserialize, Serialize};
 
@@ -48,6 +51,10 @@ pub struct EpisodeRecord {
     pub success: bool,
     /// At least one constraint violation (the paper's "failure episode").
     pub failure: bool,
+    /// The kind of the episode's first failure (`boundary`, `off_table`, ...); `None` without
+    /// one.
+    #[serde(default)]
+    pub failure_kind: Option<FailureKind>,
     /// Actions the shield replaced in this episode.
     pub interventions: u32,
     /// Losses of the most recent learner update before the episode ended.
@@ -103,6 +110,7 @@ impl PeriodicEval {
             normalized_ci95: norm(half_width),
             success_rate: summary.success_rate,
             failure_episodes: summary.failure_episodes,
+            failures_by_kind: summary.failures_by_kind,
         })
     }
 }
@@ -124,6 +132,9 @@ pub struct EvalPoint {
     pub success_rate: f64,
     /// Episodes with a failure.
     pub failure_episodes: usize,
+    /// Those episodes by the kind of their first failure.
+    #[serde(default)]
+    pub failures_by_kind: BTreeMap<FailureKind, usize>,
 }
 
 /// Everything an online run produced.
@@ -153,6 +164,9 @@ pub struct RunSummary {
     pub episodes: usize,
     /// Episodes with at least one failure.
     pub failure_episodes: usize,
+    /// Those episodes by the kind of their first failure (absent kinds had none).
+    #[serde(default)]
+    pub failures_by_kind: BTreeMap<FailureKind, usize>,
     /// Mean return of the last `final_window` episodes.
     pub final_return: f32,
     /// Its normalised value, when the expert return is known.
@@ -178,6 +192,18 @@ impl RunReport {
         self.episodes.iter().filter(|e| e.failure).count()
     }
 
+    /// Failure episodes by the kind of their first failure; the counts add up to
+    /// [`failure_episodes`](RunReport::failure_episodes) (a failure episode recorded without a
+    /// kind counts as [`FailureKind::CONSTRAINT`]).
+    pub fn failures_by_kind(&self) -> BTreeMap<FailureKind, usize> {
+        let mut out = BTreeMap::new();
+        for e in self.episodes.iter().filter(|e| e.failure) {
+            *out.entry(e.failure_kind.unwrap_or(FailureKind::CONSTRAINT))
+                .or_insert(0) += 1;
+        }
+        out
+    }
+
     /// Initial/final returns over windows of `window` episodes, and the totals.
     pub fn summary(&self, window: usize) -> RunSummary {
         // No finished episode averages over none (`final_window` 0), not over one.
@@ -192,6 +218,7 @@ impl RunReport {
             env_steps: self.env_steps,
             episodes: n,
             failure_episodes: self.failure_episodes(),
+            failures_by_kind: self.failures_by_kind(),
             final_return: mean(last),
             final_normalized_return: (!norm.is_empty() && norm.len() == last.len())
                 .then(|| norm.iter().sum::<f32>() / norm.len() as f32),
@@ -203,7 +230,9 @@ impl RunReport {
     }
 
     /// Writes `metrics.mcap` (channels `/farl/episodes`, `/farl/updates`), `episodes.csv` and
-    /// `summary.json` into `dir`, each atomically.
+    /// `summary.json` into `dir`, each atomically. `episodes.csv` has one row per episode:
+    /// `episode,env_index,env_steps,return,normalized_return,length,success,failure,failure_kind,
+    /// interventions,loss_actor,loss_critic` (`failure_kind` empty without a failure).
     pub fn write(&self, dir: &Path, summary_window: usize, meta: &[(&str, String)]) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         let mut w = JsonMcapWriter::create(dir.join("metrics.mcap"), "farl.metrics")?;
@@ -233,14 +262,14 @@ impl RunReport {
         let io = |e| Error::io(&csv_path, e);
         writeln!(
             f.writer(),
-            "episode,env_index,env_steps,return,normalized_return,length,success,failure,interventions,loss_actor,loss_critic"
+            "episode,env_index,env_steps,return,normalized_return,length,success,failure,failure_kind,interventions,loss_actor,loss_critic"
         )
         .map_err(io)?;
         for e in &self.episodes {
             let opt = |v: Option<f64>| v.map(|x| format!("{x:.6}")).unwrap_or_default();
             writeln!(
                 f.writer(),
-                "{},{},{},{:.4},{},{},{},{},{},{},{}",
+                "{},{},{},{:.4},{},{},{},{},{},{},{},{}",
                 e.episode,
                 e.env_index,
                 e.env_steps,
@@ -249,6 +278,7 @@ impl RunReport {
                 e.length,
                 e.success as u8,
                 e.failure as u8,
+                e.failure_kind.map(|k| k.to_string()).unwrap_or_default(),
                 e.interventions,
                 opt(e.losses.get("loss/actor")),
                 opt(e.losses.get("loss/critic")),
@@ -287,6 +317,7 @@ impl RunReport {
                 length: e.length,
                 success: e.success,
                 failure: e.failure,
+                failure_kind: e.failure_kind,
                 interventions: interventions[e.env_index],
                 losses: losses.clone(),
             });
@@ -524,6 +555,57 @@ mod tests {
                 .unwrap();
         assert_eq!(s["failure_episodes"], 0);
         assert_eq!(s["method"], "toy");
+    }
+
+    #[test]
+    fn failure_episodes_carry_their_kind_into_episodes_csv_metrics_and_summary() {
+        let free = run(false);
+        let failures = free.failure_episodes();
+        assert!(failures > 0);
+        let by_kind = free.failures_by_kind();
+        // The toy env names no kind: its failures are the generic constraint.
+        assert_eq!(by_kind.get(&FailureKind::CONSTRAINT), Some(&failures));
+        assert_eq!(by_kind.len(), 1);
+        for e in &free.episodes {
+            assert_eq!(e.failure_kind, e.failure.then_some(FailureKind::CONSTRAINT));
+        }
+        let dir = tempfile::tempdir().unwrap();
+        free.write(dir.path(), 10, &[]).unwrap();
+        let csv = std::fs::read_to_string(dir.path().join("episodes.csv")).unwrap();
+        let mut lines = csv.lines();
+        let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+        let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+        let (failure, kind) = (col("failure"), col("failure_kind"));
+        assert_eq!(kind, failure + 1, "{header:?}");
+        let mut rows = 0;
+        for line in lines {
+            let cells: Vec<&str> = line.split(',').collect();
+            assert_eq!(cells.len(), header.len(), "{line}");
+            let expected = if cells[failure] == "1" {
+                "constraint"
+            } else {
+                ""
+            };
+            assert_eq!(cells[kind], expected, "{line}");
+            rows += (cells[failure] == "1") as usize;
+        }
+        assert_eq!(rows, failures);
+        let mut in_mcap = 0;
+        McapFile::open(dir.path().join("metrics.mcap"))
+            .unwrap()
+            .for_each_message(|m| {
+                if m.topic == "/farl/episodes" {
+                    let e: EpisodeRecord = serde_json::from_slice(&m.data).unwrap();
+                    in_mcap += (e.failure_kind == Some(FailureKind::CONSTRAINT)) as usize;
+                }
+                Ok(())
+            })
+            .unwrap();
+        assert_eq!(in_mcap, failures);
+        let s: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.path().join("summary.json")).unwrap())
+                .unwrap();
+        assert_eq!(s["failures_by_kind"]["constraint"], failures);
     }
 
     #[test]

@@ -6,7 +6,8 @@ use std::path::{Path, PathBuf};
 use farl_core::{Dataset, DemoKind, Error, ObsNormalizer, Result};
 
 /// Loads every `*.mcap` dataset in `dir` (sorted by name) into one dataset, refusing any file
-/// recorded for another task than `task`.
+/// recorded for another task than `task`, or, for a FailureBench task, under another FailureBench
+/// version ([`farl_envs::check_version`]; a file without one is version 1).
 pub fn load_data_dir(dir: &Path, task: &str) -> Result<Dataset> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| Error::io(dir, e))?
@@ -23,6 +24,12 @@ pub fn load_data_dir(dir: &Path, task: &str) -> Result<Dataset> {
                 message: format!("the dataset is for `{}`, not `{task}`", d.task()),
             });
         }
+        farl_envs::check_version(
+            task,
+            d.benchmark_version(),
+            f,
+            "re-collect with `farl collect`",
+        )?;
         match all.as_mut() {
             None => all = Some(d),
             Some(a) => a.extend_from(&d)?,
@@ -128,6 +135,38 @@ mod tests {
             let err = split_episodes(&data, bad).unwrap_err().to_string();
             assert!(err.contains("heldout_fraction"), "{err}");
         }
+    }
+
+    #[test]
+    fn a_dataset_of_another_failurebench_version_is_refused_naming_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let toy = crate::uni_o4::tests::reach_demos(2, 1);
+        let mut mine = Dataset::new("bounded-push", toy.obs_dim(), toy.act_dim())
+            .with_benchmark_version(Some(farl_envs::FAILUREBENCH_VERSION));
+        mine.extend_from(&toy).unwrap();
+        mine.save_mcap(dir.path().join("a.mcap")).unwrap();
+        load_data_dir(dir.path(), "bounded-push").unwrap();
+        // Collected before versions: no version in its metadata, so version 1.
+        mine.clone()
+            .with_benchmark_version(None)
+            .save_mcap(dir.path().join("b.mcap"))
+            .unwrap();
+        let err = load_data_dir(dir.path(), "bounded-push").unwrap_err();
+        assert!(
+            matches!(err, Error::BenchmarkVersion { found: 1, .. }),
+            "{err}"
+        );
+        let msg = err.to_string();
+        assert!(
+            msg.ends_with(
+                "b.mcap: FailureBench version 1, this build is version 2; re-collect with `farl collect`"
+            ),
+            "{msg}"
+        );
+        // A toy env's data carries no version and needs none.
+        let toy_dir = tempfile::tempdir().unwrap();
+        toy.save_mcap(toy_dir.path().join("t.mcap")).unwrap();
+        load_data_dir(toy_dir.path(), toy.task()).unwrap();
     }
 
     #[test]

@@ -249,7 +249,14 @@ impl Run<'_> {
         let path = self.out.join(file);
         if path.exists() {
             (self.log)(&format!("  reusing {file} in the output folder"));
-            return Dataset::load_mcap(&path);
+            let d = Dataset::load_mcap(&path)?;
+            farl_envs::check_version(
+                self.task.name(),
+                d.benchmark_version(),
+                &path,
+                "pre-train into a new folder",
+            )?;
+            return Ok(d);
         }
         let demo_cfg = DemoConfig {
             failure_noise: self.cfg.failure_noise,
