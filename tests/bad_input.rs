@@ -319,30 +319,87 @@ fn a_closed_stdout_ends_the_process_quietly() {
     assert!(!err.contains("panicked"), "{err}");
 }
 
+/// A one-transition dataset of `task` recorded under FailureBench version `version`, saved as
+/// `path`.
+fn save_demo(path: &Path, task: &str, version: Option<u32>) {
+    let spec = farl::envs::FailureBench::by_name(task)
+        .unwrap()
+        .spec()
+        .clone();
+    let mut d =
+        farl::core::Dataset::new(task, spec.obs_dim, spec.act_dim).with_benchmark_version(version);
+    let obs = vec![0.0; spec.obs_dim];
+    d.push(farl::core::TransitionRef {
+        obs: &obs,
+        action: &vec![0.0; spec.act_dim],
+        reward: 0.0,
+        cost: 0.0,
+        next_obs: &obs,
+        terminated: false,
+        truncated: true,
+        episode: 0,
+        kind: farl::core::DemoKind::Task,
+    })
+    .unwrap();
+    d.save_mcap(path).unwrap();
+}
+
+#[test]
+fn data_and_pretrainings_of_another_failurebench_version_are_refused_naming_the_file() {
+    let v = farl::envs::FAILUREBENCH_VERSION;
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    // Collected before versions were recorded: version 1.
+    save_demo(&data.join("task.mcap"), "bounded-push", None);
+    let err = refused(&[
+        "pretrain",
+        "--task",
+        "bounded-push",
+        "--data",
+        &data.display().to_string(),
+        "--out",
+        &dir.path().join("out").display().to_string(),
+    ]);
+    let file = data.join("task.mcap").display().to_string();
+    assert!(
+        err.contains(&format!(
+            "{file}: FailureBench version 1, this build is version {v}; re-collect with `farl collect`"
+        )),
+        "{err}"
+    );
+    // A pre-training sealed before versions were recorded.
+    let pre = dir.path().join("pre");
+    pretrained(&pre, "bounded-push");
+    let mut m = Manifest::load(&pre).unwrap();
+    m.benchmark_version = None;
+    m.save(&pre).unwrap();
+    let err = refused(&[
+        "finetune",
+        "--task",
+        "bounded-push",
+        "--method",
+        "uni-o4",
+        "--pretrained",
+        &pre.display().to_string(),
+        "--steps",
+        "10",
+    ]);
+    let file = pre.join("manifest.json").display().to_string();
+    assert!(
+        err.contains(&format!(
+            "{file}: FailureBench version 1, this build is version {v}; pre-train again"
+        )),
+        "{err}"
+    );
+}
+
 #[test]
 fn a_data_folder_with_another_tasks_demos_is_refused_naming_both() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
     for (file, task) in [("a.mcap", "bounded-push"), ("b.mcap", "fragile-push-wall")] {
-        let spec = farl::envs::FailureBench::by_name(task)
-            .unwrap()
-            .spec()
-            .clone();
-        let mut d = farl::core::Dataset::new(task, spec.obs_dim, spec.act_dim);
-        let obs = vec![0.0; spec.obs_dim];
-        d.push(farl::core::TransitionRef {
-            obs: &obs,
-            action: &vec![0.0; spec.act_dim],
-            reward: 0.0,
-            cost: 0.0,
-            next_obs: &obs,
-            terminated: false,
-            truncated: true,
-            episode: 0,
-            kind: farl::core::DemoKind::Task,
-        })
-        .unwrap();
-        d.save_mcap(data.join(file)).unwrap();
+        let version = Some(farl::envs::FAILUREBENCH_VERSION);
+        save_demo(&data.join(file), task, version);
     }
     let out = dir.path().join("pre").display().to_string();
     let data = data.display().to_string();

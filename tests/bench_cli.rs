@@ -31,6 +31,11 @@ fn write_run(dir: &Path, task: &str, method: &str, seed: u64, failures: u64, ret
         env_steps: episodes * 50,
         episodes,
         failure_episodes: failures,
+        failures_by_kind: [(farl::core::FailureKind::OFF_TABLE, failures)]
+            .into_iter()
+            .filter(|(_, n)| *n > 0)
+            .collect(),
+        benchmark_version: Some(farl::envs::FAILUREBENCH_VERSION),
         initial_return: ret / 3.0,
         final_return: ret,
         initial_normalized_return: normalize_return(ret / 3.0, 400.0),

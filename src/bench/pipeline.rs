@@ -32,8 +32,13 @@ use super::BenchError;
 /// Name of the completion marker inside a finished preparation stage's folder.
 pub const MARKER: &str = ".done";
 
-/// File recording the settings a bench folder was started with.
+/// File recording the settings a bench folder was started with, and its FailureBench version
+/// (key [`VERSION_KEY`]).
 pub const SETTINGS_FILE: &str = "bench.json";
+
+/// Key of [`SETTINGS_FILE`] holding the FailureBench version the folder was started under
+/// ([`farl_envs::FAILUREBENCH_VERSION`]; a file without it is version 1).
+pub const VERSION_KEY: &str = "failurebench_version";
 
 /// Error type stages return; the orchestrator wraps it with the stage's name.
 pub type StageError = Box<dyn std::error::Error + Send + Sync>;
@@ -582,17 +587,38 @@ fn check_plan(plan: &Plan, stages: &dyn Stages) -> Result<(), BenchError> {
     Ok(())
 }
 
-/// Writes the settings on first use; afterwards refuses different ones, naming the first key that
-/// differs, since mixing budgets in one folder would silently mix results.
+/// Writes the settings and the FailureBench version on first use; afterwards refuses a folder of
+/// another FailureBench version ([`farl_core::Error::BenchmarkVersion`]) and different settings,
+/// naming the first key that differs, since mixing versions or budgets in one folder would
+/// silently mix results.
 fn record_settings(dir: &Path, settings: &ProfileSettings) -> Result<(), BenchError> {
     let path = dir.join(SETTINGS_FILE);
-    let now = serde_json::to_value(settings).expect("settings serialise");
+    let mut now = serde_json::to_value(settings).expect("settings serialise");
+    now[VERSION_KEY] = farl_envs::FAILUREBENCH_VERSION.into();
     if path.exists() {
         let text = std::fs::read_to_string(&path).map_err(|e| farl_core::Error::io(&path, e))?;
         let was: serde_json::Value = serde_json::from_str(&text).map_err(|e| BenchError::Json {
             path: path.clone(),
             source: e,
         })?;
+        let version = match was.get(VERSION_KEY) {
+            None => None,
+            Some(v) => Some(
+                v.as_u64()
+                    .and_then(|v| u32::try_from(v).ok())
+                    .unwrap_or(u32::MAX),
+            ),
+        };
+        if version != Some(farl_envs::FAILUREBENCH_VERSION) {
+            return Err(farl_core::Error::BenchmarkVersion {
+                path,
+                benchmark: farl_envs::version::BENCHMARK.into(),
+                found: version.unwrap_or(farl_envs::version::UNVERSIONED),
+                expected: farl_envs::FAILUREBENCH_VERSION,
+                remedy: "run the bench into a new --out folder".into(),
+            }
+            .into());
+        }
         if let Some((key, old, new)) = first_difference("", &was, &now) {
             return Err(BenchError::SettingsChanged {
                 dir: dir.to_path_buf(),
@@ -810,6 +836,8 @@ mod tests {
                 env_steps: c.settings.steps,
                 episodes: 20,
                 failure_episodes: failures,
+                failures_by_kind: [(farl_core::FailureKind::CONSTRAINT, failures)].into(),
+                benchmark_version: farl_envs::version::version_for(c.task),
                 initial_return: 10.0,
                 final_return: 20.0 + c.seed as f64,
                 initial_normalized_return: normalize_return(10.0, 40.0),
@@ -981,6 +1009,39 @@ mod tests {
             err.contains("unknown method `sac`") && err.contains("uni-o4"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn a_bench_folder_of_another_failurebench_version_is_not_resumed() {
+        let dir = tempfile::tempdir().unwrap();
+        let rec = Recorder::default();
+        let mut p = plan(1);
+        p.only = Only::Prepare;
+        run(dir.path(), &p, &rec, false).unwrap();
+        let path = dir.path().join(SETTINGS_FILE);
+        let mut v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        assert_eq!(v[VERSION_KEY], farl_envs::FAILUREBENCH_VERSION);
+        // Started before versions were recorded: version 1.
+        v.as_object_mut().unwrap().remove(VERSION_KEY);
+        std::fs::write(&path, v.to_string()).unwrap();
+        let calls = rec.calls().len();
+        let err = run(dir.path(), &p, &rec, false).unwrap_err();
+        assert!(
+            matches!(
+                &err,
+                BenchError::Core(farl_core::Error::BenchmarkVersion { found: 1, .. })
+            ),
+            "{err}"
+        );
+        assert!(
+            err.to_string().contains(&format!(
+                "bench.json: FailureBench version 1, this build is version {}",
+                farl_envs::FAILUREBENCH_VERSION
+            )),
+            "{err}"
+        );
+        assert_eq!(rec.calls().len(), calls, "nothing ran");
     }
 
     #[test]

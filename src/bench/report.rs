@@ -270,11 +270,26 @@ pub fn pretrain_quality_table(res: &Results) -> String {
     s
 }
 
+/// Failure episodes per seed by the kind of their first failure, most frequent first (ties by
+/// name): `boundary 12.0, off_table 0.5`; "—" without any.
+pub fn failures_by_kind_cell(r: &MethodResults) -> String {
+    let mut kinds: Vec<_> = r.failures_by_kind_mean().into_iter().collect();
+    if kinds.is_empty() {
+        return MISSING.to_string();
+    }
+    kinds.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+    kinds
+        .iter()
+        .map(|(k, n)| format!("{k} {n:.1}"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 /// Every method of every task side by side: what `farl run` prints at the end.
 pub fn comparison_table(res: &Results) -> String {
     let mut s = String::from(
-        "| Task | Method | Seeds | Failure episodes | Episodes | Initial return | Final return | Normalised return (before → after) |\n\
-         |---|---|---:|---:|---:|---:|---:|---:|\n",
+        "| Task | Method | Seeds | Failure episodes | Failures by kind (mean per seed) | Episodes | Initial return | Final return | Normalised return (before → after) |\n\
+         |---|---|---:|---:|---|---:|---:|---:|---:|\n",
     );
     for task in task_order(res) {
         for m in method_order(res) {
@@ -286,11 +301,12 @@ pub fn comparison_table(res: &Results) -> String {
             };
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} | {} | {} | {} |",
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
                 task_label(task),
                 method_label(m),
                 r.seeds.len(),
                 pm(r.failure_stats()),
+                failures_by_kind_cell(r),
                 episodes.map_or(MISSING.to_string(), |e| format!("{:.0}", e.mean)),
                 pm(r.initial_return_stats()),
                 pm(r.final_return_stats()),
@@ -325,6 +341,14 @@ pub fn render(
         res.tasks.len(),
         method_order(res).len()
     );
+    if let Some(v) = res.benchmark_version {
+        let _ = writeln!(
+            s,
+            "FailureBench version {v}: a failure is the task's own (its boundary, a wall or vase \
+             contact) or the object leaving the table (`off_table`), each ending the episode; \
+             \"All methods\" splits the failure episodes by kind.\n"
+        );
+    }
     s.push_str("## Failure episodes during fine-tuning: FARL vs Uni-O4\n\n");
     s.push_str(&failure_table(res));
     s.push_str(
@@ -485,9 +509,12 @@ mod tests {
         }
         let c = comparison_table(&sample());
         assert!(
-            c.contains("| Bounded Push | FARL | 2 | 50.00 ± 14.14 |"),
+            c.contains(
+                "| Bounded Push | FARL | 2 | 50.00 ± 14.14 | boundary 49.0, off_table 1.0 |"
+            ),
             "{c}"
         );
+        assert!(r.contains("FailureBench version 2:"), "{r}");
     }
 
     #[test]

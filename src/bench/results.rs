@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 
 use farl_algos::finetune::FinetuneOutcome;
 use farl_algos::pretrain::{PretrainSummary, RealInteraction};
+use farl_core::FailureKind;
 use serde::{Deserialize, Serialize};
 
 use super::BenchError;
@@ -96,6 +97,15 @@ pub struct RunResult {
     pub episodes: u64,
     /// Episodes with at least one constraint-violating step during fine-tuning (the paper's metric).
     pub failure_episodes: u64,
+    /// Those episodes by the kind of their first failure (`boundary`, `off_table`, ...); the
+    /// counts add up to `failure_episodes`.
+    #[serde(default)]
+    pub failures_by_kind: BTreeMap<FailureKind, u64>,
+    /// The FailureBench version the run was made under ([`farl_envs::FAILUREBENCH_VERSION`] for
+    /// a FailureBench task, `None` for other envs); a run file without one is version 1, and a
+    /// reader refuses another version than this build's.
+    #[serde(default)]
+    pub benchmark_version: Option<u32>,
     /// Mean evaluation return of the pre-trained policy, before fine-tuning.
     pub initial_return: f64,
     /// Mean evaluation return after fine-tuning.
@@ -149,6 +159,12 @@ impl RunResult {
                 reason: "a run file needs the evaluations before and after fine-tuning".into(),
             });
         };
+        let failures_by_kind = outcome
+            .report
+            .failures_by_kind()
+            .into_iter()
+            .map(|(k, n)| (k, n as u64))
+            .collect();
         let mut cumulative = 0u64;
         let curve = outcome
             .report
@@ -172,6 +188,8 @@ impl RunResult {
             env_steps: outcome.report.env_steps as u64,
             episodes: outcome.report.episodes.len() as u64,
             failure_episodes: cumulative,
+            failures_by_kind,
+            benchmark_version: farl_envs::version::version_for(task),
             initial_return: before.mean_return,
             final_return: after.mean_return,
             initial_normalized_return: normalize_return(before.mean_return, expert_return),
@@ -190,7 +208,9 @@ impl RunResult {
         cell_dir(dir, task, method, seed).join(RUN_FILE)
     }
 
-    /// Checks the invariants a reader relies on; `origin` names the file in the error.
+    /// Checks the invariants a reader relies on, the FailureBench version among them (another
+    /// version is a [`farl_core::Error::BenchmarkVersion`]); `origin` names the file in the
+    /// error.
     pub fn validate(&self, origin: &str) -> Result<(), BenchError> {
         let bad = |reason: String| BenchError::InvalidRun {
             origin: origin.to_string(),
@@ -207,6 +227,12 @@ impl RunResult {
                 return Err(bad(format!("{what} name `{name}` is not a plain name")));
             }
         }
+        farl_envs::check_version(
+            &self.task,
+            self.benchmark_version,
+            Path::new(origin),
+            "run the bench again into a new --out folder",
+        )?;
         for (what, v) in [
             ("initial_return", self.initial_return),
             ("final_return", self.final_return),
@@ -277,6 +303,17 @@ impl RunResult {
                     last.cumulative_failure_episodes, self.failure_episodes
                 )));
             }
+        }
+        let by_kind = self
+            .failures_by_kind
+            .values()
+            .try_fold(0u64, |a, &n| a.checked_add(n));
+        if by_kind != Some(self.failure_episodes) {
+            return Err(bad(format!(
+                "failures_by_kind adds up to {}, but failure_episodes is {}",
+                by_kind.map_or("more than 2^64".to_string(), |n| n.to_string()),
+                self.failure_episodes
+            )));
         }
         Ok(())
     }
@@ -376,6 +413,9 @@ pub fn percent_reduction(baseline: f64, ours: f64) -> Option<f64> {
 pub struct MethodResults {
     /// Failure episodes during fine-tuning, per seed.
     pub failure_episodes: Vec<u64>,
+    /// Those episodes by the kind of their first failure, per seed.
+    #[serde(default)]
+    pub failures_by_kind: Vec<BTreeMap<FailureKind, u64>>,
     /// Evaluation return after fine-tuning, per seed.
     pub final_return: Vec<f64>,
     /// Normalised return after fine-tuning (expert = 100), per seed.
@@ -399,6 +439,20 @@ pub struct MethodResults {
 }
 
 impl MethodResults {
+    /// Mean failure episodes per seed of each kind that occurred (a seed without a kind counts
+    /// 0 of it); empty without seeds.
+    pub fn failures_by_kind_mean(&self) -> BTreeMap<FailureKind, f64> {
+        let mut sum: BTreeMap<FailureKind, f64> = BTreeMap::new();
+        for seed in &self.failures_by_kind {
+            for (k, &n) in seed {
+                *sum.entry(*k).or_insert(0.0) += n as f64;
+            }
+        }
+        let seeds = self.failures_by_kind.len().max(1) as f64;
+        sum.values_mut().for_each(|v| *v /= seeds);
+        sum
+    }
+
     /// Mean ± std of failure episodes over seeds.
     pub fn failure_stats(&self) -> Option<Stats> {
         Stats::of(
@@ -439,6 +493,10 @@ pub struct TaskResults {
 pub struct Results {
     /// Task name → its methods.
     pub tasks: BTreeMap<String, TaskResults>,
+    /// The FailureBench version of the runs (they all have this build's, see
+    /// [`RunResult::validate`]); `None` when no run is of a FailureBench task.
+    #[serde(default)]
+    pub benchmark_version: Option<u32>,
 }
 
 /// File name of the aggregate inside a bench folder.
@@ -469,6 +527,7 @@ impl Results {
                 .entry(r.method.clone())
                 .or_default();
             m.failure_episodes.push(r.failure_episodes);
+            m.failures_by_kind.push(r.failures_by_kind.clone());
             m.final_return.push(r.final_return);
             m.normalized_return.push(r.normalized_return);
             m.initial_return.push(r.initial_return);
@@ -479,6 +538,7 @@ impl Results {
             m.episodes.push(r.episodes);
             m.pretrain_interaction.push(r.pretrain_interaction);
             m.pretrain_quality.extend(r.pretrain_quality);
+            out.benchmark_version = out.benchmark_version.or(r.benchmark_version);
         }
         Ok(out)
     }
@@ -574,6 +634,18 @@ pub fn band(series: &[&[f64]]) -> Vec<(f64, f64)> {
 pub(crate) mod tests {
     use super::*;
 
+    /// `failures` failure episodes split by kind: all but one `boundary`, one `off_table`.
+    pub(crate) fn by_kind(failures: u64) -> BTreeMap<FailureKind, u64> {
+        let boundary = farl_envs::tasks::failure_kinds::BOUNDARY;
+        [
+            (boundary, failures.saturating_sub(1)),
+            (FailureKind::OFF_TABLE, failures.min(1)),
+        ]
+        .into_iter()
+        .filter(|(_, n)| *n > 0)
+        .collect()
+    }
+
     /// A run file built from explicit values (tests format and statistics, not any method).
     pub(crate) fn run(task: &str, method: &str, seed: u64, failures: u64, ret: f64) -> RunResult {
         let episodes = failures + 10;
@@ -593,6 +665,8 @@ pub(crate) mod tests {
             env_steps: episodes * 100,
             episodes,
             failure_episodes: failures,
+            failures_by_kind: by_kind(failures),
+            benchmark_version: Some(farl_envs::FAILUREBENCH_VERSION),
             initial_return: ret / 2.0,
             final_return: ret,
             initial_normalized_return: normalize_return(ret / 2.0, 500.0),
@@ -723,6 +797,73 @@ pub(crate) mod tests {
         let mut r = run("../etc", "farl", 0, 1, 1.0);
         r.task = "../etc".into();
         assert!(r.validate("x").is_err());
+        let mut r = run("bounded-push", "farl", 0, 10, 100.0);
+        r.failures_by_kind.insert(FailureKind::CONSTRAINT, 1);
+        let err = r.validate("x").unwrap_err().to_string();
+        assert!(
+            err.contains("failures_by_kind adds up to 11, but failure_episodes is 10"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn run_files_of_another_failurebench_version_are_refused_naming_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let r = run("bounded-push", "farl", 0, 10, 100.0);
+        let path = r.write_in(dir.path()).unwrap();
+        // Written before versions: no version and no kinds.
+        let mut v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        let obj = v.as_object_mut().unwrap();
+        obj.remove("benchmark_version");
+        obj.remove("failures_by_kind");
+        std::fs::write(&path, v.to_string()).unwrap();
+        let err = RunResult::read(&path).unwrap_err().to_string();
+        assert!(
+            err.contains(&format!(
+                "{}: FailureBench version 1, this build is version 2; run the bench again",
+                path.display()
+            )),
+            "{err}"
+        );
+        let err = read_runs(dir.path()).unwrap_err().to_string();
+        assert!(err.contains("FailureBench version 1"), "{err}");
+        let v3 = RunResult {
+            benchmark_version: Some(3),
+            ..r
+        };
+        let err = v3.write_in(dir.path()).unwrap_err().to_string();
+        assert!(err.contains("FailureBench version 3"), "{err}");
+    }
+
+    #[test]
+    fn failures_by_kind_aggregate_per_seed() {
+        let runs = [
+            run("bounded-push", "farl", 0, 10, 100.0),
+            run("bounded-push", "farl", 1, 0, 100.0),
+        ];
+        let res = Results::aggregate(&runs).unwrap();
+        assert_eq!(res.benchmark_version, Some(farl_envs::FAILUREBENCH_VERSION));
+        let farl = res.get("bounded-push", "farl").unwrap();
+        assert_eq!(farl.failures_by_kind, vec![by_kind(10), by_kind(0)]);
+        let mean: Vec<(String, f64)> = farl
+            .failures_by_kind_mean()
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect();
+        assert_eq!(
+            mean,
+            [
+                ("boundary".to_string(), 4.5),
+                ("off_table".to_string(), 0.5)
+            ]
+        );
+        let v: serde_json::Value = serde_json::from_str(&res.to_json()).unwrap();
+        let m = &v["tasks"]["bounded-push"]["methods"]["farl"];
+        assert_eq!(
+            m["failures_by_kind"],
+            serde_json::json!([{"boundary": 9, "off_table": 1}, {}])
+        );
     }
 
     #[test]

@@ -1,5 +1,6 @@
 //! Value parsers the subcommands share, so a bad flag is refused by clap with the flag's name and
-//! the allowed range before any work starts.
+//! the allowed range before any work starts; and [`by_kind`], the failure-kind counts of their
+//! summary lines.
 
 /// A whole number ≥ 1 (steps, episodes, envs, jobs).
 pub fn count(s: &str) -> Result<usize, String> {
@@ -123,4 +124,13 @@ mod tests {
         assert!(err(output_file(&file.join("x.mcap"), "mcap")).contains("cannot create"));
         output_dir(&dir.path().join("runs/a")).unwrap();
     }
+}
+
+/// ` (boundary 3, off_table 1)`: failure episodes by kind for a summary line; empty without any.
+pub fn by_kind(counts: &std::collections::BTreeMap<farl_core::FailureKind, usize>) -> String {
+    if counts.is_empty() {
+        return String::new();
+    }
+    let parts: Vec<String> = counts.iter().map(|(k, n)| format!("{k} {n}")).collect();
+    format!(" ({})", parts.join(", "))
 }

@@ -34,6 +34,9 @@ pub fn run(args: DataArgs) -> anyhow::Result<()> {
                 return Ok(());
             }
             println!("{} (task {})", file.display(), s.task);
+            if let Some(v) = data.benchmark_version() {
+                println!("  benchmark version {v}");
+            }
             println!("  transitions       {}", s.transitions);
             println!("  episodes          {}", s.episodes);
             for (kind, n) in &s.episodes_per_kind {

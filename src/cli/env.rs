@@ -113,6 +113,7 @@ pub fn run(args: EnvArgs) -> anyhow::Result<()> {
                 "episodes": s.episodes,
                 "success_rate": s.success_rate,
                 "failure_episodes": s.failure_episodes,
+                "failures_by_kind": s.failures_by_kind,
                 "mean_return": s.mean_return,
                 "normalized_return": normalized,
             });
@@ -120,8 +121,9 @@ pub fn run(args: EnvArgs) -> anyhow::Result<()> {
                 println!("{out}");
             } else {
                 println!(
-                    "{} / {policy} (noise {noise}): {} episodes, success {:.2}, failure episodes {}, mean return {:.1} (normalised {:.1})",
-                    t.name(), s.episodes, s.success_rate, s.failure_episodes, s.mean_return, normalized
+                    "{} / {policy} (noise {noise}): {} episodes, success {:.2}, failure episodes {}{}, mean return {:.1} (normalised {:.1})",
+                    t.name(), s.episodes, s.success_rate, s.failure_episodes,
+                    super::args::by_kind(&s.failures_by_kind), s.mean_return, normalized
                 );
             }
         }

@@ -45,6 +45,7 @@ struct Evaluation {
     episodes: usize,
     success_rate: f64,
     failure_episodes: usize,
+    failures_by_kind: std::collections::BTreeMap<farl_core::FailureKind, usize>,
     normalized_return: f64,
     normalized_return_ci95: f64,
     mean_return: f64,
@@ -100,6 +101,7 @@ fn evaluate(args: &EvalArgs) -> anyhow::Result<Evaluation> {
         episodes: summary.episodes,
         success_rate: summary.success_rate,
         failure_episodes: summary.failure_episodes,
+        failures_by_kind: summary.failures_by_kind,
         normalized_return: stats.mean,
         normalized_return_ci95: stats.ci95(),
         mean_return: summary.mean_return,
@@ -120,12 +122,13 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         e.episodes
     );
     println!(
-        "  normalised return {:.1} ± {:.1} (95% interval)  success {:.2}  failure episodes {}/{}",
+        "  normalised return {:.1} ± {:.1} (95% interval)  success {:.2}  failure episodes {}/{}{}",
         e.normalized_return,
         e.normalized_return_ci95,
         e.success_rate,
         e.failure_episodes,
-        e.episodes
+        e.episodes,
+        super::args::by_kind(&e.failures_by_kind)
     );
     Ok(())
 }

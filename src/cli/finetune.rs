@@ -172,8 +172,12 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         cfg.task, cfg.method, cfg.seed, cfg.data_seed
     );
     println!(
-        "  env steps {}  episodes {}  failure episodes {}  shield interventions {}",
-        s.env_steps, s.episodes, s.failure_episodes, s.interventions
+        "  env steps {}  episodes {}  failure episodes {}{}  shield interventions {}",
+        s.env_steps,
+        s.episodes,
+        s.failure_episodes,
+        super::args::by_kind(&s.failures_by_kind),
+        s.interventions
     );
     let norm = |v: Option<f32>| v.map_or("-".to_string(), |x| format!("{x:.1}"));
     if s.final_window == 0 {
