@@ -601,14 +601,12 @@ fn record_settings(dir: &Path, settings: &ProfileSettings) -> Result<(), BenchEr
             path: path.clone(),
             source: e,
         })?;
-        let version = match was.get(VERSION_KEY) {
-            None => None,
-            Some(v) => Some(
-                v.as_u64()
-                    .and_then(|v| u32::try_from(v).ok())
-                    .unwrap_or(u32::MAX),
-            ),
-        };
+        // A value that is not a version number is no version this build reads either.
+        let version = was.get(VERSION_KEY).map(|v| {
+            v.as_u64()
+                .and_then(|v| u32::try_from(v).ok())
+                .unwrap_or(u32::MAX)
+        });
         if version != Some(farl_envs::FAILUREBENCH_VERSION) {
             return Err(farl_core::Error::BenchmarkVersion {
                 path,

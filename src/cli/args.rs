@@ -86,6 +86,15 @@ pub fn output_dir(path: &std::path::Path) -> anyhow::Result<()> {
         .map_err(|e| anyhow::anyhow!("cannot create the output folder {}: {e}", path.display()))
 }
 
+/// ` (boundary 3, off_table 1)`: failure episodes by kind for a summary line; empty without any.
+pub fn by_kind(counts: &std::collections::BTreeMap<farl_core::FailureKind, usize>) -> String {
+    if counts.is_empty() {
+        return String::new();
+    }
+    let parts: Vec<String> = counts.iter().map(|(k, n)| format!("{k} {n}")).collect();
+    format!(" ({})", parts.join(", "))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -124,13 +133,4 @@ mod tests {
         assert!(err(output_file(&file.join("x.mcap"), "mcap")).contains("cannot create"));
         output_dir(&dir.path().join("runs/a")).unwrap();
     }
-}
-
-/// ` (boundary 3, off_table 1)`: failure episodes by kind for a summary line; empty without any.
-pub fn by_kind(counts: &std::collections::BTreeMap<farl_core::FailureKind, usize>) -> String {
-    if counts.is_empty() {
-        return String::new();
-    }
-    let parts: Vec<String> = counts.iter().map(|(k, n)| format!("{k} {n}")).collect();
-    format!(" ({})", parts.join(", "))
 }
