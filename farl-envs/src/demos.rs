@@ -134,9 +134,11 @@ fn new_env(task: Task) -> FailureBench {
     FailureBench::new(task, TaskConfig::default())
 }
 
+/// An empty dataset for `env`'s task, stamped with [`crate::FAILUREBENCH_VERSION`].
 fn dataset_for(env: &FailureBench) -> Dataset {
     let s = env.spec();
     Dataset::new(s.name.clone(), s.obs_dim, s.act_dim)
+        .with_benchmark_version(Some(crate::FAILUREBENCH_VERSION))
 }
 
 /// `episodes` trajectories of the scripted medium policy with `cfg.task_noise` (kind `task`).

@@ -660,6 +660,7 @@ mod tests {
                     normalized_ci95: Some(3.0),
                     success_rate: 0.5,
                     failure_episodes: 1,
+                    failures_by_kind: [(farl_core::FailureKind::OFF_TABLE, 1)].into(),
                 })
                 .collect();
             r.diagnostics = (1..=6)
