@@ -263,7 +263,7 @@ fn periodic_eval(
             message: "the env runs one at a time, so it cannot be evaluated beside the run".into(),
         });
     }
-    let seed = Stream::PeriodicEval.of(run_seed);
+    let seed = Stream::Evaluation.of(run_seed);
     Ok(Some(PeriodicEval {
         env: req.envs.make(seed)?,
         every_steps: p.every_steps,
@@ -291,7 +291,7 @@ pub fn finetune(
         req.envs,
         ex.learner.as_ref(),
         episodes,
-        Stream::EvalBefore.of(run_seed),
+        Stream::Evaluation.of(run_seed),
     )?;
     let opts = RunOptions {
         steps: req.steps,
@@ -314,7 +314,7 @@ pub fn finetune(
         req.envs,
         ex.learner.as_ref(),
         episodes,
-        Stream::EvalAfter.of(run_seed),
+        Stream::Evaluation.of(run_seed),
     )?;
     Ok(FinetuneOutcome {
         report,

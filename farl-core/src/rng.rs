@@ -44,14 +44,12 @@ pub enum Stream {
     // Under a run seed, `Stream::run_seed(data_seed, run)`.
     /// The experiment: its envs, learner and shield ([`Stream::EnvBuild`] and after).
     Experiment,
-    /// Evaluation of the policy before fine-tuning.
-    EvalBefore,
-    /// Evaluation of the policy after fine-tuning.
-    EvalAfter,
+    /// The episodes of every evaluation of a run's policy: before fine-tuning, the periodic
+    /// ones during it and after it. The same episodes each time (common random numbers), so a
+    /// difference between two evaluations is the policy's, not the layouts'.
+    Evaluation,
     /// Action sampling of the online loop.
     Online,
-    /// The episodes of the periodic evaluations during fine-tuning (the same at every one).
-    PeriodicEval,
 
     // Under an experiment seed.
     /// Building the envs.
@@ -103,10 +101,10 @@ impl Stream {
             Demos | TaskDemos => 0,
             Pretrain | WorldModelSampling => 5,
             RecoveryDemos | Experiment | EnvBuild | TaskPolicy => 1,
-            EvalBefore | VecEnv | RecoveryPolicy => 2,
-            EvalAfter | Learner | FailureData => 3,
+            Evaluation | VecEnv | RecoveryPolicy => 2,
+            Learner | FailureData => 3,
             Online | Critic | WorldModelInit => 4,
-            Recovery | PeriodicEval => 5,
+            Recovery => 5,
             PolicyEval => 7,
             QSafeInit => 8,
             QSafeSampling => 9,
@@ -162,7 +160,7 @@ mod tests {
         let groups: [&[Stream]; 5] = [
             &[Demos, Pretrain],
             &[TaskDemos, RecoveryDemos],
-            &[Experiment, EvalBefore, EvalAfter, Online],
+            &[Experiment, Evaluation, Online],
             &[EnvBuild, VecEnv, Learner, Critic, Recovery],
             &[
                 TaskPolicy,

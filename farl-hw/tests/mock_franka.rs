@@ -285,6 +285,8 @@ fn a_stopped_stream_times_out_in_about_one_second() {
         took >= Duration::from_millis(950) && took < Duration::from_secs(4),
         "{took:?}"
     );
+    // The client gave up on the motion, so it told the robot to stop.
+    assert_eq!(m.stats().stop_moves, 1);
 }
 
 #[test]
@@ -553,4 +555,58 @@ fn a_malformed_state_longer_than_a_datagram_is_refused_at_start() {
         .unwrap();
     run_for(&mut robot, motion.as_ref(), 20);
     finish(motion).unwrap();
+}
+
+#[test]
+fn the_state_reports_the_controller_the_move_asked_for() {
+    use farl_hw::franka::protocol::{ControllerMode, ControllerModeState};
+    for (asked, reported) in [
+        (
+            ControllerMode::JointImpedance,
+            ControllerModeState::JointImpedance,
+        ),
+        (
+            ControllerMode::CartesianImpedance,
+            ControllerModeState::CartesianImpedance,
+        ),
+    ] {
+        let m = mock(MockMode::Lockstep, Faults::default(), 12);
+        let mut robot = Franka::new(FrankaConfig {
+            addr: m.addr().to_string(),
+            controller_mode: asked,
+            ..FrankaConfig::default()
+        });
+        robot.connect().unwrap();
+        let motion = robot
+            .start_cartesian_velocity(&CartesianVelocityConfig::default())
+            .unwrap();
+        run_for(&mut robot, motion.as_ref(), 50);
+        let during = robot.read_robot_state().unwrap().controller_mode;
+        finish(motion).unwrap();
+        assert_eq!(during, reported, "asked for {asked:?}");
+        // A motion the client finishes itself needs no StopMove.
+        assert_eq!(m.stats().stop_moves, 0);
+    }
+}
+
+#[test]
+fn a_controller_mismatch_ends_the_motion_with_a_stop_move() {
+    use farl_hw::franka::protocol::ControllerModeState;
+    let faults = Faults {
+        report_controller: Some(ControllerModeState::CartesianImpedance),
+        ..Faults::default()
+    };
+    let m = mock(MockMode::Lockstep, faults, 13);
+    let mut robot = connect(&m);
+    let motion = robot
+        .start_cartesian_velocity(&CartesianVelocityConfig::default())
+        .unwrap();
+    let e = motion.join().unwrap_err();
+    assert!(
+        matches!(&e, RobotError::Protocol(msg) if msg.contains("asked for JointImpedance")),
+        "{e}"
+    );
+    let s = m.stats();
+    assert_eq!(s.stop_moves, 1, "the adapter tells the robot to stop");
+    assert_eq!(s.last_move_status, Some(MoveStatus::Preempted));
 }

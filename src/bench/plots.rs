@@ -366,6 +366,9 @@ struct MethodCurves {
 /// One method's line in a panel: mean ± std over seeds at each grid point.
 type Line<'a> = (&'a str, &'a [(f64, f64)]);
 
+/// A panel's y-axis description and each method's band (owned [`Line`]s).
+type Panel = (String, Vec<(String, Vec<(f64, f64)>)>);
+
 /// Methods of `runs` in the paper's order.
 fn methods_of<'a>(runs: &[&'a RunResult]) -> Vec<&'a str> {
     let mut methods: Vec<&str> = runs.iter().map(|r| r.method.as_str()).collect();
@@ -479,7 +482,7 @@ fn finetuning_curves(path: &Path, task: &str, runs: &[&RunResult]) -> Result<(),
             sample_points(&pts, grid_ref, UPDATE_WINDOW)
         }
     };
-    let mut panels: Vec<(String, Vec<(String, Vec<(f64, f64)>)>)> = vec![(
+    let mut panels: Vec<Panel> = vec![(
         "normalised return, mean action".into(),
         methods
             .iter()

@@ -259,7 +259,7 @@ impl Stages for FailureBenchStages {
             steps: cell.settings.steps as usize,
             num_envs: Some(cell.settings.num_envs),
             eval_episodes: Some(cell.settings.eval_episodes),
-            periodic_eval: (cell.settings.eval_every > 0).then(|| PeriodicEvalRequest {
+            periodic_eval: (cell.settings.eval_every > 0).then_some(PeriodicEvalRequest {
                 every_steps: cell.settings.eval_every as usize,
                 episodes: cell.settings.eval_episodes,
             }),

@@ -176,6 +176,7 @@ fn mock_franka(a: MockArgs) -> anyhow::Result<()> {
             .as_deref()
             .map(parse_move_status)
             .transpose()?,
+        report_controller: None,
         version: a.version,
     };
     faults.validate().map_err(anyhow::Error::msg)?;

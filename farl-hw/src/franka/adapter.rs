@@ -23,9 +23,9 @@ use serde::Deserialize;
 
 use super::protocol::service::{FrameReader, Poll};
 use super::protocol::{
-    CollisionBehavior, ControllerMode, MotionGeneratorMode, MoveDeviation, MoveRequest, MoveStatus,
-    Request, Response, RobotCommand, RobotMode, RobotState, SetterStatus, PROTOCOL_VERSION,
-    ROBOT_COMMAND_SIZE, ROBOT_STATE_SIZE,
+    CollisionBehavior, ControllerMode, ControllerModeState, MotionGeneratorMode, MoveDeviation,
+    MoveRequest, MoveStatus, Request, Response, RobotCommand, RobotMode, RobotState, SetterStatus,
+    PROTOCOL_VERSION, ROBOT_COMMAND_SIZE, ROBOT_STATE_SIZE,
 };
 use crate::kinematics;
 use crate::safety::{twist_to_vec, vec_to_twist, ShaperInput, TargetSlot, TwistShaper};
@@ -52,6 +52,10 @@ pub struct FrankaConfig {
     /// a real arm set it (with CAP_SYS_NICE or an rtprio limit): `connect` checks it can be
     /// granted.
     pub realtime_priority: Option<i32>,
+    /// The controller a motion runs under: `"JointImpedance"` (default, libfranka's default for
+    /// Cartesian velocity control) or `"CartesianImpedance"`. A robot that reports another one
+    /// during the motion ends it with an error, as libfranka does.
+    pub controller_mode: ControllerMode,
 }
 
 impl Default for FrankaConfig {
@@ -64,6 +68,7 @@ impl Default for FrankaConfig {
             cartesian_impedance: None,
             collision_thresholds: None,
             realtime_priority: None,
+            controller_mode: ControllerMode::JointImpedance,
         }
     }
 }
@@ -431,7 +436,7 @@ impl Franka {
                 elbow: 2.0 * std::f64::consts::PI,
             };
             let (id, resp) = conn.request(Request::Move(MoveRequest {
-                controller_mode: ControllerMode::CartesianImpedance,
+                controller_mode: self.cfg.controller_mode,
                 motion_generator_mode: MotionGeneratorMode::CartesianVelocity,
                 max_path_deviation: dev,
                 max_goal_pose_deviation: dev,
@@ -462,6 +467,7 @@ impl Franka {
         let sh = shared.clone();
         let home = self.conn.clone();
         let priority = self.cfg.realtime_priority;
+        let controller = self.cfg.controller_mode;
         let thread = std::thread::Builder::new()
             .name("franka-rt".into())
             .spawn(move || {
@@ -474,7 +480,8 @@ impl Franka {
                     compute_ns: Vec::with_capacity(TIMING_CAPACITY),
                     period_ns: Vec::with_capacity(TIMING_CAPACITY),
                 };
-                let result = realtime_loop(&mut conn, move_id, &shaper, &sh, &mut timing);
+                let result =
+                    realtime_loop(&mut conn, move_id, controller, &shaper, &sh, &mut timing);
                 // Leave the sockets in blocking mode for the service calls that follow.
                 let _ = conn.tcp.set_nonblocking(false);
                 let _ = conn.udp.set_nonblocking(false);
@@ -543,13 +550,49 @@ fn end_from_status(
     }
 }
 
+/// Runs a motion to its end. Where the client ends it (a fault of its own: a lost state stream,
+/// a refused target, a controller mismatch) while the robot still moves, it asks the robot to
+/// stop with `StopMove`, as libfranka does, so the arm is never left in a motion nobody drives.
 fn realtime_loop(
     conn: &mut Connection,
     move_id: u32,
+    controller: ControllerMode,
     shaper: &TwistShaper,
     shared: &MotionShared,
     timing: &mut LoopTiming,
 ) -> Result<(), RobotError> {
+    let mut robot_ended = false;
+    let result = drive_motion(
+        conn,
+        move_id,
+        controller,
+        shaper,
+        shared,
+        timing,
+        &mut robot_ended,
+    );
+    if result.is_err() && !robot_ended {
+        // Best effort: over a closed connection there is nobody to tell.
+        let _ = conn
+            .tcp
+            .set_nonblocking(false)
+            .map_err(|e| net("configuring the TCP socket", e))
+            .and_then(|_| conn.request(Request::StopMove));
+    }
+    result
+}
+
+/// The real-time loop of [`realtime_loop`]; sets `robot_ended` when the robot ended the motion.
+fn drive_motion(
+    conn: &mut Connection,
+    move_id: u32,
+    controller: ControllerMode,
+    shaper: &TwistShaper,
+    shared: &MotionShared,
+    timing: &mut LoopTiming,
+    robot_ended: &mut bool,
+) -> Result<(), RobotError> {
+    let expected = ControllerModeState::from(controller);
     conn.udp
         .set_read_timeout(Some(conn.udp_timeout.min(Duration::from_millis(10))))
         .map_err(|e| net("configuring the UDP socket", e))?;
@@ -603,7 +646,14 @@ fn realtime_loop(
                 // States sent before the robot switched to Move: nothing to answer.
                 continue;
             }
+            *robot_ended = true;
             return motion_end(conn, move_id, &state, finishing);
+        }
+        if state.controller_mode != expected {
+            return Err(RobotError::Protocol(format!(
+                "robot runs the motion under {:?}, the Move asked for {controller:?}",
+                state.controller_mode
+            )));
         }
         if !started {
             started = true;

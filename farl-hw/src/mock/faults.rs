@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::franka::protocol::{MoveStatus, PROTOCOL_VERSION};
+use crate::franka::protocol::{ControllerModeState, MoveStatus, PROTOCOL_VERSION};
 
 /// `len` consecutive packets lost starting at motion tick `at`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -69,6 +69,9 @@ pub struct Faults {
     pub user_stop_at: Option<u64>,
     /// Answer every Move with this status instead of starting it.
     pub reject_move: Option<MoveStatus>,
+    /// Report this controller mode during motions instead of the one the Move asked for (a
+    /// controller that ignores the request).
+    pub report_controller: Option<ControllerModeState>,
     /// Protocol version the server speaks.
     pub version: u16,
 }
@@ -94,6 +97,7 @@ impl Default for Faults {
             reflex_at: None,
             user_stop_at: None,
             reject_move: None,
+            report_controller: None,
             version: PROTOCOL_VERSION,
         }
     }

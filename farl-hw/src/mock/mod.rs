@@ -125,6 +125,8 @@ pub struct MockStats {
     pub sessions: u64,
     /// Sessions ended because the client stalled (no Connect, or silent past the idle timeout).
     pub timed_out_sessions: u64,
+    /// StopMove requests received.
+    pub stop_moves: u64,
 }
 
 struct Shared {
@@ -248,6 +250,8 @@ struct Session<'a> {
     arm: Arm,
     tick: u64,
     move_id: Option<u32>,
+    /// The controller the running Move asked for (reported in the state while it runs).
+    controller: ControllerModeState,
     motion_tick: u64,
     lost_run: u64,
     random_burst_left: u64,
@@ -289,6 +293,7 @@ impl<'a> Session<'a> {
             },
             tick: 0,
             move_id: None,
+            controller: ControllerModeState::JointImpedance,
             motion_tick: 0,
             lost_run: 0,
             random_burst_left: 0,
@@ -422,6 +427,7 @@ impl<'a> Session<'a> {
                 self.arm.mode = RobotMode::Move;
                 self.arm.model.reset_motion();
                 self.move_id = Some(id);
+                self.controller = m.controller_mode.into();
                 self.motion_tick = 0;
                 self.lost_run = 0;
                 self.random_burst_left = 0;
@@ -431,6 +437,7 @@ impl<'a> Session<'a> {
                 self.reply(id, Response::Move(MoveStatus::MotionStarted))
             }
             Request::StopMove => {
+                self.stats().stop_moves += 1;
                 let status = if self.moving() {
                     self.end_motion(RobotMode::Idle, MoveStatus::Preempted)?;
                     SetterStatus::Success
@@ -591,7 +598,8 @@ impl<'a> Session<'a> {
         s.reflex_reason = self.arm.reflex_reason;
         if self.moving() {
             s.motion_generator_mode = MotionGeneratorModeState::CartesianVelocity;
-            s.controller_mode = ControllerModeState::CartesianImpedance;
+            // The controller the Move asked for, as a real controller reports it.
+            s.controller_mode = self.cfg.faults.report_controller.unwrap_or(self.controller);
         } else {
             s.motion_generator_mode = MotionGeneratorModeState::Idle;
             s.controller_mode = ControllerModeState::JointImpedance;
@@ -705,6 +713,11 @@ impl<'a> Session<'a> {
                 {
                     if blocking {
                         if self.shared.stop.load(Ordering::SeqCst) {
+                            return Ok(());
+                        }
+                        // A controller answers service requests whatever the UDP channel does:
+                        // a client that gave up on the motion stops it over TCP (StopMove).
+                        if !self.poll_tcp()? || !self.moving() {
                             return Ok(());
                         }
                         continue;

@@ -19,6 +19,17 @@ pub use service::{
 /// The protocol version this codec speaks.
 pub const PROTOCOL_VERSION: u16 = 5;
 
+impl From<ControllerMode> for ControllerModeState {
+    /// The controller the state reports while a Move requested with `mode` runs.
+    fn from(mode: ControllerMode) -> Self {
+        match mode {
+            ControllerMode::JointImpedance => ControllerModeState::JointImpedance,
+            ControllerMode::CartesianImpedance => ControllerModeState::CartesianImpedance,
+            ControllerMode::ExternalController => ControllerModeState::ExternalController,
+        }
+    }
+}
+
 /// What can be wrong with bytes received from a peer. Every variant names the message or field.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum CodecError {
