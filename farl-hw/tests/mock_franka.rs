@@ -281,8 +281,10 @@ fn a_stopped_stream_times_out_in_about_one_second() {
         matches!(&e, RobotError::Network(msg) if msg.contains("1000 ms")),
         "{e}"
     );
+    // The lockstep ticks before the stream stops take milliseconds: the motion ends about
+    // 1000 ms after the last state (1.01-1.03 s measured), not seconds later.
     assert!(
-        took >= Duration::from_millis(950) && took < Duration::from_secs(4),
+        took >= Duration::from_millis(950) && took < Duration::from_millis(1500),
         "{took:?}"
     );
     // The client gave up on the motion, so it told the robot to stop.
