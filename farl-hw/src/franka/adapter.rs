@@ -582,6 +582,28 @@ fn realtime_loop(
     result
 }
 
+/// Looks at the TCP channel once per cycle: its closure ends the motion; an early final status
+/// of the Move is left for `motion_end` to read; any other frame is a stray one and dropped.
+fn poll_service_channel(conn: &mut Connection, move_id: u32) -> Result<(), RobotError> {
+    match conn.reader.poll(&mut conn.tcp) {
+        Ok(Poll::Closed) => Err(tcp_lost()),
+        Ok(Poll::Pending) => Ok(()),
+        Ok(Poll::Frame(n)) => match Response::decode(conn.reader.frame(n)) {
+            Ok((h, Response::Move(s)))
+                if h.command_id == move_id && s != MoveStatus::MotionStarted =>
+            {
+                Ok(())
+            }
+            Ok(_) => {
+                conn.reader.consume(n);
+                Ok(())
+            }
+            Err(e) => Err(e.into()),
+        },
+        Err(e) => Err(net("polling the TCP connection", e)),
+    }
+}
+
 /// The real-time loop of [`realtime_loop`]; sets `robot_ended` when the robot ended the motion.
 fn drive_motion(
     conn: &mut Connection,
@@ -624,22 +646,7 @@ fn drive_motion(
         if let Ok(mut g) = shared.latest.try_lock() {
             *g = state;
         }
-        // The TCP channel: closure ends the motion; an early final Move status is kept.
-        match conn.reader.poll(&mut conn.tcp) {
-            Ok(Poll::Closed) => return Err(tcp_lost()),
-            Ok(Poll::Pending) => {}
-            Ok(Poll::Frame(n)) => {
-                // Leave it for motion_end (read_response) unless it is a stray frame.
-                let decoded = Response::decode(conn.reader.frame(n));
-                match decoded {
-                    Ok((h, Response::Move(s)))
-                        if h.command_id == move_id && s != MoveStatus::MotionStarted => {}
-                    Ok(_) => conn.reader.consume(n),
-                    Err(e) => return Err(e.into()),
-                }
-            }
-            Err(e) => return Err(net("polling the TCP connection", e)),
-        }
+        poll_service_channel(conn, move_id)?;
         let now = state.message_id as f64 * 1e-3;
         if state.robot_mode != RobotMode::Move {
             if !started && state.robot_mode == RobotMode::Idle {
