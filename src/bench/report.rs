@@ -410,8 +410,9 @@ pub fn render(
     s.push_str("\n## Does fine-tuning improve the policy?\n\n");
     s.push_str(
         "Normalised return of the policy's mean action on fixed evaluation episodes, before and \
-         after fine-tuning (mean over seeds). The difference is paired by seed: each seed's after \
-         minus its before, then the mean and its 95% Student-t interval over seeds. The training \
+         after fine-tuning (mean over seeds). Both evaluations of a seed play the same episodes \
+         (the same layouts), so its after minus its before is the policy's change; the column \
+         gives the mean of those differences and its 95% Student-t interval over seeds. The training \
          return is that of the episodes run during fine-tuning (sampled actions, through the \
          shield where the method has one) in the first and the last eighth of the online steps.\n\n",
     );
