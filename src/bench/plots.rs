@@ -411,17 +411,14 @@ fn learning_curves(path: &Path, task: &str, runs: &[&RunResult]) -> Result<(), B
         })
         .collect();
 
-    let root = BitMapBackend::new(path, CURVE_SIZE).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
-    let root = root
-        .titled(
-            &format!(
-                "{}: learning curves (mean ± std over seeds)",
-                task_label(task)
-            ),
-            (FONT, 22),
-        )
-        .map_err(|e| err(e.to_string()))?;
+    let root = titled_canvas(
+        path,
+        CURVE_SIZE,
+        &format!(
+            "{}: learning curves (mean ± std over seeds)",
+            task_label(task)
+        ),
+    )?;
     let (left, right) = root.split_horizontally(CURVE_SIZE.0 / 2);
     let lines = |pick: fn(&MethodCurves) -> &Vec<(f64, f64)>| -> Vec<Line<'_>> {
         curves
@@ -509,17 +506,14 @@ fn finetuning_curves(path: &Path, task: &str, runs: &[&RunResult]) -> Result<(),
         ));
     }
 
-    let root = BitMapBackend::new(path, FINETUNE_SIZE).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
-    let root = root
-        .titled(
-            &format!(
-                "{}: fine-tuning, evaluations and PPO diagnostics (mean ± std over seeds)",
-                task_label(task)
-            ),
-            (FONT, 22),
-        )
-        .map_err(|e| err(e.to_string()))?;
+    let root = titled_canvas(
+        path,
+        FINETUNE_SIZE,
+        &format!(
+            "{}: fine-tuning, evaluations and PPO diagnostics (mean ± std over seeds)",
+            task_label(task)
+        ),
+    )?;
     for (area, (y_desc, lines)) in root.split_evenly((1, panels.len())).iter().zip(&panels) {
         let lines: Vec<Line<'_>> = lines
             .iter()
@@ -529,6 +523,19 @@ fn finetuning_curves(path: &Path, task: &str, runs: &[&RunResult]) -> Result<(),
     }
     root.present().map_err(|e| err(e.to_string()))?;
     Ok(())
+}
+
+/// A white canvas of `size` pixels drawn to `path`, with `title` on top; the area below it.
+fn titled_canvas<'a>(
+    path: &'a Path,
+    size: (u32, u32),
+    title: &str,
+) -> Result<DrawingArea<BitMapBackend<'a>, Shift>, BenchError> {
+    let err = plot_err(path);
+    let root = BitMapBackend::new(path, size).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+    root.titled(title, (FONT, 22))
+        .map_err(|e| err(e.to_string()))
 }
 
 fn panel(
