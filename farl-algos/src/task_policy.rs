@@ -13,6 +13,7 @@ use farl_core::{BuildContext, Env, Error, FitContext, Metrics, OfflineLearner, P
 use farl_envs::rollout::{evaluate, RolloutStats};
 use farl_models::checkpoint::Checkpoint;
 use farl_models::{GaussianPolicy, ValueNet};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{task_member_actor, Manifest, TASK_ACTOR, TASK_VALUE};
@@ -122,10 +123,11 @@ impl OfflineLearner for UniO4Task {
             &mut |m| log(&format!("  task: {m}")),
         )?;
         let mut metrics = out.metrics.clone();
-        let mut env = ctx.env.make(ctx.seed(Stream::HandoverEval))?;
+        let env_seed = ctx.seed(Stream::HandoverEval);
+        let env = ctx.env;
         let scored: Vec<(GaussianPolicy, f32)> = out.members;
         let (chosen, spent) = hand_over_by_eval(
-            env.as_mut(),
+            &mut || env.make(env_seed),
             &scored,
             out.policy,
             self.cfg.handover_eval_episodes,
@@ -164,9 +166,10 @@ impl OfflineLearner for UniO4Task {
 
 /// The member to hand over: `by_ope` without evaluation episodes (or with one member), else the
 /// one with the best mean return over `episodes` real episodes (the same seeds for each; the
-/// first of equals), with the real interaction that evaluation took.
+/// first of equals), with the real interaction that evaluation took. The members play on the
+/// cores, each in an env of its own from `make_env`.
 fn hand_over_by_eval(
-    env: &mut dyn Env,
+    make_env: &mut dyn FnMut() -> Result<Box<dyn Env>>,
     members: &[(GaussianPolicy, f32)],
     by_ope: GaussianPolicy,
     episodes: usize,
@@ -178,10 +181,18 @@ fn hand_over_by_eval(
     if episodes == 0 || members.len() < 2 {
         return Ok((by_ope, spent));
     }
+    let games: Vec<(GaussianPolicy, Box<dyn Env>)> = members
+        .iter()
+        .map(|(member, _)| Ok((member.clone(), make_env()?)))
+        .collect::<Result<_>>()?;
+    let played: Vec<Result<RolloutStats>> = games
+        .into_par_iter()
+        .map(|(member, mut env)| evaluate(env.as_mut(), &member, 0.0, episodes, seed))
+        .collect();
     let mut best: Option<(usize, f64)> = None;
     let mut reads = Vec::with_capacity(members.len());
-    for (m, (member, _)) in members.iter().enumerate() {
-        let stats = evaluate(env, member, 0.0, episodes, seed)?;
+    for (m, stats) in played.into_iter().enumerate() {
+        let stats = stats?;
         spent.add(&stats);
         metrics.insert(format!("handover/eval_return_member{m}"), stats.mean_return);
         reads.push(format!("member {m} {:.1}", stats.mean_return));
@@ -275,8 +286,9 @@ mod tests {
             a
         };
         let mut metrics = Metrics::new();
+        let mut make_env = || Ok(Box::new(FailureBench::new(task, TaskConfig::default())) as Box<dyn Env>);
         let (chosen, spent) = hand_over_by_eval(
-            &mut env,
+            &mut make_env,
             &scored(),
             member(2),
             2,
@@ -292,8 +304,9 @@ mod tests {
         assert_eq!(metrics.get("handover/member_by_eval"), Some(best as f64));
         assert_eq!(act(&chosen), act(&member(best as u64 + 1)));
         // Without evaluation episodes OPE decides and nothing is spent.
+        let mut make_env = || Ok(Box::new(FailureBench::new(task, TaskConfig::default())) as Box<dyn Env>);
         let (chosen, spent) = hand_over_by_eval(
-            &mut env,
+            &mut make_env,
             &scored(),
             member(2),
             0,

@@ -25,6 +25,7 @@ use farl_models::{
 };
 use ndarray::{Array2, ArrayView2, ArrayViewMut2};
 use rand::Rng;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::clip::{actor_step, ActorBatch, Loss, StepStats};
@@ -282,17 +283,10 @@ pub fn train(
     let q = st.fit_q(&value)?;
     let (members, ll_bc) = st.clone_ensemble()?;
     let dynamics = st.fit_dynamics()?;
-    let models = Models {
-        value: &value,
-        q: &q,
-        dynamics: &dynamics,
-    };
+    let models = Models { value, q, dynamics };
     let starts = ope_start_states(data, cfg.ope_starts, &mut st.rng);
-    let mut handed = Vec::with_capacity(members.len());
-    for (m, pi_bc) in members.into_iter().enumerate() {
-        handed.push(st.improve_member(m, pi_bc, &models, &starts, ll_bc[m])?);
-    }
-    st.hand_over(handed, value, q)
+    let handed = st.improve_members(members, &ll_bc, &models, &starts)?;
+    st.hand_over(handed, models.value, models.q)
 }
 
 /// Refuses data and options the phase cannot run on.
@@ -362,11 +356,40 @@ impl UniO4Config {
 }
 
 /// The fitted models the improvement scores against: V and Q for the advantages, the dynamics
-/// ensemble and Q for OPE.
-struct Models<'a> {
-    value: &'a ValueNet,
-    q: &'a QNet,
-    dynamics: &'a DynamicsEnsemble,
+/// ensemble and Q for OPE. Each member's improvement takes its own copy (their inference caches
+/// are not shared between threads).
+#[derive(Clone)]
+struct Models {
+    value: ValueNet,
+    q: QNet,
+    dynamics: DynamicsEnsemble,
+}
+
+/// Seed offset of member `m`'s improvement stream ([`derive_seed`] of the run's seed).
+const IMPROVE_SEED: u64 = 30;
+
+/// One member's OPE-gated improvement: its data, options, models and start states, with a
+/// random stream and minibatch buffers of its own, so the members run on any number of threads
+/// with the same result.
+struct MemberImprovement<'a> {
+    b: &'a Batches<'a>,
+    cfg: &'a UniO4Config,
+    models: Models,
+    starts: &'a Array2<f32>,
+    rng: FarlRng,
+    mb: Minibatch,
+}
+
+/// What a member's improvement ends with.
+struct Improved {
+    /// The last accepted policy.
+    policy: GaussianPolicy,
+    /// OPE score of the clone and of the last accepted policy.
+    ope: (f32, f32),
+    /// Updates the OPE gate accepted.
+    accepted: usize,
+    /// Mean log-likelihood of the data under the last accepted policy.
+    loglik: f64,
 }
 
 /// What the stages share: the data, the options, the one random stream they draw from in turn
@@ -556,93 +579,50 @@ impl Offline<'_> {
         Ok(dynamics)
     }
 
-    /// Stage 4: Member `m`'s OPE-gated PPO-clip improvement from its clone `pi_bc` (whose mean
-    /// log-likelihood of the data was `ll_bc`). Returns the last accepted policy and its score.
-    fn improve_member(
+    /// Stage 4 for every member at once, on the cores; returns each member's last accepted
+    /// policy and its OPE score, in member order.
+    fn improve_members(
         &mut self,
-        m: usize,
-        pi_bc: GaussianPolicy,
-        models: &Models<'_>,
+        members: Vec<GaussianPolicy>,
+        ll_bc: &[f64],
+        models: &Models,
         starts: &Array2<f32>,
-        ll_bc: f64,
-    ) -> Result<(GaussianPolicy, f32)> {
-        let cfg = self.cfg;
-        let horizon = cfg.ope_horizon;
-        let base = ope_score(&pi_bc, models.dynamics, models.q, starts, horizon)?;
-        let (mut best, mut accepted) = (base, 0);
-        let mut pi_old = pi_bc.clone();
-        let mut pi = pi_bc;
-        let mut adam = Adam::new(
-            AdamConfig::default()
-                .lr(cfg.improve_lr)
-                .clip(cfg.max_grad_norm),
-        );
-        for k in 0..cfg.improve_steps {
-            adam.cfg.lr = linear_decay(cfg.improve_lr, 0.0, k, cfg.improve_steps);
-            let clip = linear_decay(cfg.clip, 0.0, k, cfg.improve_steps);
-            self.improve_step(&mut pi, &pi_old, &mut adam, models, clip)?;
-            if (k + 1) % cfg.ope_every.max(1) == 0 || k + 1 == cfg.improve_steps {
-                let s = ope_score(&pi, models.dynamics, models.q, starts, horizon)?;
-                if s > best {
-                    best = s;
-                    pi_old = pi.clone();
-                    accepted += 1;
-                }
-            }
+    ) -> Result<Vec<(GaussianPolicy, f32)>> {
+        let runs: Vec<_> = members
+            .into_iter()
+            .enumerate()
+            .map(|(m, pi_bc)| {
+                let run = MemberImprovement {
+                    b: &self.b,
+                    cfg: self.cfg,
+                    models: models.clone(),
+                    starts,
+                    rng: rng_from_seed(derive_seed(self.seed, IMPROVE_SEED + m as u64)),
+                    mb: Minibatch::default(),
+                };
+                (run, pi_bc)
+            })
+            .collect();
+        let improved: Vec<Result<Improved>> = runs
+            .into_par_iter()
+            .map(|(run, pi_bc)| run.run(pi_bc))
+            .collect();
+        let mut handed = Vec::with_capacity(improved.len());
+        for (m, r) in improved.into_iter().enumerate() {
+            let r = r?;
+            let ((base, best), accepted, ll) = (r.ope, r.accepted, r.loglik);
+            self.metrics.insert(format!("ope/member{m}_bc"), base as f64);
+            self.metrics.insert(format!("ope/member{m}_final"), best as f64);
+            self.metrics
+                .insert(format!("ope/member{m}_accepted"), accepted as f64);
+            self.metrics.insert(format!("ope/member{m}_loglik"), ll);
+            (self.log)(&format!(
+                "member {m}: OPE {base:.3} -> {best:.3} ({accepted} accepted updates), log-likelihood {:.2} -> {ll:.2}",
+                ll_bc[m]
+            ));
+            handed.push((r.policy, best));
         }
-        self.metrics
-            .insert(format!("ope/member{m}_bc"), base as f64);
-        self.metrics
-            .insert(format!("ope/member{m}_final"), best as f64);
-        self.metrics
-            .insert(format!("ope/member{m}_accepted"), accepted as f64);
-        // How far the improvement moved the member from the demos' actions: the OPE gate scores
-        // with the same Q that the update climbs, so it cannot see Q being exploited off the data.
-        let ll = mean_log_likelihood(&pi_old, self.b.data)?;
-        self.metrics.insert(format!("ope/member{m}_loglik"), ll);
-        (self.log)(&format!(
-            "member {m}: OPE {base:.3} -> {best:.3} ({accepted} accepted updates), log-likelihood {ll_bc:.2} -> {ll:.2}"
-        ));
-        Ok((pi_old, best))
-    }
-
-    /// One improvement step: actions sampled from π_old on a fresh minibatch of states, A =
-    /// Q(s, a) − V(s) normalised, one PPO-clip step of π ([`crate::clip::actor_step`]).
-    fn improve_step(
-        &mut self,
-        pi: &mut GaussianPolicy,
-        pi_old: &GaussianPolicy,
-        adam: &mut Adam,
-        models: &Models<'_>,
-        clip: f32,
-    ) -> Result<StepStats> {
-        let (b, mb) = (&self.b, &mut self.mb);
-        sample_idx(&mut self.rng, b.len(), self.cfg.improve_batch, &mut mb.idx);
-        gather(b.obs, b.od, &mb.idx, &mut mb.obs);
-        let rows = mb.idx.len();
-        mb.actions.clear();
-        mb.actions.resize(rows * b.ad, 0.0);
-        let o = rows_view(&mb.obs, b.od);
-        let a = ArrayViewMut2::from_shape((rows, b.ad), &mut mb.actions[..]).expect("rows");
-        let old_lp = pi_old.sample_with_log_probs(o, &mut self.rng, a)?;
-        let a = rows_view(&mb.actions, b.ad);
-        let qv = models.q.predict_min(o, a)?;
-        let vv = models.value.predict(o)?;
-        mb.targets.clear();
-        mb.targets.extend(qv.iter().zip(&vv).map(|(q, v)| q - v));
-        crate::gae::normalize_advantages(&mut mb.targets);
-        // Every sampled row counts.
-        mb.weights.clear();
-        mb.weights.resize(rows, 1.0);
-        let batch = ActorBatch {
-            rows: &mb.idx,
-            obs: o,
-            actions: &mb.actions,
-            old_log_probs: &old_lp,
-            advantages: &mb.targets,
-            weights: &mb.weights,
-        };
-        actor_step(pi, adam, &batch, clip, 0.0, None)
+        Ok(handed)
     }
 
     /// Stage 5: hands over the member with the best OPE score, and every member with its score.
@@ -673,6 +653,87 @@ impl Offline<'_> {
     }
 }
 
+impl MemberImprovement<'_> {
+    /// Stage 4: PPO-clip steps from the clone `pi_bc`, each kept only when OPE scores it above
+    /// the best so far.
+    fn run(mut self, pi_bc: GaussianPolicy) -> Result<Improved> {
+        let cfg = self.cfg;
+        let horizon = cfg.ope_horizon;
+        let score = |pi: &GaussianPolicy, m: &Models| {
+            ope_score(pi, &m.dynamics, &m.q, self.starts, horizon)
+        };
+        let base = score(&pi_bc, &self.models)?;
+        let (mut best, mut accepted) = (base, 0);
+        let mut pi_old = pi_bc.clone();
+        let mut pi = pi_bc;
+        let mut adam = Adam::new(
+            AdamConfig::default()
+                .lr(cfg.improve_lr)
+                .clip(cfg.max_grad_norm),
+        );
+        for k in 0..cfg.improve_steps {
+            adam.cfg.lr = linear_decay(cfg.improve_lr, 0.0, k, cfg.improve_steps);
+            let clip = linear_decay(cfg.clip, 0.0, k, cfg.improve_steps);
+            self.step(&mut pi, &pi_old, &mut adam, clip)?;
+            if (k + 1) % cfg.ope_every.max(1) == 0 || k + 1 == cfg.improve_steps {
+                let s = score(&pi, &self.models)?;
+                if s > best {
+                    best = s;
+                    pi_old = pi.clone();
+                    accepted += 1;
+                }
+            }
+        }
+        // How far the improvement moved the member from the demos' actions: the OPE gate scores
+        // with the same Q that the update climbs, so it cannot see Q being exploited off the data.
+        let loglik = mean_log_likelihood(&pi_old, self.b.data)?;
+        Ok(Improved {
+            policy: pi_old,
+            ope: (base, best),
+            accepted,
+            loglik,
+        })
+    }
+
+    /// One improvement step: actions sampled from π_old on a fresh minibatch of states, A =
+    /// Q(s, a) − V(s) normalised, one PPO-clip step of π ([`crate::clip::actor_step`]).
+    fn step(
+        &mut self,
+        pi: &mut GaussianPolicy,
+        pi_old: &GaussianPolicy,
+        adam: &mut Adam,
+        clip: f32,
+    ) -> Result<StepStats> {
+        let (b, mb, models) = (self.b, &mut self.mb, &self.models);
+        sample_idx(&mut self.rng, b.len(), self.cfg.improve_batch, &mut mb.idx);
+        gather(b.obs, b.od, &mb.idx, &mut mb.obs);
+        let rows = mb.idx.len();
+        mb.actions.clear();
+        mb.actions.resize(rows * b.ad, 0.0);
+        let o = rows_view(&mb.obs, b.od);
+        let a = ArrayViewMut2::from_shape((rows, b.ad), &mut mb.actions[..]).expect("rows");
+        let old_lp = pi_old.sample_with_log_probs(o, &mut self.rng, a)?;
+        let a = rows_view(&mb.actions, b.ad);
+        let qv = models.q.predict_min(o, a)?;
+        let vv = models.value.predict(o)?;
+        mb.targets.clear();
+        mb.targets.extend(qv.iter().zip(&vv).map(|(q, v)| q - v));
+        crate::gae::normalize_advantages(&mut mb.targets);
+        // Every sampled row counts.
+        mb.weights.clear();
+        mb.weights.resize(rows, 1.0);
+        let batch = ActorBatch {
+            rows: &mb.idx,
+            obs: o,
+            actions: &mb.actions,
+            old_log_probs: &old_lp,
+            advantages: &mb.targets,
+            weights: &mb.weights,
+        };
+        actor_step(pi, adam, &batch, clip, 0.0, None)
+    }
+}
+
 /// The SARSA target of a transition with reward `reward`: the scaled reward alone where the
 /// episode terminated, plus γ·Q'(s', a') where the episode goes on, γ·V(s') at a truncated end.
 /// `next` holds the index of the next transition, Q' there and V(s').
@@ -691,15 +752,40 @@ fn sarsa_target(
 }
 
 /// A member's BC loss with the diversity term over a minibatch, the Uni-O4 reference's
-/// −(1 + α)·E[log π_i(a|s)] + α·E[max_j log π_j(a|s)]: `lp` is log π_i per row (on the tape),
-/// `max_lp` the maximum over the members per row, a constant (the max is not differentiated), so
-/// every row of every member carries the weight 1 + α.
-fn diversity_bc_loss(lp: Mat<Tp>, max_lp: &[f32], alpha: f32) -> Loss {
-    let max_term = alpha * max_lp.iter().sum::<f32>() / max_lp.len().max(1) as f32;
-    lp.mean() * -(1.0 + alpha) + max_term
+/// −(1 + α)·E[log π_i(a|s)] + α·E[max_j log π_j(a|s)], in its two parts: the term that is
+/// differentiated, from `lp` = log π_i per row (on the tape), and the max term, a constant (the
+/// max is not differentiated, so every row of every member carries the weight 1 + α).
+fn diversity_bc_loss(lp: Mat<Tp>, alpha: f32) -> Loss {
+    lp.mean() * -(1.0 + alpha)
 }
 
-/// One BC step of every member on the minibatch rows `mb.idx`, each on its
+/// The constant part of [`diversity_bc_loss`]: α·E[max_j log π_j(a|s)], `max_lp` the maximum
+/// over the members per row.
+fn diversity_max_term(max_lp: &[f32], alpha: f32) -> f32 {
+    alpha * max_lp.iter().sum::<f32>() / max_lp.len().max(1) as f32
+}
+
+/// One BC step of member `p` on the gathered minibatch; returns its differentiated loss and its
+/// log-probabilities per row (at its parameters before the step).
+fn bc_member_step(
+    p: &mut GaussianPolicy,
+    adam: &mut Adam,
+    obs: ArrayView2<'_, f32>,
+    actions: ArrayView2<'_, f32>,
+    alpha: f32,
+) -> Result<(f32, Vec<f32>)> {
+    let x = p.obs_tensor(obs)?;
+    let at = farl_models::nn::mat_from_view(p.dev(), actions);
+    let lp = p.dist(trace(x)).log_prob(&at);
+    let lp_rows = lp.as_vec();
+    let loss = diversity_bc_loss(lp, alpha);
+    let value = loss.array();
+    let mut g = loss.backward();
+    adam.step(p.store_mut(), &mut g);
+    Ok((value, lp_rows))
+}
+
+/// One BC step of every member (on the cores) on the minibatch rows `mb.idx`, each on its
 /// [`diversity_bc_loss`] with weight `alpha`. Returns the loss averaged over the members.
 fn bc_step(
     pis: &mut [GaussianPolicy],
@@ -712,24 +798,27 @@ fn bc_step(
     gather(b.obs, b.od, &mb.idx, &mut mb.obs);
     gather(b.actions, b.ad, &mb.idx, &mut mb.actions);
     let rows = mb.idx.len();
-    let x = pis[0].obs_tensor(rows_view(&mb.obs, b.od))?;
-    let at = farl_models::nn::mat_from_view(pis[0].dev(), rows_view(&mb.actions, b.ad));
-    let lps: Vec<Vec<f32>> = pis
-        .iter()
-        .map(|p| p.dist(x.clone()).log_prob(&at).as_vec())
+    let (obs, actions) = (rows_view(&mb.obs, b.od), rows_view(&mb.actions, b.ad));
+    let stepped: Vec<Result<(f32, Vec<f32>)>> = pis
+        .par_iter_mut()
+        .zip(adams.par_iter_mut())
+        .map(|(p, adam)| bc_member_step(p, adam, obs, actions, alpha))
         .collect();
+    let stepped: Vec<(f32, Vec<f32>)> = stepped.into_iter().collect::<Result<_>>()?;
     // max_j log π_j(a|s) per row, at the members' parameters before this step.
     let max_lp: Vec<f32> = (0..rows)
-        .map(|r| lps.iter().map(|lp| lp[r]).fold(f32::NEG_INFINITY, f32::max))
+        .map(|r| {
+            stepped
+                .iter()
+                .map(|(_, lp)| lp[r])
+                .fold(f32::NEG_INFINITY, f32::max)
+        })
         .collect();
-    let mut bc_loss = 0.0;
-    for (p, adam) in pis.iter_mut().zip(adams.iter_mut()) {
-        let lp = p.dist(trace(x.clone())).log_prob(&at);
-        let loss = diversity_bc_loss(lp, &max_lp, alpha);
-        bc_loss += loss.array() / members as f32;
-        let mut g = loss.backward();
-        adam.step(p.store_mut(), &mut g);
-    }
+    let max_term = diversity_max_term(&max_lp, alpha);
+    let bc_loss = stepped
+        .iter()
+        .map(|(loss, _)| (loss + max_term) / members as f32)
+        .sum();
     Ok(bc_loss)
 }
 
@@ -878,8 +967,8 @@ pub(crate) mod tests {
         let id = store.add("log_prob", 2, 1, vec![-0.5, -2.0]);
         let max_lp = [-0.5f32, -1.0];
         let alpha = 0.1;
-        let loss = diversity_bc_loss(store.traced(id), &max_lp, alpha);
-        let value = loss.array();
+        let loss = diversity_bc_loss(store.traced(id), alpha);
+        let value = loss.array() + diversity_max_term(&max_lp, alpha);
         let mut g = loss.backward();
         let grad = store.grad(&mut g, id).to_vec();
         // The same weight 1 + α on both rows, the one where the member is the most likely too.

@@ -1,8 +1,7 @@
 //! `cargo bench -p farl-models`: training-step and inference timings for the shapes farl uses
 //! (obs 39, act 4; policy 39-256-256; world model latent 128, MLPs 256, H = 5). Prints numbers;
 //! target times and PyTorch CPU figures are printed alongside for comparison. Set
-//! `RAYON_NUM_THREADS=1` for the single-thread figures (as `farl bench` sets it for jobs run side
-//! by side).
+//! `RAYON_NUM_THREADS=1` for the single-thread figures.
 
 use std::time::Instant;
 
@@ -270,10 +269,25 @@ fn main() {
         );
     }
     if run("wm") {
-        println!("\n# world-model train step (H = 5, full loss + Adam + Polyak)");
-        let mut wm = WorldModel::new(WorldModelConfig::new(OBS, ACT), 3).unwrap();
-        for batch in [64usize, 256] {
-            let h = 5;
+        // The GEMM's rate at a training product's shape, measured here: the bound below.
+        let (m, k, n) = (256usize, 256usize, 256usize);
+        let x = rand_vec(&mut rng, m * k);
+        let w = farl_models::nn::gemm::PackedMatrix::pack(&rand_vec(&mut rng, k * n), k, n);
+        let mut y = vec![0.0; m * n];
+        let t = time(
+            || farl_models::nn::gemm::matmul_packed(&x, m, &w, &mut y),
+            200,
+            7,
+        );
+        let gflops = 2.0 * (m * k * n) as f64 / t.1 / 1e9;
+        println!("\n# world-model train step (full loss + Adam + Polyak; the batch's halves on two threads): wall time per step [CPU time], against the time its weight products need on one core at the GEMM's {gflops:.1} GFLOP/s (256x256x256)");
+        // `farl pretrain`'s default shape, then the larger one of the C_H benchmarks above.
+        for (latent, hidden, batch, h) in [(64usize, 128usize, 128usize, 10usize), (128, 256, 64, 5), (128, 256, 256, 5)] {
+            let cfg = WorldModelConfig::new(OBS, ACT)
+                .latent(latent)
+                .hidden(hidden)
+                .horizon(h);
+            let mut wm = WorldModel::new(cfg, 3).unwrap();
             let b = SequenceBatch {
                 batch,
                 horizon: h,
@@ -293,10 +307,14 @@ fn main() {
                 3,
                 5,
             );
+            let bound = wm.train_step_flops(batch) / (gflops * 1e9);
             println!(
-                "world model batch {batch}: {:8.2} ms/step [{:8.2}]",
+                "world model latent {latent} hidden {hidden} H {h:2} batch {batch:3}: {:7.2} ms/step [{:7.2}], FLOP bound {:6.2} ms: {:.2}x wall, {:.2}x CPU",
+                t.0 * 1e3,
                 t.1 * 1e3,
-                t.0 * 1e3
+                bound * 1e3,
+                t.0 / bound,
+                t.1 / bound
             );
         }
     }

@@ -78,8 +78,8 @@ fn header(s: &mut String, job: &str, sweep: &SlurmSweep, log_dir: &Path, time: &
         "SCRIPTS={}",
         sh(&log_dir.parent().unwrap_or(log_dir).display().to_string())
     );
-    // Training is single-threaded by design; the second CPU steps the envs.
-    let _ = writeln!(s, "export RAYON_NUM_THREADS=1");
+    // rayon's pool takes the CPUs the task is given (its parallel work: ensemble members and
+    // the halves of a world-model batch).
 }
 
 /// Number of cells (array tasks of `cells.sbatch`).

@@ -194,11 +194,9 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
 
 /// Runs the pipeline into `out` and prints the comparison table (or `results.json`).
 pub fn run_pipeline(out: &Path, plan: &pipeline::Plan, json: bool) -> anyhow::Result<()> {
-    if plan.jobs > 1 && std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        // Jobs run side by side on the cores; nested thread pools would only contend
-        // No other thread exists yet, so changing the environment is sound.
-        std::env::set_var("RAYON_NUM_THREADS", "1");
-    }
+    // Jobs run side by side, and each hands its parallel work (ensemble members, the halves of a
+    // world-model batch) to rayon's one pool, one thread per core: a job waiting on the pool
+    // does not run, so the cores stay as busy as the jobs and the pool together can keep them.
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let t0 = std::time::Instant::now();
     let summary = pipeline::run(out, plan, &bench::stages::FailureBenchStages, !json)?;

@@ -11,7 +11,7 @@ pub use dynamics::{DynamicsEnsemble, DynamicsEnsembleConfig};
 pub use policy::{GaussianPolicy, GaussianPolicyConfig, StdMode};
 pub use value::{QNet, QNetConfig, QSafeNet, ValueNet, ValueNetConfig};
 
-use std::cell::RefCell;
+use std::sync::Mutex;
 
 use farl_core::ObsNormalizer;
 use ndarray::ArrayView2;
@@ -63,16 +63,17 @@ pub(crate) fn concat_rows(a: &[f32], ca: usize, b: &[f32], cb: usize, out: &mut 
 }
 
 /// An inference copy rebuilt whenever the source store's version changes, kept behind a
-/// `RefCell` so `&self` methods (the `Policy` trait) can use it.
+/// `Mutex` so `&self` methods (the `Policy` trait) can use it and the network can be shared
+/// between threads (which then take turns on the copy).
 #[derive(Debug, Default)]
 pub(crate) struct FastCache<F> {
-    cell: RefCell<Option<(u64, F)>>,
+    cell: Mutex<Option<(u64, F)>>,
 }
 
 impl<F> FastCache<F> {
     pub(crate) fn new() -> Self {
         Self {
-            cell: RefCell::new(None),
+            cell: Mutex::new(None),
         }
     }
 
@@ -83,7 +84,8 @@ impl<F> FastCache<F> {
         build: impl FnOnce() -> F,
         f: impl FnOnce(&mut F) -> R,
     ) -> R {
-        let mut slot = self.cell.borrow_mut();
+        // A panic inside `f` leaves at worst a stale copy, which the version check replaces.
+        let mut slot = self.cell.lock().unwrap_or_else(|e| e.into_inner());
         if slot.as_ref().map(|(v, _)| *v) != Some(version) {
             *slot = Some((version, build()));
         }

@@ -179,6 +179,12 @@ pub struct Mlp {
 }
 
 impl Mlp {
+    /// Multiply-adds of the weight products per input row (a forward pass; a training step's
+    /// two backward products take twice as many).
+    pub fn macs_per_row(&self) -> usize {
+        self.layers.iter().map(|l| l.in_dim * l.out_dim).sum()
+    }
+
     /// Starts a builder for an MLP reading `in_dim` inputs.
     pub fn builder(in_dim: usize) -> MlpBuilder {
         MlpBuilder {

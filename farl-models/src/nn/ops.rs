@@ -1,5 +1,5 @@
 //! Fused tape ops with hand-written backward passes: the weight product, bias + activation,
-//! LayerNorm + activation, SimNorm and column concatenation. dfdx records them like its own ops (`Tape::add_backward_op`),
+//! LayerNorm + activation, SimNorm, column concatenation and row stacking. dfdx records them like its own ops (`Tape::add_backward_op`),
 //! so they compose with `matmul`, losses and `backward()`. One pass over memory each, instead of
 //! dfdx's chain of scalar element-wise kernels.
 
@@ -7,7 +7,7 @@ use dfdx::prelude::*;
 
 use super::activation::Activation;
 use super::gemm::{gemm, Lhs, PackedMatrix, Store};
-use super::{Dev, Grads, Mat};
+use super::{Dev, Grads, Mat, Tp};
 
 type DResult<T> = std::result::Result<T, CpuError>;
 
@@ -360,6 +360,43 @@ pub fn concat_cols<T: Tape<f32, Dev> + Merge<R>, R: Tape<f32, Dev>>(
             restore_grad(grads, &yg, gy)
         });
     }
+    y.put_tape(tape)
+}
+
+/// The rows of every matrix of `parts` in turn (same columns): one matrix for work that treats
+/// rows alike, such as a head applied at every step of a latent rollout. The parts' tapes are
+/// merged, and the gradient of each block of rows flows back into its part.
+pub fn stack_rows(parts: Vec<Mat<Tp>>) -> Mat<Tp> {
+    assert!(!parts.is_empty(), "stack_rows of no matrices");
+    let cols = parts[0].shape().1;
+    let mut tape: Option<Tp> = None;
+    let mut inputs = Vec::with_capacity(parts.len());
+    let mut v = Vec::new();
+    for part in parts {
+        assert_eq!(part.shape().1, cols, "stack_rows columns");
+        let (x, t) = part.split_tape();
+        tape = Some(match tape {
+            Some(acc) => acc.merge(t),
+            None => t,
+        });
+        v.extend_from_slice(&read(&x));
+        inputs.push(x);
+    }
+    let mut tape = tape.expect("at least one part");
+    let rows = v.len() / cols.max(1);
+    let y = inputs[0].device().tensor_from_vec(v, (rows, cols));
+    let yg = y.clone();
+    tape.add_backward_op(move |grads| {
+        let gy = take_grad(grads, &yg)?;
+        let mut at = 0;
+        for x in &inputs {
+            let n = x.shape().0 * cols;
+            let gx = grad_mut(grads, x)?;
+            gx.iter_mut().zip(&gy[at..at + n]).for_each(|(a, g)| *a += g);
+            at += n;
+        }
+        restore_grad(grads, &yg, gy)
+    });
     y.put_tape(tape)
 }
 

@@ -175,6 +175,20 @@ impl ParamStore {
             .as_slice()
     }
 
+    /// Adds every parameter's gradient in `from` to its gradient in `into` (the gradients of
+    /// two parts of one batch, computed apart, make the batch's).
+    pub fn add_grads(&self, into: &mut Grads, from: &mut Grads) {
+        for t in &self.tensors {
+            let g = from
+                .get_or_alloc_mut(t)
+                .expect("CPU gradient allocation")
+                .as_slice()
+                .to_vec();
+            let acc = into.get_or_alloc_mut(t).expect("CPU gradient allocation");
+            acc.iter_mut().zip(&g).for_each(|(a, b)| *a += b);
+        }
+    }
+
     /// Counter bumped on every change, so cached inference copies know when to refresh.
     ///
     /// Versions are drawn from one process-wide counter, so two stores share one only when one

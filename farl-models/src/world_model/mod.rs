@@ -30,10 +30,10 @@ use serde::{Deserialize, Serialize};
 use crate::dist::TanhGaussian;
 use crate::error::{check_dim, ModelError, Result};
 use crate::nets::{concat_rows, prepare_obs, prepare_plain, FastCache};
-use crate::nn::ops::{concat_cols, slice_cols};
+use crate::nn::ops::{concat_cols, slice_cols, stack_rows};
 use crate::nn::{
-    mat, polyak_update, trace, Activation, Adam, AdamConfig, Dev, Init, Mat, Mlp, ParamId,
-    ParamStore, Tp,
+    mat, polyak_update, trace, Activation, Adam, AdamConfig, Dev, Grads, Init, Mat, Mlp,
+    ParamId, ParamStore, Tp,
 };
 use rollout::FastWorldModel;
 
@@ -232,16 +232,37 @@ pub struct WorldModel {
 /// TD-MPC2's log-std range for the policy prior.
 const PRIOR_LOG_STD: (f32, f32) = (-10.0, 2.0);
 
-/// The weighted loss terms of one train step: their sum with its tape, and each term's value.
-#[derive(Default)]
-struct LossSum {
-    total: Option<Tensor<Rank0, f32, Dev, Tp>>,
+/// The weighted loss terms' values of one train step (before their coefficients).
+#[derive(Clone, Copy, Debug, Default)]
+struct LossTerms {
     rew: f32,
     val: f32,
     cons: f32,
     con: f32,
     dec: f32,
     pi: f32,
+}
+
+impl LossTerms {
+    /// The terms of a batch from those of two parts of it (the row weights are the batch's).
+    fn plus(self, o: LossTerms) -> LossTerms {
+        LossTerms {
+            rew: self.rew + o.rew,
+            val: self.val + o.val,
+            cons: self.cons + o.cons,
+            con: self.con + o.con,
+            dec: self.dec + o.dec,
+            pi: self.pi + o.pi,
+        }
+    }
+}
+
+/// The loss of one train step being built: the sum of the terms with its tape, and each term's
+/// value.
+#[derive(Default)]
+struct LossSum {
+    total: Option<Tensor<Rank0, f32, Dev, Tp>>,
+    terms: LossTerms,
 }
 
 impl LossSum {
@@ -356,8 +377,8 @@ impl WorldModel {
         polyak_update(&mut self.target_store, &t, &self.store, &o, tau);
     }
 
-    /// Normalised observations as a matrix.
-    fn obs_mat(&self, obs: &[f32], rows: usize) -> Result<Mat> {
+    /// Normalised observations, row-major.
+    fn normalized_obs(&self, obs: &[f32], rows: usize) -> Result<Vec<f32>> {
         let view =
             ArrayView2::from_shape((rows, self.cfg.obs_dim), obs).map_err(|_| ModelError::Dim {
                 what: "world-model observations".into(),
@@ -372,34 +393,35 @@ impl WorldModel {
             self.cfg.normalizer.as_ref(),
             &mut v,
         )?;
-        Ok(mat(self.dev(), rows, self.cfg.obs_dim, v))
+        Ok(v)
     }
 
-    /// Two-hot CE between logits `(B, bins)` and target values, averaged over unmasked rows.
+    /// Two-hot CE between logits `(R, bins)` and target values, summed over rows with each
+    /// row's weight.
     fn two_hot_ce(
         &self,
         logits: Mat<Tp>,
         targets: &[f32],
-        mask: &[f32],
+        weights: &[f32],
     ) -> Tensor<Rank0, f32, Dev, Tp> {
         let rows = targets.len();
         let bins = self.cfg.two_hot.bins;
         let mut th = self.cfg.two_hot.encode_batch(targets);
-        for (row, &m) in th.chunks_exact_mut(bins).zip(mask) {
-            row.iter_mut().for_each(|p| *p *= m);
+        for (row, &w) in th.chunks_exact_mut(bins).zip(weights) {
+            row.iter_mut().for_each(|p| *p *= w);
         }
         let th = mat(self.dev(), rows, bins, th);
-        (logits.log_softmax::<Axis<1>>() * th).sum::<Rank0, _>() * (-1.0 / valid(mask))
+        (logits.log_softmax::<Axis<1>>() * th).sum::<Rank0, _>() * -1.0
     }
 
-    /// Mean of `x` `(B, n)` over unmasked rows and all columns.
-    fn masked_mean(&self, x: Mat<Tp>, mask: &[f32]) -> Tensor<Rank0, f32, Dev, Tp> {
+    /// Sum over the rows of `x` `(R, n)` with each row's weight, of the mean over its columns.
+    fn weighted_mean(&self, x: Mat<Tp>, weights: &[f32]) -> Tensor<Rank0, f32, Dev, Tp> {
         let (rows, n) = *x.shape();
-        let m: Vec<f32> = mask
+        let m: Vec<f32> = weights
             .iter()
             .flat_map(|&v| std::iter::repeat_n(v, n))
             .collect();
-        (x * mat(self.dev(), rows, n, m)).sum::<Rank0, _>() * (1.0 / (valid(mask) * n as f32))
+        (x * mat(self.dev(), rows, n, m)).sum::<Rank0, _>() * (1.0 / n as f32)
     }
 
     /// Decoded Q-values (min over the two target heads) at `(z, a)`, no gradient.
@@ -427,49 +449,127 @@ impl WorldModel {
         let a = self.cfg.act_dim;
         let v = out.as_vec();
         let rows = z.shape().0;
-        let m: Vec<f32> = (0..rows)
-            .flat_map(|r| {
-                v[r * 2 * a..r * 2 * a + a]
-                    .iter()
-                    .map(|x| x.tanh())
-                    .collect::<Vec<_>>()
-            })
+        let m: Vec<f32> = v
+            .chunks_exact(2 * a)
+            .flat_map(|r| r[..a].iter().map(|x| x.tanh()))
             .collect();
         mat(self.dev(), rows, a, m)
     }
 
+    /// Floating-point operations of the weight products of one [`WorldModel::train_step`] on
+    /// `batch` sequences: the trained components forward and backward (3 products each), the
+    /// targets' encoder, prior and target-Q forward. Dividing by a GEMM rate gives the time the
+    /// step needs at that rate, the bound its other work is measured against.
+    pub fn train_step_flops(&self, batch: usize) -> f64 {
+        let rows = (self.cfg.horizon * batch) as f64;
+        let macs = |m: &Mlp| m.macs_per_row() as f64;
+        let trained = macs(&self.encoder) * batch as f64
+            + rows
+                * (macs(&self.dynamics)
+                    + macs(&self.decoder)
+                    + macs(&self.pi)
+                    + macs(&self.reward)
+                    + macs(&self.q[0])
+                    + macs(&self.q[1])
+                    + macs(&self.constraint));
+        let targets = rows
+            * (macs(&self.encoder)
+                + macs(&self.pi)
+                + macs(&self.q_target[0])
+                + macs(&self.q_target[1]));
+        2.0 * (3.0 * trained + targets)
+    }
+
     /// One gradient step of the H-step loss on a batch; returns the loss terms.
+    ///
+    /// The latent rollout z_{t+1} = d(z_t, a_t) runs step by step; every head then runs once on
+    /// the H steps' rows stacked (time-major, as the batch stores them), each row weighted by
+    /// λ^t/H over the unmasked rows of its step in the whole batch ([`step_weights`]). The two
+    /// halves of the batch's sequences take their forward and backward passes on two threads of
+    /// rayon's pool (one after the other on one), and their gradients add up to the batch's:
+    /// the step-by-step loss of the whole batch, summed in another order, the same numbers
+    /// whatever the number of threads.
     pub fn train_step(&mut self, batch: &SequenceBatch) -> Result<Metrics> {
-        let c = self.cfg.clone();
         self.check_batch(batch)?;
-        let (b, h, ad) = (batch.batch, c.horizon, c.act_dim);
-        let obs: Vec<Mat> = (0..=h)
-            .map(|t| self.obs_mat(batch.obs_at(t), b))
-            .collect::<Result<_>>()?;
-        let acts: Vec<Mat> = (0..h)
-            .map(|t| mat(self.dev(), b, ad, batch.actions_at(t).to_vec()))
-            .collect();
-        let (next_z, td) = self.targets(batch, &obs);
-        let mut z = self.encoder.forward(&self.store, trace(obs[0].clone()));
-        let mut sum = LossSum::default();
-        for t in 0..h {
-            let w = c.rho.powi(t as i32) / h as f32;
-            let mask = batch.mask_at(t);
-            self.decoder_and_prior_losses(&z, &obs[t], &acts[t], mask, w, &mut sum);
-            let za = concat_cols(z, acts[t].clone());
-            self.latent_head_losses(&za, batch, t, &td[t], w, &mut sum);
-            // d(z_t, a_t) ≈ sg(h(s_{t+1}))
-            // The recording tape of the whole rollout (encoder, dynamics) rides on z; it must end
-            // up in the loss, so it moves into the consistency term and the next step continues
-            // on an empty tape over the same tensor.
-            let z_next = self.dynamics.forward(&self.store, za);
-            let z_keep = z_next.with_empty_tape();
-            let cons = self.masked_mean((z_next - next_z[t].clone()).square(), mask);
-            sum.cons += cons.array() * w;
-            sum.push(cons * (c.consistency_coef * w));
-            z = z_keep;
+        let weights = step_weights(batch, self.cfg.rho);
+        let half = batch.batch.div_ceil(2);
+        let (first, second) = rayon::join(
+            || self.part_gradients(batch, &weights, 0..half),
+            || self.part_gradients(batch, &weights, half..batch.batch),
+        );
+        let (mut grads, mut total, mut terms) = first?;
+        if half < batch.batch {
+            let (mut g, t, more) = second?;
+            self.store.add_grads(&mut grads, &mut g);
+            total += t;
+            terms = terms.plus(more);
         }
-        self.step_on(sum, batch)
+        self.step_on(grads, total, terms, batch)
+    }
+
+    /// The gradients of the loss over the sequences `range` of `batch` (with the whole batch's
+    /// row weights `weights`), the loss's value and its terms.
+    fn part_gradients(
+        &self,
+        batch: &SequenceBatch,
+        weights: &[f32],
+        range: std::ops::Range<usize>,
+    ) -> Result<(Grads, f32, LossTerms)> {
+        let part = batch.sequences(range.clone());
+        let part_weights = sampler::step_rows(weights, batch.batch, 1, batch.horizon, range);
+        let sum = self.loss(&part, &part_weights)?;
+        let loss = sum.total.ok_or_else(|| ModelError::Data {
+            what: "world-model training".into(),
+            reason: "a horizon of 0 has no loss".into(),
+        })?;
+        let value = loss.array();
+        if !value.is_finite() {
+            return Err(ModelError::Data {
+                what: "world-model training".into(),
+                reason: format!("loss became {value}"),
+            });
+        }
+        Ok((loss.backward(), value, sum.terms))
+    }
+
+    /// The H-step loss of `batch` with per-row weights `weights` (time-major, as the batch).
+    fn loss(&self, batch: &SequenceBatch, weights: &[f32]) -> Result<LossSum> {
+        let c = &self.cfg;
+        let (b, h, od, ad) = (batch.batch, c.horizon, c.obs_dim, c.act_dim);
+        let dev = self.dev().clone();
+        let norm = self.normalized_obs(&batch.obs, (h + 1) * b)?;
+        let obs_steps = mat(&dev, h * b, od, norm[..h * b * od].to_vec());
+        let obs_next = mat(&dev, h * b, od, norm[b * od..].to_vec());
+        let acts = mat(&dev, h * b, ad, batch.actions.clone());
+        let (next_z, td) = self.targets(batch, obs_next);
+        let first = mat(&dev, b, od, norm[..b * od].to_vec());
+        let (z_steps, z_predicted) = self.latent_rollout(first, batch);
+        let mut sum = LossSum::default();
+        // d(z_t, a_t) ≈ sg(h(s_{t+1})): the rollout's tape (encoder, dynamics) ends here.
+        let cons = self.weighted_mean((z_predicted - next_z).square(), weights);
+        sum.terms.cons = cons.array();
+        sum.push(cons * c.consistency_coef);
+        self.decoder_and_prior_losses(&z_steps, &obs_steps, &acts, weights, &mut sum);
+        let za = concat_cols(z_steps, acts);
+        self.latent_head_losses(za, batch, &td, weights, &mut sum);
+        Ok(sum)
+    }
+
+    /// z_0 = h(s_0), z_{t+1} = d(z_t, a_t) for t < H. Returns z_0..z_{H−1} stacked (each step on
+    /// an empty tape: their gradients reach the rollout through the shared tensors) and
+    /// z_1..z_H stacked with the rollout's whole tape.
+    fn latent_rollout(&self, first_obs: Mat, batch: &SequenceBatch) -> (Mat<Tp>, Mat<Tp>) {
+        let (b, ad) = (batch.batch, self.cfg.act_dim);
+        let mut z = self.encoder.forward(&self.store, trace(first_obs));
+        let (mut steps, mut predicted) = (Vec::new(), Vec::new());
+        for t in 0..self.cfg.horizon {
+            steps.push(z.with_empty_tape());
+            let a_t = mat(self.dev(), b, ad, batch.actions_at(t).to_vec());
+            let z_next = self.dynamics.forward(&self.store, concat_cols(z, a_t));
+            z = z_next.with_empty_tape();
+            predicted.push(z_next);
+        }
+        (stack_rows(steps), stack_rows(predicted))
     }
 
     /// Refuses a batch of other sizes than the model's, or with malformed actions.
@@ -490,23 +590,19 @@ impl WorldModel {
         Ok(())
     }
 
-    /// Targets without gradient: sg(h(s_{t+1})) and the TD target of each step.
-    fn targets(&self, batch: &SequenceBatch, obs: &[Mat]) -> (Vec<Mat>, Vec<Vec<f32>>) {
-        let (b, h, gamma) = (batch.batch, self.cfg.horizon, self.cfg.gamma);
-        let next_z: Vec<Mat> = (1..=h)
-            .map(|t| self.encoder.forward(&self.store, obs[t].clone()))
-            .collect();
-        let td = (0..h)
-            .map(|t| {
-                let a_next = self.prior_mean(&next_z[t]);
-                let qn = self.target_q(&next_z[t], &a_next);
-                (0..b)
-                    .map(|i| {
-                        let done = batch.terminated_at(t)[i];
-                        batch.rewards_at(t)[i] + if done { 0.0 } else { gamma * qn[i] }
-                    })
-                    .collect()
-            })
+    /// Targets without gradient, over the stacked steps: sg(h(s_{t+1})) and the TD target
+    /// r_t + γ·Q⁻(z'_{t+1}, π(z'_{t+1})) (r_t alone where the episode terminated).
+    fn targets(&self, batch: &SequenceBatch, obs_next: Mat) -> (Mat, Vec<f32>) {
+        let gamma = self.cfg.gamma;
+        let next_z = self.encoder.forward(&self.store, obs_next);
+        let a_next = self.prior_mean(&next_z);
+        let qn = self.target_q(&next_z, &a_next);
+        let td = batch
+            .rewards
+            .iter()
+            .zip(&batch.terminated)
+            .zip(&qn)
+            .map(|((&r, &done), &q)| r + if done { 0.0 } else { gamma * q })
             .collect();
         (next_z, td)
     }
@@ -515,84 +611,77 @@ impl WorldModel {
     fn decoder_and_prior_losses(
         &self,
         z: &Mat<Tp>,
-        obs_t: &Mat,
-        act_t: &Mat,
-        mask: &[f32],
-        w: f32,
+        obs: &Mat,
+        acts: &Mat,
+        weights: &[f32],
         sum: &mut LossSum,
     ) {
         let c = &self.cfg;
-        let (b, ad) = (obs_t.shape().0, c.act_dim);
+        let (rows, ad) = (obs.shape().0, c.act_dim);
         let dec = self.decoder.forward(&self.store, z.with_empty_tape());
-        let dec_loss = self.masked_mean((dec - obs_t.clone()).square(), mask);
-        sum.dec += dec_loss.array() * w;
-        sum.push(dec_loss * (c.decoder_coef * w));
-        let z_sg = trace(mat(self.dev(), b, c.latent, z.as_vec()));
+        let dec_loss = self.weighted_mean((dec - obs.clone()).square(), weights);
+        sum.terms.dec = dec_loss.array();
+        sum.push(dec_loss * c.decoder_coef);
+        let z_sg = trace(mat(self.dev(), rows, c.latent, z.as_vec()));
         let out = self.pi.forward(&self.store, z_sg);
         let mean = slice_cols(out.with_empty_tape(), 0, ad);
         let raw = slice_cols(out, ad, 2 * ad);
         let (lo, hi) = PRIOR_LOG_STD;
         let log_std = (raw.tanh() + 1.0) * (0.5 * (hi - lo)) + lo;
-        let pi_loss = -self.masked_mean(TanhGaussian { mean, log_std }.log_prob(act_t), mask);
-        sum.pi += pi_loss.array() * w;
-        sum.push(pi_loss * (c.prior_coef * w));
+        let pi_loss = -self.weighted_mean(TanhGaussian { mean, log_std }.log_prob(acts), weights);
+        sum.terms.pi = pi_loss.array();
+        sum.push(pi_loss * c.prior_coef);
     }
 
-    /// The heads on (z_t, a_t): R ≈ r_t, each Q_k ≈ r_t + γ Q⁻(z'_{t+1}, π(z'_{t+1})), C ≈ c_t.
+    /// The heads on (z_t, a_t): R ≈ r_t, each Q_k ≈ the TD target `td`, C ≈ c_t. `za` brings the
+    /// tape of the stacked latents, which ends in the constraint term.
     fn latent_head_losses(
         &self,
-        za: &Mat<Tp>,
+        za: Mat<Tp>,
         batch: &SequenceBatch,
-        t: usize,
         td: &[f32],
-        w: f32,
+        weights: &[f32],
         sum: &mut LossSum,
     ) {
         let c = &self.cfg;
-        let mask = batch.mask_at(t);
         let r_logits = self.reward.forward(&self.store, za.with_empty_tape());
-        let rl = self.two_hot_ce(r_logits, batch.rewards_at(t), mask);
-        sum.rew += rl.array() * w;
-        sum.push(rl * (c.reward_coef * w));
+        let rl = self.two_hot_ce(r_logits, &batch.rewards, weights);
+        sum.terms.rew = rl.array();
+        sum.push(rl * c.reward_coef);
         for qk in &self.q {
-            let ql = self.two_hot_ce(qk.forward(&self.store, za.with_empty_tape()), td, mask);
-            sum.val += ql.array() * w / 2.0;
-            sum.push(ql * (c.value_coef * w / 2.0));
+            let ql = self.two_hot_ce(qk.forward(&self.store, za.with_empty_tape()), td, weights);
+            sum.terms.val += ql.array() / 2.0;
+            sum.push(ql * (c.value_coef / 2.0));
         }
-        let logit = self.constraint.forward(&self.store, za.with_empty_tape());
-        let target = mat(self.dev(), batch.batch, 1, batch.costs_at(t).to_vec());
+        let rows = za.shape().0;
+        let logit = self.constraint.forward(&self.store, za);
+        let target = mat(self.dev(), rows, 1, batch.costs.clone());
         let cl = match c.constraint_loss {
-            ConstraintLoss::Mse => self.masked_mean((logit.sigmoid() - target).square(), mask),
-            ConstraintLoss::Bce => self.masked_mean(bce_with_logits(logit, target), mask),
+            ConstraintLoss::Mse => self.weighted_mean((logit.sigmoid() - target).square(), weights),
+            ConstraintLoss::Bce => self.weighted_mean(bce_with_logits(logit, target), weights),
         };
-        sum.con += cl.array() * w;
-        sum.push(cl * (c.constraint_coef * w));
+        sum.terms.con = cl.array();
+        sum.push(cl * c.constraint_coef);
     }
 
-    /// Steps the optimiser on the summed loss and reports its terms.
-    fn step_on(&mut self, sum: LossSum, batch: &SequenceBatch) -> Result<Metrics> {
-        let loss = sum.total.ok_or_else(|| ModelError::Data {
-            what: "world-model training".into(),
-            reason: "a horizon of 0 has no loss".into(),
-        })?;
-        let value = loss.array();
-        if !value.is_finite() {
-            return Err(ModelError::Data {
-                what: "world-model training".into(),
-                reason: format!("loss became {value}"),
-            });
-        }
-        let mut grads = loss.backward();
+    /// Steps the optimiser on the batch's gradients and reports the loss and its terms.
+    fn step_on(
+        &mut self,
+        mut grads: Grads,
+        total: f32,
+        terms: LossTerms,
+        batch: &SequenceBatch,
+    ) -> Result<Metrics> {
         let stats = self.adam.step(&mut self.store, &mut grads);
         self.sync_target(self.cfg.tau);
         Ok(Metrics::new()
-            .with("loss/total", value as f64)
-            .with("loss/reward", sum.rew as f64)
-            .with("loss/value", sum.val as f64)
-            .with("loss/consistency", sum.cons as f64)
-            .with("loss/constraint", sum.con as f64)
-            .with("loss/decoder", sum.dec as f64)
-            .with("loss/prior", sum.pi as f64)
+            .with("loss/total", total as f64)
+            .with("loss/reward", terms.rew as f64)
+            .with("loss/value", terms.val as f64)
+            .with("loss/consistency", terms.cons as f64)
+            .with("loss/constraint", terms.con as f64)
+            .with("loss/decoder", terms.dec as f64)
+            .with("loss/prior", terms.pi as f64)
             .with("grad_norm", stats.grad_norm as f64)
             .with("batch/cost_fraction", batch.cost_fraction() as f64))
     }
@@ -739,6 +828,19 @@ pub fn ensemble_constraint_rollout_into(
     )
 }
 
+/// Each stacked row's weight in the H-step loss: λ^t/H over the unmasked rows of its step t, 0 on
+/// padding, so a weighted sum over the rows is Σ_t λ^t/H · (mean over step t's rows).
+fn step_weights(batch: &SequenceBatch, rho: f32) -> Vec<f32> {
+    let h = batch.horizon;
+    (0..h)
+        .flat_map(|t| {
+            let mask = batch.mask_at(t);
+            let w = rho.powi(t as i32) / h as f32 / valid(mask);
+            mask.iter().map(move |&m| m * w)
+        })
+        .collect()
+}
+
 /// Number of unmasked rows (at least 1, so an all-padding step contributes 0, not NaN).
 fn valid(mask: &[f32]) -> f32 {
     mask.iter().sum::<f32>().max(1.0)
@@ -751,6 +853,12 @@ pub(crate) fn concat_into(a: &[f32], ca: usize, b: &[f32], cb: usize, out: &mut 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `rows` normalised observations as a matrix.
+    fn obs_mat(wm: &WorldModel, obs: &[f32], rows: usize) -> Result<Mat> {
+        let v = wm.normalized_obs(obs, rows)?;
+        Ok(mat(wm.dev(), rows, wm.cfg.obs_dim, v))
+    }
 
     #[test]
     fn fast_path_matches_tape_forward() {
@@ -767,7 +875,7 @@ mod tests {
             (r as f32 - 2.0) * 0.3 + c as f32 * 0.1
         });
         let acts = ndarray::Array2::from_shape_fn((5, 2), |(r, c)| ((r + c) as f32 * 0.37).sin());
-        let x = wm.obs_mat(obs.as_slice().unwrap(), 5).unwrap();
+        let x = obs_mat(&wm, obs.as_slice().unwrap(), 5).unwrap();
         let z = wm.encoder.forward(&wm.store, x);
         let dec = wm.decoder.forward(&wm.store, z.clone()).as_vec();
         let fast = wm.reconstruct(obs.view()).unwrap();
@@ -804,7 +912,7 @@ mod tests {
             0.6,
             0.1
         ]];
-        let x = wm.obs_mat(fallen.as_slice().unwrap(), 1).unwrap().as_vec();
+        let x = obs_mat(&wm, fallen.as_slice().unwrap(), 1).unwrap().as_vec();
         assert!(x.iter().all(|v| v.abs() <= ObsNormalizer::CLIP), "{x:?}");
         let (za, zb) = (
             wm.encode_latent(fallen.view()).unwrap(),
@@ -835,7 +943,7 @@ mod tests {
         let (zn, rew, con) = wm.latent_step(&z, &acts, rows).unwrap();
         let v = wm.latent_value(&z, rows).unwrap();
 
-        let x = wm.obs_mat(obs.as_slice().unwrap(), rows).unwrap();
+        let x = obs_mat(&wm, obs.as_slice().unwrap(), rows).unwrap();
         let zt = wm.encoder.forward(&wm.store, x);
         let close = |a: &[f32], b: &[f32], what: &str| {
             assert_eq!(a.len(), b.len(), "{what} length");

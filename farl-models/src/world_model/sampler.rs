@@ -55,6 +55,25 @@ impl SequenceBatch {
         Ok(())
     }
 
+    /// Sequences `range` of the batch (every step of each), e.g. one half for a second core.
+    pub fn sequences(&self, range: std::ops::Range<usize>) -> SequenceBatch {
+        let (b, h) = (self.batch, self.horizon);
+        let per_step =
+            |v: &[f32], width: usize, steps: usize| step_rows(v, b, width, steps, range.clone());
+        SequenceBatch {
+            batch: range.len(),
+            horizon: h,
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            obs: per_step(&self.obs, self.obs_dim, h + 1),
+            actions: per_step(&self.actions, self.act_dim, h),
+            rewards: per_step(&self.rewards, 1, h),
+            costs: per_step(&self.costs, 1, h),
+            terminated: step_rows(&self.terminated, b, 1, h, range.clone()),
+            mask: per_step(&self.mask, 1, h),
+        }
+    }
+
     /// Observations at step `t` (`batch · obs_dim`).
     pub fn obs_at(&self, t: usize) -> &[f32] {
         let n = self.batch * self.obs_dim;
@@ -86,6 +105,20 @@ impl SequenceBatch {
         let valid = self.mask.iter().sum::<f32>().max(1.0);
         self.costs.iter().filter(|&&c| c > 0.5).count() as f32 / valid
     }
+}
+
+/// Rows `range` of each of `steps` time-major steps of `batch` rows of `width` values.
+pub(crate) fn step_rows<T: Copy>(
+    v: &[T],
+    batch: usize,
+    width: usize,
+    steps: usize,
+    range: std::ops::Range<usize>,
+) -> Vec<T> {
+    (0..steps)
+        .flat_map(|t| &v[(t * batch + range.start) * width..(t * batch + range.end) * width])
+        .copied()
+        .collect()
 }
 
 /// Draws [`SequenceBatch`]es from a dataset. A sequence may start at any transition and never
