@@ -286,7 +286,8 @@ mod tests {
             a
         };
         let mut metrics = Metrics::new();
-        let mut make_env = || Ok(Box::new(FailureBench::new(task, TaskConfig::default())) as Box<dyn Env>);
+        let mut make_env =
+            || Ok(Box::new(FailureBench::new(task, TaskConfig::default())) as Box<dyn Env>);
         let (chosen, spent) = hand_over_by_eval(
             &mut make_env,
             &scored(),
@@ -304,7 +305,8 @@ mod tests {
         assert_eq!(metrics.get("handover/member_by_eval"), Some(best as f64));
         assert_eq!(act(&chosen), act(&member(best as u64 + 1)));
         // Without evaluation episodes OPE decides and nothing is spent.
-        let mut make_env = || Ok(Box::new(FailureBench::new(task, TaskConfig::default())) as Box<dyn Env>);
+        let mut make_env =
+            || Ok(Box::new(FailureBench::new(task, TaskConfig::default())) as Box<dyn Env>);
         let (chosen, spent) = hand_over_by_eval(
             &mut make_env,
             &scored(),

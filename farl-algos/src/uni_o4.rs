@@ -3,12 +3,14 @@
 //! 1. V(s) fitted to discounted Monte-Carlo returns; Q(s, a) (twin) by SARSA targets
 //!    r + γ·Q'(s', a') with a Polyak target;
 //! 2. an ensemble of Gaussian policies behaviour-cloned with the diversity term
-//!    −log π_i(a|s) − α·(log π_i(a|s) − max_j log π_j(a|s)) (max over members, not differentiated);
+//!    −log π_i(a|s) − α·(log π_i(a|s) − max_j log π_j(a|s)) (max over members, not differentiated),
+//!    the members' steps on the cores;
 //! 3. a dynamics ensemble for off-policy evaluation (OPE);
 //! 4. per member, PPO-clip improvement (online PPO's actor step, [`crate::clip::actor_step`]) on
 //!    actions sampled from π_old with A = Q(s,a) − V(s) normalised, clip and lr decayed to 0;
 //!    every `ope_every` updates the candidate is scored by OPE (rollouts in the dynamics ensemble
 //!    from dataset states, score = mean Q(s, π(s))) and π_old advances only if the score improved;
+//!    the members run on the cores, each drawing from a random stream of its own;
 //! 5. hand-over of the member with the best OPE score. Every member comes back too, with its
 //!    score, so a caller with an env can pick by a short real evaluation instead (`farl
 //!    pretrain` does: OPE did not rank the members by their real return, see docs/notes.md).
@@ -392,8 +394,9 @@ struct Improved {
     loglik: f64,
 }
 
-/// What the stages share: the data, the options, the one random stream they draw from in turn
-/// (so each stage's draws follow the previous stage's), minibatch buffers, metrics and the log.
+/// What the stages share: the data, the options, the one random stream stages 1–3 draw from in
+/// turn (so each stage's draws follow the previous stage's), minibatch buffers, metrics and the
+/// log.
 struct Offline<'a> {
     b: Batches<'a>,
     norm: &'a ObsNormalizer,
@@ -611,8 +614,10 @@ impl Offline<'_> {
         for (m, r) in improved.into_iter().enumerate() {
             let r = r?;
             let ((base, best), accepted, ll) = (r.ope, r.accepted, r.loglik);
-            self.metrics.insert(format!("ope/member{m}_bc"), base as f64);
-            self.metrics.insert(format!("ope/member{m}_final"), best as f64);
+            self.metrics
+                .insert(format!("ope/member{m}_bc"), base as f64);
+            self.metrics
+                .insert(format!("ope/member{m}_final"), best as f64);
             self.metrics
                 .insert(format!("ope/member{m}_accepted"), accepted as f64);
             self.metrics.insert(format!("ope/member{m}_loglik"), ll);

@@ -282,7 +282,11 @@ fn main() {
         let gflops = 2.0 * (m * k * n) as f64 / t.1 / 1e9;
         println!("\n# world-model train step (full loss + Adam + Polyak; the batch's halves on two threads): wall time per step [CPU time], against the time its weight products need on one core at the GEMM's {gflops:.1} GFLOP/s (256x256x256)");
         // `farl pretrain`'s default shape, then the larger one of the C_H benchmarks above.
-        for (latent, hidden, batch, h) in [(64usize, 128usize, 128usize, 10usize), (128, 256, 64, 5), (128, 256, 256, 5)] {
+        for (latent, hidden, batch, h) in [
+            (64usize, 128usize, 128usize, 10usize),
+            (128, 256, 64, 5),
+            (128, 256, 256, 5),
+        ] {
             let cfg = WorldModelConfig::new(OBS, ACT)
                 .latent(latent)
                 .hidden(hidden)

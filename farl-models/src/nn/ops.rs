@@ -392,7 +392,9 @@ pub fn stack_rows(parts: Vec<Mat<Tp>>) -> Mat<Tp> {
         for x in &inputs {
             let n = x.shape().0 * cols;
             let gx = grad_mut(grads, x)?;
-            gx.iter_mut().zip(&gy[at..at + n]).for_each(|(a, g)| *a += g);
+            gx.iter_mut()
+                .zip(&gy[at..at + n])
+                .for_each(|(a, g)| *a += g);
             at += n;
         }
         restore_grad(grads, &yg, gy)

@@ -32,8 +32,8 @@ use crate::error::{check_dim, ModelError, Result};
 use crate::nets::{concat_rows, prepare_obs, prepare_plain, FastCache};
 use crate::nn::ops::{concat_cols, slice_cols, stack_rows};
 use crate::nn::{
-    mat, polyak_update, trace, Activation, Adam, AdamConfig, Dev, Grads, Init, Mat, Mlp,
-    ParamId, ParamStore, Tp,
+    mat, polyak_update, trace, Activation, Adam, AdamConfig, Dev, Grads, Init, Mat, Mlp, ParamId,
+    ParamStore, Tp,
 };
 use rollout::FastWorldModel;
 
@@ -493,12 +493,18 @@ impl WorldModel {
         self.check_batch(batch)?;
         let weights = step_weights(batch, self.cfg.rho);
         let half = batch.batch.div_ceil(2);
-        let (first, second) = rayon::join(
-            || self.part_gradients(batch, &weights, 0..half),
-            || self.part_gradients(batch, &weights, half..batch.batch),
-        );
+        // A batch of one sequence has no second half to hand to the other thread.
+        let (first, second) = if half < batch.batch {
+            let (first, second) = rayon::join(
+                || self.part_gradients(batch, &weights, 0..half),
+                || self.part_gradients(batch, &weights, half..batch.batch),
+            );
+            (first, Some(second))
+        } else {
+            (self.part_gradients(batch, &weights, 0..half), None)
+        };
         let (mut grads, mut total, mut terms) = first?;
-        if half < batch.batch {
+        if let Some(second) = second {
             let (mut g, t, more) = second?;
             self.store.add_grads(&mut grads, &mut g);
             total += t;
@@ -912,7 +918,9 @@ mod tests {
             0.6,
             0.1
         ]];
-        let x = obs_mat(&wm, fallen.as_slice().unwrap(), 1).unwrap().as_vec();
+        let x = obs_mat(&wm, fallen.as_slice().unwrap(), 1)
+            .unwrap()
+            .as_vec();
         assert!(x.iter().all(|v| v.abs() <= ObsNormalizer::CLIP), "{x:?}");
         let (za, zb) = (
             wm.encode_latent(fallen.view()).unwrap(),
@@ -1003,5 +1011,96 @@ mod tests {
             }
         }
         close(&v, &v_tape, "value");
+    }
+
+    /// A batch of `batch` random sequences whose first `padded` sequences end after one step
+    /// (mask 0 after it), so the steps' row counts differ from one half of the batch to the other.
+    fn uneven_batch(batch: usize, padded: usize) -> SequenceBatch {
+        let (obs, act, h) = (6, 2, 4);
+        let mut rng = farl_core::rng::rng_from_seed(9);
+        let mut rv = |n: usize, scale: f32| -> Vec<f32> {
+            (0..n)
+                .map(|_| rand::Rng::gen_range(&mut rng, -scale..scale))
+                .collect()
+        };
+        SequenceBatch {
+            batch,
+            horizon: h,
+            obs_dim: obs,
+            act_dim: act,
+            obs: rv((h + 1) * batch * obs, 1.0),
+            actions: rv(h * batch * act, 0.8),
+            rewards: rv(h * batch, 1.0),
+            costs: (0..h * batch).map(|i| (i % 5 == 0) as u8 as f32).collect(),
+            terminated: vec![false; h * batch],
+            mask: (0..h * batch)
+                .map(|i| {
+                    if i >= batch && i % batch < padded {
+                        0.0
+                    } else {
+                        1.0
+                    }
+                })
+                .collect(),
+        }
+    }
+
+    fn small_model() -> WorldModel {
+        let cfg = WorldModelConfig::new(6, 2).latent(16).hidden(32).horizon(4);
+        WorldModel::new(cfg, 4).unwrap()
+    }
+
+    #[test]
+    fn a_train_step_is_the_same_on_one_thread_and_on_two() {
+        let batch = uneven_batch(10, 3);
+        let step_on = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let mut wm = small_model();
+            let m = pool.install(|| wm.train_step(&batch)).unwrap();
+            (m.get("loss/total").unwrap(), wm.store().flat())
+        };
+        let (one, two) = (step_on(1), step_on(2));
+        assert_eq!(one.0, two.0);
+        assert!(one.1 == two.1, "parameters differ after one step");
+    }
+
+    #[test]
+    fn a_batch_of_one_sequence_trains() {
+        let batch = uneven_batch(1, 0);
+        let metrics = small_model().train_step(&batch).unwrap();
+        assert!(metrics.get("loss/total").unwrap().is_finite());
+    }
+
+    #[test]
+    fn a_batch_split_in_halves_trains_as_the_whole_batch_in_one_piece() {
+        // The padded sequences all sit in the first half, so a half that weighed its rows by its
+        // own row counts would give a different loss and gradient.
+        let batch = uneven_batch(10, 4);
+        let (mut split, mut whole) = (small_model(), small_model());
+        let from_halves = split.train_step(&batch).unwrap();
+        let weights = step_weights(&batch, whole.cfg.rho);
+        let (grads, total, terms) = whole
+            .part_gradients(&batch, &weights, 0..batch.batch)
+            .unwrap();
+        let in_one_piece = whole.step_on(grads, total, terms, &batch).unwrap();
+        for key in [
+            "loss/total",
+            "loss/reward",
+            "loss/consistency",
+            "loss/decoder",
+            "grad_norm",
+        ] {
+            let (x, y) = (
+                from_halves.get(key).unwrap(),
+                in_one_piece.get(key).unwrap(),
+            );
+            assert!(
+                (x - y).abs() <= 1e-5 * x.abs().max(1e-3),
+                "{key}: {x} vs {y}"
+            );
+        }
     }
 }
