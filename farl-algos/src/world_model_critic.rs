@@ -11,7 +11,7 @@ use farl_core::registry::PluginKind;
 use farl_core::rng::{derive_seed, Stream};
 use farl_core::{BuildContext, Dataset, Error, FitContext, Metrics, Policy, Result, SafetyCritic};
 use farl_models::{ensemble_constraint_rollout_into, ConstraintLoss, WorldModel, WorldModelConfig};
-use ndarray::ArrayView2;
+use ndarray::{ArrayView2, Axis};
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{load_world_models, world_model_member, Manifest};
@@ -137,8 +137,6 @@ pub struct WorldModelCritic {
     models: Vec<WorldModel>,
     /// The second thread's copy of the task policy and the stamp it was copied at.
     helper_policy: Option<(u64, Box<dyn Policy>)>,
-    /// The second thread's C_H.
-    helper_out: Vec<f32>,
 }
 
 impl WorldModelCritic {
@@ -154,7 +152,6 @@ impl WorldModelCritic {
             epsilon,
             models,
             helper_policy: None,
-            helper_out: Vec::new(),
         }
     }
 
@@ -333,11 +330,12 @@ impl SafetyCritic for WorldModelCritic {
             });
         }
         let (h, g) = (self.cfg.horizon, self.cfg.gamma_risk);
-        let k = self.models.len();
-        // An ensemble's second half runs on a second thread with its own copy of the task
-        // policy, refreshed when the policy changes (after a PPO update): C_H is the shield's
-        // per-step cost, and the second core is otherwise idle while envs are rolled out.
-        let helper = match (k > 1, task_policy.stamp()) {
+        let rows = obs.nrows();
+        // The rows' second half runs on a second thread with its own copy of the task policy,
+        // refreshed when the policy changes (after a PPO update): C_H is the shield's per-step
+        // cost, and a row's C_H does not depend on the other rows (every product accumulates
+        // each row on its own), so the split gives the same numbers as one thread.
+        let helper = match (rows > 1, task_policy.stamp()) {
             (true, Some(stamp)) => {
                 if self.helper_policy.as_ref().map(|(s, _)| *s) != Some(stamp) {
                     self.helper_policy = task_policy.boxed_clone().map(|p| (stamp, p));
@@ -346,9 +344,10 @@ impl SafetyCritic for WorldModelCritic {
             }
             _ => None,
         };
+        let models = &self.models[..];
         let Some(helper) = helper else {
             return Ok(ensemble_constraint_rollout_into(
-                &self.models,
+                models,
                 obs,
                 actions,
                 task_policy,
@@ -357,16 +356,24 @@ impl SafetyCritic for WorldModelCritic {
                 risk_out,
             )?);
         };
-        let (near, far) = self.models.split_at_mut(k.div_ceil(2));
-        let far_out = &mut self.helper_out;
-        far_out.resize(risk_out.len(), 0.0);
+        let split = rows / 2;
+        let (near_obs, far_obs) = obs.split_at(Axis(0), split);
+        let (near_act, far_act) = actions.split_at(Axis(0), split);
+        let (near_out, far_out) = risk_out.split_at_mut(split);
         let (near_result, far_result) = std::thread::scope(|scope| {
-            // Moved in as `&mut`: the members and the copy are `Send`, not `Sync`.
+            // Moved in as `&mut`: the policy copy is `Send`, not `Sync`.
             let far_job = scope.spawn(move || {
-                ensemble_constraint_rollout_into(far, obs, actions, &**helper, h, g, far_out)
+                ensemble_constraint_rollout_into(models, far_obs, far_act, &**helper, h, g, far_out)
             });
-            let near_result =
-                ensemble_constraint_rollout_into(near, obs, actions, task_policy, h, g, risk_out);
+            let near_result = ensemble_constraint_rollout_into(
+                models,
+                near_obs,
+                near_act,
+                task_policy,
+                h,
+                g,
+                near_out,
+            );
             (near_result, far_job.join())
         });
         near_result?;
@@ -374,10 +381,6 @@ impl SafetyCritic for WorldModelCritic {
             component: "critic `world-model`".into(),
             operation: "C_H on the second thread (it panicked)".into(),
         })??;
-        let near_share = k.div_ceil(2) as f32 / k as f32;
-        for (o, f) in risk_out.iter_mut().zip(&self.helper_out) {
-            *o = near_share * *o + (1.0 - near_share) * f;
-        }
         Ok(())
     }
 
@@ -524,7 +527,7 @@ mod tests {
         assert_ne!(rollout(1, 0.9), rollout(3, 0.5));
     }
 
-    /// A scripted policy (no stamp, no copy): the ensemble stays on the calling thread.
+    /// A scripted policy (no stamp, no copy): C_H stays on the calling thread.
     struct Push;
     impl Policy for Push {
         fn obs_dim(&self) -> usize {
@@ -546,9 +549,9 @@ mod tests {
     }
 
     #[test]
-    fn an_ensemble_rates_the_mean_of_its_members_on_two_threads() {
-        let members = || -> Vec<WorldModel> {
-            (0..3)
+    fn rows_split_over_two_threads_rate_as_the_whole_batch_on_one() {
+        let members = |k: u64| -> Vec<WorldModel> {
+            (0..k)
                 .map(|k| {
                     WorldModel::new(WorldModelConfig::new(2, 1).latent(16).hidden(32), 10 + k)
                         .unwrap()
@@ -560,59 +563,56 @@ mod tests {
             gamma_risk: 0.9,
             ..WorldModelCriticConfig::default()
         };
-        let mut critic = WorldModelCritic::ensemble(members(), cfg, 0.1);
-        let reference = members();
-        let (obs, act) = (
-            array![[0.3f32, -0.2], [1.0, 0.5], [-0.7, 0.1]],
-            array![[0.4f32], [-0.9], [0.0]],
-        );
-        let mean_of_members = |policy: &dyn Policy| {
-            let each: Vec<Vec<f32>> = reference
-                .iter()
-                .map(|m| {
-                    let mut out = vec![0.0; 3];
-                    ensemble_constraint_rollout_into(
-                        std::slice::from_ref(m),
-                        obs.view(),
-                        act.view(),
-                        policy,
-                        4,
-                        0.9,
-                        &mut out,
-                    )
-                    .unwrap();
-                    out
-                })
-                .collect();
-            (0..3)
-                .map(|r| each.iter().map(|e| e[r]).sum::<f32>() / 3.0)
-                .collect::<Vec<f32>>()
-        };
-        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-6);
-        let mut out = vec![0.0; 3];
-        // A network policy: the third member runs on the second thread with a copy of it.
-        let mut policy = GaussianPolicy::new(GaussianPolicyConfig::new(2, 1), 4);
-        critic
-            .risk_batch(obs.view(), act.view(), &policy, &mut out)
-            .unwrap();
-        let before = mean_of_members(&policy);
-        assert!(close(&out, &before), "{out:?} vs {before:?}");
-        // The policy changes (a PPO update): the copy follows.
-        let id = policy.store().ids().next().unwrap();
-        let shifted: Vec<f32> = policy.store().values(id).iter().map(|v| v + 0.5).collect();
-        policy.store_mut().set_values(id, &shifted).unwrap();
-        critic
-            .risk_batch(obs.view(), act.view(), &policy, &mut out)
-            .unwrap();
-        let after = mean_of_members(&policy);
-        assert!(!close(&before, &after), "the change moves C_H");
-        assert!(close(&out, &after), "{out:?} vs {after:?}");
-        // A scripted policy cannot be copied: the same mean, on one thread.
-        critic
-            .risk_batch(obs.view(), act.view(), &Push, &mut out)
-            .unwrap();
-        let scripted = mean_of_members(&Push);
-        assert!(close(&out, &scripted), "{out:?} vs {scripted:?}");
+        let obs = array![
+            [0.3f32, -0.2],
+            [1.0, 0.5],
+            [-0.7, 0.1],
+            [0.2, 0.9],
+            [-1.0, -0.4]
+        ];
+        let act = array![[0.4f32], [-0.9], [0.0], [0.7], [-0.3]];
+        for k in [1, 3] {
+            let mut critic = WorldModelCritic::ensemble(members(k), cfg.clone(), 0.1);
+            let reference = members(k);
+            let one_thread = |policy: &dyn Policy| {
+                let mut out = vec![0.0; 5];
+                ensemble_constraint_rollout_into(
+                    &reference,
+                    obs.view(),
+                    act.view(),
+                    policy,
+                    4,
+                    0.9,
+                    &mut out,
+                )
+                .unwrap();
+                out
+            };
+            let mut out = vec![0.0; 5];
+            // A network policy: the last three rows run on the second thread with a copy of it.
+            let mut policy = GaussianPolicy::new(GaussianPolicyConfig::new(2, 1), 4);
+            critic
+                .risk_batch(obs.view(), act.view(), &policy, &mut out)
+                .unwrap();
+            assert!(critic.helper_policy.is_some(), "the split ran");
+            let before = one_thread(&policy);
+            assert_eq!(out, before, "{k} members");
+            // The policy changes (a PPO update): the copy follows.
+            let id = policy.store().ids().next().unwrap();
+            let shifted: Vec<f32> = policy.store().values(id).iter().map(|v| v + 0.5).collect();
+            policy.store_mut().set_values(id, &shifted).unwrap();
+            critic
+                .risk_batch(obs.view(), act.view(), &policy, &mut out)
+                .unwrap();
+            let after = one_thread(&policy);
+            assert_ne!(before, after, "the change moves C_H");
+            assert_eq!(out, after, "{k} members, changed policy");
+            // A scripted policy cannot be copied: the same numbers, on one thread.
+            critic
+                .risk_batch(obs.view(), act.view(), &Push, &mut out)
+                .unwrap();
+            assert_eq!(out, one_thread(&Push), "{k} members, scripted policy");
+        }
     }
 
     #[test]

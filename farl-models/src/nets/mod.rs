@@ -62,18 +62,20 @@ pub(crate) fn concat_rows(a: &[f32], ca: usize, b: &[f32], cb: usize, out: &mut 
     }
 }
 
-/// An inference copy rebuilt whenever the source store's version changes, kept behind a
-/// `Mutex` so `&self` methods (the `Policy` trait) can use it and the network can be shared
-/// between threads (which then take turns on the copy).
+/// Inference copies of a network, rebuilt whenever the source store's version changes, kept
+/// behind a `Mutex` so `&self` methods (the `Policy` trait) can use them and the network can be
+/// shared between threads. Each user takes a copy out for the length of its work and puts it
+/// back, so threads working at once each get their own (built the first time two overlap) instead
+/// of queueing for one.
 #[derive(Debug, Default)]
 pub(crate) struct FastCache<F> {
-    cell: Mutex<Option<(u64, F)>>,
+    pool: Mutex<Vec<(u64, F)>>,
 }
 
 impl<F> FastCache<F> {
     pub(crate) fn new() -> Self {
         Self {
-            cell: Mutex::new(None),
+            pool: Mutex::new(Vec::new()),
         }
     }
 
@@ -84,17 +86,63 @@ impl<F> FastCache<F> {
         build: impl FnOnce() -> F,
         f: impl FnOnce(&mut F) -> R,
     ) -> R {
-        // A panic inside `f` leaves at worst a stale copy, which the version check replaces.
-        let mut slot = self.cell.lock().unwrap_or_else(|e| e.into_inner());
-        if slot.as_ref().map(|(v, _)| *v) != Some(version) {
-            *slot = Some((version, build()));
-        }
-        f(&mut slot.as_mut().expect("just built").1)
+        let mut copy = self.take(version, build);
+        let out = f(&mut copy);
+        self.put_back(version, copy);
+        out
+    }
+
+    /// Takes a copy at `version` out of the pool (building one if none is free), for work that
+    /// keeps state in it across several calls; hand it back with [`FastCache::put_back`].
+    pub(crate) fn take(&self, version: u64, build: impl FnOnce() -> F) -> F {
+        // A panic while a copy is out loses only that copy.
+        let mut pool = self.pool.lock().unwrap_or_else(|e| e.into_inner());
+        pool.retain(|(v, _)| *v == version);
+        let free = pool.pop();
+        drop(pool);
+        free.map_or_else(build, |(_, copy)| copy)
+    }
+
+    /// Returns a copy taken at `version` to the pool.
+    pub(crate) fn put_back(&self, version: u64, copy: F) {
+        let mut pool = self.pool.lock().unwrap_or_else(|e| e.into_inner());
+        pool.push((version, copy));
     }
 }
 
 impl<F> Clone for FastCache<F> {
     fn clone(&self) -> Self {
         Self::new()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::FastCache;
+    use std::cell::Cell;
+
+    #[test]
+    fn overlapping_users_get_a_copy_each_and_a_new_version_rebuilds() {
+        let cache = FastCache::<u32>::new();
+        let builds = Cell::new(0u32);
+        let build = || {
+            builds.set(builds.get() + 1);
+            builds.get()
+        };
+        // Two users at once (two threads): the second cannot have the first one's copy.
+        let first = cache.take(1, build);
+        let second = cache.take(1, build);
+        assert_ne!(first, second);
+        cache.put_back(1, first);
+        cache.put_back(1, second);
+        // Both copies are reused while the version holds.
+        assert_eq!(cache.with(1, build, |c| *c), second);
+        let (a, b) = (cache.take(1, build), cache.take(1, build));
+        assert_eq!(builds.get(), 2);
+        cache.put_back(1, a);
+        cache.put_back(1, b);
+        // A new version drops both stale copies and builds one.
+        assert_eq!(cache.with(2, build, |c| *c), 3);
+        assert_eq!(cache.pool.lock().unwrap().len(), 1);
     }
 }

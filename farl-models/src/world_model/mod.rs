@@ -735,6 +735,17 @@ impl WorldModel {
             .with(self.store.version(), || FastWorldModel::new(self), f)
     }
 
+    /// Takes an inference copy out for work that keeps state in it across calls (a C_H
+    /// rollout); threads rolling out at once each take their own.
+    fn fast_take(&self) -> FastWorldModel {
+        self.fast
+            .take(self.store.version(), || FastWorldModel::new(self))
+    }
+
+    fn fast_put_back(&self, copy: FastWorldModel) {
+        self.fast.put_back(self.store.version(), copy)
+    }
+
     /// One-step constraint probabilities C(h(s), a) per row (fast path).
     pub fn predict_constraint(
         &self,

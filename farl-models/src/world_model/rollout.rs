@@ -278,17 +278,45 @@ pub(crate) fn ensemble_constraint_rollout(
             "a multi-step C_H rollout needs a task policy".into(),
         ));
     }
-    for m in members {
-        m.fast_with(|f| f.rollout_begin(m, obs, actions))?;
+    // Every member's inference copy is held for the whole rollout (it carries the latent
+    // state between steps); the stacked buffers live in the lead member's copy between calls
+    // (no allocation once warm).
+    let mut copies: Vec<FastWorldModel> = members.iter().map(|m| m.fast_take()).collect();
+    let result = rollout_with(
+        members,
+        &mut copies,
+        obs,
+        actions,
+        policy,
+        horizon,
+        gamma_risk,
+        out,
+    );
+    for (m, c) in members.iter().zip(copies) {
+        m.fast_put_back(c);
     }
-    // The stacked buffers live in the lead member's cache between calls (no allocation once
-    // warm); taken out so that every member's cache can be borrowed in turn.
-    let (mut states, mut acts) = lead.fast_with(|f| {
-        (
-            std::mem::take(&mut f.stack_s),
-            std::mem::take(&mut f.stack_a),
-        )
-    });
+    result
+}
+
+/// The rollout of [`ensemble_constraint_rollout`] on inference copies taken out of `members`.
+#[allow(clippy::too_many_arguments)]
+fn rollout_with(
+    members: &[WorldModel],
+    copies: &mut [FastWorldModel],
+    obs: ArrayView2<'_, f32>,
+    actions: ArrayView2<'_, f32>,
+    policy: Option<&dyn Policy>,
+    horizon: usize,
+    gamma_risk: f32,
+    out: &mut [f32],
+) -> Result<()> {
+    let rows = obs.nrows();
+    let (od, ad) = (members[0].cfg.obs_dim, members[0].cfg.act_dim);
+    for (m, c) in members.iter().zip(copies.iter_mut()) {
+        c.rollout_begin(m, obs, actions)?;
+    }
+    let mut states = std::mem::take(&mut copies[0].stack_s);
+    let mut acts = std::mem::take(&mut copies[0].stack_a);
     let k = members.len();
     states.resize(k * rows * od, 0.0);
     acts.resize(k * rows * ad, 0.0);
@@ -297,17 +325,21 @@ pub(crate) fn ensemble_constraint_rollout(
     let mut result = Ok(());
     for i in 0..horizon {
         let w = weight / k as f32;
-        for m in members {
-            m.fast_with(|f| f.rollout_score(m, rows, w, out));
+        for (m, c) in members.iter().zip(copies.iter_mut()) {
+            c.rollout_score(m, rows, w, out);
         }
         weight *= gamma_risk;
         if i + 1 == horizon {
             break;
         }
-        for (m, s) in members.iter().zip(states.chunks_exact_mut(rows * od)) {
-            m.fast_with(|f| f.rollout_advance(m, rows, s));
+        for ((m, c), s) in members
+            .iter()
+            .zip(copies.iter_mut())
+            .zip(states.chunks_exact_mut(rows * od))
+        {
+            c.rollout_advance(m, rows, s);
         }
-        let policy = policy.expect("checked above");
+        let policy = policy.expect("checked by the caller");
         let sv = ArrayView2::from_shape((k * rows, od), &states[..]).expect("stacked rows x obs");
         let av = ArrayViewMut2::from_shape((k * rows, ad), &mut acts[..]).expect("rows x act");
         if let Err(e) = policy.act_batch(sv, ActMode::Mean, &mut NoRng, av) {
@@ -317,13 +349,11 @@ pub(crate) fn ensemble_constraint_rollout(
             });
             break;
         }
-        for (m, a) in members.iter().zip(acts.chunks_exact(rows * ad)) {
-            m.fast_with(|f| f.rollout_set_actions(a));
+        for (c, a) in copies.iter_mut().zip(acts.chunks_exact(rows * ad)) {
+            c.rollout_set_actions(a);
         }
     }
-    lead.fast_with(|f| {
-        f.stack_s = states;
-        f.stack_a = acts;
-    });
+    copies[0].stack_s = states;
+    copies[0].stack_a = acts;
     result
 }
