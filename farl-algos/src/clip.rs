@@ -13,8 +13,8 @@
 use dfdx::prelude::*;
 use farl_core::{Metrics, Policy, Result};
 use farl_models::nets::GaussianPolicy;
-use farl_models::nn::{trace, Adam, Dev, Mat, Tp};
-use ndarray::ArrayView2;
+use farl_models::nn::{trace, Adam, Dev, Grads, Mat, Tp};
+use ndarray::{ArrayView2, Axis};
 
 /// Bound on |log π/π_old| before exponentiation: a recovery action can sit far in the task
 /// policy's tail, where a small change of σ moves log π by thousands; clamping keeps exp finite
@@ -41,6 +41,39 @@ pub struct ActorBatch<'a> {
     pub weights: &'a [f32],
 }
 
+impl<'a> ActorBatch<'a> {
+    /// The first `ceil(rows / 2)` rows and the rest.
+    pub fn halves(&self) -> (ActorBatch<'a>, ActorBatch<'a>) {
+        let rows = self.rows.len();
+        let mid = rows.div_ceil(2);
+        let ad = self.actions.len() / rows.max(1);
+        let (obs_a, obs_b) = self.obs.split_at(Axis(0), mid);
+        let (rows_a, rows_b) = self.rows.split_at(mid);
+        let (act_a, act_b) = self.actions.split_at(mid * ad);
+        let (lp_a, lp_b) = self.old_log_probs.split_at(mid);
+        let (adv_a, adv_b) = self.advantages.split_at(mid);
+        let (w_a, w_b) = self.weights.split_at(mid);
+        (
+            ActorBatch {
+                rows: rows_a,
+                obs: obs_a,
+                actions: act_a,
+                old_log_probs: lp_a,
+                advantages: adv_a,
+                weights: w_a,
+            },
+            ActorBatch {
+                rows: rows_b,
+                obs: obs_b,
+                actions: act_b,
+                old_log_probs: lp_b,
+                advantages: adv_b,
+                weights: w_b,
+            },
+        )
+    }
+}
+
 /// The row weights of a loss as a `(rows, 1)` column, and the mean they define.
 pub struct RowWeights {
     col: Mat,
@@ -55,6 +88,16 @@ impl RowWeights {
             col: dev.tensor_from_vec(w.to_vec(), (w.len(), 1)),
             rows: w.len(),
             count: w.iter().sum(),
+        }
+    }
+
+    /// Weights `w` of one part of a minibatch whose weights sum to `count`: the parts' means
+    /// add up to the minibatch's.
+    pub fn part(dev: &Dev, w: &[f32], count: f32) -> Self {
+        Self {
+            col: dev.tensor_from_vec(w.to_vec(), (w.len(), 1)),
+            rows: w.len(),
+            count,
         }
     }
 
@@ -178,6 +221,71 @@ pub fn actor_step(
     ent_coef: f32,
     penalty: Option<&mut (dyn RatioPenalty + '_)>,
 ) -> Result<StepStats> {
+    let weights = RowWeights::new(actor.dev(), batch.weights);
+    let (loss, part) = part_loss(actor, batch, clip, ent_coef, &weights, 1.0, penalty)?;
+    let mut grads = loss.backward();
+    adam.step(actor.store_mut(), &mut grads);
+    Ok(StepStats {
+        loss: part.value,
+        policy: PolicyStats::new(&part.log_ratios, batch.weights, clip, part.entropy),
+    })
+}
+
+/// [`actor_step`] without a penalty term, the minibatch's two halves taking their forward and
+/// backward passes on two threads of rayon's pool (one after the other on one). Every term is
+/// weighted by the whole minibatch's row counts, so the halves' gradients add up to the
+/// minibatch's: the same step summed in another order, the same numbers whatever the number of
+/// threads. (A penalty such as P3O's is not a sum over rows, so it takes [`actor_step`].)
+pub fn actor_step_halves(
+    actor: &mut GaussianPolicy,
+    adam: &mut Adam,
+    batch: &ActorBatch<'_>,
+    clip: f32,
+    ent_coef: f32,
+) -> Result<StepStats> {
+    let rows = batch.rows.len();
+    if rows < 2 {
+        return actor_step(actor, adam, batch, clip, ent_coef, None);
+    }
+    let (first, second) = batch.halves();
+    let count: f32 = batch.weights.iter().sum();
+    let pi = &*actor;
+    let half = |part: &ActorBatch<'_>| -> Result<(PartStats, Grads)> {
+        let weights = RowWeights::part(pi.dev(), part.weights, count);
+        let share = part.rows.len() as f32 / rows as f32;
+        let (loss, stats) = part_loss(pi, part, clip, ent_coef, &weights, share, None)?;
+        Ok((stats, loss.backward()))
+    };
+    let (a, b) = rayon::join(|| half(&first), || half(&second));
+    let ((mut a, mut grads), (b, mut more)) = (a?, b?);
+    actor.store().add_grads(&mut grads, &mut more);
+    adam.step(actor.store_mut(), &mut grads);
+    a.log_ratios.extend_from_slice(&b.log_ratios);
+    Ok(StepStats {
+        loss: a.value + b.value,
+        policy: PolicyStats::new(&a.log_ratios, batch.weights, clip, a.entropy + b.entropy),
+    })
+}
+
+/// What the loss of one part of a minibatch (all of it, or a half) reports: its value, its rows'
+/// log-ratios and its share of the mean entropy.
+struct PartStats {
+    value: f32,
+    log_ratios: Vec<f32>,
+    entropy: f32,
+}
+
+/// The loss of `batch`: the surrogate under row weights `weights`, the entropy bonus on its mean
+/// entropy scaled by `share` (its rows' fraction of the minibatch's), and the penalty, if any.
+fn part_loss(
+    actor: &GaussianPolicy,
+    batch: &ActorBatch<'_>,
+    clip: f32,
+    ent_coef: f32,
+    weights: &RowWeights,
+    share: f32,
+    penalty: Option<&mut (dyn RatioPenalty + '_)>,
+) -> Result<(Loss, PartStats)> {
     let rows = batch.rows.len();
     let dev = actor.dev().clone();
     let col = |v: &[f32]| dev.tensor_from_vec(v.to_vec(), (rows, 1));
@@ -189,21 +297,19 @@ pub fn actor_step(
     let ratio = log_ratio.exp();
     // The penalty reads the ratios on a tape of its own, taken before the surrogate consumes them.
     let penalty_ratio = penalty.is_some().then(|| ratio.with_empty_tape());
-    let weights = RowWeights::new(&dev, batch.weights);
-    let surrogate = clip_loss(ratio, col(batch.advantages), clip, &weights);
-    let ent_mean = ent.mean();
+    let surrogate = clip_loss(ratio, col(batch.advantages), clip, weights);
+    let ent_mean = ent.mean() * share;
     let entropy = ent_mean.array();
     let mut loss = surrogate - ent_mean * ent_coef;
     if let (Some(p), Some(r)) = (penalty, penalty_ratio) {
-        loss = loss + p.penalty(r, batch, &weights);
+        loss = loss + p.penalty(r, batch, weights);
     }
-    let value = loss.array();
-    let mut grads = loss.backward();
-    adam.step(actor.store_mut(), &mut grads);
-    Ok(StepStats {
-        loss: value,
-        policy: PolicyStats::new(&log_ratios, batch.weights, clip, entropy),
-    })
+    let stats = PartStats {
+        value: loss.array(),
+        log_ratios,
+        entropy,
+    };
+    Ok((loss, stats))
 }
 
 #[cfg(test)]
@@ -297,5 +403,76 @@ mod tests {
         );
         let (_, _, _, unmoved) = step([0.0, 0.0]);
         assert!(unmoved, "an all-skipped minibatch moved the actor");
+    }
+
+    #[test]
+    fn a_step_on_halves_is_the_whole_minibatch_step_on_any_number_of_threads() {
+        let obs = ndarray::array![
+            [0.3f32, 1.0],
+            [-0.4, 0.2],
+            [0.9, -0.7],
+            [0.1, 0.1],
+            [-1.0, 0.5]
+        ];
+        let actions = [0.8f32, -0.8, 0.3, 0.0, -0.2, 0.6, 0.5, 0.1, -0.9, 0.4];
+        let advantages = [1.0f32, -0.5, 2.0, 0.3, -1.5];
+        let weights = [1.0f32, 0.0, 1.0, 1.0, 1.0];
+        let cfg = GaussianPolicyConfig::new(2, 2).hidden(&[8]);
+        // Old log-probs of a slightly different policy, so some ratios leave the clip range.
+        let old: Vec<f32> = GaussianPolicy::new(cfg.clone(), 7)
+            .log_probs(
+                obs.view(),
+                ndarray::ArrayView2::from_shape((5, 2), &actions).unwrap(),
+            )
+            .unwrap();
+        let batch = ActorBatch {
+            rows: &[4, 1, 3, 0, 2],
+            obs: obs.view(),
+            actions: &actions,
+            old_log_probs: &old,
+            advantages: &advantages,
+            weights: &weights,
+        };
+        let run = |halves: bool, threads: usize| {
+            let mut actor = GaussianPolicy::new(cfg.clone(), 5);
+            let mut adam = Adam::new(AdamConfig::default().lr(1e-2));
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let stats = pool.install(|| {
+                (0..3)
+                    .map(|_| match halves {
+                        true => actor_step_halves(&mut actor, &mut adam, &batch, 0.1, 0.05),
+                        false => actor_step(&mut actor, &mut adam, &batch, 0.1, 0.05, None),
+                    })
+                    .collect::<Result<Vec<_>>>()
+                    .unwrap()
+            });
+            (stats, actor.store().flat())
+        };
+        let (whole, whole_params) = run(false, 1);
+        let (split, split_params) = run(true, 2);
+        let close = |a: f32, b: f32| (a - b).abs() <= 1e-5 * (1.0 + a.abs());
+        for (w, s) in whole.iter().zip(&split) {
+            assert!(close(w.loss, s.loss), "{w:?} vs {s:?}");
+            assert!(
+                close(w.policy.approx_kl, s.policy.approx_kl),
+                "{w:?} vs {s:?}"
+            );
+            assert!(close(w.policy.entropy, s.policy.entropy), "{w:?} vs {s:?}");
+            assert_eq!(w.policy.clip_frac, s.policy.clip_frac);
+        }
+        assert!(
+            whole[2].policy.clip_frac > 0.0,
+            "a ratio left the clip range"
+        );
+        let moved = |p: &[f32]| p.iter().zip(&whole_params).any(|(a, b)| a != b);
+        assert!(moved(&GaussianPolicy::new(cfg.clone(), 5).store().flat()));
+        for (a, b) in whole_params.iter().zip(&split_params) {
+            assert!(close(*a, *b), "{a} vs {b}");
+        }
+        // The split, not the threads, decides the numbers.
+        assert_eq!(run(true, 1), (split, split_params));
     }
 }

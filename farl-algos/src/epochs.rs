@@ -5,7 +5,9 @@
 //!
 //! Actor and critics share the minibatches but no parameters, so the critics' epoch runs on a
 //! second thread while the actor's runs on the caller's: the same updates in the same order as one
-//! after the other, bit for bit, in about half the time.
+//! after the other, bit for bit. The actor's steps (without a penalty term) split each minibatch
+//! in halves on rayon's pool ([`crate::clip::actor_step_halves`]), so the actor, about twice the
+//! critic's work, does not leave a core idle once the critics are done.
 
 use dfdx::prelude::*;
 use farl_core::rng::FarlRng;
@@ -15,7 +17,7 @@ use farl_models::nn::{trace, Adam};
 use ndarray::ArrayView2;
 use rand::seq::SliceRandom;
 
-use crate::clip::{actor_step, ActorBatch, RatioPenalty, UpdateStats};
+use crate::clip::{actor_step, actor_step_halves, ActorBatch, RatioPenalty, UpdateStats};
 use crate::ppo::PpoConfig;
 use crate::rollout::RolloutBuffer;
 
@@ -166,8 +168,10 @@ fn actor_epoch(
             advantages: &s.advantages,
             weights: &s.weights,
         };
-        let penalty = fit.objective.penalty.as_deref_mut();
-        let step = actor_step(fit.net, fit.adam, &batch, cfg.clip, cfg.ent_coef, penalty)?;
+        let step = match fit.objective.penalty.as_deref_mut() {
+            None => actor_step_halves(fit.net, fit.adam, &batch, cfg.clip, cfg.ent_coef)?,
+            penalty => actor_step(fit.net, fit.adam, &batch, cfg.clip, cfg.ent_coef, penalty)?,
+        };
         stats.add(&step);
         kl += step.policy.approx_kl;
         steps += 1;
