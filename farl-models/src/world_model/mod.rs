@@ -484,7 +484,7 @@ impl WorldModel {
     ///
     /// The latent rollout z_{t+1} = d(z_t, a_t) runs step by step; every head then runs once on
     /// the H steps' rows stacked (time-major, as the batch stores them), each row weighted by
-    /// λ^t/H over the unmasked rows of its step in the whole batch ([`step_weights`]). The two
+    /// λ^t/H over the unmasked rows of its step in the whole batch. The two
     /// halves of the batch's sequences take their forward and backward passes on two threads of
     /// rayon's pool (one after the other on one), and their gradients add up to the batch's:
     /// the step-by-step loss of the whole batch, summed in another order, the same numbers
