@@ -965,6 +965,49 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn members_on_a_pool_of_threads_train_as_on_one_thread() {
+        let data = reach_demos(10, 2);
+        let cfg = UniO4Config {
+            policy_hidden: vec![16],
+            value_hidden: vec![16],
+            members: 3,
+            value_steps: 10,
+            q_steps: 10,
+            bc_steps: 30,
+            dyn_steps: 10,
+            improve_steps: 10,
+            improve_batch: 32,
+            batch: 32,
+            ope_every: 5,
+            ope_starts: 4,
+            ope_horizon: 3,
+            ..UniO4Config::default()
+        };
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let out = pool
+                .install(|| train(&data, &data.obs_normalizer(), &cfg, 5, &mut |_| {}))
+                .unwrap();
+            let members: Vec<(Vec<f32>, f32)> = out
+                .members
+                .iter()
+                .map(|(m, score)| (m.store().flat(), *score))
+                .collect();
+            (
+                members,
+                out.policy.store().flat(),
+                format!("{:?}", out.metrics),
+            )
+        };
+        let one = run(1);
+        assert_ne!(one.0[0].0, one.0[1].0, "the members differ");
+        assert_eq!(one, run(3));
+    }
+
+    #[test]
     fn bc_weighs_every_row_of_every_member_by_one_plus_alpha_and_reports_the_max_term() {
         // A member's log-probabilities on two rows: on row 0 it is the most likely member (its
         // log-prob is the max), on row 1 another member is.
