@@ -84,11 +84,7 @@ pub struct RowWeights {
 impl RowWeights {
     /// Weights `w` (1 or 0 per row).
     pub fn new(dev: &Dev, w: &[f32]) -> Self {
-        Self {
-            col: dev.tensor_from_vec(w.to_vec(), (w.len(), 1)),
-            rows: w.len(),
-            count: w.iter().sum(),
-        }
+        Self::part(dev, w, w.iter().sum())
     }
 
     /// Weights `w` of one part of a minibatch whose weights sum to `count`: the parts' means

@@ -109,6 +109,20 @@ fn ppo_step(
     )
 }
 
+/// Times the packed GEMM `(m × k) · (k × n)` on random values: the (wall, CPU) seconds per call
+/// and the GFLOP/s the CPU time gives.
+fn gemm_rate(rng: &mut impl Rng, m: usize, k: usize, n: usize) -> ((f64, f64), f64) {
+    let x = rand_vec(rng, m * k);
+    let w = farl_models::nn::gemm::PackedMatrix::pack(&rand_vec(rng, k * n), k, n);
+    let mut y = vec![0.0; m * n];
+    let t = time(
+        || farl_models::nn::gemm::matmul_packed(&x, m, &w, &mut y),
+        200,
+        7,
+    );
+    (t, 2.0 * (m * k * n) as f64 / t.1 / 1e9)
+}
+
 fn main() {
     // `cargo bench -p farl-models -- mlp ppo infer ch wm` runs only the named sections.
     let args: Vec<String> = std::env::args()
@@ -251,35 +265,16 @@ fn main() {
     }
     if run("gemm") {
         println!("\n# inference GEMM alone (64 x 256 x 256)");
-        let (m, k, n) = (64usize, 256usize, 256usize);
-        let x = rand_vec(&mut rng, m * k);
-        let w = farl_models::nn::gemm::PackedMatrix::pack(&rand_vec(&mut rng, k * n), k, n);
-        let mut y = vec![0.0; m * n];
-        let t = time(
-            || farl_models::nn::gemm::matmul_packed(&x, m, &w, &mut y),
-            200,
-            7,
-        );
-        let flops = 2.0 * (m * k * n) as f64;
+        let (t, gflops) = gemm_rate(&mut rng, 64, 256, 256);
         println!(
-            "gemm 64x256x256: {:8.2} µs/call = {:6.1} GFLOP/s (CPU time) [{:8.2} µs wall]",
+            "gemm 64x256x256: {:8.2} µs/call = {gflops:6.1} GFLOP/s (CPU time) [{:8.2} µs wall]",
             t.1 * 1e6,
-            flops / t.1 / 1e9,
             t.0 * 1e6
         );
     }
     if run("wm") {
         // The GEMM's rate at a training product's shape, measured here: the bound below.
-        let (m, k, n) = (256usize, 256usize, 256usize);
-        let x = rand_vec(&mut rng, m * k);
-        let w = farl_models::nn::gemm::PackedMatrix::pack(&rand_vec(&mut rng, k * n), k, n);
-        let mut y = vec![0.0; m * n];
-        let t = time(
-            || farl_models::nn::gemm::matmul_packed(&x, m, &w, &mut y),
-            200,
-            7,
-        );
-        let gflops = 2.0 * (m * k * n) as f64 / t.1 / 1e9;
+        let (_, gflops) = gemm_rate(&mut rng, 256, 256, 256);
         println!("\n# world-model train step (full loss + Adam + Polyak; the batch's halves on two threads): wall time per step [CPU time], against the time its weight products need on one core at the GEMM's {gflops:.1} GFLOP/s (256x256x256)");
         // `farl pretrain`'s default shape, then the larger one of the C_H benchmarks above.
         for (latent, hidden, batch, h) in [

@@ -179,13 +179,9 @@ impl ParamStore {
     /// two parts of one batch, computed apart, make the batch's).
     pub fn add_grads(&self, into: &mut Grads, from: &mut Grads) {
         for t in &self.tensors {
-            let g = from
-                .get_or_alloc_mut(t)
-                .expect("CPU gradient allocation")
-                .as_slice()
-                .to_vec();
+            let g = from.get_or_alloc_mut(t).expect("CPU gradient allocation");
             let acc = into.get_or_alloc_mut(t).expect("CPU gradient allocation");
-            acc.iter_mut().zip(&g).for_each(|(a, b)| *a += b);
+            acc.iter_mut().zip(g.iter()).for_each(|(a, b)| *a += b);
         }
     }
 
