@@ -2,7 +2,7 @@
 //! trained, calibrated and used by the ordinary `farl` commands.
 //!
 //! The `logistic` critic is a logistic-regression classifier of "a failure follows within H
-//! steps" on the normalised observation and the action, fitted by minibatch SGD on the task and
+//! steps" on the normalised observation, its squares and the action, fitted by minibatch SGD on the task and
 //! failure demos that `farl pretrain` hands every critic. This binary is the whole `farl` CLI
 //! (`farl::cli::main`) with the plugin linked in, so:
 //!
@@ -68,14 +68,32 @@ struct Weights {
     b: f32,
 }
 
+/// Normalised observations are clipped to `±CLIP` standard deviations: failure data strays far
+/// from the task demos the normaliser was fitted on, and an unclipped square of such a value
+/// saturates the sigmoid.
+const CLIP: f32 = 5.0;
+
+/// Features of `(obs, action)`: the clipped normalised observation, its squares (a failure region such
+/// as "past a boundary on either side" is quadratic, not linear, in a position) and the action
+/// clipped to `[-1, 1]`; `2 · obs_dim + act_dim` of them.
+fn features<'a>(
+    normalizer: &'a ObsNormalizer,
+    obs: &'a [f32],
+    action: &'a [f32],
+) -> impl Iterator<Item = f32> + 'a {
+    let z = obs
+        .iter()
+        .enumerate()
+        .map(|(d, &v)| normalizer.normalize(d, v).clamp(-CLIP, CLIP));
+    z.clone()
+        .chain(z.map(|v| v * v))
+        .chain(action.iter().map(|a| a.clamp(-1.0, 1.0)))
+}
+
 impl Weights {
     /// P(failure within H | obs, action).
     fn risk(&self, obs: &[f32], action: &[f32]) -> f32 {
-        let x = obs
-            .iter()
-            .enumerate()
-            .map(|(d, &v)| self.normalizer.normalize(d, v))
-            .chain(action.iter().map(|a| a.clamp(-1.0, 1.0)));
+        let x = features(&self.normalizer, obs, action);
         let z: f32 = self.w.iter().zip(x).map(|(w, x)| w * x).sum::<f32>() + self.b;
         1.0 / (1.0 + (-z).exp())
     }
@@ -145,11 +163,11 @@ impl SafetyCritic for LogisticCritic {
         let (od, ad) = (data.obs_dim(), data.act_dim());
         let mut wts = Weights {
             normalizer: ctx.data.normalizer.clone(),
-            w: vec![0.0; od + ad],
+            w: vec![0.0; 2 * od + ad],
             b: 0.0,
         };
         let mut rng = rng_from_seed(ctx.seed(Stream::Component(LOGISTIC)));
-        let mut grad = vec![0.0f32; od + ad];
+        let mut grad = vec![0.0f32; 2 * od + ad];
         let mut loss = 0.0;
         for _ in 0..self.cfg.steps {
             grad.fill(0.0);
@@ -164,12 +182,7 @@ impl SafetyCritic for LogisticCritic {
                     (0.0, 1.0)
                 };
                 let e = weight * (p - y);
-                let x = o
-                    .iter()
-                    .enumerate()
-                    .map(|(d, &v)| wts.normalizer.normalize(d, v))
-                    .chain(a.iter().map(|a| a.clamp(-1.0, 1.0)));
-                for (g, x) in grad.iter_mut().zip(x) {
+                for (g, x) in grad.iter_mut().zip(features(&wts.normalizer, &o, &a)) {
                     *g += e * x;
                 }
                 gb += e;
