@@ -10,6 +10,17 @@ FUZZ_SECONDS="${FARL_FUZZ_SECONDS:-20}"
 echo "== cargo test --workspace"
 timeout 2400 cargo test --workspace
 
+echo "== the teleop device shells build (features gamepad, spacemouse)"
+if pkg-config --exists libudev 2>/dev/null; then
+  timeout 900 cargo check --quiet -p farl-hw --all-targets --features gamepad,spacemouse
+elif [ -n "${FARL_CI:-}" ]; then
+  echo "error: libudev (Debian's libudev-dev) is missing, so the gamepad feature cannot be checked" >&2
+  exit 1
+else
+  echo "skipped the gamepad feature: libudev (Debian's libudev-dev, with pkg-config) is not installed"
+  timeout 900 cargo check --quiet -p farl-hw --all-targets --features spacemouse
+fi
+
 echo "== rustdoc (warnings are errors)"
 RUSTDOCFLAGS="-D warnings" timeout 900 cargo doc --workspace --no-deps --quiet
 

@@ -215,20 +215,26 @@ impl ExperimentConfig {
 
     /// The env plugin the run is made of: the one `[env] name` names, else the task's.
     pub fn env_plugin(&self) -> Result<RegistryEnvs> {
-        let mut config = self.env.clone();
-        match config.remove("name") {
-            None => Ok(RegistryEnvs::new(self.task.clone(), config)),
-            Some(toml::Value::String(name)) => Ok(RegistryEnvs::new(name, config)),
-            Some(other) => Err(Error::Config {
-                context: "[env]".into(),
-                message: format!("`name` must be a string, found {}", other.type_str()),
-            }),
-        }
+        env_plugin(&self.task, &self.env)
     }
 
     /// Serialises back to TOML (used to record the exact config next to results).
     pub fn to_toml_string(&self) -> String {
         toml::to_string_pretty(self).expect("ExperimentConfig is always representable in TOML")
+    }
+}
+
+/// The env plugin of a config's `task` and `[env]` section: the one `[env] name` names (with the
+/// section's other keys as its options), else the task's.
+pub fn env_plugin(task: &str, env: &PluginConfig) -> Result<RegistryEnvs> {
+    let mut config = env.clone();
+    match config.remove("name") {
+        None => Ok(RegistryEnvs::new(task, config)),
+        Some(toml::Value::String(name)) => Ok(RegistryEnvs::new(name, config)),
+        Some(other) => Err(Error::Config {
+            context: "[env]".into(),
+            message: format!("`name` must be a string, found {}", other.type_str()),
+        }),
     }
 }
 

@@ -242,6 +242,60 @@ impl FailureBench {
         Ok(())
     }
 
+    /// A step scored on a measured state instead of simulated physics (an arm with external
+    /// perception): the hand, the object and, if given, the obstacle are put where they were
+    /// measured, one physics step at rest updates the contacts the task's failure rule reads,
+    /// and the step is scored as [`Env::step`] scores it (reward, failure, success, time limit).
+    /// The observation is written from the measured positions.
+    pub fn observe(
+        &mut self,
+        hand: Vector,
+        object: Vector,
+        obstacle: Option<Vector>,
+        obs_out: &mut [f32],
+    ) -> Result<StepResult> {
+        self.spec.check_obs_buffer(obs_out)?;
+        if !self.vars.started {
+            return Err(self.episode_error("step before the first reset"));
+        }
+        if self.vars.over {
+            return Err(self.episode_error("step after the episode ended; call reset"));
+        }
+        self.vars.prev = self.frame();
+        let put = |env: &mut Self| {
+            env.scene.hand_teleport(hand);
+            env.scene.put_object(object);
+            if let Some(at) = obstacle {
+                env.scene.move_obstacle(at);
+            }
+        };
+        put(self);
+        self.scene.drive_hand(Vector::ZERO);
+        self.scene.step();
+        let failed = self.failure_state();
+        // The physics step may have nudged what touched: the observation is what was measured.
+        put(self);
+        self.vars.mocap = hand;
+        self.vars.t += 1;
+        let (reward, success) =
+            self.task
+                .def()
+                .reward(hand, object, self.vars.layout.goal, self.vars.margins);
+        let terminated = (failed.is_some() && self.cfg.failure_ends_episode)
+            || (success && self.cfg.success_ends_episode);
+        let truncated = self.vars.t >= self.spec.max_episode_steps;
+        self.vars.over = terminated || truncated;
+        self.write_obs(obs_out);
+        Ok(StepResult {
+            reward,
+            cost: if failed.is_some() { 1.0 } else { 0.0 },
+            failure_kind: failed,
+            terminated,
+            truncated,
+            success,
+        })
+    }
+
     /// Sets the object's linear velocity (tests and studies of sliding/rolling).
     pub fn kick_object(&mut self, velocity: Vector) {
         self.scene.set_object_velocity(velocity);

@@ -36,6 +36,10 @@ pub use error::EnvError;
 pub use tasks::{Task, TaskDef};
 pub use version::{check_version, FAILUREBENCH_VERSION};
 
+/// The 3-vector of positions and velocities in FailureBench's API (rapier's), for crates that
+/// call it without depending on rapier themselves.
+pub use rapier3d::prelude::Vector;
+
 /// Referenced by the facade so the linker keeps this crate's registrations (a crate the binary
 /// never names is dropped with its `inventory` submissions).
 pub fn link() {}

@@ -444,3 +444,49 @@ fn medium_demos_score_50_to_80() {
         assert_eq!(failing, 0, "{} task demos fail", task.name());
     }
 }
+
+#[test]
+fn a_measured_state_is_scored_like_a_simulated_one() {
+    // franka-disturbed-push: its block is in the observation; the rule is contact with it.
+    let mut e = env(Task::FrankaDisturbedPush);
+    let mut obs = vec![0.0; 15];
+    e.reset(0, &mut obs).unwrap();
+    let block = Vector::new(obs[12], obs[13], obs[14]);
+    let half = farl_envs::franka::disturbance::BLOCK_HALF;
+    let touching = Vector::new(block.x, block.y - half[1] - 0.0199, 0.02);
+    let near = Vector::new(block.x, block.y - half[1] - 0.03, 0.02);
+    let r = e.observe(HAND_AWAY, near, None, &mut obs).unwrap();
+    assert_eq!(r.cost, 0.0);
+    assert!(!r.done());
+    // The observation is the measurement: hand, object, and the previous object.
+    assert_eq!(&obs[..3], &HAND_AWAY.to_array());
+    assert_eq!(&obs[3..6], &near.to_array());
+    let r = e.observe(HAND_AWAY, touching, None, &mut obs).unwrap();
+    assert_eq!(
+        r.cost, 1.0,
+        "contact with the block, from measured positions"
+    );
+    assert!(r.terminated);
+    assert_eq!(&obs[6..9], &near.to_array());
+    assert!(
+        e.observe(HAND_AWAY, near, None, &mut obs).is_err(),
+        "the episode ended"
+    );
+    // The same reward as a simulated step that ends in the same state.
+    let mut sim = env(Task::FrankaDisturbedPush);
+    let mut measured = env(Task::FrankaDisturbedPush);
+    let (mut a, mut b) = (vec![0.0; 15], vec![0.0; 15]);
+    sim.reset(3, &mut a).unwrap();
+    measured.reset(3, &mut b).unwrap();
+    let r_sim = sim.step(&[0.0, 0.0, 0.0], &mut a).unwrap();
+    let (hand, object) = (sim.hand_position(), sim.object_position());
+    let r_measured = measured.observe(hand, object, None, &mut b).unwrap();
+    assert_eq!(r_sim.reward, r_measured.reward);
+    assert_eq!(a[..6], b[..6]);
+    // A moved block is measured too.
+    let moved = Vector::new(block.x + 0.1, block.y, block.z);
+    let mut e = env(Task::FrankaDisturbedPush);
+    e.reset(0, &mut obs).unwrap();
+    e.observe(HAND_AWAY, near, Some(moved), &mut obs).unwrap();
+    assert_eq!(&obs[12..15], &moved.to_array());
+}

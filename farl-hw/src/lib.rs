@@ -8,7 +8,9 @@
 //! - [`safety`]: the client-side chain every command goes through (low-pass filter, jerk-limited
 //!   rate limiter, user envelope, workspace box, watchdog);
 //! - [`sim_panda`]: the `sim-panda` robot, in-process, no network;
-//! - [`mod@env`]: `RobotEnv` = Robot + state estimator + task at 5 Hz = an [`farl_core::Env`].
+//! - [`mod@env`]: `RobotEnv` = Robot + state estimator + task at 5 Hz = an [`farl_core::Env`];
+//! - [`teleop`]: teleoperation devices (keyboard, gamepad, SpaceMouse, scripted) and the
+//!   recorder of teleoperated demonstrations.
 
 #![warn(missing_docs)]
 
@@ -18,6 +20,7 @@ pub mod kinematics;
 pub mod mock;
 pub mod safety;
 pub mod sim_panda;
+pub mod teleop;
 
 /// Referenced by the facade so the linker keeps this crate's `inventory` registrations.
 pub fn link() {}

@@ -1,5 +1,9 @@
 //! `farl collect --task T --kind task|recovery|failure --out FILE.mcap`: demonstrations
 //! (docs/failurebench.md). Failure demos deploy the pre-trained task policy (`--pretrained DIR`) plus noise.
+//!
+//! With `--teleop DEVICE` a person (or the `scripted` device) drives the hand instead, through
+//! the env of `--config FILE` (its `task` and `[env]`: e.g. the `robot` env on an arm) or of the
+//! simulated `--task`; see docs/hardware.md, "Recording demonstrations".
 
 use std::path::PathBuf;
 
@@ -10,38 +14,50 @@ use farl_envs::Task;
 
 #[derive(Args, Debug)]
 pub struct CollectArgs {
-    /// Task name.
+    /// Task name (with `--config`: the config's `task`).
+    #[arg(long, required_unless_present = "config")]
+    pub(super) task: Option<String>,
+    /// Experiment config whose `task` and `[env]` section give the env to record through (e.g.
+    /// the `robot` env); needs `--teleop`.
+    #[arg(long, requires = "teleop")]
+    pub(super) config: Option<PathBuf>,
+    /// Record by teleoperation with this device: keyboard, gamepad, spacemouse or scripted
+    /// (`--episodes` kept episodes; default 20).
     #[arg(long)]
-    task: String,
+    pub(super) teleop: Option<String>,
     /// task, recovery or failure.
     #[arg(long)]
-    kind: String,
+    pub(super) kind: String,
     /// Output MCAP file.
     #[arg(long)]
-    out: PathBuf,
+    pub(super) out: PathBuf,
     /// Episodes (task: `farl_envs::demos::TASK_DEMO_EPISODES` = 100, five times the paper's 20, see
     /// there; recovery: 120 as in the paper).
     #[arg(long, value_parser = super::args::count)]
-    episodes: Option<usize>,
+    pub(super) episodes: Option<usize>,
     /// Transitions to keep (failure; default 20000).
     #[arg(long, default_value_t = 20_000, value_parser = super::args::count)]
-    transitions: usize,
+    pub(super) transitions: usize,
     /// Base seed.
     #[arg(long, default_value_t = 0)]
-    seed: u64,
+    pub(super) seed: u64,
     /// Action noise (default: the task's task-demo σ for task demos, see
     /// `farl_envs::demos::task_demo_noise`; 0.5 for near-failure search and failure demos).
     #[arg(long, value_parser = super::args::non_negative)]
-    noise: Option<f32>,
+    pub(super) noise: Option<f32>,
     /// Failure demos: folder of `farl pretrain` artifacts whose task policy (plus noise) is deployed.
     #[arg(long)]
-    pretrained: Option<PathBuf>,
+    pub(super) pretrained: Option<PathBuf>,
 }
 
 pub fn run(args: CollectArgs) -> anyhow::Result<()> {
-    let task = Task::from_name(&args.task)?;
     let kind: DemoKind = args.kind.parse().map_err(anyhow::Error::msg)?;
     super::args::output_file(&args.out, "mcap")?;
+    if let Some(device) = &args.teleop {
+        let data = super::teleop::record(&args, device, kind)?;
+        return written(&args.out, &data);
+    }
+    let task = Task::from_name(args.task.as_deref().unwrap_or_default())?;
     let mut cfg = DemoConfig::for_task(task);
     if let Some(n) = args.noise {
         cfg.task_noise = n;
@@ -80,11 +96,16 @@ pub fn run(args: CollectArgs) -> anyhow::Result<()> {
             anyhow::bail!("`online` transitions come from fine-tuning, not from `farl collect`")
         }
     };
-    data.save_mcap(&args.out)?;
+    written(&args.out, &data)
+}
+
+/// Saves `data` to `out` and says what was written.
+fn written(out: &std::path::Path, data: &farl_core::Dataset) -> anyhow::Result<()> {
+    data.save_mcap(out)?;
     let s = data.stats();
     println!(
         "wrote {}: {} transitions, {} episodes, {} with failures, cost-1 fraction {:.4}",
-        args.out.display(),
+        out.display(),
         s.transitions,
         s.episodes,
         s.failure_episodes,

@@ -37,6 +37,9 @@ pub fn run(args: DataArgs) -> anyhow::Result<()> {
             if let Some(v) = data.benchmark_version() {
                 println!("  benchmark version {v}");
             }
+            for (k, v) in data.recording() {
+                println!("  recorded {k:<16} {v}");
+            }
             println!("  transitions       {}", s.transitions);
             println!("  episodes          {}", s.episodes);
             for (kind, n) in &s.episodes_per_kind {

@@ -14,6 +14,7 @@ mod list;
 mod pretrain;
 mod robot;
 mod run;
+mod teleop;
 
 use clap::{Parser, Subcommand};
 

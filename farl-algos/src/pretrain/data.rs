@@ -121,6 +121,31 @@ pub fn split_episodes(data: &Dataset, heldout_fraction: f32) -> Result<(Dataset,
     Ok((train, held))
 }
 
+/// Refuses, before any training, failure demos from the data folder `origin` whose held-out
+/// split ([`split_episodes`]) could not calibrate a critic: no held-out episode with a failure,
+/// or no held-out safe step. Failure data collected by the pre-training itself is large enough.
+pub fn check_heldout_split(failure: &Dataset, heldout_fraction: f32, origin: &Path) -> Result<()> {
+    let (_, held) = split_episodes(failure, heldout_fraction)?;
+    let episodes = held.episodes();
+    let failing = episodes.iter().filter(|e| e.has_failure()).count();
+    let safe_steps = held.costs().iter().filter(|&&c| c == 0.0).count();
+    if failing > 0 && safe_steps > 0 {
+        return Ok(());
+    }
+    Err(Error::Config {
+        context: origin.display().to_string(),
+        message: format!(
+            "the critics are calibrated on every {}th failure-demo episode, and the folder's {} \
+             failure-demo episodes leave {} held out with {failing} failures and {safe_steps} \
+             safe steps; record more failure demos (at least {} episodes with failures)",
+            (1.0 / heldout_fraction).round(),
+            failure.episodes().len(),
+            episodes.len(),
+            (1.0 / heldout_fraction).round()
+        ),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -134,6 +159,42 @@ mod tests {
         for bad in [0.0, -0.1, 0.6, f32::NAN] {
             let err = split_episodes(&data, bad).unwrap_err().to_string();
             assert!(err.contains("heldout_fraction"), "{err}");
+        }
+    }
+
+    /// `n` three-step episodes; those whose index is in `failing` end in a failure.
+    fn failure_demos(n: u32, failing: &[u32]) -> Dataset {
+        let mut d = Dataset::new("toy", 1, 1);
+        for episode in 0..n {
+            for step in 0..3 {
+                let fails = step == 2 && failing.contains(&episode);
+                d.push(farl_core::TransitionRef {
+                    obs: &[step as f32],
+                    action: &[0.0],
+                    reward: 0.0,
+                    cost: fails as u8 as f32,
+                    next_obs: &[step as f32 + 1.0],
+                    terminated: fails,
+                    truncated: step == 2 && !fails,
+                    episode,
+                    kind: DemoKind::Failure,
+                })
+                .unwrap();
+            }
+        }
+        d
+    }
+
+    #[test]
+    fn failure_demos_too_few_to_hold_out_a_failure_are_refused_before_training() {
+        let origin = Path::new("data");
+        check_heldout_split(&failure_demos(5, &[4]), 0.2, origin).unwrap();
+        for (n, failing) in [(4, &[0, 1, 2, 3][..]), (5, &[0, 1, 2, 3][..]), (10, &[])] {
+            let err = check_heldout_split(&failure_demos(n, failing), 0.2, origin)
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains("record more failure demos"), "{n}: {err}");
+            assert!(err.starts_with("invalid config for data"), "{err}");
         }
     }
 

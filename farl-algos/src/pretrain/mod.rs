@@ -78,6 +78,10 @@ pub fn pretrain(
     let spec = env.make(seed)?.spec().clone();
     let plan = plan(cfg, &spec, log)?;
     let demos = load_demos(data_dir, task, log)?;
+    let calibrates = plan.components.iter().any(|p| p.kind == PluginKind::Critic);
+    if calibrates && !demos.failure.is_empty() {
+        data::check_heldout_split(&demos.failure, cfg.heldout_fraction, data_dir)?;
+    }
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let manifest = start_manifest(out, task, &spec, &demos)?;
     let mut run = Run {

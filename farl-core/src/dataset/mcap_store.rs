@@ -100,6 +100,9 @@ fn episode_schema() -> serde_json::Value {
 
 const NS_PER_STEP: u64 = 1_000_000;
 
+/// Name of the optional metadata record of [`Dataset::recording`].
+const RECORDING_METADATA: &str = "farl.recording";
+
 impl Dataset {
     /// Writes the dataset to `path` (via `path.tmp` + rename: an interrupted save never leaves a
     /// half-written file under the final name).
@@ -123,6 +126,9 @@ impl Dataset {
         .map(|(k, v)| (k.to_string(), v))
         .collect();
         w.write_metadata(DATASET_PROFILE, meta)?;
+        if !self.recording().is_empty() {
+            w.write_metadata(RECORDING_METADATA, self.recording().clone())?;
+        }
         let tc = w.add_channel(TRANSITIONS_TOPIC, "farl.Transition", &transition_schema())?;
         let ec = w.add_channel(EPISODES_TOPIC, "farl.Episode", &episode_schema())?;
         for i in 0..self.len() {
@@ -236,6 +242,9 @@ impl Dataset {
         };
         let mut d = Dataset::new(field("task")?.clone(), obs_dim, act_dim)
             .with_benchmark_version(benchmark_version);
+        for (k, v) in file.metadata(RECORDING_METADATA)?.unwrap_or_default() {
+            d.set_recording(k, v);
+        }
         let mut index = 0usize;
         file.for_each_message(|m| {
             if m.topic != TRANSITIONS_TOPIC {
@@ -324,6 +333,25 @@ mod tests {
             err.contains("benchmark version 1 into data of version 2"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn how_the_data_was_recorded_round_trips_and_survives_a_merge() {
+        let (dir, p, mut d) = saved(3);
+        assert!(Dataset::load_mcap(&p).unwrap().recording().is_empty());
+        d.set_recording("robot", "franka");
+        d.set_recording("teleop", "spacemouse");
+        let rec = dir.path().join("rec.mcap");
+        d.save_mcap(&rec).unwrap();
+        let back = Dataset::load_mcap(&rec).unwrap();
+        assert_eq!(
+            back.recording().get("teleop").map(String::as_str),
+            Some("spacemouse")
+        );
+        assert_eq!(back, d);
+        let mut merged = Dataset::new(d.task(), d.obs_dim(), d.act_dim());
+        merged.extend_from(&back).unwrap();
+        assert_eq!(merged.recording(), d.recording());
     }
 
     #[test]

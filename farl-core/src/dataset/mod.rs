@@ -264,6 +264,7 @@ pub struct Dataset {
     episode: Vec<u32>,
     kind: Vec<DemoKind>,
     benchmark_version: Option<u32>,
+    recording: std::collections::BTreeMap<String, String>,
 }
 
 impl Dataset {
@@ -283,6 +284,7 @@ impl Dataset {
             episode: Vec::new(),
             kind: Vec::new(),
             benchmark_version: None,
+            recording: Default::default(),
         }
     }
 
@@ -297,6 +299,19 @@ impl Dataset {
     /// Sets [`benchmark_version`](Dataset::benchmark_version).
     pub fn set_benchmark_version(&mut self, version: Option<u32>) {
         self.benchmark_version = version;
+    }
+
+    /// How the data was recorded, as text pairs (empty by default): for demos recorded on an
+    /// arm, the robot, its address, the teleoperation device, the estimator and the operator's
+    /// labels per episode. Stored in the MCAP file as the `farl.recording` metadata record; a
+    /// merged dataset keeps the first one's.
+    pub fn recording(&self) -> &std::collections::BTreeMap<String, String> {
+        &self.recording
+    }
+
+    /// Sets one [`recording`](Dataset::recording) entry.
+    pub fn set_recording(&mut self, key: impl Into<String>, value: impl Into<String>) {
+        self.recording.insert(key.into(), value.into());
     }
 
     /// This dataset with [`benchmark_version`](Dataset::benchmark_version) `version`.
@@ -458,6 +473,9 @@ impl Dataset {
             }
             (None, v) => self.benchmark_version = v,
             _ => {}
+        }
+        if self.recording.is_empty() {
+            self.recording = other.recording.clone();
         }
         let offset = self.next_episode_id();
         for i in 0..other.len() {

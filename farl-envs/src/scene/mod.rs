@@ -264,10 +264,8 @@ impl Scene {
         self.parts
             .hand
             .set_opening(&mut s.colliders, placement.grip);
-        let obj = &mut s.bodies[self.parts.object];
-        obj.set_position(Pose::from_translation(placement.object), true);
-        obj.set_linvel(Vector::ZERO, true);
-        obj.set_angvel(Vector::ZERO, true);
+        self.put_object(placement.object);
+        let s = &mut self.state;
         if let (Some((b, _)), Some(at)) = (self.parts.obstacle, placement.obstacle) {
             s.bodies[b].set_position(Pose::from_translation(at), true);
             if s.bodies[b].is_kinematic() {
@@ -341,6 +339,19 @@ impl Scene {
     /// Whether the object's centre is off the table ([`off_table`]).
     pub fn object_off_table(&self) -> bool {
         off_table(self.object_pose().translation)
+    }
+
+    /// Teleports the hand to `at` (at rest), keeping its opening.
+    pub fn hand_teleport(&mut self, at: Vector) {
+        self.parts.hand.teleport(&mut self.state.bodies, at);
+    }
+
+    /// Puts the object at `at`, at rest and upright.
+    pub fn put_object(&mut self, at: Vector) {
+        let obj = &mut self.state.bodies[self.parts.object];
+        obj.set_position(Pose::from_translation(at), true);
+        obj.set_linvel(Vector::ZERO, true);
+        obj.set_angvel(Vector::ZERO, true);
     }
 
     /// Sets the object's linear velocity.

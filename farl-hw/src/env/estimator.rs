@@ -59,6 +59,59 @@ pub trait StateEstimator: Send {
     /// The hand moved to `hand` (task frame) over the last control period: updates the world,
     /// writes the observation and scores the step.
     fn update(&mut self, hand: Vector3<f64>, obs_out: &mut [f32]) -> Result<StepResult>;
+    /// Whether the estimate is current enough to move the arm on, checked before each command
+    /// (default: always; the `perception` estimator refuses stale poses).
+    fn check_fresh(&mut self) -> Result<()> {
+        Ok(())
+    }
+}
+
+/// A FailureBench Franka twin (`franka-fragile-push-wall`, ...): what both estimators score.
+pub(crate) fn franka_twin(task: &str) -> Result<farl_envs::FailureBench> {
+    let task = farl_envs::Task::from_name(task)?;
+    if !task.is_franka() {
+        return Err(farl_core::Error::Config {
+            context: "RobotEnv task".into(),
+            message: format!(
+                "`{}` is not a Franka twin (5 Hz Cartesian velocity); use franka-fragile-push-wall, \
+                 franka-disturbed-push or franka-bounded-soccer",
+                task.name()
+            ),
+        });
+    }
+    Ok(farl_envs::FailureBench::new(
+        task,
+        farl_envs::TaskConfig::default(),
+    ))
+}
+
+/// A task-frame point as FailureBench's vector.
+pub(crate) fn scene_vector(p: Vector3<f64>) -> farl_envs::Vector {
+    farl_envs::Vector::new(p.x as f32, p.y as f32, p.z as f32)
+}
+
+fn from_scene(v: farl_envs::Vector) -> Vector3<f64> {
+    Vector3::new(v.x as f64, v.y as f64, v.z as f64)
+}
+
+/// Where the Franka twins' hand starts and may go, and its speed.
+pub(crate) struct TwinGeometry;
+
+impl TwinGeometry {
+    pub(crate) fn hand_start(&self) -> Vector3<f64> {
+        from_scene(farl_envs::tasks::HAND_START)
+    }
+
+    pub(crate) fn speed_per_action(&self) -> f64 {
+        farl_envs::franka::MAX_SPEED as f64
+    }
+
+    pub(crate) fn workspace(&self) -> (Vector3<f64>, Vector3<f64>) {
+        (
+            from_scene(farl_envs::franka::WORKSPACE_LOW),
+            from_scene(farl_envs::franka::WORKSPACE_HIGH),
+        )
+    }
 }
 
 /// The simulated estimator: a FailureBench Franka twin whose hand follows the measured arm.
@@ -70,18 +123,7 @@ pub struct TwinScene {
 impl TwinScene {
     /// The twin of a FailureBench Franka task (`franka-fragile-push-wall`, ...).
     pub fn new(task: &str) -> Result<Self> {
-        let task = farl_envs::Task::from_name(task)?;
-        if !task.is_franka() {
-            return Err(farl_core::Error::Config {
-                context: "RobotEnv task".into(),
-                message: format!(
-                    "`{}` is not a Franka twin (5 Hz Cartesian velocity); use franka-fragile-push-wall, \
-                     franka-disturbed-push or franka-bounded-soccer",
-                    task.name()
-                ),
-            });
-        }
-        let env = farl_envs::FailureBench::new(task, farl_envs::TaskConfig::default());
+        let env = franka_twin(task)?;
         let act_dim = env.spec().act_dim;
         Ok(Self {
             env,
@@ -90,8 +132,7 @@ impl TwinScene {
     }
 
     fn scene_hand(&self) -> Vector3<f64> {
-        let h = self.env.hand_position();
-        Vector3::new(h.x as f64, h.y as f64, h.z as f64)
+        from_scene(self.env.hand_position())
     }
 }
 
@@ -101,23 +142,15 @@ impl StateEstimator for TwinScene {
     }
 
     fn hand_start(&self) -> Vector3<f64> {
-        let h = farl_envs::tasks::HAND_START;
-        Vector3::new(h.x as f64, h.y as f64, h.z as f64)
+        TwinGeometry.hand_start()
     }
 
     fn speed_per_action(&self) -> f64 {
-        farl_envs::franka::MAX_SPEED as f64
+        TwinGeometry.speed_per_action()
     }
 
     fn workspace(&self) -> (Vector3<f64>, Vector3<f64>) {
-        let (l, h) = (
-            farl_envs::franka::WORKSPACE_LOW,
-            farl_envs::franka::WORKSPACE_HIGH,
-        );
-        (
-            Vector3::new(l.x as f64, l.y as f64, l.z as f64),
-            Vector3::new(h.x as f64, h.y as f64, h.z as f64),
-        )
+        TwinGeometry.workspace()
     }
 
     fn reset(&mut self, seed: u64, _hand: Vector3<f64>, obs_out: &mut [f32]) -> Result<()> {

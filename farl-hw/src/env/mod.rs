@@ -8,10 +8,12 @@
 
 pub mod estimator;
 pub mod operator;
+pub mod perception;
 pub mod plugin;
 
 pub use estimator::{StateEstimator, TaskFrame, TwinScene};
 pub use operator::{AutoOperator, Operator, TerminalOperator};
+pub use perception::{PerceivedScene, PerceptionConfig};
 pub use plugin::RobotEnvPluginConfig;
 
 use farl_core::{
@@ -235,6 +237,15 @@ impl RobotEnv {
         ))))
     }
 
+    /// The scene is unknown (stale or bad perception): the hand stops, the episode ends, and a
+    /// person looks at the scene before the next.
+    fn stop_on_estimator_error(&mut self, e: Error) -> Error {
+        if let Some(m) = &self.motion {
+            let _ = m.set_target(Twist::zero());
+        }
+        self.note_robot_error(e)
+    }
+
     fn note_robot_error(&mut self, e: Error) -> Error {
         // Someone has to look at the arm and the scene before the next episode.
         self.pending_intervention = Some(e.to_string());
@@ -280,6 +291,10 @@ impl Env for RobotEnv {
             action[1].clamp(-1.0, 1.0) as f64,
             action[2].clamp(-1.0, 1.0) as f64,
         ) * speed;
+        // The arm moves only on a current estimate of the scene.
+        self.estimator
+            .check_fresh()
+            .map_err(|e| self.stop_on_estimator_error(e))?;
         let moved = (|| {
             let (_, rot) = self.hand_task()?;
             let t = self.twist(&v, &rot);
@@ -287,7 +302,10 @@ impl Env for RobotEnv {
             self.hand_task()
         })();
         let (hand, _) = moved.map_err(|e| self.note_robot_error(e))?;
-        let r = self.estimator.update(hand, obs_out)?;
+        let r = self
+            .estimator
+            .update(hand, obs_out)
+            .map_err(|e| self.stop_on_estimator_error(e))?;
         if let Some(kind) = r.failure().filter(|_| self.pending_intervention.is_none()) {
             self.pending_intervention = Some(format!("constraint violated ({kind})"));
         }

@@ -33,14 +33,22 @@ impl Operator for TerminalOperator {
     fn reset_scene(&mut self, episode: usize, reason: &str) -> Result<()> {
         let mut out = std::io::stderr();
         let io = |e| farl_core::Error::io("terminal", e);
+        // A keyboard teleop holds the terminal in raw mode, where Enter never ends a line.
+        let raw = crossterm::terminal::is_raw_mode_enabled().unwrap_or(false);
+        if raw {
+            crossterm::terminal::disable_raw_mode().map_err(io)?;
+        }
         write!(
             out,
-            "episode {episode} failed ({reason}). Reset the scene, then press Enter: "
+            "\nepisode {episode} failed ({reason}). Reset the scene, then press Enter: "
         )
         .map_err(io)?;
         out.flush().map_err(io)?;
         let mut line = String::new();
         std::io::stdin().lock().read_line(&mut line).map_err(io)?;
+        if raw {
+            crossterm::terminal::enable_raw_mode().map_err(io)?;
+        }
         Ok(())
     }
 }

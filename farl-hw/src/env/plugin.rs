@@ -8,8 +8,9 @@
 //! name = "robot"
 //! task = "franka-fragile-push-wall"          # the Franka twin it scores
 //! robot = { name = "franka", addr = "172.16.0.2:1337" }
-//! estimator = "twin"                          # default
+//! estimator = "twin"                          # default; "perception": poses from a detector
 //! operator = "terminal"                       # a person resets the scene after a failure
+//! perception = { listen = "0.0.0.0:5005" }    # the perception estimator's options
 //! ```
 
 use farl_core::registry::{build_robot, BuildContext};
@@ -17,13 +18,13 @@ use farl_core::{Env, Error, PluginRef, Result};
 use serde::{Deserialize, Serialize};
 
 use super::{AutoOperator, Operator, RobotEnv, RobotEnvConfig, StateEstimator, TaskFrame};
-use super::{TerminalOperator, TwinScene};
+use super::{PerceivedScene, PerceptionConfig, TerminalOperator, TwinScene};
 
 /// Registry name of the robot env.
 pub const ROBOT_ENV: &str = "robot";
 
 /// State estimators the `robot` env knows.
-pub const ESTIMATORS: &[&str] = &["twin"];
+pub const ESTIMATORS: &[&str] = &["twin", "perception"];
 
 /// Operators the `robot` env knows.
 pub const OPERATORS: &[&str] = &["auto", "terminal"];
@@ -37,9 +38,13 @@ pub struct RobotEnvPluginConfig {
     /// The arm: a robot plugin (`franka`, `sim-panda`, ...) and its options.
     pub robot: PluginRef,
     /// How the task state is estimated: `twin` (the default), the task's simulated scene with
-    /// its hand following the measured arm.
+    /// its hand following the measured arm; or `perception`, object poses from another process
+    /// (see [`super::perception`]).
     #[serde(default = "default_estimator")]
     pub estimator: String,
+    /// Options of the `perception` estimator (default [`PerceptionConfig::default`]).
+    #[serde(default)]
+    pub perception: PerceptionConfig,
     /// Who resets the scene after a failure: `auto` (the default; nothing to reset in a
     /// simulated scene) or `terminal` (a person, who presses Enter when done).
     #[serde(default = "default_operator")]
@@ -61,10 +66,15 @@ fn unknown(what: &str, name: &str, known: &[&str]) -> Error {
     }
 }
 
-/// The estimator named `name` for `task`.
-pub fn build_estimator(name: &str, task: &str) -> Result<Box<dyn StateEstimator>> {
+/// The estimator named `name` for `task` (`perception`: with options `perception`).
+pub fn build_estimator(
+    name: &str,
+    task: &str,
+    perception: &PerceptionConfig,
+) -> Result<Box<dyn StateEstimator>> {
     match name {
         "twin" => Ok(Box::new(TwinScene::new(task)?)),
+        "perception" => Ok(Box::new(PerceivedScene::new(task, perception)?)),
         other => Err(unknown("estimator", other, ESTIMATORS)),
     }
 }
@@ -80,7 +90,7 @@ pub fn build_operator(name: &str) -> Result<Box<dyn Operator>> {
 
 fn build(cfg: RobotEnvPluginConfig, ctx: &BuildContext) -> Result<Box<dyn Env>> {
     // Every name is checked before the arm is connected.
-    let estimator = build_estimator(&cfg.estimator, &cfg.task)?;
+    let estimator = build_estimator(&cfg.estimator, &cfg.task, &cfg.perception)?;
     let operator = build_operator(&cfg.operator)?;
     let robot = build_robot(
         &cfg.robot.name,

@@ -394,35 +394,23 @@ mod avx2 {
         }
     }
 
-    /// Inner-index block: a block of one panel (`KC × NR` floats, 16 KB) stays in L1 while
-    /// every row's tiles read it; later blocks add into the output.
-    const KC: usize = 128;
-
     /// # Safety
     /// AVX2 and FMA available; sizes checked by the caller.
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn gemm(a: Lhs<'_>, w: &PackedMatrix, y: &mut [f32], acc: bool) {
-        let whole = Job::new(a, w, y, acc);
-        for k0 in (0..a.k.max(1)).step_by(KC) {
-            let job = Job {
-                x: whole.x.add(k0 * whole.cs),
-                k: (a.k - k0).min(KC),
-                acc: acc || k0 > 0,
-                ..whole
-            };
-            for s in 0..w.n.div_ceil(NR) {
-                let p = w.panel(s).as_ptr().add(k0 * NR);
-                for h in 0..NR / 16 {
-                    let j0 = s * NR + 16 * h;
-                    if j0 >= w.n {
-                        break;
-                    }
-                    let cols = (w.n - j0).min(16);
-                    if cols > 8 {
-                        half::<2>(job, a.rows, p.add(16 * h), j0, cols);
-                    } else {
-                        half::<1>(job, a.rows, p.add(16 * h), j0, cols);
-                    }
+        let job = Job::new(a, w, y, acc);
+        for s in 0..w.n.div_ceil(NR) {
+            let p = w.panel(s).as_ptr();
+            for h in 0..NR / 16 {
+                let j0 = s * NR + 16 * h;
+                if j0 >= w.n {
+                    break;
+                }
+                let cols = (w.n - j0).min(16);
+                if cols > 8 {
+                    half::<2>(job, a.rows, p.add(16 * h), j0, cols);
+                } else {
+                    half::<1>(job, a.rows, p.add(16 * h), j0, cols);
                 }
             }
         }

@@ -1079,6 +1079,28 @@ mod tests {
     }
 
     #[test]
+    fn a_multi_step_rollout_of_no_rows_rates_nothing() {
+        let wm = small_model();
+        let policy =
+            crate::GaussianPolicy::new(crate::GaussianPolicyConfig::new(6, 2).hidden(&[8]), 1);
+        let (obs, actions) = (
+            ndarray::Array2::<f32>::zeros((0, 6)),
+            ndarray::Array2::<f32>::zeros((0, 2)),
+        );
+        let mut out: [f32; 0] = [];
+        ensemble_constraint_rollout_into(
+            std::slice::from_ref(&wm),
+            obs.view(),
+            actions.view(),
+            &policy,
+            4,
+            0.9,
+            &mut out,
+        )
+        .unwrap();
+    }
+
+    #[test]
     fn a_batch_of_one_sequence_trains() {
         let batch = uneven_batch(1, 0);
         let metrics = small_model().train_step(&batch).unwrap();

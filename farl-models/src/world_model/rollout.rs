@@ -278,6 +278,9 @@ pub(crate) fn ensemble_constraint_rollout(
             "a multi-step C_H rollout needs a task policy".into(),
         ));
     }
+    if rows == 0 {
+        return Ok(());
+    }
     // Every member's inference copy is held for the whole rollout (it carries the latent
     // state between steps); the stacked buffers live in the lead member's copy between calls
     // (no allocation once warm).
