@@ -131,6 +131,16 @@ struct DriveArgs {
     /// Who resets the scene after a failure: `auto` (simulated scene) or `terminal` (a person).
     #[arg(long, default_value = "auto")]
     operator: String,
+    /// How the scene is estimated: `twin` (simulated objects) or `perception` (object poses
+    /// over UDP, see docs/hardware.md).
+    #[arg(long, default_value = "twin")]
+    estimator: String,
+    /// `perception`: the UDP address poses arrive on.
+    #[arg(long, default_value = "127.0.0.1:5005")]
+    perception_listen: String,
+    /// `perception`: a pose older than this is stale and stops the arm, ms.
+    #[arg(long, default_value_t = 500, value_parser = super::args::count_u64)]
+    max_pose_age_ms: u64,
 }
 
 pub fn run(args: RobotArgs) -> anyhow::Result<()> {
@@ -242,6 +252,19 @@ fn drive(a: DriveArgs) -> anyhow::Result<()> {
     section.insert("task".into(), toml::Value::String(a.task.clone()));
     section.insert("robot".into(), toml::Value::Table(robot));
     section.insert("operator".into(), toml::Value::String(a.operator.clone()));
+    section.insert("estimator".into(), toml::Value::String(a.estimator.clone()));
+    if a.estimator == "perception" {
+        let mut perception = toml::Table::new();
+        perception.insert(
+            "listen".into(),
+            toml::Value::String(a.perception_listen.clone()),
+        );
+        perception.insert(
+            "max_age_ms".into(),
+            toml::Value::Integer(a.max_pose_age_ms.min(i64::MAX as u64) as i64),
+        );
+        section.insert("perception".into(), toml::Value::Table(perception));
+    }
     let mut env = farl_core::registry::build_env(
         farl_hw::env::plugin::ROBOT_ENV,
         &section,

@@ -66,7 +66,7 @@ pub enum PadEvent {
     Disconnected,
 }
 
-/// Gamepad events to [`TeleopInput`] (see the module docs); pure, so it is tested on synthetic
+/// Gamepad events to [`TeleopInput`](super::TeleopInput) (see the module docs); pure, so it is tested on synthetic
 /// events.
 #[derive(Clone, Debug, PartialEq)]
 pub struct GamepadMapper {

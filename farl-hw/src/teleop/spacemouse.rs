@@ -24,7 +24,7 @@ use farl_core::{Error, Result};
 use super::TeleopInput;
 use super::{shape_axis, DeadMan, Mark, Teleop, TELEOP_AXES};
 
-/// SpaceMouse HID reports to [`TeleopInput`] (see the module docs); pure, so it is tested on
+/// SpaceMouse HID reports to [`TeleopInput`](super::TeleopInput) (see the module docs); pure, so it is tested on
 /// synthetic reports.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SpaceMouseMapper {
