@@ -42,6 +42,33 @@ fn drive_completes_ten_expert_episodes_against_the_mock() {
 }
 
 #[test]
+fn a_reflex_while_homing_and_one_in_an_episode_are_recovered_and_the_drive_completes() {
+    // Motion 0 is the first homing: a reflex 50 ms in. Motion 1, its retry, homes and runs
+    // episode 0, which a second reflex cuts short; the next reset recovers again.
+    let (_mock, addr) =
+        common::mock_franka_with(&["--reflex-in-motion", "0:50", "--reflex-in-motion", "1:3000"]);
+    let out = Command::new(env!("CARGO_BIN_EXE_farl"))
+        .args(["robot", "drive", "--addr", &addr, "--episodes", "3"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("episode 0: robot error after") && stdout.contains("cartesian_reflex"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("episode 2: return"), "{stdout}");
+    assert!(
+        stdout.contains("3 episodes of franka-fragile-push-wall"),
+        "{stdout}"
+    );
+}
+
+#[test]
 fn unknown_robot_and_checkpoint_policy_are_clear_errors() {
     let out = Command::new(env!("CARGO_BIN_EXE_farl"))
         .args(["robot", "drive", "--robot", "no-such-arm"])

@@ -9,7 +9,7 @@ use anyhow::{bail, Context};
 use clap::{Args, Subcommand};
 use farl_hw::franka::bench::run_loop_benchmark;
 use farl_hw::franka::protocol::MoveStatus;
-use farl_hw::mock::{Burst, Faults, MockConfig, MockFranka, MockMode};
+use farl_hw::mock::{Burst, Faults, MockConfig, MockFranka, MockMode, MotionTick};
 
 #[derive(Args, Debug)]
 pub struct RobotArgs {
@@ -80,9 +80,13 @@ struct MockArgs {
     /// Close the TCP connection at this motion tick.
     #[arg(long)]
     tcp_close_at: Option<u64>,
-    /// Force a Cartesian reflex at this motion tick.
+    /// Force a Cartesian reflex at this motion tick (of every motion).
     #[arg(long)]
     reflex_at: Option<u64>,
+    /// Force one Cartesian reflex at MOTION:TICK (the MOTION-th Move since the mock started,
+    /// from 0; repeatable).
+    #[arg(long)]
+    reflex_in_motion: Vec<MotionTick>,
     /// Press the user stop at this motion tick.
     #[arg(long)]
     user_stop_at: Option<u64>,
@@ -180,6 +184,7 @@ fn mock_franka(a: MockArgs) -> anyhow::Result<()> {
         malformed_state_at: a.malformed_at.map(|b| (b.at, b.len as usize)),
         tcp_close_at: a.tcp_close_at,
         reflex_at: a.reflex_at,
+        reflexes: a.reflex_in_motion.clone(),
         user_stop_at: a.user_stop_at,
         reject_move: a
             .reject_move

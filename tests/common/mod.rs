@@ -24,6 +24,11 @@ impl Drop for KillOnDrop {
 /// Starts `farl robot mock-franka --lockstep` on a free loopback port; returns the process and
 /// the address it listens on.
 pub fn mock_franka() -> (KillOnDrop, String) {
+    mock_franka_with(&[])
+}
+
+/// [`mock_franka`] with more of its flags (fault knobs).
+pub fn mock_franka_with(faults: &[&str]) -> (KillOnDrop, String) {
     let mut mock = KillOnDrop(
         Command::new(env!("CARGO_BIN_EXE_farl"))
             .args([
@@ -33,6 +38,7 @@ pub fn mock_franka() -> (KillOnDrop, String) {
                 "127.0.0.1:0",
                 "--lockstep",
             ])
+            .args(faults)
             .stdout(Stdio::piped())
             .spawn()
             .expect("mock starts"),

@@ -44,6 +44,9 @@ pub struct RobotEnvConfig {
     pub homing_gain: f64,
     /// Proportional gain of the orientation hold, 1/s (default 2).
     pub orientation_gain: f64,
+    /// Tries at homing before a reset gives up, each after recovering from the reflex that
+    /// ended the last (default 3): a reflex while homing is recovered automatically.
+    pub homing_attempts: usize,
 }
 
 impl Default for RobotEnvConfig {
@@ -59,6 +62,7 @@ impl Default for RobotEnvConfig {
             homing_timeout: 20.0,
             homing_gain: 2.0,
             orientation_gain: 2.0,
+            homing_attempts: 3,
         }
     }
 }
@@ -76,6 +80,7 @@ pub struct RobotEnv {
     pending_intervention: Option<String>,
     episodes: usize,
     interventions: usize,
+    reflexes_recovered: usize,
     in_episode: bool,
 }
 
@@ -121,6 +126,7 @@ impl RobotEnv {
             pending_intervention: None,
             episodes: 0,
             interventions: 0,
+            reflexes_recovered: 0,
             in_episode: false,
         })
     }
@@ -209,6 +215,29 @@ impl RobotEnv {
         Ok(())
     }
 
+    /// Homes the hand, recovering the arm and trying again after a reflex (up to
+    /// [`RobotEnvConfig::homing_attempts`] tries).
+    fn home_recovering(&mut self) -> Result<Vector3<f64>> {
+        let mut tries = 0;
+        loop {
+            tries += 1;
+            match self.ensure_motion().and_then(|()| self.home()) {
+                Err(Error::Robot(RobotError::Reflex { .. }))
+                    if tries < self.cfg.homing_attempts =>
+                {
+                    // `ensure_motion` recovers the arm and starts a new motion.
+                    self.reflexes_recovered += 1;
+                }
+                other => return other,
+            }
+        }
+    }
+
+    /// Reflexes during homing recovered so far.
+    pub fn reflexes_recovered(&self) -> usize {
+        self.reflexes_recovered
+    }
+
     /// Drives the hand to the estimator's start pose.
     fn home(&mut self) -> Result<Vector3<f64>> {
         let start = self.estimator.hand_start();
@@ -265,11 +294,9 @@ impl Env for RobotEnv {
             self.operator.reset_scene(self.episodes, &reason)?;
             self.interventions += 1;
         }
-        let hand = (|| {
-            self.ensure_motion()?;
-            self.home()
-        })()
-        .map_err(|e| self.note_robot_error(e))?;
+        let hand = self
+            .home_recovering()
+            .map_err(|e| self.note_robot_error(e))?;
         self.estimator.reset(seed, hand, obs_out)?;
         self.episodes += 1;
         self.in_episode = true;

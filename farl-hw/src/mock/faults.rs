@@ -35,6 +35,36 @@ impl std::str::FromStr for Burst {
     }
 }
 
+/// A tick of one motion: the `motion`-th Move the mock started (0 = the first of its life) and
+/// its `tick`-th cycle.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct MotionTick {
+    /// Which motion.
+    pub motion: u64,
+    /// Its cycle.
+    pub tick: u64,
+}
+
+impl std::str::FromStr for MotionTick {
+    type Err = String;
+    /// Parses `MOTION:TICK`.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (motion, tick) = s
+            .split_once(':')
+            .ok_or_else(|| format!("`{s}` is not MOTION:TICK"))?;
+        Ok(MotionTick {
+            motion: motion
+                .trim()
+                .parse()
+                .map_err(|e| format!("motion `{motion}`: {e}"))?,
+            tick: tick
+                .trim()
+                .parse()
+                .map_err(|e| format!("tick `{tick}`: {e}"))?,
+        })
+    }
+}
+
 /// Every fault the mock can inject. `Default` is a perfect robot.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -63,8 +93,11 @@ pub struct Faults {
     pub malformed_state_at: Option<(u64, usize)>,
     /// Close the TCP connection at this motion tick.
     pub tcp_close_at: Option<u64>,
-    /// Force a Cartesian reflex at this motion tick.
+    /// Force a Cartesian reflex at this motion tick (of every motion).
     pub reflex_at: Option<u64>,
+    /// Force a Cartesian reflex at each of these ticks of one motion (once each: a client that
+    /// recovers and starts a new motion gets on).
+    pub reflexes: Vec<MotionTick>,
     /// Press the user stop at this motion tick.
     pub user_stop_at: Option<u64>,
     /// Answer every Move with this status instead of starting it.
@@ -95,6 +128,7 @@ impl Default for Faults {
             malformed_state_at: None,
             tcp_close_at: None,
             reflex_at: None,
+            reflexes: Vec::new(),
             user_stop_at: None,
             reject_move: None,
             report_controller: None,
@@ -131,5 +165,30 @@ impl Faults {
 
     pub(crate) fn in_burst(bursts: &[Burst], tick: u64) -> bool {
         bursts.iter().any(|b| tick >= b.at && tick - b.at < b.len)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn motion_ticks_parse_and_bad_ones_say_why() {
+        let t: MotionTick = "2:150".parse().unwrap();
+        assert_eq!(
+            t,
+            MotionTick {
+                motion: 2,
+                tick: 150
+            }
+        );
+        for (text, wanted) in [
+            ("2", "not MOTION:TICK"),
+            ("a:1", "motion `a`"),
+            ("1:-5", "tick `-5`"),
+        ] {
+            let err = text.parse::<MotionTick>().unwrap_err();
+            assert!(err.contains(wanted), "{text}: {err}");
+        }
     }
 }

@@ -13,7 +13,7 @@
 
 mod faults;
 
-pub use faults::{Burst, Faults, MAX_DATAGRAM};
+pub use faults::{Burst, Faults, MotionTick, MAX_DATAGRAM};
 
 use std::io::Write;
 use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream, UdpSocket};
@@ -253,6 +253,8 @@ struct Session<'a> {
     /// The controller the running Move asked for (reported in the state while it runs).
     controller: ControllerModeState,
     motion_tick: u64,
+    /// Motions started in this mock's life.
+    motions: u64,
     lost_run: u64,
     random_burst_left: u64,
     pending: Option<RobotCommand>,
@@ -295,6 +297,7 @@ impl<'a> Session<'a> {
             move_id: None,
             controller: ControllerModeState::JointImpedance,
             motion_tick: 0,
+            motions: 0,
             lost_run: 0,
             random_burst_left: 0,
             pending: None,
@@ -429,6 +432,7 @@ impl<'a> Session<'a> {
                 self.move_id = Some(id);
                 self.controller = m.controller_mode.into();
                 self.motion_tick = 0;
+                self.motions += 1;
                 self.lost_run = 0;
                 self.random_burst_left = 0;
                 self.pending = None;
@@ -527,7 +531,11 @@ impl<'a> Session<'a> {
         let f = &self.cfg.faults;
         let t = self.motion_tick;
         self.motion_tick += 1;
-        if f.reflex_at == Some(t) {
+        let scheduled = f
+            .reflexes
+            .iter()
+            .any(|r| r.motion + 1 == self.motions && r.tick == t);
+        if f.reflex_at == Some(t) || scheduled {
             return self.reflex(&[ERR_CARTESIAN_REFLEX]);
         }
         if f.user_stop_at == Some(t) {
