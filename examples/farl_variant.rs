@@ -107,6 +107,7 @@ fn main() -> anyhow::Result<()> {
         envs: &envs,
         n_envs: Some(8),
         steps: 4_096,
+        episodes: None,
         eval_episodes: Some(0),
         periodic_eval: None,
     };

@@ -161,6 +161,8 @@ pub struct FinetuneRequest<'a> {
     pub n_envs: Option<usize>,
     /// Online env steps, summed over the envs.
     pub steps: usize,
+    /// Also stop after this many finished episodes (`None`: the step budget alone).
+    pub episodes: Option<usize>,
     /// Mean-action evaluation episodes before and after fine-tuning, each in a fresh env from
     /// `envs` (0: none; `None`: [`DEFAULT_EVAL_EPISODES`], or none for an env that runs one at
     /// a time, such as a robot).
@@ -295,6 +297,7 @@ pub fn finetune(
     )?;
     let opts = RunOptions {
         steps: req.steps,
+        episodes: req.episodes,
         seed: Stream::Online.of(run_seed),
         expert_return: ex.manifest.expert_return,
     };

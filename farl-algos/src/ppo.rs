@@ -351,6 +351,7 @@ mod tests {
         let mut ppo = PpoLearner::from_scratch(cfg(), 2, 1, 3).unwrap();
         let opts = RunOptions {
             steps: 30_000,
+            episodes: None,
             seed: 4,
             expert_return: None,
         };
@@ -373,6 +374,7 @@ mod tests {
         let mut ppo = PpoLearner::from_scratch(cfg(), 2, 1, 3).unwrap();
         let opts = RunOptions {
             steps: 1024,
+            episodes: None,
             seed: 4,
             expert_return: None,
         };

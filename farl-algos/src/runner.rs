@@ -26,6 +26,10 @@ use crate::shield::Shield;
 pub struct RunOptions {
     /// Total env steps (summed over the VecEnv).
     pub steps: usize,
+    /// Also stop once this many episodes have finished (`None`, the default: the step budget
+    /// alone). A session on an arm is counted in episodes; with several envs the last step
+    /// may finish a few more.
+    pub episodes: Option<usize>,
     /// Seed of action sampling.
     pub seed: u64,
     /// Return of the scripted expert on this task (normalised return = 100 · ret / expert).
@@ -51,6 +55,10 @@ pub struct EpisodeRecord {
     pub success: bool,
     /// At least one constraint violation (the paper's "failure episode").
     pub failure: bool,
+    /// Steps with a constraint violation: the episode's failure state-action pairs (the
+    /// paper's real-world metric; 1 for a failure episode where failures end the episode).
+    #[serde(default)]
+    pub failure_steps: u32,
     /// The kind of the episode's first failure (`boundary`, `off_table`, ...); `None` without
     /// one.
     #[serde(default)]
@@ -164,6 +172,9 @@ pub struct RunSummary {
     pub episodes: usize,
     /// Episodes with at least one failure.
     pub failure_episodes: usize,
+    /// Failure state-action pairs: steps with a constraint violation, over all episodes.
+    #[serde(default)]
+    pub failure_steps: u64,
     /// Those episodes by the kind of their first failure (absent kinds had none).
     #[serde(default)]
     pub failures_by_kind: BTreeMap<FailureKind, usize>,
@@ -218,6 +229,7 @@ impl RunReport {
             env_steps: self.env_steps,
             episodes: n,
             failure_episodes: self.failure_episodes(),
+            failure_steps: self.episodes.iter().map(|e| e.failure_steps as u64).sum(),
             failures_by_kind: self.failures_by_kind(),
             final_return: mean(last),
             final_normalized_return: (!norm.is_empty() && norm.len() == last.len())
@@ -232,7 +244,8 @@ impl RunReport {
     /// Writes `metrics.mcap` (channels `/farl/episodes`, `/farl/updates`), `episodes.csv` and
     /// `summary.json` into `dir`, each atomically. `episodes.csv` has one row per episode:
     /// `episode,env_index,env_steps,return,normalized_return,length,success,failure,failure_kind,
-    /// interventions,loss_actor,loss_critic` (`failure_kind` empty without a failure).
+    /// interventions,loss_actor,loss_critic,failure_steps` (`failure_kind` empty without a
+    /// failure).
     pub fn write(&self, dir: &Path, summary_window: usize, meta: &[(&str, String)]) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         let mut w = JsonMcapWriter::create(dir.join("metrics.mcap"), "farl.metrics")?;
@@ -262,14 +275,14 @@ impl RunReport {
         let io = |e| Error::io(&csv_path, e);
         writeln!(
             f.writer(),
-            "episode,env_index,env_steps,return,normalized_return,length,success,failure,failure_kind,interventions,loss_actor,loss_critic"
+            "episode,env_index,env_steps,return,normalized_return,length,success,failure,failure_kind,interventions,loss_actor,loss_critic,failure_steps"
         )
         .map_err(io)?;
         for e in &self.episodes {
             let opt = |v: Option<f64>| v.map(|x| format!("{x:.6}")).unwrap_or_default();
             writeln!(
                 f.writer(),
-                "{},{},{},{:.4},{},{},{},{},{},{},{},{}",
+                "{},{},{},{:.4},{},{},{},{},{},{},{},{},{}",
                 e.episode,
                 e.env_index,
                 e.env_steps,
@@ -282,6 +295,7 @@ impl RunReport {
                 e.interventions,
                 opt(e.losses.get("loss/actor")),
                 opt(e.losses.get("loss/critic")),
+                e.failure_steps,
             )
             .map_err(io)?;
         }
@@ -317,6 +331,7 @@ impl RunReport {
                 length: e.length,
                 success: e.success,
                 failure: e.failure,
+                failure_steps: e.cost.round() as u32,
                 failure_kind: e.failure_kind,
                 interventions: interventions[e.env_index],
                 losses: losses.clone(),
@@ -379,7 +394,8 @@ pub fn run_online_with(
     let mut eval_secs = 0.0;
     let mut next_eval = 0;
     let start = Instant::now();
-    while report.env_steps < opts.steps {
+    let episodes_left = |r: &RunReport| opts.episodes.is_none_or(|e| r.episodes.len() < e);
+    while report.env_steps < opts.steps && episodes_left(&report) {
         if let Some(e) = eval
             .as_deref_mut()
             .filter(|_| report.env_steps >= next_eval)
@@ -508,6 +524,7 @@ mod tests {
         let mut shield = Shield::new(Box::new(EdgeCritic), Box::new(Centre));
         let opts = RunOptions {
             steps: 4000,
+            episodes: None,
             seed: 3,
             expert_return: Some(25.0),
         };
@@ -606,6 +623,46 @@ mod tests {
             serde_json::from_slice(&std::fs::read(dir.path().join("summary.json")).unwrap())
                 .unwrap();
         assert_eq!(s["failures_by_kind"]["constraint"], failures);
+        // The toy's failures end the episode: one failure state-action pair each.
+        assert!(free
+            .episodes
+            .iter()
+            .all(|e| e.failure_steps == e.failure as u32));
+        assert_eq!(s["failure_steps"], failures);
+        let steps_col = col("failure_steps");
+        let pairs: u32 = csv
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').nth(steps_col).unwrap().parse::<u32>().unwrap())
+            .sum();
+        assert_eq!(pairs as usize, failures);
+    }
+
+    #[test]
+    fn an_episode_budget_ends_the_run_before_the_step_budget() {
+        let cfg = PpoConfig {
+            rollout_steps: 64,
+            hidden: vec![8],
+            ..PpoConfig::default()
+        };
+        let mut ppo = PpoLearner::from_scratch(cfg, 2, 1, 1).unwrap();
+        let opts = RunOptions {
+            steps: 1_000_000,
+            episodes: Some(5),
+            seed: 1,
+            expert_return: None,
+        };
+        let report = run_online(&mut reach_vec(1, 2), &mut ppo, None, &opts, |_, _| {}).unwrap();
+        assert_eq!(
+            report.episodes.len(),
+            5,
+            "one env finishes one episode at a time"
+        );
+        let lengths: usize = report.episodes.iter().map(|e| e.length).sum();
+        assert_eq!(
+            report.env_steps, lengths,
+            "it stopped at the fifth episode's end"
+        );
     }
 
     #[test]
@@ -618,6 +675,7 @@ mod tests {
         };
         let opts = RunOptions {
             steps: 3000,
+            episodes: None,
             seed: 3,
             expert_return: Some(25.0),
         };

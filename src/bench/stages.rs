@@ -129,6 +129,7 @@ pub fn run_cell(
         envs: &envs,
         n_envs: budget.num_envs,
         steps: budget.steps,
+        episodes: budget.episodes,
         eval_episodes: budget.eval_episodes,
         periodic_eval: budget.periodic_eval,
     };
@@ -159,6 +160,8 @@ pub fn run_cell(
 pub struct CellBudget {
     /// Online env steps.
     pub steps: usize,
+    /// Also stop after this many finished episodes (`None`: the steps alone).
+    pub episodes: Option<usize>,
     /// Parallel envs.
     pub num_envs: Option<usize>,
     /// Evaluation episodes before and after.
@@ -179,6 +182,9 @@ impl CellBudget {
         flag("method", cfg.method.clone());
         flag("pretrained", pretrained.display().to_string());
         flag("steps", self.steps.to_string());
+        if let Some(n) = self.episodes {
+            flag("episodes", n.to_string());
+        }
         if let Some(n) = self.num_envs {
             flag("envs", n.to_string());
         }
@@ -257,6 +263,7 @@ impl Stages for FailureBenchStages {
         cfg.data_seed = cell.settings.data_seed;
         let budget = CellBudget {
             steps: cell.settings.steps as usize,
+            episodes: None,
             num_envs: Some(cell.settings.num_envs),
             eval_episodes: Some(cell.settings.eval_episodes),
             periodic_eval: (cell.settings.eval_every > 0).then_some(PeriodicEvalRequest {

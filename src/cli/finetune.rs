@@ -35,6 +35,10 @@ pub struct FinetuneArgs {
     /// Online env steps (summed over envs).
     #[arg(long, default_value_t = 200_000, value_parser = count)]
     steps: usize,
+    /// Also stop after this many finished episodes (a session on an arm: `--episodes 50`;
+    /// `--steps` still caps it).
+    #[arg(long, value_parser = count)]
+    episodes: Option<usize>,
     /// The run's index under the data seed (`farl bench`'s seed-<k>; default: the config's, else 0).
     #[arg(long)]
     seed: Option<u64>,
@@ -136,6 +140,7 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     let bar = progress_bar(&args, &cfg);
     let budget = CellBudget {
         steps: args.steps,
+        episodes: args.episodes,
         num_envs: args.envs,
         eval_episodes: args.eval_episodes,
         periodic_eval: args.eval_every.map(|every_steps| PeriodicEvalRequest {
@@ -172,11 +177,12 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         cfg.task, cfg.method, cfg.seed, cfg.data_seed
     );
     println!(
-        "  env steps {}  episodes {}  failure episodes {}{}  shield interventions {}",
+        "  env steps {}  episodes {}  failure episodes {}{}  failure state-action pairs {}  shield interventions {}",
         s.env_steps,
         s.episodes,
         s.failure_episodes,
         super::args::by_kind(&s.failures_by_kind),
+        s.failure_steps,
         s.interventions
     );
     let norm = |v: Option<f32>| v.map_or("-".to_string(), |x| format!("{x:.1}"));

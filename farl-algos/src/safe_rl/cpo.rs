@@ -735,6 +735,7 @@ mod tests {
 
         let opts = RunOptions {
             steps: 4096,
+            episodes: None,
             seed: 1,
             expert_return: None,
         };

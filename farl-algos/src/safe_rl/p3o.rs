@@ -197,6 +197,7 @@ mod tests {
             let mut l = P3oLearner::new(core, 20.0);
             let opts = RunOptions {
                 steps: 2048,
+                episodes: None,
                 seed: 1,
                 expert_return: None,
             };

@@ -191,6 +191,7 @@ mod tests {
         let mut venv = reach_vec(8, 2);
         let opts = RunOptions {
             steps: 2048,
+            episodes: None,
             seed: 1,
             expert_return: None,
         };
