@@ -76,7 +76,8 @@ pub struct RecordReport {
     pub dropped: usize,
     /// Kept episodes that end in a failure.
     pub failures: usize,
-    /// Scene resets asked of the operator (after failures and resets).
+    /// Scene resets the session asked of the operator: after failures it marked and resets. (A
+    /// failure the env detects is the env's to reset: a `RobotEnv` asks its own operator.)
     pub interventions: usize,
     /// The operator quit before `episodes` were kept.
     pub quit: bool,
@@ -150,6 +151,8 @@ impl EpisodeBuffer {
 enum Ending {
     /// Kept with this label.
     Keep(&'static str),
+    /// Kept: a failure the operator marked (the env did not detect it).
+    MarkedFailure,
     /// Dropped; `reset` asks the operator to put the scene back.
     Drop { reset: bool, label: &'static str },
     /// The operator quit (the episode is dropped).
@@ -157,7 +160,7 @@ enum Ending {
 }
 
 /// Records `cfg.episodes` kept episodes of `cfg.kind` from `teleop` through `env` (see the
-/// module docs). `operator` puts the scene back after a kept failure or a reset mark, `clock`
+/// module docs). `operator` puts the scene back after a marked failure or a reset mark, `clock`
 /// gives the session time in seconds (the devices' dead-man timeouts run on it), `show` is
 /// called after every control period. Returns the dataset (stamped with `benchmark_version`)
 /// and what happened; an operator's quit ends the session early with what was kept.
@@ -210,11 +213,16 @@ pub fn record_demos(
                 let id = session.buffer.push_into(&mut data, cfg.kind)?;
                 report.kept += 1;
                 report.labels.insert(id, label.to_string());
-                if label == Mark::Failure.as_str() {
-                    report.failures += 1;
-                    report.interventions += 1;
-                    operator.reset_scene(report.kept, "the operator marked a failure")?;
-                }
+                report.failures += (label == Mark::Failure.as_str()) as usize;
+            }
+            Ending::MarkedFailure => {
+                let id = session.buffer.push_into(&mut data, cfg.kind)?;
+                report.kept += 1;
+                report.labels.insert(id, Mark::Failure.as_str().to_string());
+                report.failures += 1;
+                // The env did not see this failure, so it will not ask for the scene itself.
+                report.interventions += 1;
+                operator.reset_scene(report.kept, "the operator marked a failure")?;
             }
             Ending::Drop { reset, .. } => {
                 report.dropped += 1;
@@ -276,7 +284,7 @@ impl Session<'_> {
                 Some(Mark::Success) => Some(self.keep_or_drop(Ending::Keep("success"))),
                 Some(Mark::Failure) => {
                     self.buffer.mark_failure();
-                    Some(self.keep_or_drop(Ending::Keep("failure")))
+                    Some(self.keep_or_drop(Ending::MarkedFailure))
                 }
                 Some(Mark::Discard) => Some(Ending::Drop {
                     reset: false,
@@ -318,6 +326,7 @@ impl Session<'_> {
         };
         let label = match &ending {
             Ending::Keep(l) | Ending::Drop { label: l, .. } => *l,
+            Ending::MarkedFailure => Mark::Failure.as_str(),
             Ending::Quit => "quit",
         };
         self.show(kept, step, recording, &[], false, Some(label));
