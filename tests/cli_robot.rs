@@ -44,7 +44,8 @@ fn drive_completes_ten_expert_episodes_against_the_mock() {
 #[test]
 fn a_reflex_while_homing_and_one_in_an_episode_are_recovered_and_the_drive_completes() {
     // Motion 0 is the first homing: a reflex 50 ms in. Motion 1, its retry, homes and runs
-    // episode 0, which a second reflex cuts short; the next reset recovers again.
+    // episode 0, which a second reflex cuts short (a truncated episode, not an error); the next
+    // reset recovers the arm again.
     let (_mock, addr) =
         common::mock_franka_with(&["--reflex-in-motion", "0:50", "--reflex-in-motion", "1:3000"]);
     let out = Command::new(env!("CARGO_BIN_EXE_farl"))
@@ -57,14 +58,16 @@ fn a_reflex_while_homing_and_one_in_an_episode_are_recovered_and_the_drive_compl
         "{stdout}\n{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    // Both reflexes fall in episode 0: its homing retried, then the episode cut short.
     assert!(
-        stdout.contains("episode 0: robot error after") && stdout.contains("cartesian_reflex"),
+        stdout.contains("episode 0: 2 reflex(es) recovered"),
         "{stdout}"
     );
+    assert!(!stdout.contains("robot error"), "{stdout}");
     assert!(stdout.contains("episode 2: return"), "{stdout}");
     assert!(
-        stdout.contains("3 episodes of franka-fragile-push-wall"),
-        "{stdout}"
+        stdout.contains("interventions 1, reflexes recovered 2"),
+        "the cut episode had the scene looked at: {stdout}"
     );
 }
 

@@ -229,7 +229,7 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
 }
 
 fn drive(a: DriveArgs) -> anyhow::Result<()> {
-    use farl_core::ActMode;
+    use farl_core::{ActMode, Env};
 
     let task = farl_envs::Task::from_name(&a.task)?;
     let policy = match a.policy.as_str() {
@@ -270,20 +270,17 @@ fn drive(a: DriveArgs) -> anyhow::Result<()> {
         );
         section.insert("perception".into(), toml::Value::Table(perception));
     }
-    let mut env = farl_core::registry::build_env(
-        farl_hw::env::plugin::ROBOT_ENV,
-        &section,
-        &farl_core::BuildContext::with_seed(a.seed),
-    )
-    .with_context(|| format!("connecting robot `{}`", a.robot))?;
+    let cfg: farl_hw::env::RobotEnvPluginConfig = toml::Value::Table(section)
+        .try_into()
+        .context("the robot env's options")?;
+    let mut env = farl_hw::env::plugin::build_robot_env(&cfg, a.seed)
+        .with_context(|| format!("connecting robot `{}`", a.robot))?;
     let mut rng = farl_core::rng::rng_from_seed(a.seed);
     let mut obs = vec![0.0; env.spec().obs_dim];
     let mut act = vec![0.0; env.spec().act_dim];
     let (mut returns, mut failures, mut successes) = (Vec::new(), 0usize, 0usize);
-    // The env asks the operator to reset the scene before the episode after a failure.
-    let (mut interventions, mut last_failed) = (0usize, false);
     for ep in 0..a.episodes {
-        interventions += usize::from(last_failed);
+        let reflexes = env.reflexes_recovered();
         let seed = farl_core::rng::derive_seed(a.seed, ep as u64);
         env.reset(seed, &mut obs)
             .with_context(|| format!("episode {ep}: reset"))?;
@@ -314,27 +311,28 @@ fn drive(a: DriveArgs) -> anyhow::Result<()> {
             failed = true;
             println!("episode {ep}: robot error after {steps} steps: {e}");
         }
+        let recovered = env.reflexes_recovered() - reflexes;
+        if recovered > 0 {
+            println!("episode {ep}: {recovered} reflex(es) recovered (homing retried, or the episode cut short)");
+        }
         failures += usize::from(failed);
-        last_failed = failed;
         successes += usize::from(success);
         returns.push(ret);
         println!(
             "episode {ep}: return {ret:8.2}  steps {steps:3}  failure {}  success {}  interventions so far {}",
             if failed { "yes" } else { "no " },
             if success { "yes" } else { "no " },
-            interventions
+            env.interventions()
         );
     }
+    let (interventions, reflexes) = (env.interventions(), env.reflexes_recovered());
     drop(env);
     let mean = returns.iter().sum::<f32>() / returns.len().max(1) as f32;
     println!(
-        "{} episodes of {} on {}: mean return {mean:.2}, failure episodes {failures}, successes {successes}, interventions {}",
+        "{} episodes of {} on {}: mean return {mean:.2}, failure episodes {failures}, successes {successes}, interventions {interventions}, reflexes recovered {reflexes}",
         a.episodes,
         a.task,
         a.robot,
-        // Counted when the operator resets the scene before the next episode, so a failure in
-        // the last episode is not among them.
-        interventions
     );
     Ok(())
 }

@@ -47,6 +47,10 @@ pub struct RobotEnvConfig {
     /// Tries at homing before a reset gives up, each after recovering from the reflex that
     /// ended the last (default 3): a reflex while homing is recovered automatically.
     pub homing_attempts: usize,
+    /// A reflex during an episode cuts the episode (the step returns `truncated`, with the last
+    /// observation, and the next reset recovers the arm and has the scene looked at) instead of
+    /// failing the step with the robot error (default true: a fine-tuning session goes on).
+    pub reflex_ends_episode: bool,
 }
 
 impl Default for RobotEnvConfig {
@@ -63,6 +67,7 @@ impl Default for RobotEnvConfig {
             homing_gain: 2.0,
             orientation_gain: 2.0,
             homing_attempts: 3,
+            reflex_ends_episode: true,
         }
     }
 }
@@ -82,6 +87,7 @@ pub struct RobotEnv {
     interventions: usize,
     reflexes_recovered: usize,
     in_episode: bool,
+    last_obs: Vec<f32>,
 }
 
 impl RobotEnv {
@@ -114,6 +120,7 @@ impl RobotEnv {
         cfg.motion.policy_hz = estimator.spec().control_hz as f64;
         // The task it scores, so pre-training for that task is accepted for it.
         let spec = estimator.spec().clone();
+        let obs_dim = spec.obs_dim;
         Ok(Self {
             robot,
             estimator,
@@ -128,6 +135,7 @@ impl RobotEnv {
             interventions: 0,
             reflexes_recovered: 0,
             in_episode: false,
+            last_obs: vec![0.0; obs_dim],
         })
     }
 
@@ -233,9 +241,25 @@ impl RobotEnv {
         }
     }
 
-    /// Reflexes during homing recovered so far.
+    /// Reflexes recovered so far: during homing, and those that cut an episode.
     pub fn reflexes_recovered(&self) -> usize {
         self.reflexes_recovered
+    }
+
+    /// The step a reflex cut short: the episode ends here, truncated, on the last observation
+    /// (the arm did not finish the step); the next reset recovers the arm.
+    fn cut_by_reflex(&mut self, reasons: Vec<String>, obs_out: &mut [f32]) -> StepResult {
+        self.note_robot_error(Error::Robot(RobotError::Reflex { reasons }));
+        self.reflexes_recovered += 1;
+        obs_out.copy_from_slice(&self.last_obs);
+        StepResult {
+            reward: 0.0,
+            cost: 0.0,
+            failure_kind: None,
+            terminated: false,
+            truncated: true,
+            success: false,
+        }
     }
 
     /// Drives the hand to the estimator's start pose.
@@ -298,6 +322,7 @@ impl Env for RobotEnv {
             .home_recovering()
             .map_err(|e| self.note_robot_error(e))?;
         self.estimator.reset(seed, hand, obs_out)?;
+        self.last_obs.copy_from_slice(obs_out);
         self.episodes += 1;
         self.in_episode = true;
         Ok(())
@@ -328,11 +353,18 @@ impl Env for RobotEnv {
             self.command(t)?;
             self.hand_task()
         })();
-        let (hand, _) = moved.map_err(|e| self.note_robot_error(e))?;
+        let (hand, _) = match moved {
+            Ok(m) => m,
+            Err(Error::Robot(RobotError::Reflex { reasons })) if self.cfg.reflex_ends_episode => {
+                return Ok(self.cut_by_reflex(reasons, obs_out));
+            }
+            Err(e) => return Err(self.note_robot_error(e)),
+        };
         let r = self
             .estimator
             .update(hand, obs_out)
             .map_err(|e| self.stop_on_estimator_error(e))?;
+        self.last_obs.copy_from_slice(obs_out);
         if let Some(kind) = r.failure().filter(|_| self.pending_intervention.is_none()) {
             self.pending_intervention = Some(format!("constraint violated ({kind})"));
         }

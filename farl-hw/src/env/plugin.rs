@@ -88,22 +88,27 @@ pub fn build_operator(name: &str) -> Result<Box<dyn Operator>> {
     }
 }
 
-fn build(cfg: RobotEnvPluginConfig, ctx: &BuildContext) -> Result<Box<dyn Env>> {
+/// The `RobotEnv` a `robot` env section describes (connected), `seed` for the robot plugin.
+pub fn build_robot_env(cfg: &RobotEnvPluginConfig, seed: u64) -> Result<RobotEnv> {
     // Every name is checked before the arm is connected.
     let estimator = build_estimator(&cfg.estimator, &cfg.task, &cfg.perception)?;
     let operator = build_operator(&cfg.operator)?;
     let robot = build_robot(
         &cfg.robot.name,
         &cfg.robot.config,
-        &BuildContext::with_seed(ctx.seed),
+        &BuildContext::with_seed(seed),
     )?;
-    Ok(Box::new(RobotEnv::new(
+    RobotEnv::new(
         robot,
         estimator,
         operator,
         TaskFrame::failurebench_table(),
         RobotEnvConfig::default(),
-    )?))
+    )
+}
+
+fn build(cfg: RobotEnvPluginConfig, ctx: &BuildContext) -> Result<Box<dyn Env>> {
+    Ok(Box::new(build_robot_env(&cfg, ctx.seed)?))
 }
 
 farl_core::register_env!(
