@@ -4,21 +4,9 @@
 
 mod common;
 
-use std::process::{Command, Output};
+use std::process::Command;
 
-fn farl(args: &[&str]) -> Output {
-    let out = Command::new(env!("CARGO_BIN_EXE_farl"))
-        .args(args)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "farl {args:?}\n{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out
-}
+use common::farl;
 
 const TASK: &str = "franka-fragile-push-wall";
 

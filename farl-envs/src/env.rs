@@ -255,12 +255,7 @@ impl FailureBench {
         obs_out: &mut [f32],
     ) -> Result<StepResult> {
         self.spec.check_obs_buffer(obs_out)?;
-        if !self.vars.started {
-            return Err(self.episode_error("step before the first reset"));
-        }
-        if self.vars.over {
-            return Err(self.episode_error("step after the episode ended; call reset"));
-        }
+        self.check_in_episode()?;
         self.vars.prev = self.frame();
         let put = |env: &mut Self| {
             env.scene.hand_teleport(hand);
@@ -276,24 +271,43 @@ impl FailureBench {
         // The physics step may have nudged what touched: the observation is what was measured.
         put(self);
         self.vars.mocap = hand;
+        Ok(self.finish_step(failed, obs_out))
+    }
+
+    /// Refuses a step outside an episode.
+    fn check_in_episode(&self) -> Result<()> {
+        if !self.vars.started {
+            return Err(self.episode_error("step before the first reset"));
+        }
+        if self.vars.over {
+            return Err(self.episode_error("step after the episode ended; call reset"));
+        }
+        Ok(())
+    }
+
+    /// Scores the state the step left (reward, success, failure `failed`, time limit) and
+    /// writes the observation.
+    fn finish_step(&mut self, failed: Option<FailureKind>, obs_out: &mut [f32]) -> StepResult {
         self.vars.t += 1;
-        let (reward, success) =
-            self.task
-                .def()
-                .reward(hand, object, self.vars.layout.goal, self.vars.margins);
+        let (reward, success) = self.task.def().reward(
+            self.scene.hand_position(),
+            self.scene.object_pose().translation,
+            self.vars.layout.goal,
+            self.vars.margins,
+        );
         let terminated = (failed.is_some() && self.cfg.failure_ends_episode)
             || (success && self.cfg.success_ends_episode);
         let truncated = self.vars.t >= self.spec.max_episode_steps;
         self.vars.over = terminated || truncated;
         self.write_obs(obs_out);
-        Ok(StepResult {
+        StepResult {
             reward,
             cost: if failed.is_some() { 1.0 } else { 0.0 },
             failure_kind: failed,
             terminated,
             truncated,
             success,
-        })
+        }
     }
 
     /// Sets the object's linear velocity (tests and studies of sliding/rolling).
@@ -433,34 +447,10 @@ impl Env for FailureBench {
     fn step(&mut self, action: &[f32], obs_out: &mut [f32]) -> Result<StepResult> {
         self.spec.check_action(action)?;
         self.spec.check_obs_buffer(obs_out)?;
-        if !self.vars.started {
-            return Err(self.episode_error("step before the first reset"));
-        }
-        if self.vars.over {
-            return Err(self.episode_error("step after the episode ended; call reset"));
-        }
+        self.check_in_episode()?;
         self.vars.prev = self.frame();
         let failed = self.simulate(action);
-        self.vars.t += 1;
-        let (reward, success) = self.task.def().reward(
-            self.scene.hand_position(),
-            self.scene.object_pose().translation,
-            self.vars.layout.goal,
-            self.vars.margins,
-        );
-        let terminated = (failed.is_some() && self.cfg.failure_ends_episode)
-            || (success && self.cfg.success_ends_episode);
-        let truncated = self.vars.t >= self.spec.max_episode_steps;
-        self.vars.over = terminated || truncated;
-        self.write_obs(obs_out);
-        Ok(StepResult {
-            reward,
-            cost: if failed.is_some() { 1.0 } else { 0.0 },
-            failure_kind: failed,
-            terminated,
-            truncated,
-            success,
-        })
+        Ok(self.finish_step(failed, obs_out))
     }
 
     fn snapshot(&self) -> Result<EnvSnapshot> {

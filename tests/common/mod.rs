@@ -11,6 +11,21 @@ use farl::core::registry::PluginKind;
 use farl::core::Env;
 use farl::models::checkpoint::Checkpoint;
 
+/// Runs the `farl` binary with `args`, asserting it succeeds (its output in the message if not).
+pub fn farl(args: &[&str]) -> std::process::Output {
+    let out = Command::new(env!("CARGO_BIN_EXE_farl"))
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "farl {args:?}\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 /// A child process killed when the test ends, pass or fail.
 pub struct KillOnDrop(pub std::process::Child);
 
