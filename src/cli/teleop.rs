@@ -128,14 +128,20 @@ pub fn record(args: &CollectArgs, device: &str, kind: DemoKind) -> anyhow::Resul
     Ok(data)
 }
 
-/// The status line (rewritten in place on a terminal) and a line per finished episode. Lines end
-/// in `\r\n`: the keyboard device holds the terminal in raw mode.
+/// The status line (rewritten in place on a terminal) and a line per finished episode. On a
+/// terminal lines end in `\r\n`: the keyboard device holds it in raw mode.
 fn show(s: &RecordStatus<'_>, live: bool) {
     let mut err = std::io::stderr();
     if let Some(ended) = s.ended {
+        // On a terminal the line replaces the status line; in a log it is a plain line.
+        let (clear, end) = if live {
+            ("\r\x1b[2K", "\r\n")
+        } else {
+            ("", "\n")
+        };
         let _ = write!(
             err,
-            "\r\x1b[2Kepisode {}/{}: {ended} after {} steps, {} recorded\r\n",
+            "{clear}episode {}/{}: {ended} after {} steps, {} recorded{end}",
             s.episode, s.episodes, s.step, s.recorded
         );
         return;
