@@ -71,6 +71,66 @@ fn a_reflex_while_homing_and_one_in_an_episode_are_recovered_and_the_drive_compl
     );
 }
 
+/// The mock's report lines until one satisfies `want` (within `secs`); that line.
+fn wait_for_line(
+    lines: &std::sync::mpsc::Receiver<String>,
+    secs: u64,
+    want: impl Fn(&str) -> bool,
+) -> Option<String> {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(secs);
+    while let Some(left) = deadline.checked_duration_since(std::time::Instant::now()) {
+        match lines.recv_timeout(left) {
+            Ok(l) if want(&l) => return Some(l),
+            Ok(_) => {}
+            Err(_) => return None,
+        }
+    }
+    None
+}
+
+/// The last commanded speed in a mock report line.
+fn speed_of(line: &str) -> f64 {
+    line.rsplit("last commanded speed ")
+        .next()
+        .and_then(|t| t.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(f64::NAN)
+}
+
+#[cfg(unix)]
+#[test]
+fn ctrl_c_mid_episode_stops_the_arm_cleanly() {
+    let (_mock, addr, lines) = common::mock_franka_watched(&[]);
+    let mut drive = common::KillOnDrop(
+        Command::new(env!("CARGO_BIN_EXE_farl"))
+            .args(["robot", "drive", "--addr", &addr, "--episodes", "50"])
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    // The hand is moving in an episode (past homing) before the interrupt.
+    let moving = wait_for_line(&lines, 30, |l| {
+        l.contains("started 1 finished 0") && speed_of(l) > 0.05
+    });
+    assert!(moving.is_some(), "the drive never got the hand moving");
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    // SAFETY: sending a signal to our own child process.
+    unsafe { libc::kill(drive.0.id() as libc::pid_t, libc::SIGINT) };
+    let status = drive.0.wait().unwrap();
+    let mut stdout = String::new();
+    std::io::Read::read_to_string(&mut drive.0.stdout.take().unwrap(), &mut stdout).unwrap();
+    assert!(!status.success(), "{stdout}");
+    assert!(stdout.contains("interrupted in episode"), "{stdout}");
+    // On the wire: the motion ramped to zero and finished.
+    let stopped = wait_for_line(&lines, 10, |l| {
+        l.contains("started 1 finished 1") && speed_of(l) < 1e-3
+    });
+    assert!(
+        stopped.is_some(),
+        "the mock never saw the motion end at rest"
+    );
+}
+
 #[test]
 fn unknown_robot_and_checkpoint_policy_are_clear_errors() {
     let out = Command::new(env!("CARGO_BIN_EXE_farl"))

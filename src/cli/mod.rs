@@ -10,6 +10,7 @@ mod data;
 mod env;
 mod eval;
 mod finetune;
+mod interrupt;
 mod list;
 mod pretrain;
 mod robot;

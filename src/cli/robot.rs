@@ -212,8 +212,33 @@ fn mock_franka(a: MockArgs) -> anyhow::Result<()> {
     .with_context(|| format!("starting the mock on {}", a.listen))?;
     // Scripts wait for this line to learn the port.
     println!("mock-franka listening on {} ({mode:?})", mock.addr());
-    mock.wait();
+    watch(&mock);
     Ok(())
+}
+
+/// Prints a line whenever the mock's motions, StopMoves or reflexes change (what a test of a
+/// clean stop reads), until the server ends. Output errors (a reader gone) are ignored.
+fn watch(mock: &MockFranka) {
+    use std::io::Write;
+    let mut last = String::new();
+    while !mock.finished() {
+        let s = mock.stats();
+        let line = format!(
+            "mock: motions started {} finished {}, StopMoves {}, reflexes {}, last commanded speed {:.4} m/s",
+            s.motions_started,
+            s.motions_finished,
+            s.stop_moves,
+            s.reflexes.len(),
+            s.last_commanded_speed
+        );
+        if line != last {
+            let mut out = std::io::stdout();
+            let _ = writeln!(out, "{line}");
+            let _ = out.flush();
+            last = line;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
 
 fn bench(a: BenchArgs) -> anyhow::Result<()> {
@@ -275,6 +300,7 @@ fn drive(a: DriveArgs) -> anyhow::Result<()> {
         .context("the robot env's options")?;
     let mut env = farl_hw::env::plugin::build_robot_env(&cfg, a.seed)
         .with_context(|| format!("connecting robot `{}`", a.robot))?;
+    super::interrupt::install();
     let mut rng = farl_core::rng::rng_from_seed(a.seed);
     let mut obs = vec![0.0; env.spec().obs_dim];
     let mut act = vec![0.0; env.spec().act_dim];
@@ -286,6 +312,12 @@ fn drive(a: DriveArgs) -> anyhow::Result<()> {
             .with_context(|| format!("episode {ep}: reset"))?;
         let (mut ret, mut steps, mut failed, mut success) = (0.0f32, 0usize, false, false);
         let outcome = loop {
+            if super::interrupt::requested() {
+                println!("interrupted in episode {ep} after {steps} steps: stopping the arm");
+                // Closing stops the motion: the hand ramps to zero and the motion finishes.
+                env.close().context("stopping the arm")?;
+                bail!("interrupted; the arm was stopped");
+            }
             policy.act(&obs, ActMode::Mean, &mut rng, &mut act)?;
             // A broken policy is the policy's fault, not a failure episode of the robot's.
             if let Some(i) = act.iter().position(|a| !a.is_finite()) {

@@ -39,6 +39,28 @@ fn env_of_config(path: &Path) -> anyhow::Result<(String, PluginConfig)> {
     Ok((task, env))
 }
 
+/// A device whose session also ends, saving what was kept, on Ctrl-C or `kill` (the keyboard
+/// reads Ctrl-C as a key itself).
+struct Interruptible(Box<dyn teleop::Teleop>);
+
+impl teleop::Teleop for Interruptible {
+    fn name(&self) -> &str {
+        self.0.name()
+    }
+
+    fn begin_episode(&mut self, episode: usize, seed: u64) -> farl_core::Result<()> {
+        self.0.begin_episode(episode, seed)
+    }
+
+    fn poll(&mut self, obs: &[f32], now: f64) -> farl_core::Result<teleop::TeleopInput> {
+        let mut input = self.0.poll(obs, now)?;
+        if super::interrupt::requested() {
+            input.mark = Some(teleop::Mark::Quit);
+        }
+        Ok(input)
+    }
+}
+
 /// Records `kind` demos with `device` as `args` say (see the module docs).
 pub fn record(args: &CollectArgs, device: &str, kind: DemoKind) -> anyhow::Result<Dataset> {
     anyhow::ensure!(
@@ -65,7 +87,8 @@ pub fn record(args: &CollectArgs, device: &str, kind: DemoKind) -> anyhow::Resul
     let factory = farl_core::config::env_plugin(&task, &section)?;
     let mut env = factory.make(args.seed)?;
     let scored = env.spec().name.clone();
-    let mut device_handle = teleop::build_teleop(device, &scored, kind)?;
+    super::interrupt::install();
+    let mut device_handle = Interruptible(teleop::build_teleop(device, &scored, kind)?);
     let mut cfg = RecordConfig::new(kind, args.episodes.unwrap_or(DEFAULT_EPISODES), args.seed);
     if device != "scripted" {
         // A person drives at the task's rate, also in a simulated task.
@@ -86,7 +109,7 @@ pub fn record(args: &CollectArgs, device: &str, kind: DemoKind) -> anyhow::Resul
     let live = std::io::stderr().is_terminal();
     let (mut data, report) = teleop::record_demos(
         env.as_mut(),
-        device_handle.as_mut(),
+        &mut device_handle,
         operator.as_mut(),
         &cfg,
         farl_envs::version::version_for(&scored),

@@ -44,6 +44,15 @@ pub fn mock_franka() -> (KillOnDrop, String) {
 
 /// [`mock_franka`] with more of its flags (fault knobs).
 pub fn mock_franka_with(faults: &[&str]) -> (KillOnDrop, String) {
+    let (mock, addr, _lines) = mock_franka_watched(faults);
+    (mock, addr)
+}
+
+/// [`mock_franka_with`], and the mock's later stdout lines (its `mock: motions started …`
+/// reports) as they come.
+pub fn mock_franka_watched(
+    faults: &[&str],
+) -> (KillOnDrop, String, std::sync::mpsc::Receiver<String>) {
     let mut mock = KillOnDrop(
         Command::new(env!("CARGO_BIN_EXE_farl"))
             .args([
@@ -59,15 +68,22 @@ pub fn mock_franka_with(faults: &[&str]) -> (KillOnDrop, String) {
             .expect("mock starts"),
     );
     let mut line = String::new();
-    BufReader::new(mock.0.stdout.take().expect("piped stdout"))
-        .read_line(&mut line)
+    let mut out = BufReader::new(mock.0.stdout.take().expect("piped stdout"));
+    out.read_line(&mut line)
         .expect("the mock prints its address");
     let addr = line
         .split_whitespace()
         .find(|w| w.starts_with("127.0.0.1:"))
         .unwrap_or_else(|| panic!("no address in `{line}`"))
         .to_string();
-    (mock, addr)
+    // Keep reading, so the mock never blocks on a full pipe.
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in out.lines().map_while(|l| l.ok()) {
+            let _ = tx.send(line);
+        }
+    });
+    (mock, addr, rx)
 }
 
 /// A `farl pretrain` config at tiny budgets: the Uni-O4 task policy and learned recovery, the

@@ -127,6 +127,8 @@ pub struct MockStats {
     pub timed_out_sessions: u64,
     /// StopMove requests received.
     pub stop_moves: u64,
+    /// Linear speed of the last command applied, m/s (0 once a motion has ramped down).
+    pub last_commanded_speed: f64,
 }
 
 struct Shared {
@@ -186,6 +188,11 @@ impl MockFranka {
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .clone()
+    }
+
+    /// Whether the server thread has ended.
+    pub fn finished(&self) -> bool {
+        self.thread.as_ref().is_none_or(|t| t.is_finished())
     }
 
     /// Blocks until the server thread ends (it serves until dropped: for the CLI).
@@ -548,10 +555,14 @@ impl<'a> Session<'a> {
         match self.pending.take() {
             Some(cmd) => {
                 self.lost_run = 0;
-                self.stats().commands_applied += 1;
                 let v = Vector6::from_column_slice(&cmd.o_dp_ee_c);
                 let (peaks, outcome) = self.arm.model.command(&v);
-                self.stats().peaks.max(&peaks);
+                {
+                    let mut s = self.stats();
+                    s.commands_applied += 1;
+                    s.peaks.max(&peaks);
+                    s.last_commanded_speed = v.fixed_rows::<3>(0).norm();
+                }
                 match outcome {
                     Err(Violation::NotFinite) => {
                         self.end_motion(RobotMode::Idle, MoveStatus::InputErrorAborted)
