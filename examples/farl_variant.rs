@@ -108,6 +108,7 @@ fn main() -> anyhow::Result<()> {
         n_envs: Some(8),
         steps: 4_096,
         episodes: None,
+        stop: None,
         eval_episodes: Some(0),
         periodic_eval: None,
     };

@@ -72,7 +72,7 @@ fn a_shielded_finetune_runs_on_the_mock_franka_to_the_end() {
         &path("pretrain.toml"),
     ]);
 
-    let (_mock, addr) = common::mock_franka();
+    let (_mock, addr, mock_lines) = common::mock_franka_watched(&[]);
     std::fs::write(dir.path().join("robot.toml"), robot_toml(&addr)).unwrap();
 
     // Evaluation episodes need a second arm: refused before any work, with what to do.
@@ -115,4 +115,72 @@ fn a_shielded_finetune_runs_on_the_mock_franka_to_the_end() {
         1 + s["episodes"].as_u64().unwrap()
     );
     assert!(dir.path().join("run/policy/task_actor.ckpt").is_file());
+    interrupted_session_is_written_and_stops_the_arm(
+        &path("robot.toml"),
+        &path("pre"),
+        &path("run2"),
+        &mock_lines,
+    );
+}
+
+/// Ctrl-C in a long session: the run so far is written, and the arm's motion ends at rest.
+#[cfg(unix)]
+fn interrupted_session_is_written_and_stops_the_arm(
+    config: &str,
+    pre: &str,
+    out: &str,
+    mock_lines: &std::sync::mpsc::Receiver<String>,
+) {
+    let mut run = common::KillOnDrop(
+        Command::new(env!("CARGO_BIN_EXE_farl"))
+            .args(["finetune", "--config", config, "--pretrained", pre])
+            .args(["--steps", "100000", "--eval-episodes", "0", "--out", out])
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    // Some episodes in (the lockstep mock runs a 100-step episode in about a second).
+    std::thread::sleep(std::time::Duration::from_secs(4));
+    // SAFETY: sending a signal to our own child process.
+    unsafe { libc::kill(run.0.id() as libc::pid_t, libc::SIGINT) };
+    let status = run.0.wait().unwrap();
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut run.0.stderr.take().unwrap(), &mut err).unwrap();
+    assert!(
+        !status.success() && err.contains("interrupted after"),
+        "{err}"
+    );
+    let s: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(std::path::Path::new(out).join("summary.json")).unwrap(),
+    )
+    .unwrap();
+    let steps = s["env_steps"].as_u64().unwrap();
+    assert!(steps > 0 && steps < 100_000, "{s}");
+    assert!(std::path::Path::new(out)
+        .join("policy/task_actor.ckpt")
+        .is_file());
+    // The mock's last report (it reports every 20 ms): every motion finished, at rest.
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    let last = mock_lines
+        .try_iter()
+        .last()
+        .expect("the mock reported its motions");
+    let (started, finished) = {
+        let n: Vec<u64> = last
+            .split(|c: char| !c.is_ascii_digit())
+            .filter_map(|t| t.parse().ok())
+            .collect();
+        (n[0], n[1])
+    };
+    assert_eq!(started, finished, "{last}");
+    assert!(last.ends_with("speed 0.0000 m/s"), "{last}");
+}
+
+#[cfg(not(unix))]
+fn interrupted_session_is_written_and_stops_the_arm(
+    _: &str,
+    _: &str,
+    _: &str,
+    _: &std::sync::mpsc::Receiver<String>,
+) {
 }

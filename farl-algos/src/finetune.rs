@@ -163,6 +163,9 @@ pub struct FinetuneRequest<'a> {
     pub steps: usize,
     /// Also stop after this many finished episodes (`None`: the step budget alone).
     pub episodes: Option<usize>,
+    /// Polled before every step: `true` ends the run early, written as it stands and not
+    /// evaluated after (Ctrl-C; `None`: never).
+    pub stop: Option<fn() -> bool>,
     /// Mean-action evaluation episodes before and after fine-tuning, each in a fresh env from
     /// `envs` (0: none; `None`: [`DEFAULT_EVAL_EPISODES`], or none for an env that runs one at
     /// a time, such as a robot).
@@ -300,6 +303,7 @@ pub fn finetune(
         episodes: req.episodes,
         seed: Stream::Online.of(run_seed),
         expert_return: ex.manifest.expert_return,
+        stop: req.stop,
     };
     let mut periodic = periodic_eval(req, ex.max_parallel, run_seed)?;
     let report = run_online_with(
@@ -313,12 +317,16 @@ pub fn finetune(
     if let Some(dir) = out {
         write_run(dir, req.cfg, &report, ex.learner.as_ref())?;
     }
-    let after = evaluate_policy(
-        req.envs,
-        ex.learner.as_ref(),
-        episodes,
-        Stream::Evaluation.of(run_seed),
-    )?;
+    // An interrupted run is over now: no evaluation after it.
+    let after = match report.interrupted {
+        true => None,
+        false => evaluate_policy(
+            req.envs,
+            ex.learner.as_ref(),
+            episodes,
+            Stream::Evaluation.of(run_seed),
+        )?,
+    };
     Ok(FinetuneOutcome {
         report,
         before,

@@ -354,6 +354,7 @@ mod tests {
             episodes: None,
             seed: 4,
             expert_return: None,
+            stop: None,
         };
         let report = run_online(&mut venv, &mut ppo, None, &opts, |_, _| {}).unwrap();
         let eps = &report.episodes;
@@ -377,6 +378,7 @@ mod tests {
             episodes: None,
             seed: 4,
             expert_return: None,
+            stop: None,
         };
         let report = run_online(&mut reach_vec(8, 1), &mut ppo, None, &opts, |_, _| {}).unwrap();
         let first = &report.updates[0].metrics;

@@ -34,6 +34,9 @@ pub struct RunOptions {
     pub seed: u64,
     /// Return of the scripted expert on this task (normalised return = 100 · ret / expert).
     pub expert_return: Option<f32>,
+    /// Polled before every step: `true` ends the run there, its report marked
+    /// [`interrupted`](RunReport::interrupted) (Ctrl-C on an arm; default `None`).
+    pub stop: Option<fn() -> bool>,
 }
 
 /// One finished episode.
@@ -161,6 +164,9 @@ pub struct RunReport {
     /// Periodic mean-action evaluations, in order (none unless asked for).
     #[serde(default)]
     pub evaluations: Vec<EvalPoint>,
+    /// The run was stopped by [`RunOptions::stop`] before its budget was spent.
+    #[serde(default)]
+    pub interrupted: bool,
 }
 
 /// Aggregates for reports and the benchmark table.
@@ -396,6 +402,10 @@ pub fn run_online_with(
     let start = Instant::now();
     let episodes_left = |r: &RunReport| opts.episodes.is_none_or(|e| r.episodes.len() < e);
     while report.env_steps < opts.steps && episodes_left(&report) {
+        if opts.stop.is_some_and(|stop| stop()) {
+            report.interrupted = true;
+            break;
+        }
         if let Some(e) = eval
             .as_deref_mut()
             .filter(|_| report.env_steps >= next_eval)
@@ -527,6 +537,7 @@ mod tests {
             episodes: None,
             seed: 3,
             expert_return: Some(25.0),
+            stop: None,
         };
         run_online(
             &mut venv,
@@ -651,6 +662,7 @@ mod tests {
             episodes: Some(5),
             seed: 1,
             expert_return: None,
+            stop: None,
         };
         let report = run_online(&mut reach_vec(1, 2), &mut ppo, None, &opts, |_, _| {}).unwrap();
         assert_eq!(
@@ -678,6 +690,7 @@ mod tests {
             episodes: None,
             seed: 3,
             expert_return: Some(25.0),
+            stop: None,
         };
         let go = |eval: Option<&mut PeriodicEval>| {
             let mut ppo = PpoLearner::from_scratch(cfg.clone(), 2, 1, 1).unwrap();

@@ -103,7 +103,7 @@ pub struct CellOutcome {
 }
 
 /// One fine-tuning run: what `farl finetune` and a bench cell both call. It runs `cfg` from the
-/// pre-training in `pretrained` within `budget`, writes the run's metrics into `out` (with its
+/// pre-training in `pretrained` within `budget` (ending early when `stop` says so), writes the run's metrics into `out` (with its
 /// run file `result.json` when the run was evaluated) and returns the run file, which records
 /// the command that reproduces it.
 pub fn run_cell(
@@ -111,6 +111,7 @@ pub fn run_cell(
     pretrained: &Path,
     budget: &CellBudget,
     out: Option<&Path>,
+    stop: Option<fn() -> bool>,
     mut on_progress: impl FnMut(usize, &RunReport),
 ) -> Result<CellOutcome, StageError> {
     let t0 = Instant::now();
@@ -130,6 +131,7 @@ pub fn run_cell(
         n_envs: budget.num_envs,
         steps: budget.steps,
         episodes: budget.episodes,
+        stop,
         eval_episodes: budget.eval_episodes,
         periodic_eval: budget.periodic_eval,
     };
@@ -278,6 +280,7 @@ impl Stages for FailureBenchStages {
             &pretrained,
             &budget,
             Some(&cell.out_dir),
+            None,
             |steps, r| {
                 progress.advance((steps - reported) as u64);
                 reported = steps;

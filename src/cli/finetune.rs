@@ -137,6 +137,7 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     if let Some(dir) = &args.out {
         super::args::output_dir(dir)?;
     }
+    super::interrupt::install();
     let bar = progress_bar(&args, &cfg);
     let budget = CellBudget {
         steps: args.steps,
@@ -153,6 +154,7 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         &args.pretrained,
         &budget,
         args.out.as_deref(),
+        Some(super::interrupt::requested),
         |steps, r| show_progress(&bar, &cfg, steps, r),
     )
     .map_err(|e| anyhow::anyhow!(e))?;
@@ -232,5 +234,14 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     if let Some(dir) = &args.out {
         println!("  wrote {}", dir.display());
     }
+    anyhow::ensure!(
+        !run.outcome.report.interrupted,
+        "interrupted after {} episodes ({} env steps); the run so far is written{}",
+        s.episodes,
+        s.env_steps,
+        args.out
+            .as_ref()
+            .map_or(String::new(), |d| format!(" in {}", d.display()))
+    );
     Ok(())
 }

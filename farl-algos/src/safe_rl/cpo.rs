@@ -738,6 +738,7 @@ mod tests {
             episodes: None,
             seed: 1,
             expert_return: None,
+            stop: None,
         };
         let report = run_online(&mut reach_vec(8, 2), &mut l, None, &opts, |_, _| {}).unwrap();
         assert_eq!(report.updates.len(), 8);

@@ -200,6 +200,7 @@ mod tests {
                 episodes: None,
                 seed: 1,
                 expert_return: None,
+                stop: None,
             };
             run_online(&mut reach_vec(8, 2), &mut l, None, &opts, |_, _| {}).unwrap()
         };

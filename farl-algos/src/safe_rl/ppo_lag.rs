@@ -194,6 +194,7 @@ mod tests {
             episodes: None,
             seed: 1,
             expert_return: None,
+            stop: None,
         };
         let report = run_online(&mut venv, &mut l, None, &opts, |_, _| {}).unwrap();
         let fails = report.failure_episodes();
