@@ -115,6 +115,27 @@ fn a_shielded_finetune_runs_on_the_mock_franka_to_the_end() {
         1 + s["episodes"].as_u64().unwrap()
     );
     assert!(dir.path().join("run/policy/task_actor.ckpt").is_file());
+    // A session with a reflex while homing and one in an episode goes on to its budget.
+    let (_faulty, faulty_addr) =
+        common::mock_franka_with(&["--reflex-in-motion", "0:50", "--reflex-in-motion", "1:3000"]);
+    std::fs::write(dir.path().join("faulty.toml"), robot_toml(&faulty_addr)).unwrap();
+    let out = farl(&[
+        "finetune",
+        "--config",
+        &path("faulty.toml"),
+        "--pretrained",
+        &path("pre"),
+        "--episodes",
+        "3",
+        "--steps",
+        "10000",
+        "--eval-episodes",
+        "0",
+        "--json",
+    ]);
+    let s: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(s["episodes"], 3, "{s}");
+
     interrupted_session_is_written_and_stops_the_arm(
         &path("robot.toml"),
         &path("pre"),
