@@ -13,16 +13,13 @@ const TASK: &str = "franka-fragile-push-wall";
 /// An experiment on the arm at `addr`; ε_safe 0 makes the shield take over on every step, so the
 /// run exercises the recovery's path on the arm too.
 fn robot_toml(addr: &str) -> String {
+    let env = common::robot_env_section(TASK, addr);
     format!(
         r#"
 task = "{TASK}"
 method = "farl"
 
-[env]
-name = "robot"
-task = "{TASK}"
-robot = {{ name = "franka", addr = "{addr}" }}
-
+{env}
 [learner]
 name = "ppo"
 rollout_steps = 64

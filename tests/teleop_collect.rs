@@ -12,16 +12,13 @@ use common::farl;
 const TASK: &str = "franka-fragile-push-wall";
 
 fn robot_toml(addr: &str) -> String {
+    let env = common::robot_env_section(TASK, addr);
     format!(
         r#"
 task = "{TASK}"
 method = "farl"
 
-[env]
-name = "robot"
-task = "{TASK}"
-robot = {{ name = "franka", addr = "{addr}" }}
-
+{env}
 [learner]
 name = "ppo"
 "#

@@ -267,37 +267,29 @@ fn drive(a: DriveArgs) -> anyhow::Result<()> {
                 })?,
         ),
     };
-    let mut robot = toml::Table::new();
+    let mut robot = farl_core::PluginRef::named(&a.robot);
     match (a.robot.as_str(), &a.addr) {
         ("franka", addr) => {
             let addr = addr.clone().unwrap_or_else(|| "127.0.0.1:1337".into());
-            robot.insert("addr".into(), toml::Value::String(addr));
+            robot
+                .config
+                .insert("addr".into(), toml::Value::String(addr));
         }
         (_, Some(_)) => bail!("--addr applies to the franka robot only"),
         _ => {}
     }
-    robot.insert("name".into(), toml::Value::String(a.robot.clone()));
-    // The same `robot` env plugin `farl finetune --config` builds.
-    let mut section = toml::Table::new();
-    section.insert("task".into(), toml::Value::String(a.task.clone()));
-    section.insert("robot".into(), toml::Value::Table(robot));
-    section.insert("operator".into(), toml::Value::String(a.operator.clone()));
-    section.insert("estimator".into(), toml::Value::String(a.estimator.clone()));
-    if a.estimator == "perception" {
-        let mut perception = toml::Table::new();
-        perception.insert(
-            "listen".into(),
-            toml::Value::String(a.perception_listen.clone()),
-        );
-        perception.insert(
-            "max_age_ms".into(),
-            toml::Value::Integer(a.max_pose_age_ms.min(i64::MAX as u64) as i64),
-        );
-        section.insert("perception".into(), toml::Value::Table(perception));
-    }
-    let cfg: farl_hw::env::RobotEnvPluginConfig = toml::Value::Table(section)
-        .try_into()
-        .context("the robot env's options")?;
+    // The same `robot` env `farl finetune --config` builds.
+    let cfg = farl_hw::env::RobotEnvPluginConfig {
+        task: a.task.clone(),
+        robot,
+        estimator: a.estimator.clone(),
+        operator: a.operator.clone(),
+        perception: farl_hw::env::PerceptionConfig {
+            listen: a.perception_listen.clone(),
+            max_age_ms: a.max_pose_age_ms,
+            ..Default::default()
+        },
+    };
     let mut env = farl_hw::env::plugin::build_robot_env(&cfg, a.seed)
         .with_context(|| format!("connecting robot `{}`", a.robot))?;
     super::interrupt::install();

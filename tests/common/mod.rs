@@ -26,6 +26,18 @@ pub fn farl(args: &[&str]) -> std::process::Output {
     out
 }
 
+/// The `[env]` section of an experiment run on the Franka at `addr` (the mock), scoring the
+/// Franka twin `task`.
+pub fn robot_env_section(task: &str, addr: &str) -> String {
+    format!(
+        r#"[env]
+name = "robot"
+task = "{task}"
+robot = {{ name = "franka", addr = "{addr}" }}
+"#
+    )
+}
+
 /// A child process killed when the test ends, pass or fail.
 pub struct KillOnDrop(pub std::process::Child);
 

@@ -72,6 +72,17 @@ impl Default for PerceptionConfig {
     }
 }
 
+impl PerceptionConfig {
+    /// Refuses a confidence outside [0, 1] (or NaN) and a zero age or wait, before any socket
+    /// is bound.
+    pub fn validate(&self) -> Result<()> {
+        let c = farl_core::validate::Checker::new("estimator `perception`");
+        c.in_range("min_confidence", self.min_confidence, 0.0, 1.0)?;
+        c.count("max_age_ms", self.max_age_ms as usize, 1, 3_600_000)?;
+        c.count("reset_wait_ms", self.reset_wait_ms as usize, 1, 3_600_000)
+    }
+}
+
 /// What can go wrong with perception.
 #[derive(Debug, thiserror::Error)]
 pub enum PerceptionError {
@@ -175,7 +186,7 @@ impl PoseReceiver {
                     let arrived = Instant::now();
                     let text = String::from_utf8_lossy(&self.buf[..n]).into_owned();
                     for line in text.lines().filter(|l| !l.trim().is_empty()) {
-                        self.accept(line, from, arrived).map_err(|reason| {
+                        self.accept(line, arrived).map_err(|reason| {
                             perception(PerceptionError::BadMessage { from, reason })
                         })?;
                     }
@@ -192,12 +203,7 @@ impl PoseReceiver {
     }
 
     /// Checks one line and keeps its pose.
-    fn accept(
-        &mut self,
-        line: &str,
-        _from: SocketAddr,
-        arrived: Instant,
-    ) -> std::result::Result<(), String> {
+    fn accept(&mut self, line: &str, arrived: Instant) -> std::result::Result<(), String> {
         let m: PoseMessage = serde_json::from_str(line).map_err(|e| {
             format!(
                 "not a pose message ({e}): `{}`",
@@ -300,6 +306,7 @@ pub struct PerceivedScene {
 impl PerceivedScene {
     /// Scores Franka twin `task` on poses received as `cfg` says.
     pub fn new(task: &str, cfg: &PerceptionConfig) -> Result<Self> {
+        cfg.validate()?;
         let env = franka_twin(task)?;
         Ok(Self {
             env,
@@ -462,6 +469,46 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("`t` went back"), "{err}");
+    }
+
+    #[test]
+    fn bad_options_are_refused_naming_them() {
+        for (cfg, wanted) in [
+            (
+                PerceptionConfig {
+                    min_confidence: f32::NAN,
+                    ..Default::default()
+                },
+                "min_confidence",
+            ),
+            (
+                PerceptionConfig {
+                    min_confidence: 1.5,
+                    ..Default::default()
+                },
+                "min_confidence",
+            ),
+            (
+                PerceptionConfig {
+                    max_age_ms: 0,
+                    ..Default::default()
+                },
+                "max_age_ms",
+            ),
+            (
+                PerceptionConfig {
+                    reset_wait_ms: 0,
+                    ..Default::default()
+                },
+                "reset_wait_ms",
+            ),
+        ] {
+            let err = PerceivedScene::new("franka-fragile-push-wall", &cfg)
+                .err()
+                .unwrap()
+                .to_string();
+            assert!(err.contains(wanted), "{err}");
+        }
     }
 
     #[test]
