@@ -58,7 +58,8 @@ fn poses_from_the_python_sender_drive_an_episode_and_stale_ones_stop_it() {
     // pose stale, stops the arm and says so; the drive fails at the reset that finds none.
     let port = free_udp_port();
     let _sender = sender(port, "1");
-    let out = drive(&addr, port, "3");
+    // Enough episodes that a reset always comes after the poses stop, whatever the pace.
+    let out = drive(&addr, port, "20");
     let all =
         String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{all}");

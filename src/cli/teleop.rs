@@ -63,11 +63,7 @@ impl teleop::Teleop for Interruptible {
 
 /// Records `kind` demos with `device` as `args` say (see the module docs).
 pub fn record(args: &CollectArgs, device: &str, kind: DemoKind) -> anyhow::Result<Dataset> {
-    anyhow::ensure!(
-        teleop::DEVICES.contains(&device),
-        "unknown teleop device `{device}`; known: {}",
-        teleop::DEVICES.join(", ")
-    );
+    teleop::check_device(device)?;
     let (task, section) = match &args.config {
         Some(path) => env_of_config(path)?,
         None => (args.task.clone().unwrap_or_default(), PluginConfig::new()),

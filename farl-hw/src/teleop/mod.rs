@@ -140,18 +140,27 @@ fn config_error(message: String) -> Error {
     }
 }
 
+/// Refuses a device name that is not one of [`DEVICES`] (checkable before an arm is connected).
+pub fn check_device(name: &str) -> Result<()> {
+    match DEVICES.contains(&name) {
+        true => Ok(()),
+        false => Err(config_error(format!(
+            "unknown teleop device `{name}`; known: {}",
+            DEVICES.join(", ")
+        ))),
+    }
+}
+
 /// The device named `name` (one of [`DEVICES`]) for recording `kind` demos of FailureBench task
 /// `task` (the scripted device replays that task's scripted policies; the others ignore it).
 pub fn build_teleop(name: &str, task: &str, kind: DemoKind) -> Result<Box<dyn Teleop>> {
+    check_device(name)?;
     match name {
         "keyboard" => Ok(Box::new(Keyboard::open()?)),
         "gamepad" => gamepad::open(),
         "spacemouse" => spacemouse::open(),
-        "scripted" => Ok(Box::new(ScriptedTeleop::new(task, kind)?)),
-        other => Err(config_error(format!(
-            "unknown teleop device `{other}`; known: {}",
-            DEVICES.join(", ")
-        ))),
+        // `scripted`: the only name left after the check.
+        _ => Ok(Box::new(ScriptedTeleop::new(task, kind)?)),
     }
 }
 
