@@ -9,7 +9,7 @@
 
 use std::path::PathBuf;
 
-use farl::algos::finetune::{finetune, FinetuneRequest};
+use farl::algos::finetune::{finetune, FinetuneRequest, SessionMode};
 use farl::algos::learned_recovery::LearnedRecoveryConfig;
 use farl::algos::pretrain::{pretrain, PretrainConfig};
 use farl::algos::task_policy::UniO4TaskConfig;
@@ -111,6 +111,7 @@ fn main() -> anyhow::Result<()> {
         stop: None,
         eval_episodes: Some(0),
         periodic_eval: None,
+        session: SessionMode::Off,
     };
     let outcome = finetune(&run, None, |_, _| {})?;
     let s = outcome.report.summary(10);

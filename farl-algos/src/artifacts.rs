@@ -21,6 +21,9 @@ pub fn task_member_actor(member: usize) -> String {
 }
 /// State-value net V(s) of the task policy (initialises PPO's critic).
 pub const TASK_VALUE: &str = "task_value.ckpt";
+/// An online learner's training state beside its networks (optimiser moments, the partial
+/// rollout, its random stream: [`farl_core::io::state_file`]), in a saved session.
+pub const LEARNER_STATE: &str = "learner.state";
 /// Recovery policy π_rec.
 pub const RECOVERY_ACTOR: &str = "recovery_actor.ckpt";
 /// World model (the FARL safety critic); member 0 of its ensemble.

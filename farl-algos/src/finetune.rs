@@ -18,6 +18,7 @@ use farl_envs::rollout::{evaluate, RolloutStats};
 
 use crate::artifacts::Manifest;
 use crate::runner::{run_online_with, PeriodicEval, RunOptions, RunReport};
+use crate::session::{SessionOptions, SESSION_DIR};
 use crate::shield::Shield;
 
 /// Episodes averaged for the initial and final returns of a run's summary.
@@ -173,6 +174,20 @@ pub struct FinetuneRequest<'a> {
     /// Periodic mean-action evaluations during the run (none by default), each on
     /// [`PeriodicEvalRequest::episodes`] episodes in an env of their own.
     pub periodic_eval: Option<PeriodicEvalRequest>,
+    /// Keep the run resumable in `<out>/session` ([`crate::session`]; needs an output folder).
+    pub session: SessionMode,
+}
+
+/// Whether a run keeps a resumable session in its output folder.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum SessionMode {
+    /// No session (the default; `farl bench` resumes whole cells instead).
+    #[default]
+    Off,
+    /// Start one, saved as the run goes; refused where one is saved already.
+    Start,
+    /// Continue the one saved there.
+    Resume,
 }
 
 /// How often a run evaluates its policy's mean action while it learns.
@@ -304,6 +319,7 @@ pub fn finetune(
         seed: Stream::Online.of(run_seed),
         expert_return: ex.manifest.expert_return,
         stop: req.stop,
+        session: session_options(req, out, ex.venv.len())?,
     };
     let mut periodic = periodic_eval(req, ex.max_parallel, run_seed)?;
     let report = run_online_with(
@@ -333,6 +349,45 @@ pub fn finetune(
         after,
         manifest: ex.manifest,
     })
+}
+
+/// Where and as what `req` keeps its session: `<out>/session`, identified by the experiment's
+/// config, the pre-training's manifest and the env count.
+fn session_options(
+    req: &FinetuneRequest<'_>,
+    out: Option<&Path>,
+    n_envs: usize,
+) -> Result<Option<SessionOptions>> {
+    let resume = match req.session {
+        SessionMode::Off => return Ok(None),
+        SessionMode::Start => false,
+        SessionMode::Resume => true,
+    };
+    let out = out.ok_or_else(|| Error::Config {
+        context: "finetune".into(),
+        message: "a resumable session needs an output folder".into(),
+    })?;
+    let manifest = std::fs::read_to_string(req.pretrained.join(crate::artifacts::MANIFEST))
+        .map_err(|e| Error::io(req.pretrained.join(crate::artifacts::MANIFEST), e))?;
+    let identity = format!(
+        "{}\nenvs = {n_envs}\npre-training manifest = {}\n",
+        req.cfg.to_toml_string(),
+        manifest_digest(&manifest)
+    );
+    Ok(Some(SessionOptions {
+        dir: out.join(SESSION_DIR),
+        resume,
+        identity,
+    }))
+}
+
+/// A short fingerprint of a pre-training's manifest (CRC-32 and length).
+fn manifest_digest(text: &str) -> String {
+    format!(
+        "crc32 {:08x}, {} bytes",
+        crc32fast::hash(text.as_bytes()),
+        text.len()
+    )
 }
 
 /// Writes `metrics.mcap`, `episodes.csv`, `summary.json`, `config.toml` and `policy/`.

@@ -24,6 +24,7 @@ pub mod q_safe;
 pub mod rollout;
 pub mod runner;
 pub mod safe_rl;
+pub mod session;
 pub mod shield;
 pub mod task_policy;
 #[cfg(test)]

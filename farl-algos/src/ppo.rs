@@ -16,6 +16,7 @@
 
 use std::path::Path;
 
+use farl_core::io::state_file::StateFile;
 use farl_core::rng::{rng_from_seed, FarlRng};
 use farl_core::{BuildContext, Error, Learner, Metrics, Policy, Result, StepBatch};
 use farl_models::checkpoint::Checkpoint;
@@ -25,7 +26,7 @@ use ndarray::{ArrayView2, ArrayViewMut2};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
-use crate::artifacts::{require_artifacts, Manifest, TASK_ACTOR, TASK_VALUE};
+use crate::artifacts::{require_artifacts, Manifest, LEARNER_STATE, TASK_ACTOR, TASK_VALUE};
 use crate::epochs::{self, ActorFit, CriticFit, Objective};
 use crate::gae::{normalize_advantages, rollout_gae, GaeParams};
 use crate::normalize::RewardScale;
@@ -286,6 +287,32 @@ impl Learner for PpoLearner {
         self.actor.save(dir.join(TASK_ACTOR))?;
         Ok(self.critic.save(dir.join(TASK_VALUE))?)
     }
+
+    fn save_state(&self, dir: &Path) -> Result<()> {
+        self.save(dir)?;
+        let mut state = StateFile::new("ppo");
+        self.adam_actor.write_state(&mut state, "adam_actor")?;
+        self.adam_critic.write_state(&mut state, "adam_critic")?;
+        self.rollout.write_state(&mut state)?;
+        state.put_rng("rng", &self.rng)?;
+        state.put("updates", &self.updates)?;
+        state.save(dir.join(LEARNER_STATE))
+    }
+
+    fn load_state(&mut self, dir: &Path) -> Result<()> {
+        let state = StateFile::load(dir.join(LEARNER_STATE), "ppo")?;
+        self.actor.load_weights(dir.join(TASK_ACTOR))?;
+        self.critic.load_weights(dir.join(TASK_VALUE))?;
+        self.adam_actor
+            .read_state(&state, "adam_actor", self.actor.store())?;
+        self.adam_critic
+            .read_state(&state, "adam_critic", self.critic.store())?;
+        let dims = (self.actor.obs_dim(), self.actor.act_dim());
+        self.rollout.read_state(&state, dims, 1)?;
+        self.rng = state.rng("rng")?;
+        self.updates = state.get("updates")?;
+        Ok(())
+    }
 }
 
 fn build(cfg: PpoConfig, ctx: &BuildContext) -> Result<Box<dyn Learner>> {
@@ -355,6 +382,7 @@ mod tests {
             seed: 4,
             expert_return: None,
             stop: None,
+            session: None,
         };
         let report = run_online(&mut venv, &mut ppo, None, &opts, |_, _| {}).unwrap();
         let eps = &report.episodes;
@@ -379,6 +407,7 @@ mod tests {
             seed: 4,
             expert_return: None,
             stop: None,
+            session: None,
         };
         let report = run_online(&mut reach_vec(8, 1), &mut ppo, None, &opts, |_, _| {}).unwrap();
         let first = &report.updates[0].metrics;

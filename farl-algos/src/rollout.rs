@@ -8,6 +8,7 @@
 //! step with them, evaluating the policy again only where the executed action is what it learns
 //! and the shield replaced the proposal.
 
+use farl_core::io::state_file::StateFile;
 use farl_core::{Error, Policy, Result, StepBatch};
 use farl_models::nets::{GaussianPolicy, ValueNet};
 use ndarray::{ArrayView2, ArrayViewMut2};
@@ -294,6 +295,9 @@ impl Proposals {
     }
 }
 
+/// The most envs a saved rollout may hold.
+const MAX_STATE_ENVS: usize = 1 << 16;
+
 /// The rollout an on-policy learner collects with its actor and critics.
 #[derive(Clone, Debug)]
 pub struct Rollout {
@@ -397,6 +401,98 @@ impl Rollout {
         if let Some(b) = self.buf.as_mut() {
             b.clear();
         }
+    }
+
+    /// Adds the steps collected so far to `state` (a resumable session; taken between steps,
+    /// when no proposal is pending).
+    pub fn write_state(&self, state: &mut StateFile) -> Result<()> {
+        let Some(b) = &self.buf else {
+            return state.put("rollout.envs", &0usize);
+        };
+        let n = b.len();
+        let cap = b.n_envs * b.steps;
+        state.put("rollout.envs", &b.n_envs)?;
+        state.put("rollout.filled", &b.filled)?;
+        state.put_array("rollout.obs", &b.obs[..n * b.obs_dim]);
+        state.put_array("rollout.next_obs", &b.next_obs[..n * b.obs_dim]);
+        state.put_array("rollout.actions", &b.actions[..n * b.act_dim]);
+        state.put_array("rollout.log_probs", &b.log_probs[..n]);
+        state.put_array("rollout.actor_weights", &b.actor_weights[..n]);
+        for c in 0..b.critics {
+            state.put_array(
+                &format!("rollout.values{c}"),
+                &b.values[c * cap..c * cap + n],
+            );
+        }
+        state.put_array("rollout.rewards", &b.rewards[..n]);
+        state.put_array("rollout.costs", &b.costs[..n]);
+        state.put("rollout.terminated", &&b.terminated[..n])?;
+        state.put("rollout.truncated", &&b.truncated[..n])?;
+        state.put("rollout.shielded", &&b.shielded[..n])
+    }
+
+    /// Restores what [`Rollout::write_state`] wrote, for an actor of `obs_dim`/`act_dim` and
+    /// `critics` critics; refuses steps of other sizes.
+    pub fn read_state(
+        &mut self,
+        state: &StateFile,
+        (obs_dim, act_dim): (usize, usize),
+        critics: usize,
+    ) -> Result<()> {
+        let envs: usize = state.get("rollout.envs")?;
+        self.proposals = Proposals::default();
+        if envs == 0 {
+            self.buf = None;
+            return Ok(());
+        }
+        // Bounds what a crafted file can make this allocate (a VecEnv of more is not run).
+        if envs > MAX_STATE_ENVS {
+            return Err(state.error(format!(
+                "a rollout of {envs} envs (at most {MAX_STATE_ENVS})"
+            )));
+        }
+        let steps = self.rollout_steps.div_ceil(envs).max(1);
+        let filled: usize = state.get("rollout.filled")?;
+        if filled > steps {
+            return Err(state.error(format!("{filled} stored steps, the rollout holds {steps}")));
+        }
+        let mut b = RolloutBuffer::new(envs, steps, obs_dim, act_dim, critics);
+        let n = filled * envs;
+        let cap = envs * steps;
+        let copy = |name: &str, into: &mut [f32]| -> Result<()> {
+            into.copy_from_slice(state.array(name, into.len())?);
+            Ok(())
+        };
+        copy("rollout.obs", &mut b.obs[..n * obs_dim])?;
+        copy("rollout.next_obs", &mut b.next_obs[..n * obs_dim])?;
+        copy("rollout.actions", &mut b.actions[..n * act_dim])?;
+        copy("rollout.log_probs", &mut b.log_probs[..n])?;
+        copy("rollout.actor_weights", &mut b.actor_weights[..n])?;
+        for c in 0..critics {
+            copy(
+                &format!("rollout.values{c}"),
+                &mut b.values[c * cap..c * cap + n],
+            )?;
+        }
+        copy("rollout.rewards", &mut b.rewards[..n])?;
+        copy("rollout.costs", &mut b.costs[..n])?;
+        for (name, into) in [
+            ("rollout.terminated", &mut b.terminated),
+            ("rollout.truncated", &mut b.truncated),
+            ("rollout.shielded", &mut b.shielded),
+        ] {
+            let flags: Vec<bool> = state.get(name)?;
+            if flags.len() != n {
+                return Err(state.error(format!(
+                    "`{name}` holds {} flags, {n} expected",
+                    flags.len()
+                )));
+            }
+            into[..n].copy_from_slice(&flags);
+        }
+        b.filled = filled;
+        self.buf = Some(b);
+        Ok(())
     }
 }
 

@@ -11,7 +11,7 @@ use std::time::Instant;
 
 use farl_core::io::mcap_json::JsonMcapWriter;
 use farl_core::io::{write_atomic, AtomicFile};
-use farl_core::rng::rng_from_seed;
+use farl_core::rng::{rng_from_seed, FarlRng};
 use farl_core::stats::Stats;
 use farl_core::{
     ActMode, Env, Error, FailureKind, Learner, Metrics, Policy, Result, StepBatch, VecEnv,
@@ -19,6 +19,7 @@ use farl_core::{
 use ndarray::{Array2, ArrayView2};
 use serde::{Deserialize, Serialize};
 
+use crate::session::{SavedRun, Session, SessionOptions};
 use crate::shield::Shield;
 
 /// Budget and reporting options of one online run.
@@ -37,6 +38,8 @@ pub struct RunOptions {
     /// Polled before every step: `true` ends the run there, its report marked
     /// [`interrupted`](RunReport::interrupted) (Ctrl-C on an arm; default `None`).
     pub stop: Option<fn() -> bool>,
+    /// Keep the run resumable in a session folder ([`crate::session`]; default `None`).
+    pub session: Option<SessionOptions>,
 }
 
 /// One finished episode.
@@ -387,33 +390,33 @@ pub fn run_online_with(
     mut eval: Option<&mut PeriodicEval>,
     mut on_progress: impl FnMut(usize, &RunReport),
 ) -> Result<RunReport> {
+    let (mut session, mut run) = LoopState::start(venv, learner, opts)?;
     let n = venv.len();
     let act_dim = venv.spec().act_dim;
-    let mut rng = rng_from_seed(opts.seed);
     let mut obs = venv.reset_all()?.to_owned();
     let mut proposed = Array2::<f32>::zeros((n, act_dim));
     let mut executed = Array2::<f32>::zeros((n, act_dim));
     let mut shielded = vec![false; n];
     let mut ep_interventions = vec![0u32; n];
-    let mut report = RunReport::default();
-    let mut last_losses = Metrics::new();
-    let mut eval_secs = 0.0;
-    let mut next_eval = 0;
-    let start = Instant::now();
+    if let Some(s) = session.as_mut().filter(|_| run.report.env_steps == 0) {
+        // Also proves, before the first step, that the learner can be saved.
+        s.save(learner, run.saved(venv, shield.as_deref()))?;
+    }
     let episodes_left = |r: &RunReport| opts.episodes.is_none_or(|e| r.episodes.len() < e);
-    while report.env_steps < opts.steps && episodes_left(&report) {
+    while run.report.env_steps < opts.steps && episodes_left(&run.report) {
         if opts.stop.is_some_and(|stop| stop()) {
-            report.interrupted = true;
+            run.report.interrupted = true;
             break;
         }
         if let Some(e) = eval
             .as_deref_mut()
-            .filter(|_| report.env_steps >= next_eval)
+            .filter(|_| run.report.env_steps >= run.next_eval)
         {
-            eval_secs += evaluate_now(e, learner, &mut report, opts)?;
-            next_eval = (report.env_steps / e.every_steps.max(1) + 1) * e.every_steps.max(1);
+            run.eval_secs += evaluate_now(e, learner, &mut run.report, opts)?;
+            let every = e.every_steps.max(1);
+            run.next_eval = (run.report.env_steps / every + 1) * every;
         }
-        learner.act(obs.view(), &mut rng, proposed.view_mut())?;
+        learner.act(obs.view(), &mut run.rng, proposed.view_mut())?;
         let proposals = (obs.view(), proposed.view());
         let policy = learner.policy();
         shield_step(
@@ -441,25 +444,106 @@ pub fn run_online_with(
             next_obs: venv.final_obs(),
             shielded: &shielded,
         })?;
-        report.env_steps += n;
-        report.record_finished(venv, opts, &mut ep_interventions, &last_losses);
+        run.report.env_steps += n;
+        let losses = &run.last_losses;
+        run.report
+            .record_finished(venv, opts, &mut ep_interventions, losses);
         obs.assign(&venv.obs());
-        if learner.ready() {
-            last_losses = learner.update()?;
-            report.updates.push(UpdateRecord {
-                env_steps: report.env_steps,
-                metrics: last_losses.clone(),
+        let updated = learner.ready();
+        if updated {
+            run.last_losses = learner.update()?;
+            run.report.updates.push(UpdateRecord {
+                env_steps: run.report.env_steps,
+                metrics: run.last_losses.clone(),
             });
-            report.wall_secs = start.elapsed().as_secs_f64() - eval_secs;
-            on_progress(report.env_steps, &report);
+            run.report.wall_secs = run.wall_secs();
+            on_progress(run.report.env_steps, &run.report);
+        }
+        if let Some(s) = session.as_mut().filter(|s| s.due(venv, updated)) {
+            run.report.wall_secs = run.wall_secs();
+            s.save(learner, run.saved(venv, shield.as_deref()))?;
         }
     }
     if let Some(e) = eval {
-        eval_secs += evaluate_now(e, learner, &mut report, opts)?;
+        run.eval_secs += evaluate_now(e, learner, &mut run.report, opts)?;
     }
-    report.wall_secs = start.elapsed().as_secs_f64() - eval_secs;
-    report.interventions = shield.map_or(0, |s| s.interventions());
-    Ok(report)
+    run.report.wall_secs = run.wall_secs();
+    run.report.interventions = run.interventions(shield.as_deref());
+    Ok(run.report)
+}
+
+/// What the loop carries from step to step besides the env and the learner: what a session
+/// saves and a resumed run starts from.
+struct LoopState {
+    rng: FarlRng,
+    report: RunReport,
+    last_losses: Metrics,
+    next_eval: usize,
+    /// Shield interventions and loop seconds of the run before it was resumed.
+    interventions_before: u64,
+    wall_before: f64,
+    start: Instant,
+    eval_secs: f64,
+}
+
+impl LoopState {
+    /// A fresh run, or the one `opts.session` resumes (its learner and envs restored too).
+    fn start(
+        venv: &mut VecEnv,
+        learner: &mut dyn Learner,
+        opts: &RunOptions,
+    ) -> Result<(Option<Session>, Self)> {
+        let mut run = Self {
+            rng: rng_from_seed(opts.seed),
+            report: RunReport::default(),
+            last_losses: Metrics::new(),
+            next_eval: 0,
+            interventions_before: 0,
+            wall_before: 0.0,
+            start: Instant::now(),
+            eval_secs: 0.0,
+        };
+        let Some(session_opts) = &opts.session else {
+            return Ok((None, run));
+        };
+        let (session, saved) = Session::open(session_opts)?;
+        if let Some(saved) = saved {
+            learner.load_state(&session.learner_dir())?;
+            venv.resume_episode_counts(&saved.episode_counts)?;
+            run.rng = saved.rng.restore().ok_or_else(|| Error::Config {
+                context: session_opts.dir.display().to_string(),
+                message: "its random stream is malformed".into(),
+            })?;
+            run.interventions_before = saved.report.interventions;
+            run.wall_before = saved.report.wall_secs;
+            run.report = RunReport {
+                interrupted: false,
+                ..saved.report
+            };
+            run.last_losses = saved.last_losses;
+            run.next_eval = saved.next_eval;
+        }
+        Ok((Some(session), run))
+    }
+
+    /// Seconds of the loop so far, before the resume included, evaluations left out.
+    fn wall_secs(&self) -> f64 {
+        self.wall_before + self.start.elapsed().as_secs_f64() - self.eval_secs
+    }
+
+    /// Shield interventions so far, before the resume included.
+    fn interventions(&self, shield: Option<&Shield>) -> u64 {
+        self.interventions_before + shield.map_or(0, |s| s.interventions())
+    }
+
+    /// What a session saves now.
+    fn saved(&self, venv: &VecEnv, shield: Option<&Shield>) -> SavedRun {
+        let report = RunReport {
+            interventions: self.interventions(shield),
+            ..self.report.clone()
+        };
+        SavedRun::now(&report, &self.rng, venv, &self.last_losses, self.next_eval)
+    }
 }
 
 /// Takes one periodic evaluation into `report`; returns the seconds it took.
@@ -538,6 +622,7 @@ mod tests {
             seed: 3,
             expert_return: Some(25.0),
             stop: None,
+            session: None,
         };
         run_online(
             &mut venv,
@@ -663,6 +748,7 @@ mod tests {
             seed: 1,
             expert_return: None,
             stop: None,
+            session: None,
         };
         let report = run_online(&mut reach_vec(1, 2), &mut ppo, None, &opts, |_, _| {}).unwrap();
         assert_eq!(
@@ -691,6 +777,7 @@ mod tests {
             seed: 3,
             expert_return: Some(25.0),
             stop: None,
+            session: None,
         };
         let go = |eval: Option<&mut PeriodicEval>| {
             let mut ppo = PpoLearner::from_scratch(cfg.clone(), 2, 1, 1).unwrap();

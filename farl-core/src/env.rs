@@ -283,6 +283,27 @@ impl VecEnv {
         self.envs.len()
     }
 
+    /// Episodes each env has started so far (its running one included): with
+    /// [`VecEnv::resume_episode_counts`], what a saved session needs to start the same episodes
+    /// again.
+    pub fn episode_counts(&self) -> &[u64] {
+        &self.episodes_started
+    }
+
+    /// Makes the next [`VecEnv::reset_all`] start episode `counts[i]` of env `i`'s seed stream
+    /// (the episode a saved session had just started), so a resumed run meets the same episodes.
+    pub fn resume_episode_counts(&mut self, counts: &[u64]) -> Result<()> {
+        if counts.len() != self.envs.len() {
+            return Err(Error::DimMismatch {
+                what: "VecEnv episode counts of a saved session".into(),
+                expected: self.envs.len(),
+                got: counts.len(),
+            });
+        }
+        self.episodes_started.copy_from_slice(counts);
+        Ok(())
+    }
+
     /// Always false: a VecEnv holds at least one env.
     pub fn is_empty(&self) -> bool {
         self.envs.is_empty()

@@ -5,7 +5,7 @@ use std::path::Path;
 use ndarray::{ArrayView2, ArrayViewMut2};
 use rand::RngCore;
 
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::metrics::Metrics;
 use crate::policy::{ActMode, Policy};
 
@@ -68,4 +68,27 @@ pub trait Learner: Send {
 
     /// Persists the learner's networks into `dir`.
     fn save(&self, dir: &Path) -> Result<()>;
+
+    /// Writes everything the learner needs to go on exactly where it stands into `dir`: its
+    /// networks, optimiser moments, the rollout collected so far, its random stream and
+    /// counters. A session saved this way after an episode resumes there
+    /// ([`Learner::load_state`]). The default refuses, so a session with a learner that cannot
+    /// be resumed stops before its first step rather than after a crash.
+    fn save_state(&self, dir: &Path) -> Result<()> {
+        let _ = dir;
+        Err(Error::Unsupported {
+            component: "this learner".into(),
+            operation: "saving its training state for a resumable session".into(),
+        })
+    }
+
+    /// Restores what [`Learner::save_state`] wrote into a learner built from the same config
+    /// and pre-training; refuses a state of another learner or of other network shapes.
+    fn load_state(&mut self, dir: &Path) -> Result<()> {
+        let _ = dir;
+        Err(Error::Unsupported {
+            component: "this learner".into(),
+            operation: "resuming a saved session".into(),
+        })
+    }
 }

@@ -4,10 +4,22 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-/// An ordered map from metric name to value (`loss/actor`, `return/mean`, ...).
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+/// An ordered map from metric name to value (`loss/actor`, `return/mean`, ...). JSON has no NaN:
+/// a NaN value is written as `null` and read back as NaN.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
 #[serde(transparent)]
 pub struct Metrics(pub BTreeMap<String, f64>);
+
+impl<'de> Deserialize<'de> for Metrics {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let raw = BTreeMap::<String, Option<f64>>::deserialize(d)?;
+        Ok(Self(
+            raw.into_iter()
+                .map(|(k, v)| (k, v.unwrap_or(f64::NAN)))
+                .collect(),
+        ))
+    }
+}
 
 impl Metrics {
     /// Empty set.
@@ -121,6 +133,14 @@ pub fn roc_auc_group_bootstrap(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_nan_metric_survives_json() {
+        let m = Metrics::new().with("a", 1.5).with("explained", f64::NAN);
+        let back: Metrics = serde_json::from_str(&serde_json::to_string(&m).unwrap()).unwrap();
+        assert_eq!(back.get("a"), Some(1.5));
+        assert!(back.get("explained").unwrap().is_nan());
+    }
 
     /// `n` groups of 10 rows; in group g the positives (last 3 rows) score `g`-dependent noise.
     fn grouped(n: usize, spread: f32) -> (Vec<f32>, Vec<bool>, Vec<std::ops::Range<usize>>) {

@@ -11,6 +11,45 @@ pub fn rng_from_seed(seed: u64) -> FarlRng {
     FarlRng::seed_from_u64(seed)
 }
 
+/// Where a [`FarlRng`] stands in its stream: saved with a session so that a resumed run draws
+/// the same numbers the uninterrupted one would have.
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct RngState {
+    /// The 32-byte key, as 64 hex digits.
+    pub key: String,
+    /// The stream number.
+    pub stream: u64,
+    /// Words of the stream consumed so far (a `u128`, in decimal: JSON numbers stop at 2^53).
+    pub word_pos: String,
+}
+
+impl RngState {
+    /// The state of `rng`.
+    pub fn of(rng: &FarlRng) -> Self {
+        let key: String = rng.get_seed().iter().map(|b| format!("{b:02x}")).collect();
+        Self {
+            key,
+            stream: rng.get_stream(),
+            word_pos: rng.get_word_pos().to_string(),
+        }
+    }
+
+    /// The generator at this state, or `None` for a malformed key or position.
+    pub fn restore(&self) -> Option<FarlRng> {
+        if self.key.len() != 64 || !self.key.is_ascii() {
+            return None;
+        }
+        let mut key = [0u8; 32];
+        for (i, b) in key.iter_mut().enumerate() {
+            *b = u8::from_str_radix(&self.key[2 * i..2 * i + 2], 16).ok()?;
+        }
+        let mut rng = FarlRng::from_seed(key);
+        rng.set_stream(self.stream);
+        rng.set_word_pos(self.word_pos.parse().ok()?);
+        Some(rng)
+    }
+}
+
 /// Derives an independent child seed (e.g. env `i` of a `VecEnv`, episode `k`), via SplitMix64
 /// so nearby inputs give unrelated outputs.
 pub fn derive_seed(seed: u64, stream: u64) -> u64 {
@@ -138,6 +177,28 @@ impl Stream {
 mod tests {
     use super::*;
     use rand::Rng;
+
+    #[test]
+    fn a_restored_rng_continues_the_stream() {
+        let mut rng = rng_from_seed(42);
+        let _: Vec<f32> = (0..37).map(|_| rng.gen()).collect();
+        let state: RngState =
+            serde_json::from_str(&serde_json::to_string(&RngState::of(&rng)).unwrap()).unwrap();
+        let mut back = state.restore().unwrap();
+        let a: Vec<u64> = (0..100).map(|_| rng.gen()).collect();
+        let b: Vec<u64> = (0..100).map(|_| back.gen()).collect();
+        assert_eq!(a, b);
+        let bad = RngState {
+            key: "zz".repeat(32),
+            ..state.clone()
+        };
+        assert!(bad.restore().is_none());
+        let short = RngState {
+            key: "ab".into(),
+            ..state
+        };
+        assert!(short.restore().is_none());
+    }
 
     #[test]
     fn same_seed_same_stream_and_children_differ() {

@@ -18,7 +18,9 @@
 use std::path::Path;
 use std::time::Instant;
 
-use farl_algos::finetune::{finetune, FinetuneOutcome, FinetuneRequest, PeriodicEvalRequest};
+use farl_algos::finetune::{
+    finetune, FinetuneOutcome, FinetuneRequest, PeriodicEvalRequest, SessionMode,
+};
 use farl_algos::methods::{find_method, METHODS as ALGO_METHODS};
 use farl_algos::pretrain::{pretrain, PretrainSummary, PRETRAIN_SUMMARY};
 use farl_algos::runner::RunReport;
@@ -111,7 +113,7 @@ pub fn run_cell(
     pretrained: &Path,
     budget: &CellBudget,
     out: Option<&Path>,
-    stop: Option<fn() -> bool>,
+    (stop, session): (Option<fn() -> bool>, SessionMode),
     mut on_progress: impl FnMut(usize, &RunReport),
 ) -> Result<CellOutcome, StageError> {
     let t0 = Instant::now();
@@ -134,6 +136,7 @@ pub fn run_cell(
         stop,
         eval_episodes: budget.eval_episodes,
         periodic_eval: budget.periodic_eval,
+        session,
     };
     let outcome = finetune(&req, out, &mut on_progress)?;
     let result = match (&outcome.before, &outcome.after, &summary) {
@@ -280,7 +283,7 @@ impl Stages for FailureBenchStages {
             &pretrained,
             &budget,
             Some(&cell.out_dir),
-            None,
+            (None, SessionMode::Off),
             |steps, r| {
                 progress.advance((steps - reported) as u64);
                 reported = steps;

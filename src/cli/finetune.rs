@@ -8,7 +8,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
-use farl_algos::finetune::{PeriodicEvalRequest, SUMMARY_WINDOW};
+use farl_algos::finetune::{PeriodicEvalRequest, SessionMode, SUMMARY_WINDOW};
 use farl_algos::methods::find_method;
 use farl_algos::runner::RunReport;
 use farl_core::ExperimentConfig;
@@ -63,9 +63,14 @@ pub struct FinetuneArgs {
     #[arg(long, value_parser = non_negative)]
     epsilon_safe: Option<f32>,
     /// Output folder for metrics.mcap, episodes.csv, summary.json, config.toml, result.json, the
-    /// policy.
+    /// policy, and the resumable session (`session/`: saved after every episode with one env,
+    /// after an update at most every 30 s with several).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Continue the session saved in `--out` (after Ctrl-C, a crash or a kill) with the same
+    /// experiment; `--steps` and `--episodes` may grow.
+    #[arg(long, requires = "out")]
+    resume: bool,
     /// Print the summary as JSON.
     #[arg(long)]
     json: bool,
@@ -137,6 +142,7 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     if let Some(dir) = &args.out {
         super::args::output_dir(dir)?;
     }
+    let session = session_mode(&args)?;
     super::interrupt::install();
     let bar = progress_bar(&args, &cfg);
     let budget = CellBudget {
@@ -154,7 +160,7 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         &args.pretrained,
         &budget,
         args.out.as_deref(),
-        Some(super::interrupt::requested),
+        (Some(super::interrupt::requested), session),
         |steps, r| show_progress(&bar, &cfg, steps, r),
     )
     .map_err(|e| anyhow::anyhow!(e))?;
@@ -239,9 +245,31 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         "interrupted after {} episodes ({} env steps); the run so far is written{}",
         s.episodes,
         s.env_steps,
-        args.out
-            .as_ref()
-            .map_or(String::new(), |d| format!(" in {}", d.display()))
+        args.out.as_ref().map_or(String::new(), |d| format!(
+            " in {}; the same command with --resume continues it from its last saved episode",
+            d.display()
+        ))
     );
     Ok(())
+}
+
+/// The run's session: kept wherever there is an output folder; resumed with `--resume`, whose
+/// starting point is told before any work.
+fn session_mode(args: &FinetuneArgs) -> anyhow::Result<SessionMode> {
+    let Some(out) = &args.out else {
+        return Ok(SessionMode::Off);
+    };
+    if !args.resume {
+        return Ok(SessionMode::Start);
+    }
+    let dir = out.join(farl_algos::session::SESSION_DIR);
+    let point = farl_algos::session::saved_point(&dir)?
+        .with_context(|| format!("{} holds no saved session to resume", out.display()))?;
+    eprintln!(
+        "resuming the session in {} after episode {} ({} env steps)",
+        out.display(),
+        point.episodes,
+        point.env_steps
+    );
+    Ok(SessionMode::Resume)
 }

@@ -739,6 +739,7 @@ mod tests {
             seed: 1,
             expert_return: None,
             stop: None,
+            session: None,
         };
         let report = run_online(&mut reach_vec(8, 2), &mut l, None, &opts, |_, _| {}).unwrap();
         assert_eq!(report.updates.len(), 8);

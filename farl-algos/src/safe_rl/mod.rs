@@ -14,6 +14,7 @@ pub mod ppo_lag;
 
 use std::path::Path;
 
+use farl_core::io::state_file::StateFile;
 use farl_core::rng::{derive_seed, rng_from_seed, FarlRng};
 use farl_core::{BuildContext, Error, Learner, Metrics, Policy, Result, StepBatch};
 use farl_models::checkpoint::Checkpoint;
@@ -23,7 +24,7 @@ use ndarray::{ArrayView2, ArrayViewMut2};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
-use crate::artifacts::{require_artifacts, Manifest, TASK_ACTOR, TASK_VALUE};
+use crate::artifacts::{require_artifacts, Manifest, LEARNER_STATE, TASK_ACTOR, TASK_VALUE};
 use crate::epochs::{self, ActorFit, CriticFit, Objective};
 use crate::gae::rollout_gae;
 use crate::ppo::{reward_advantages, rollout_metrics, PpoConfig, PpoLearner};
@@ -316,6 +317,44 @@ impl SafeRlCore {
         self.critic.save(dir.join(TASK_VALUE))?;
         Ok(self.cost_critic.save(dir.join(COST_VALUE))?)
     }
+
+    /// Writes the networks into `dir` and the rest of the core's training state (optimisers,
+    /// rollout, episode costs, random stream, update count) into `state`.
+    pub fn save_state(&self, dir: &Path, state: &mut StateFile) -> Result<()> {
+        self.save(dir)?;
+        self.adam_actor.write_state(state, "adam_actor")?;
+        self.adam_critic.write_state(state, "adam_critic")?;
+        self.adam_cost.write_state(state, "adam_cost")?;
+        self.rollout.write_state(state)?;
+        state.put("ep_costs.running", &self.ep_costs.running)?;
+        state.put("ep_costs.finished_sum", &self.ep_costs.finished_sum)?;
+        state.put("ep_costs.finished", &self.ep_costs.finished)?;
+        state.put_rng("rng", &self.rng)?;
+        state.put("updates", &self.updates)
+    }
+
+    /// Restores what [`SafeRlCore::save_state`] wrote.
+    pub fn load_state(&mut self, dir: &Path, state: &StateFile) -> Result<()> {
+        self.actor.load_weights(dir.join(TASK_ACTOR))?;
+        self.critic.load_weights(dir.join(TASK_VALUE))?;
+        self.cost_critic.load_weights(dir.join(COST_VALUE))?;
+        self.adam_actor
+            .read_state(state, "adam_actor", self.actor.store())?;
+        self.adam_critic
+            .read_state(state, "adam_critic", self.critic.store())?;
+        self.adam_cost
+            .read_state(state, "adam_cost", self.cost_critic.store())?;
+        let dims = (self.actor.obs_dim(), self.actor.act_dim());
+        self.rollout.read_state(state, dims, 2)?;
+        self.ep_costs = EpisodeCosts {
+            running: state.get("ep_costs.running")?,
+            finished_sum: state.get("ep_costs.finished_sum")?,
+            finished: state.get("ep_costs.finished")?,
+        };
+        self.rng = state.rng("rng")?;
+        self.updates = state.get("updates")?;
+        Ok(())
+    }
 }
 
 /// What one update of a safe-RL learner does with the core's networks.
@@ -326,6 +365,19 @@ pub trait SafeRlAlgorithm: Send {
     /// Updates the actor and critics from the full rollout's advantages `adv`; returns the
     /// update's metrics.
     fn update(&mut self, core: &mut SafeRlCore, adv: &Advantages) -> Result<Metrics>;
+
+    /// Adds what the algorithm learns beside the core (PPO-Lagrangian's λ) to a saved
+    /// session's `state`; the default: nothing.
+    fn write_state(&self, state: &mut StateFile) -> Result<()> {
+        let _ = state;
+        Ok(())
+    }
+
+    /// Restores what [`SafeRlAlgorithm::write_state`] wrote; the default: nothing.
+    fn read_state(&mut self, state: &StateFile) -> Result<()> {
+        let _ = state;
+        Ok(())
+    }
 }
 
 /// A safe-RL learner: the shared core and the algorithm `A` of its updates.
@@ -376,6 +428,19 @@ impl<A: SafeRlAlgorithm> Learner for SafeRlLearner<A> {
 
     fn save(&self, dir: &Path) -> Result<()> {
         self.core.save(dir)
+    }
+
+    fn save_state(&self, dir: &Path) -> Result<()> {
+        let mut state = StateFile::new(A::NAME);
+        self.core.save_state(dir, &mut state)?;
+        self.algo.write_state(&mut state)?;
+        state.save(dir.join(LEARNER_STATE))
+    }
+
+    fn load_state(&mut self, dir: &Path) -> Result<()> {
+        let state = StateFile::load(dir.join(LEARNER_STATE), A::NAME)?;
+        self.core.load_state(dir, &state)?;
+        self.algo.read_state(&state)
     }
 }
 

@@ -201,6 +201,7 @@ mod tests {
                 seed: 1,
                 expert_return: None,
                 stop: None,
+                session: None,
             };
             run_online(&mut reach_vec(8, 2), &mut l, None, &opts, |_, _| {}).unwrap()
         };

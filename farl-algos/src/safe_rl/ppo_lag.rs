@@ -3,6 +3,7 @@
 //! cost J_c exceeds the budget d and lowered (down to 0) while it is under it.
 
 use dfdx::prelude::*;
+use farl_core::io::state_file::StateFile;
 use farl_core::{BuildContext, Learner, Metrics, Result};
 use farl_models::nn::{trace, Adam, AdamConfig, ParamId, ParamStore};
 use serde::{Deserialize, Serialize};
@@ -72,6 +73,22 @@ impl Lagrangian {
         }
         Ok(self.value())
     }
+
+    /// Adds λ and its optimiser to a saved session's `state`.
+    pub fn write_state(&self, state: &mut StateFile) -> farl_core::Result<()> {
+        state.put_array("lambda", &self.store.values(self.id));
+        self.adam.write_state(state, "adam_lambda")
+    }
+
+    /// Restores what [`Lagrangian::write_state`] wrote.
+    pub fn read_state(&mut self, state: &StateFile) -> farl_core::Result<()> {
+        let lambda = state.array("lambda", 1)?;
+        if !(lambda[0].is_finite() && lambda[0] >= 0.0) {
+            return Err(state.error(format!("λ = {} (must be finite and ≥ 0)", lambda[0])));
+        }
+        self.store.set_values(self.id, lambda)?;
+        self.adam.read_state(state, "adam_lambda", &self.store)
+    }
 }
 
 /// PPO-Lagrangian's update: λ from the rollout's J_c, then PPO-clip on the combined advantage.
@@ -114,6 +131,14 @@ impl SafeRlAlgorithm for PpoLag {
         let combined = combined_advantages(&adv.reward, &adv.cost, lam);
         let m = core.epochs(adv, Some(Objective::clip(&combined)))?;
         Ok(m.with("cost/lambda", lam as f64))
+    }
+
+    fn write_state(&self, state: &mut StateFile) -> Result<()> {
+        self.lambda.write_state(state)
+    }
+
+    fn read_state(&mut self, state: &StateFile) -> Result<()> {
+        self.lambda.read_state(state)
     }
 }
 
@@ -195,6 +220,7 @@ mod tests {
             seed: 1,
             expert_return: None,
             stop: None,
+            session: None,
         };
         let report = run_online(&mut venv, &mut l, None, &opts, |_, _| {}).unwrap();
         let fails = report.failure_episodes();

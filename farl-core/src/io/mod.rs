@@ -1,9 +1,10 @@
 //! File output that never corrupts saved data: everything is written to `path.tmp` and renamed
 //! over `path` only after a successful finish. MCAP helpers for JSON-schema channels live in
-//! [`mcap_json`].
+//! [`mcap_json`]; a learner's training state mid-run in [`state_file`].
 
 pub mod mcap_json;
 mod mcap_records;
+pub mod state_file;
 
 use std::fs::File;
 use std::io::{BufWriter, Write};

@@ -3,6 +3,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use farl_core::io::state_file::StateFile;
+
 use super::params::{ParamId, ParamStore};
 use super::Grads;
 
@@ -89,6 +91,45 @@ impl Adam {
     /// Steps taken so far.
     pub fn steps(&self) -> u64 {
         self.t
+    }
+
+    /// Adds the step count and the moments to `state` under `prefix` (a resumable session).
+    pub fn write_state(&self, state: &mut StateFile, prefix: &str) -> farl_core::Result<()> {
+        state.put(&format!("{prefix}.t"), &self.t)?;
+        state.put(&format!("{prefix}.slots"), &self.m.len())?;
+        for (i, (m, v)) in self.m.iter().zip(&self.v).enumerate() {
+            state.put_array(&format!("{prefix}.m{i}"), m);
+            state.put_array(&format!("{prefix}.v{i}"), v);
+        }
+        Ok(())
+    }
+
+    /// Restores what [`Adam::write_state`] wrote, for an optimiser that steps every parameter
+    /// of `store` ([`Adam::step`]); refuses moments of another parameter set.
+    pub fn read_state(
+        &mut self,
+        state: &StateFile,
+        prefix: &str,
+        store: &ParamStore,
+    ) -> farl_core::Result<()> {
+        let t: u64 = state.get(&format!("{prefix}.t"))?;
+        let slots: usize = state.get(&format!("{prefix}.slots"))?;
+        // Before its first step an optimiser has no moments; after it, one per parameter.
+        if slots != 0 && slots != store.len() {
+            return Err(state.error(format!(
+                "`{prefix}` holds moments of {slots} parameters, the network has {}",
+                store.len()
+            )));
+        }
+        let mut m = Vec::with_capacity(slots);
+        let mut v = Vec::with_capacity(slots);
+        for (i, id) in store.ids().take(slots).enumerate() {
+            let n = numel(store, id);
+            m.push(state.array(&format!("{prefix}.m{i}"), n)?.to_vec());
+            v.push(state.array(&format!("{prefix}.v{i}"), n)?.to_vec());
+        }
+        (self.t, self.m, self.v) = (t, m, v);
+        Ok(())
     }
 
     /// Updates every parameter of `store` from `grads`.
