@@ -139,7 +139,113 @@ fn a_shielded_finetune_runs_on_the_mock_franka_to_the_end() {
         &path("run2"),
         &mock_lines,
     );
+    killed_session_resumes_after_its_last_episode(&path("robot.toml"), &path("pre"), &path("run3"));
 }
+
+/// The episodes a session saved in `out` holds, as `(return, length)` rows (none before its
+/// first save).
+fn saved_episodes(out: &str) -> Vec<(f64, u64)> {
+    let Ok(bytes) = std::fs::read(std::path::Path::new(out).join("session/state.json")) else {
+        return Vec::new();
+    };
+    let state: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
+    state["run"]["report"]["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| (e["ret"].as_f64().unwrap(), e["length"].as_u64().unwrap()))
+        .collect()
+}
+
+/// `(return, length)` of each row of a written run's `episodes.csv`.
+fn written_episodes(out: &str) -> Vec<(f64, u64)> {
+    let csv = std::fs::read_to_string(std::path::Path::new(out).join("episodes.csv")).unwrap();
+    csv.lines()
+        .skip(1)
+        .map(|l| {
+            let c: Vec<&str> = l.split(',').collect();
+            (c[3].parse().unwrap(), c[5].parse().unwrap())
+        })
+        .collect()
+}
+
+/// `kill -9` after some episodes: the same command with `--resume` starts at the next episode
+/// and runs the session to its budget, keeping the episodes before the kill.
+#[cfg(unix)]
+fn killed_session_resumes_after_its_last_episode(config: &str, pre: &str, out: &str) {
+    let session = |extra: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_farl"))
+            .args(["finetune", "--config", config, "--pretrained", pre])
+            .args([
+                "--episodes",
+                "6",
+                "--steps",
+                "100000",
+                "--eval-episodes",
+                "0",
+            ])
+            .args(["--out", out])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let mut run = common::KillOnDrop(
+        Command::new(env!("CARGO_BIN_EXE_farl"))
+            .args(["finetune", "--config", config, "--pretrained", pre])
+            .args([
+                "--episodes",
+                "6",
+                "--steps",
+                "100000",
+                "--eval-episodes",
+                "0",
+            ])
+            .args(["--out", out])
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let t0 = std::time::Instant::now();
+    while saved_episodes(out).len() < 2 {
+        assert!(t0.elapsed().as_secs() < 60, "no episode was saved");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    run.0.kill().unwrap(); // SIGKILL: no handler runs
+    run.0.wait().unwrap();
+    let before = saved_episodes(out);
+    let k = before.len();
+    assert!((2..6).contains(&k), "{k} episodes saved before the kill");
+    // Without --resume the saved session is not overwritten.
+    let refused = session(&[]);
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success() && err.contains("--resume"),
+        "{err}"
+    );
+    let resumed = session(&["--resume"]);
+    let err = String::from_utf8_lossy(&resumed.stderr);
+    assert!(resumed.status.success(), "{err}");
+    assert!(err.contains(&format!("after episode {k} ")), "{err}");
+    let after = written_episodes(out);
+    assert_eq!(after.len(), 6, "the session ran to its budget");
+    // The counters go on from the save: env steps grow through the resume.
+    let csv = std::fs::read_to_string(std::path::Path::new(out).join("episodes.csv")).unwrap();
+    let steps: Vec<u64> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(2).unwrap().parse().unwrap())
+        .collect();
+    assert!(steps.windows(2).all(|w| w[0] < w[1]), "{steps:?}");
+    for (i, (saved, written)) in before.iter().zip(&after).enumerate() {
+        assert!(
+            (saved.0 - written.0).abs() < 1e-3 && saved.1 == written.1,
+            "episode {i}: saved {saved:?}, written {written:?}"
+        );
+    }
+}
+
+#[cfg(not(unix))]
+fn killed_session_resumes_after_its_last_episode(_: &str, _: &str, _: &str) {}
 
 /// Ctrl-C in a long session: the run so far is written, and the arm's motion ends at rest.
 #[cfg(unix)]
@@ -192,6 +298,18 @@ fn interrupted_session_is_written_and_stops_the_arm(
     };
     assert_eq!(started, finished, "{last}");
     assert!(last.ends_with("speed 0.0000 m/s"), "{last}");
+    // The interrupted session resumes and runs to a budget past where it stopped.
+    let saved = saved_episodes(out).len();
+    let budget = (saved + 2).to_string();
+    let resumed = Command::new(env!("CARGO_BIN_EXE_farl"))
+        .args(["finetune", "--config", config, "--pretrained", pre])
+        .args(["--steps", "100000", "--eval-episodes", "0", "--out", out])
+        .args(["--episodes", &budget, "--resume"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&resumed.stderr);
+    assert!(resumed.status.success(), "{err}");
+    assert_eq!(written_episodes(out).len(), saved + 2, "{err}");
 }
 
 #[cfg(not(unix))]
