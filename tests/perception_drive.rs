@@ -66,3 +66,56 @@ fn poses_from_the_python_sender_drive_an_episode_and_stale_ones_stop_it() {
     assert!(all.contains("`object` pose is stale"), "{all}");
     assert!(all.contains("the arm was stopped"), "{all}");
 }
+
+/// The mock's own objects as the estimator's: `farl robot mock-franka --scene` publishes the
+/// poses of the objects its arm pushes, and the `mock-scene` operator puts them at each
+/// episode's layout. The expert succeeds only if the poses follow what the mock arm does.
+#[test]
+fn the_mock_scenes_objects_are_what_the_perception_estimator_sees() {
+    let port = free_udp_port();
+    let (_mock, addr, lines) = common::mock_franka_watched(&[
+        "--scene",
+        "franka-fragile-push-wall",
+        "--scene-poses-to",
+        &format!("127.0.0.1:{port}"),
+    ]);
+    let control = lines
+        .recv_timeout(std::time::Duration::from_secs(10))
+        .expect("the mock prints its scene's control address");
+    let control = control
+        .split_whitespace()
+        .last()
+        .filter(|w| w.starts_with("127.0.0.1:"))
+        .unwrap_or_else(|| panic!("no scene address in `{control}`"))
+        .to_string();
+    let out = Command::new(env!("CARGO_BIN_EXE_farl"))
+        .args(["robot", "drive", "--addr", &addr, "--episodes", "4"])
+        .args(["--policy", "expert", "--estimator", "perception"])
+        .args(["--perception-listen", &format!("127.0.0.1:{port}")])
+        .args(["--operator", "mock-scene", "--scene-control", &control])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let successes: usize = text
+        .split("successes ")
+        .nth(1)
+        .and_then(|t| t.split(',').next())
+        .and_then(|n| n.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no successes in `{text}`"));
+    assert!(successes >= 3, "{text}");
+    std::thread::sleep(std::time::Duration::from_millis(100));
+    let resets = lines
+        .try_iter()
+        .filter(|l| l.starts_with("mock scene:"))
+        .last()
+        .expect("the mock reports its scene");
+    assert!(
+        resets.contains("resets 4,"),
+        "one layout per episode: {resets}"
+    );
+}

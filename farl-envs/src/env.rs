@@ -310,6 +310,24 @@ impl FailureBench {
         }
     }
 
+    /// Runs one control step of physics under `action`, without scoring it or counting it
+    /// against the episode: for a scene that outlives episodes, such as the objects a mock arm
+    /// hosts (a person resets those, not a time limit). Needs a reset first.
+    pub fn advance_physics(&mut self, action: &[f32]) -> Result<()> {
+        self.spec.check_action(action)?;
+        if !self.vars.started {
+            return Err(self.episode_error("step before the first reset"));
+        }
+        self.simulate(action);
+        Ok(())
+    }
+
+    /// Moves the obstacle (the wall, vase or block) to `at`, if the task has one (a person
+    /// moving it during an episode).
+    pub fn move_obstacle(&mut self, at: Vector) {
+        self.scene.move_obstacle(at);
+    }
+
     /// Sets the object's linear velocity (tests and studies of sliding/rolling).
     pub fn kick_object(&mut self, velocity: Vector) {
         self.scene.set_object_velocity(velocity);

@@ -96,6 +96,21 @@ struct MockArgs {
     /// Protocol version the server speaks.
     #[arg(long, default_value_t = farl_hw::franka::protocol::PROTOCOL_VERSION)]
     version: u16,
+    /// Put a Franka twin's objects on the mock's table (`franka-fragile-push-wall`, ...): they
+    /// move with the mock arm's hand and are published as pose messages to `--scene-poses-to`,
+    /// for `--estimator perception`; the `mock-scene` operator resets them.
+    #[arg(long, requires = "scene_poses_to")]
+    scene: Option<String>,
+    /// Where the scene's pose messages go (the perception estimator's listen address).
+    #[arg(long, requires = "scene")]
+    scene_poses_to: Option<SocketAddr>,
+    /// Where the scene takes reset requests (loopback; port 0 picks one and prints it).
+    #[arg(long, default_value = "127.0.0.1:0")]
+    scene_control: SocketAddr,
+    /// A person moves the scene's obstacle about every EVERY_SECS scene seconds by METRES, in a
+    /// random direction: EVERY_SECS:METRES.
+    #[arg(long, requires = "scene")]
+    disturb_obstacle: Option<farl_hw::mock::Disturbance>,
 }
 
 #[derive(Args, Debug)]
@@ -132,9 +147,13 @@ struct DriveArgs {
     /// Seed of the episodes.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Who resets the scene after a failure: `auto` (simulated scene) or `terminal` (a person).
+    /// Who resets the scene after a failure: `auto` (simulated scene), `terminal` (a person) or
+    /// `mock-scene` (the objects of `farl robot mock-franka --scene`).
     #[arg(long, default_value = "auto")]
     operator: String,
+    /// `mock-scene`: where the mock's scene takes reset requests (the mock prints it).
+    #[arg(long)]
+    scene_control: Option<String>,
     /// How the scene is estimated: `twin` (simulated objects) or `perception` (object poses
     /// over UDP, see docs/hardware.md).
     #[arg(long, default_value = "twin")]
@@ -200,6 +219,22 @@ fn mock_franka(a: MockArgs) -> anyhow::Result<()> {
     } else {
         MockMode::FreeRunning
     };
+    if !a.scene_control.ip().is_loopback() {
+        bail!(
+            "the mock's scene listens on loopback only, got {}",
+            a.scene_control
+        );
+    }
+    let scene = match (&a.scene, a.scene_poses_to) {
+        (Some(task), Some(poses_to)) => Some(farl_hw::mock::MockSceneConfig {
+            task: task.clone(),
+            poses_to,
+            control: a.scene_control,
+            seed: a.seed,
+            disturbance: a.disturb_obstacle,
+        }),
+        _ => None,
+    };
     let mock = MockFranka::start(MockConfig {
         mode,
         faults,
@@ -207,11 +242,15 @@ fn mock_franka(a: MockArgs) -> anyhow::Result<()> {
         listen: a.listen,
         handshake_timeout: Duration::from_secs_f64(a.handshake_timeout),
         idle_timeout: Duration::from_secs_f64(a.idle_timeout),
+        scene,
         ..MockConfig::default()
     })
     .with_context(|| format!("starting the mock on {}", a.listen))?;
     // Scripts wait for this line to learn the port.
     println!("mock-franka listening on {} ({mode:?})", mock.addr());
+    if let (Some(control), Some(task)) = (mock.scene_control(), &a.scene) {
+        println!("mock-franka scene {task}: reset requests on {control}");
+    }
     watch(&mock);
     Ok(())
 }
@@ -221,6 +260,7 @@ fn mock_franka(a: MockArgs) -> anyhow::Result<()> {
 fn watch(mock: &MockFranka) {
     use std::io::Write;
     let mut last = String::new();
+    let mut last_scene = (0, 0);
     while !mock.finished() {
         let s = mock.stats();
         let line = format!(
@@ -236,6 +276,18 @@ fn watch(mock: &MockFranka) {
             let _ = writeln!(out, "{line}");
             let _ = out.flush();
             last = line;
+        }
+        // A line per reset or obstacle move (physics steps alone do not make one).
+        let scene = (s.scene.resets, s.scene.disturbances);
+        if scene != (0, 0) && scene != last_scene {
+            let mut out = std::io::stdout();
+            let _ = writeln!(
+                out,
+                "mock scene: steps {}, resets {}, obstacle moves {}",
+                s.scene.steps, s.scene.resets, s.scene.disturbances
+            );
+            let _ = out.flush();
+            last_scene = scene;
         }
         std::thread::sleep(Duration::from_millis(20));
     }
@@ -284,6 +336,7 @@ fn drive(a: DriveArgs) -> anyhow::Result<()> {
         robot,
         estimator: a.estimator.clone(),
         operator: a.operator.clone(),
+        scene_control: a.scene_control.clone(),
         perception: farl_hw::env::PerceptionConfig {
             listen: a.perception_listen.clone(),
             max_age_ms: a.max_pose_age_ms,

@@ -79,7 +79,8 @@ pub fn record(args: &CollectArgs, device: &str, kind: DemoKind) -> anyhow::Resul
         .and_then(toml::Value::as_str)
         .unwrap_or("auto")
         .to_string();
-    let mut operator = build_operator(&operator_name)?;
+    let scene_control = section.get("scene_control").and_then(toml::Value::as_str);
+    let mut operator = build_operator(&operator_name, scene_control)?;
     let factory = farl_core::config::env_plugin(&task, &section)?;
     let mut env = factory.make(args.seed)?;
     let scored = env.spec().name.clone();

@@ -90,8 +90,19 @@ pub(crate) fn scene_vector(p: Vector3<f64>) -> farl_envs::Vector {
     farl_envs::Vector::new(p.x as f32, p.y as f32, p.z as f32)
 }
 
-fn from_scene(v: farl_envs::Vector) -> Vector3<f64> {
+pub(crate) fn from_scene(v: farl_envs::Vector) -> Vector3<f64> {
     Vector3::new(v.x as f64, v.y as f64, v.z as f64)
+}
+
+/// The action that makes a twin's hand cover the way to `hand` (task frame) in one control
+/// period: how a simulated scene follows a measured arm.
+pub(crate) fn follow_action(env: &farl_envs::FailureBench, hand: Vector3<f64>, action: &mut [f32]) {
+    let period = 1.0 / env.spec().control_hz as f64;
+    let speed = TwinGeometry.speed_per_action();
+    let gap = (hand - from_scene(env.hand_position())) / (speed * period);
+    for (a, g) in action.iter_mut().zip(gap.iter()) {
+        *a = g.clamp(-1.0, 1.0) as f32;
+    }
 }
 
 /// Where the Franka twins' hand starts and may go, and its speed.
@@ -130,10 +141,6 @@ impl TwinScene {
             action: vec![0.0; act_dim],
         })
     }
-
-    fn scene_hand(&self) -> Vector3<f64> {
-        from_scene(self.env.hand_position())
-    }
 }
 
 impl StateEstimator for TwinScene {
@@ -159,12 +166,7 @@ impl StateEstimator for TwinScene {
     }
 
     fn update(&mut self, hand: Vector3<f64>, obs_out: &mut [f32]) -> Result<StepResult> {
-        // Drive the scene's hand so it covers the measured displacement in one control period.
-        let period = 1.0 / self.env.spec().control_hz as f64;
-        let gap = (hand - self.scene_hand()) / (self.speed_per_action() * period);
-        for (a, g) in self.action.iter_mut().zip(gap.iter()) {
-            *a = g.clamp(-1.0, 1.0) as f32;
-        }
+        follow_action(&self.env, hand, &mut self.action);
         self.env.step(&self.action, obs_out)
     }
 }

@@ -12,7 +12,7 @@ pub mod perception;
 pub mod plugin;
 
 pub use estimator::{StateEstimator, TaskFrame, TwinScene};
-pub use operator::{AutoOperator, Operator, TerminalOperator};
+pub use operator::{AutoOperator, MockSceneOperator, Operator, TerminalOperator};
 pub use perception::{PerceivedScene, PerceptionConfig};
 pub use plugin::RobotEnvPluginConfig;
 
@@ -321,6 +321,7 @@ impl Env for RobotEnv {
         let hand = self
             .home_recovering()
             .map_err(|e| self.note_robot_error(e))?;
+        self.operator.prepare_episode(self.episodes, seed)?;
         self.estimator.reset(seed, hand, obs_out)?;
         self.last_obs.copy_from_slice(obs_out);
         self.episodes += 1;

@@ -290,7 +290,7 @@ impl PoseReceiver {
     }
 
     /// The latest pose of `id` whatever its age (the obstacle, which is optional).
-    fn any(&self, id: &str) -> Option<Vector3<f64>> {
+    pub(crate) fn any(&self, id: &str) -> Option<Vector3<f64>> {
         self.latest.get(id).map(|s| s.position)
     }
 }

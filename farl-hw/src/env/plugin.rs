@@ -18,7 +18,7 @@ use farl_core::{Env, Error, PluginRef, Result};
 use serde::{Deserialize, Serialize};
 
 use super::{AutoOperator, Operator, RobotEnv, RobotEnvConfig, StateEstimator, TaskFrame};
-use super::{PerceivedScene, PerceptionConfig, TerminalOperator, TwinScene};
+use super::{MockSceneOperator, PerceivedScene, PerceptionConfig, TerminalOperator, TwinScene};
 
 /// Registry name of the robot env.
 pub const ROBOT_ENV: &str = "robot";
@@ -27,7 +27,7 @@ pub const ROBOT_ENV: &str = "robot";
 pub const ESTIMATORS: &[&str] = &["twin", "perception"];
 
 /// Operators the `robot` env knows.
-pub const OPERATORS: &[&str] = &["auto", "terminal"];
+pub const OPERATORS: &[&str] = &["auto", "terminal", "mock-scene"];
 
 /// Options of the `robot` env.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -46,9 +46,13 @@ pub struct RobotEnvPluginConfig {
     #[serde(default)]
     pub perception: PerceptionConfig,
     /// Who resets the scene after a failure: `auto` (the default; nothing to reset in a
-    /// simulated scene) or `terminal` (a person, who presses Enter when done).
+    /// simulated scene), `terminal` (a person, who presses Enter when done) or `mock-scene`
+    /// (the objects of `farl robot mock-franka --scene`, reset at `scene_control`).
     #[serde(default = "default_operator")]
     pub operator: String,
+    /// Where the `mock-scene` operator sends its reset requests (the mock prints it).
+    #[serde(default)]
+    pub scene_control: Option<String>,
 }
 
 fn default_estimator() -> String {
@@ -79,11 +83,20 @@ pub fn build_estimator(
     }
 }
 
-/// The operator named `name`.
-pub fn build_operator(name: &str) -> Result<Box<dyn Operator>> {
+/// The operator named `name` (`mock-scene`: the mock's scene at `scene_control`).
+pub fn build_operator(name: &str, scene_control: Option<&str>) -> Result<Box<dyn Operator>> {
     match name {
         "auto" => Ok(Box::new(AutoOperator)),
         "terminal" => Ok(Box::new(TerminalOperator)),
+        "mock-scene" => {
+            let addr = scene_control.ok_or_else(|| Error::Config {
+                context: "operator `mock-scene`".into(),
+                message:
+                    "needs `scene_control`, the address `farl robot mock-franka --scene` prints"
+                        .into(),
+            })?;
+            Ok(Box::new(MockSceneOperator::new(addr)?))
+        }
         other => Err(unknown("operator", other, OPERATORS)),
     }
 }
@@ -92,7 +105,7 @@ pub fn build_operator(name: &str) -> Result<Box<dyn Operator>> {
 pub fn build_robot_env(cfg: &RobotEnvPluginConfig, seed: u64) -> Result<RobotEnv> {
     // Every name is checked before the arm is connected.
     let estimator = build_estimator(&cfg.estimator, &cfg.task, &cfg.perception)?;
-    let operator = build_operator(&cfg.operator)?;
+    let operator = build_operator(&cfg.operator, cfg.scene_control.as_deref())?;
     let robot = build_robot(
         &cfg.robot.name,
         &cfg.robot.config,

@@ -12,8 +12,10 @@
 //! [`MockStats::foreign_packets`] and ignored.
 
 mod faults;
+pub mod scene;
 
 pub use faults::{Burst, Faults, MotionTick, MAX_DATAGRAM};
+pub use scene::{Disturbance, MockScene, MockSceneConfig, SceneStats};
 
 use std::io::Write;
 use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream, UdpSocket};
@@ -71,6 +73,8 @@ pub struct MockConfig {
     /// A connected client silent on both TCP and UDP this long is disconnected. Default 300 s:
     /// long enough for a person to reset the scene between episodes.
     pub idle_timeout: Duration,
+    /// Objects on the table, published as pose messages ([`scene`]; default none).
+    pub scene: Option<MockSceneConfig>,
 }
 
 impl Default for MockConfig {
@@ -84,6 +88,7 @@ impl Default for MockConfig {
             listen: SocketAddr::from(([127, 0, 0, 1], 0)),
             handshake_timeout: Duration::from_secs(5),
             idle_timeout: Duration::from_secs(300),
+            scene: None,
         }
     }
 }
@@ -129,6 +134,8 @@ pub struct MockStats {
     pub stop_moves: u64,
     /// Linear speed of the last command applied, m/s (0 once a motion has ramped down).
     pub last_commanded_speed: f64,
+    /// What the scene has done (all zero without one).
+    pub scene: SceneStats,
 }
 
 struct Shared {
@@ -140,6 +147,7 @@ struct Shared {
 pub struct MockFranka {
     tcp_addr: SocketAddr,
     udp_addr: SocketAddr,
+    scene_control: Option<SocketAddr>,
     shared: Arc<Shared>,
     thread: Option<JoinHandle<()>>,
 }
@@ -155,6 +163,14 @@ impl MockFranka {
         let udp = UdpSocket::bind(SocketAddr::new(cfg.listen.ip(), 0))?;
         let tcp_addr = listener.local_addr()?;
         let udp_addr = udp.local_addr()?;
+        let scene = match &cfg.scene {
+            Some(c) => {
+                let hand = PandaModel::new(cfg.initial_q).pose().translation.vector;
+                Some(MockScene::new(c.clone(), hand).map_err(std::io::Error::other)?)
+            }
+            None => None,
+        };
+        let scene_control = scene.as_ref().map(MockScene::control_addr);
         let shared = Arc::new(Shared {
             stop: AtomicBool::new(false),
             stats: Mutex::new(MockStats::default()),
@@ -162,10 +178,11 @@ impl MockFranka {
         let sh = shared.clone();
         let thread = std::thread::Builder::new()
             .name("mock-franka".into())
-            .spawn(move || serve(listener, udp, cfg, sh))?;
+            .spawn(move || serve(listener, udp, cfg, scene, sh))?;
         Ok(MockFranka {
             tcp_addr,
             udp_addr,
+            scene_control,
             shared,
             thread: Some(thread),
         })
@@ -179,6 +196,11 @@ impl MockFranka {
     /// The UDP address states come from (commands must go here).
     pub fn udp_addr(&self) -> SocketAddr {
         self.udp_addr
+    }
+
+    /// Where the scene takes reset requests (`None` without a scene).
+    pub fn scene_control(&self) -> Option<SocketAddr> {
+        self.scene_control
     }
 
     /// A copy of the counters.
@@ -212,7 +234,13 @@ impl Drop for MockFranka {
     }
 }
 
-fn serve(listener: TcpListener, udp: UdpSocket, cfg: MockConfig, shared: Arc<Shared>) {
+fn serve(
+    listener: TcpListener,
+    udp: UdpSocket,
+    cfg: MockConfig,
+    mut scene: Option<MockScene>,
+    shared: Arc<Shared>,
+) {
     let mut rng = farl_core::rng::rng_from_seed(cfg.seed);
     while !shared.stop.load(Ordering::SeqCst) {
         match listener.accept() {
@@ -222,8 +250,12 @@ fn serve(listener: TcpListener, udp: UdpSocket, cfg: MockConfig, shared: Arc<Sha
                     .lock()
                     .unwrap_or_else(|p| p.into_inner())
                     .sessions += 1;
-                if let Err(e) = Session::new(stream, peer, &udp, &cfg, &shared, &mut rng)
-                    .and_then(|mut s| s.run())
+                let world = World {
+                    rng: &mut rng,
+                    scene: scene.as_mut(),
+                };
+                if let Err(e) =
+                    Session::new(stream, peer, &udp, &cfg, &shared, world).and_then(|mut s| s.run())
                 {
                     // The session ends on any socket error; the server keeps serving.
                     let _ = e;
@@ -235,6 +267,12 @@ fn serve(listener: TcpListener, udp: UdpSocket, cfg: MockConfig, shared: Arc<Sha
             Err(_) => std::thread::sleep(Duration::from_millis(1)),
         }
     }
+}
+
+/// What outlives a client's session: the fault stream and the objects on the table.
+struct World<'a> {
+    rng: &'a mut farl_core::rng::FarlRng,
+    scene: Option<&'a mut MockScene>,
 }
 
 /// The simulated arm.
@@ -253,6 +291,7 @@ struct Session<'a> {
     cfg: &'a MockConfig,
     shared: &'a Shared,
     rng: &'a mut farl_core::rng::FarlRng,
+    scene: Option<&'a mut MockScene>,
     client_udp: Option<SocketAddr>,
     arm: Arm,
     tick: u64,
@@ -281,7 +320,7 @@ impl<'a> Session<'a> {
         udp: &'a UdpSocket,
         cfg: &'a MockConfig,
         shared: &'a Shared,
-        rng: &'a mut farl_core::rng::FarlRng,
+        world: World<'a>,
     ) -> std::io::Result<Self> {
         tcp.set_nonblocking(true)?;
         tcp.set_nodelay(true)?;
@@ -292,7 +331,8 @@ impl<'a> Session<'a> {
             udp,
             cfg,
             shared,
-            rng,
+            rng: world.rng,
+            scene: world.scene,
             client_udp: None,
             arm: Arm {
                 model: PandaModel::new(cfg.initial_q),
@@ -336,6 +376,7 @@ impl<'a> Session<'a> {
                 continue;
             }
             self.advance()?;
+            self.poll_scene()?;
             if self.tcp_closed_by_fault() {
                 let _ = self.tcp.shutdown(Shutdown::Both);
                 return Ok(());
@@ -357,6 +398,22 @@ impl<'a> Session<'a> {
 
     fn moving(&self) -> bool {
         self.arm.mode == RobotMode::Move
+    }
+
+    /// The scene's side of a loop: a tick of physics while the arm moves, reset requests, and
+    /// its counters into the stats.
+    fn poll_scene(&mut self) -> std::io::Result<()> {
+        let Some(scene) = self.scene.as_deref_mut() else {
+            return Ok(());
+        };
+        let hand = self.arm.model.pose().translation.vector;
+        if self.arm.mode == RobotMode::Move {
+            scene.tick(hand).map_err(std::io::Error::other)?;
+        }
+        scene.poll(hand).map_err(std::io::Error::other)?;
+        let stats = scene.stats();
+        self.stats().scene = stats;
+        Ok(())
     }
 
     fn tcp_closed_by_fault(&self) -> bool {
