@@ -167,7 +167,7 @@ impl MockScene {
     /// scene's hand follows it for one period of physics and the poses are published.
     pub fn tick(&mut self, hand_base: Vector3<f64>) -> farl_core::Result<()> {
         self.ticks += 1;
-        if self.ticks % self.ticks_per_step != 0 {
+        if !self.ticks.is_multiple_of(self.ticks_per_step) {
             return Ok(());
         }
         let hand = self.frame.to_task(&hand_base);
