@@ -55,6 +55,23 @@ impl WorldModel {
         Ok(())
     }
 
+    /// Floating-point operations of the weight products of [`Self::latent_step`] on `rows`
+    /// rows (dynamics, reward and constraint heads): with [`Self::latent_value_flops`], what a
+    /// plan's achieved GFLOP/s is counted from.
+    pub fn latent_step_flops(&self, rows: usize) -> f64 {
+        let macs = self.dynamics.macs_per_row()
+            + self.reward.macs_per_row()
+            + self.constraint.macs_per_row();
+        2.0 * (rows * macs) as f64
+    }
+
+    /// Floating-point operations of the weight products of [`Self::latent_value`] on `rows`
+    /// rows (the policy prior and both Q heads).
+    pub fn latent_value_flops(&self, rows: usize) -> f64 {
+        let macs = self.pi.macs_per_row() + self.q.iter().map(|q| q.macs_per_row()).sum::<usize>();
+        2.0 * (rows * macs) as f64
+    }
+
     /// V(z) ≈ mean_k Q_k(z, tanh(μ_π(z))): the value of a latent under the policy prior's mean
     /// action (TD-MPC2's terminal value of a planned sequence).
     pub fn latent_value(&self, z: &[f32], rows: usize) -> Result<Vec<f32>> {
