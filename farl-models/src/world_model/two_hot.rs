@@ -4,6 +4,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::nn::activation::fast_exp;
+
 /// sign(x)·ln(1 + |x|).
 pub fn symlog(x: f32) -> f32 {
     x.signum() * x.abs().ln_1p()
@@ -73,19 +75,55 @@ impl TwoHot {
         symexp(s)
     }
 
-    /// Decodes logits (softmax first).
+    /// Decodes logits: the softmax's expectation over the atoms, then symexp. One pass with no
+    /// allocation, over 8 lanes of partial sums so it vectorises (it runs once per row of every
+    /// MPPI step and every Q target).
     pub fn decode_logits(&self, logits: &[f32]) -> f32 {
+        const LANES: usize = 8;
         let m = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let e: Vec<f32> = logits.iter().map(|l| (l - m).exp()).collect();
-        let z: f32 = e.iter().sum();
-        let p: Vec<f32> = e.iter().map(|v| v / z).collect();
-        self.decode_probs(&p)
+        let w = self.width();
+        let (mut z, mut s) = ([0.0f32; LANES], [0.0f32; LANES]);
+        let mut chunks = logits.chunks_exact(LANES);
+        for (c, chunk) in chunks.by_ref().enumerate() {
+            for j in 0..LANES {
+                let e = fast_exp(chunk[j] - m);
+                z[j] += e;
+                s[j] += e * (self.vmin + (c * LANES + j) as f32 * w);
+            }
+        }
+        let tail = logits.len() - chunks.remainder().len();
+        for (j, &l) in chunks.remainder().iter().enumerate() {
+            let e = fast_exp(l - m);
+            z[j] += e;
+            s[j] += e * (self.vmin + (tail + j) as f32 * w);
+        }
+        symexp(s.iter().sum::<f32>() / z.iter().sum::<f32>())
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn logits_decode_to_the_softmax_expectation() {
+        let th = TwoHot::DEFAULT;
+        let mut rng = farl_core::rng::rng_from_seed(3);
+        for scale in [0.1f32, 1.0, 5.0, 30.0] {
+            let logits: Vec<f32> = (0..th.bins)
+                .map(|_| scale * rand::Rng::gen_range(&mut rng, -1.0f32..1.0))
+                .collect();
+            let m = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let e: Vec<f64> = logits.iter().map(|l| ((l - m) as f64).exp()).collect();
+            let z: f64 = e.iter().sum();
+            let p: Vec<f32> = e.iter().map(|v| (v / z) as f32).collect();
+            let (fast, exact) = (th.decode_logits(&logits), th.decode_probs(&p));
+            assert!(
+                (fast - exact).abs() <= 1e-4 * exact.abs().max(1.0),
+                "{fast} vs {exact}"
+            );
+        }
+    }
 
     #[test]
     fn encode_decode_round_trips() {
