@@ -2,7 +2,8 @@
 //! budget (512 sequences × H 10 × 6 refits) in a world model of `farl pretrain`'s default shape
 //! (latent 64, hidden 128; obs 39, act 4), for 1, 4 and 16 flagged observations at once. Prints
 //! the wall time per plan, the GFLOP/s its weight products achieve, and the GEMM's own rate at
-//! a product of the plan's shape: the limit this code can reach on this machine.
+//! a product of the plan's shape times the threads the plan's two halves run on: the limit this
+//! code can reach on this machine.
 
 use std::time::Instant;
 
@@ -45,9 +46,11 @@ fn main() {
     let w = PackedMatrix::pack(&w, k, n);
     let mut y = vec![0.0; m * n];
     let t = seconds_per_call(|| matmul_packed(&x, m, &w, &mut y));
-    let peak = 2.0 * (m * k * n) as f64 / t / 1e9;
-    println!("# MPPI plan: {samples} sequences x H {horizon} x {iterations} refits, world model latent 64 hidden 128");
-    println!("gemm {m}x{k}x{n} alone: {peak:6.1} GFLOP/s (the limit)");
+    let per_core = 2.0 * (m * k * n) as f64 / t / 1e9;
+    let threads = rayon::current_num_threads().min(2);
+    let peak = per_core * threads as f64;
+    println!("# MPPI plan: {samples} sequences x H {horizon} x {iterations} refits, world model latent 64 hidden 128, halves on {threads} thread(s)");
+    println!("gemm {m}x{k}x{n} alone: {per_core:6.1} GFLOP/s on one core; limit {peak:6.1} GFLOP/s on {threads}");
     for rows in [1usize, 4, 16] {
         let obs = Array2::from_shape_fn((rows, OBS), |_| rng.gen_range(-1.0f32..1.0));
         let mean = Array2::<f32>::zeros((rows, ACT));

@@ -18,8 +18,9 @@ use ndarray::{Array2, ArrayView2, ArrayViewMut2};
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-/// What MPPI needs from a model. All buffers are row-major; `rows` is the batch size.
-pub trait PlanningModel: Send {
+/// What MPPI needs from a model. All buffers are row-major; `rows` is the batch size. Shared by
+/// the two threads a plan's rollouts run on.
+pub trait PlanningModel: Send + Sync {
     /// Latent width.
     fn latent_dim(&self) -> usize;
     /// Action width.
@@ -149,6 +150,83 @@ pub struct Plan {
     pub safe: bool,
 }
 
+/// One rollout's reusable buffers.
+#[derive(Default)]
+struct RolloutScratch {
+    z: Vec<f32>,
+    z_next: Vec<f32>,
+    reward: Vec<f32>,
+    constraint: Vec<f32>,
+    value: Vec<f32>,
+    a_step: Vec<f32>,
+}
+
+/// What every rollout of one evaluation shares.
+struct Rollouts<'a, M> {
+    model: &'a M,
+    z0: &'a [f32],
+    samples: usize,
+    horizon: usize,
+    gamma: f32,
+    gamma_risk: f32,
+}
+
+impl<M: PlanningModel> Rollouts<'_, M> {
+    /// Rolls sequences `first..first + ret.len()` (`seqs`: theirs, `horizon × act_dim` each)
+    /// and writes their predicted return and C_H; non-finite predictions count as worthless
+    /// and unsafe.
+    fn run(
+        &self,
+        first: usize,
+        seqs: &[f32],
+        ret: &mut [f32],
+        risk: &mut [f32],
+        s: &mut RolloutScratch,
+    ) -> Result<()> {
+        let (h, ad, ld) = (self.horizon, self.model.act_dim(), self.model.latent_dim());
+        let b = ret.len();
+        s.z.clear();
+        for k in first..first + b {
+            let r = k / self.samples;
+            s.z.extend_from_slice(&self.z0[r * ld..(r + 1) * ld]);
+        }
+        let (mut disc, mut disc_risk) = (1.0f32, 1.0f32);
+        for t in 0..h {
+            s.a_step.clear();
+            for k in 0..b {
+                let at = (k * h + t) * ad;
+                s.a_step.extend_from_slice(&seqs[at..at + ad]);
+            }
+            self.model.step(
+                &s.z,
+                &s.a_step,
+                b,
+                &mut s.z_next,
+                &mut s.reward,
+                &mut s.constraint,
+            )?;
+            for k in 0..b {
+                ret[k] += disc * s.reward[k];
+                risk[k] += disc_risk * s.constraint[k];
+            }
+            std::mem::swap(&mut s.z, &mut s.z_next);
+            disc *= self.gamma;
+            disc_risk *= self.gamma_risk;
+        }
+        self.model.value(&s.z, b, &mut s.value)?;
+        for k in 0..b {
+            ret[k] += disc * s.value[k];
+            if !risk[k].is_finite() {
+                risk[k] = f32::INFINITY;
+            }
+            if !ret[k].is_finite() {
+                ret[k] = f32::NEG_INFINITY;
+            }
+        }
+        Ok(())
+    }
+}
+
 /// The planner with its batch buffers.
 pub struct Mppi<M> {
     cfg: MppiConfig,
@@ -157,12 +235,8 @@ pub struct Mppi<M> {
     model: M,
     rng: FarlRng,
     z0: Vec<f32>,
-    z: Vec<f32>,
-    z_next: Vec<f32>,
-    reward: Vec<f32>,
-    constraint: Vec<f32>,
-    value: Vec<f32>,
-    a_step: Vec<f32>,
+    /// Buffers of the two halves' rollouts.
+    scratch: [RolloutScratch; 2],
     seqs: Vec<f32>,
     ret: Vec<f32>,
     risk: Vec<f32>,
@@ -181,12 +255,7 @@ impl<M: PlanningModel> Mppi<M> {
             model,
             rng: rng_from_seed(seed),
             z0: Vec::new(),
-            z: Vec::new(),
-            z_next: Vec::new(),
-            reward: Vec::new(),
-            constraint: Vec::new(),
-            value: Vec::new(),
-            a_step: Vec::new(),
+            scratch: Default::default(),
             seqs: Vec::new(),
             ret: Vec::new(),
             risk: Vec::new(),
@@ -205,60 +274,34 @@ impl<M: PlanningModel> Mppi<M> {
     }
 
     /// Rolls every stored sequence of every row in the model: fills `ret` and `risk`
-    /// (`rows × samples`).
+    /// (`rows × samples`). The sequences' two halves roll out on two threads of rayon's pool
+    /// (one after the other on one): a sequence's rollout depends on that sequence alone, so
+    /// the numbers are the same whatever the split.
     fn evaluate(&mut self, rows: usize) -> Result<()> {
-        let (n, h, ad, ld) = (
-            self.cfg.samples,
-            self.horizon,
-            self.model.act_dim(),
-            self.model.latent_dim(),
-        );
+        let (n, h, ad) = (self.cfg.samples, self.horizon, self.model.act_dim());
         let b = rows * n;
-        self.z.clear();
-        for r in 0..rows {
-            for _ in 0..n {
-                self.z.extend_from_slice(&self.z0[r * ld..(r + 1) * ld]);
-            }
-        }
         self.ret.clear();
         self.ret.resize(b, 0.0);
         self.risk.clear();
         self.risk.resize(b, 0.0);
-        let (mut disc, mut disc_risk) = (1.0f32, 1.0f32);
-        for t in 0..h {
-            self.a_step.clear();
-            for k in 0..b {
-                let at = (k * h + t) * ad;
-                self.a_step.extend_from_slice(&self.seqs[at..at + ad]);
-            }
-            self.model.step(
-                &self.z,
-                &self.a_step,
-                b,
-                &mut self.z_next,
-                &mut self.reward,
-                &mut self.constraint,
-            )?;
-            for k in 0..b {
-                self.ret[k] += disc * self.reward[k];
-                self.risk[k] += disc_risk * self.constraint[k];
-            }
-            std::mem::swap(&mut self.z, &mut self.z_next);
-            disc *= self.cfg.gamma;
-            disc_risk *= self.gamma_risk;
-        }
-        self.model.value(&self.z, b, &mut self.value)?;
-        for k in 0..b {
-            self.ret[k] += disc * self.value[k];
-            // A non-finite prediction is treated as unsafe and worthless.
-            if !self.risk[k].is_finite() {
-                self.risk[k] = f32::INFINITY;
-            }
-            if !self.ret[k].is_finite() {
-                self.ret[k] = f32::NEG_INFINITY;
-            }
-        }
-        Ok(())
+        let half = b.div_ceil(2);
+        let job = Rollouts {
+            model: &self.model,
+            z0: &self.z0,
+            samples: n,
+            horizon: h,
+            gamma: self.cfg.gamma,
+            gamma_risk: self.gamma_risk,
+        };
+        let (seqs_a, seqs_b) = self.seqs[..b * h * ad].split_at(half * h * ad);
+        let (ret_a, ret_b) = self.ret.split_at_mut(half);
+        let (risk_a, risk_b) = self.risk.split_at_mut(half);
+        let [scratch_a, scratch_b] = &mut self.scratch;
+        let (a, b) = rayon::join(
+            || job.run(0, seqs_a, ret_a, risk_a, scratch_a),
+            || job.run(half, seqs_b, ret_b, risk_b, scratch_b),
+        );
+        a.and(b)
     }
 
     /// Plans for every row of `obs`, sampling around `init_mean` (`rows × act_dim`, repeated over
@@ -632,6 +675,50 @@ mod tests {
             ..MppiConfig::default()
         };
         assert!(Mppi::new(bad, Wall, 0).is_err());
+    }
+
+    #[test]
+    fn rollouts_in_two_parts_score_as_one_rollout_of_the_whole_batch() {
+        use farl_models::WorldModelConfig;
+        use rand::Rng;
+        let wm = WorldModel::new(WorldModelConfig::new(2, 1).latent(16).hidden(32), 3).unwrap();
+        let model = WorldModelPlanner(wm);
+        let (rows, n, h) = (3, 5, 4);
+        let obs = ndarray::array![[0.2f32, 0.1], [-0.9, 0.5], [0.0, 0.3]];
+        let mut z0 = Vec::new();
+        model.encode(obs.view(), &mut z0).unwrap();
+        let mut rng = rng_from_seed(2);
+        let seqs: Vec<f32> = (0..rows * n * h)
+            .map(|_| rng.gen_range(-1.0..1.0))
+            .collect();
+        let job = Rollouts {
+            model: &model,
+            z0: &z0,
+            samples: n,
+            horizon: h,
+            gamma: 0.99,
+            gamma_risk: 0.9,
+        };
+        let b = rows * n;
+        let (mut ret, mut risk) = (vec![0.0; b], vec![0.0; b]);
+        job.run(
+            0,
+            &seqs,
+            &mut ret,
+            &mut risk,
+            &mut RolloutScratch::default(),
+        )
+        .unwrap();
+        // A split inside a row's samples, as an odd batch's halves fall.
+        let cut = 7;
+        let (mut ret2, mut risk2) = (vec![0.0; b], vec![0.0; b]);
+        let (ra, rb) = ret2.split_at_mut(cut);
+        let (ka, kb) = risk2.split_at_mut(cut);
+        let mut scratch = RolloutScratch::default();
+        job.run(0, &seqs[..cut * h], ra, ka, &mut scratch).unwrap();
+        job.run(cut, &seqs[cut * h..], rb, kb, &mut scratch)
+            .unwrap();
+        assert_eq!((ret, risk), (ret2, risk2));
     }
 
     #[test]
