@@ -173,9 +173,9 @@ fn written_episodes(out: &str) -> Vec<(f64, u64)> {
 /// and runs the session to its budget, keeping the episodes before the kill.
 #[cfg(unix)]
 fn killed_session_resumes_after_its_last_episode(config: &str, pre: &str, out: &str) {
-    let session = |extra: &[&str]| {
-        Command::new(env!("CARGO_BIN_EXE_farl"))
-            .args(["finetune", "--config", config, "--pretrained", pre])
+    let command = || {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_farl"));
+        c.args(["finetune", "--config", config, "--pretrained", pre])
             .args([
                 "--episodes",
                 "6",
@@ -184,23 +184,12 @@ fn killed_session_resumes_after_its_last_episode(config: &str, pre: &str, out: &
                 "--eval-episodes",
                 "0",
             ])
-            .args(["--out", out])
-            .args(extra)
-            .output()
-            .unwrap()
+            .args(["--out", out]);
+        c
     };
+    let session = |extra: &[&str]| command().args(extra).output().unwrap();
     let mut run = common::KillOnDrop(
-        Command::new(env!("CARGO_BIN_EXE_farl"))
-            .args(["finetune", "--config", config, "--pretrained", pre])
-            .args([
-                "--episodes",
-                "6",
-                "--steps",
-                "100000",
-                "--eval-episodes",
-                "0",
-            ])
-            .args(["--out", out])
+        command()
             .stderr(std::process::Stdio::null())
             .spawn()
             .unwrap(),

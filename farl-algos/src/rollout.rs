@@ -426,9 +426,9 @@ impl Rollout {
         }
         state.put_array("rollout.rewards", &b.rewards[..n]);
         state.put_array("rollout.costs", &b.costs[..n]);
-        state.put("rollout.terminated", &&b.terminated[..n])?;
-        state.put("rollout.truncated", &&b.truncated[..n])?;
-        state.put("rollout.shielded", &&b.shielded[..n])
+        state.put("rollout.terminated", &b.terminated[..n])?;
+        state.put("rollout.truncated", &b.truncated[..n])?;
+        state.put("rollout.shielded", &b.shielded[..n])
     }
 
     /// Restores what [`Rollout::write_state`] wrote, for an actor of `obs_dim`/`act_dim` and

@@ -313,35 +313,16 @@ mod tests {
     fn uninterrupted_and_resumed(make: fn() -> Box<dyn Learner>) -> [(RunReport, Vec<f32>); 2] {
         let root = tempfile::tempdir().unwrap();
         let (a, b) = (root.path().join("a"), root.path().join("b"));
+        let go = |learner: &mut dyn Learner, opts: &RunOptions| {
+            run_online(&mut reach_vec(1, 2), learner, None, opts, |_, _| {}).unwrap()
+        };
         let mut whole = make();
-        let full = run_online(
-            &mut reach_vec(1, 2),
-            whole.as_mut(),
-            None,
-            &options(&a, 9, false),
-            |_, _| {},
-        )
-        .unwrap();
-        let mut first = make();
-        let part = run_online(
-            &mut reach_vec(1, 2),
-            first.as_mut(),
-            None,
-            &options(&b, 4, false),
-            |_, _| {},
-        )
-        .unwrap();
+        let full = go(whole.as_mut(), &options(&a, 9, false));
+        let part = go(make().as_mut(), &options(&b, 4, false));
         assert_eq!(part.episodes.len(), 4);
         assert_eq!(saved_point(&b).unwrap().unwrap().episodes, 4);
         let mut second = make();
-        let resumed = run_online(
-            &mut reach_vec(1, 2),
-            second.as_mut(),
-            None,
-            &options(&b, 9, true),
-            |_, _| {},
-        )
-        .unwrap();
+        let resumed = go(second.as_mut(), &options(&b, 9, true));
         [
             (full, actor_weights(whole.as_ref(), &root.path().join("wa"))),
             (

@@ -50,7 +50,7 @@ impl StateFile {
     }
 
     /// Stores `value` under `name` (replacing any).
-    pub fn put<T: Serialize>(&mut self, name: &str, value: &T) -> Result<()> {
+    pub fn put<T: Serialize + ?Sized>(&mut self, name: &str, value: &T) -> Result<()> {
         let v = serde_json::to_value(value).map_err(|e| self.error(format!("`{name}`: {e}")))?;
         self.values.insert(name.into(), v);
         Ok(())
